@@ -1,0 +1,148 @@
+"""The device interfaces: ``RGBDCamera``, ``Lidar2D`` and ``Arm``.
+
+Each is a context manager with ``open()``, ``read(timeout_s)`` (or the arm's
+commands), ``close()`` and ``info()``. Subclasses implement the underscored hooks;
+the public methods here keep the open/closed bookkeeping in one place so that a
+read on a closed device raises the same clear :class:`DriverError` everywhere.
+
+A model is constructed from its config section (a ``dict`` without ``type``) and
+must not touch hardware before ``open()``.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drivers.errors import DriverError
+from drivers.types import LaserScan, Pose, RGBDFrame
+
+
+class Device(abc.ABC):
+    """Open/closed bookkeeping shared by every device model."""
+
+    #: the registry type name of the model (``"sim"``, ``"realsense"``, ...)
+    type_name: str = "?"
+
+    def __init__(self, name: str = "device") -> None:
+        self.name = name
+        self._open = False
+
+    @property
+    def is_open(self) -> bool:
+        return self._open
+
+    def open(self) -> None:
+        """Connect to the device. Raises ``DeviceNotFound`` if it is not there."""
+        if not self._open:
+            self._do_open()
+            self._open = True
+
+    def close(self) -> None:
+        """Release the device; safe to call twice and after a disconnect."""
+        if self._open:
+            self._open = False
+            self._do_close()
+
+    def info(self) -> dict[str, Any]:
+        """What the device says about itself: ``type``, ``model``, ``serial`` and more."""
+        return {"type": self.type_name, "name": self.name, **self._info()}
+
+    def _require_open(self) -> None:
+        if not self._open:
+            raise DriverError(f"{self.name}: device is not open (call open() first)")
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @abc.abstractmethod
+    def _do_open(self) -> None: ...
+
+    @abc.abstractmethod
+    def _do_close(self) -> None: ...
+
+    def _info(self) -> dict[str, Any]:
+        return {}
+
+
+class RGBDCamera(Device):
+    """An RGB-D camera: every read returns colour and depth of the same instant."""
+
+    def read(self, timeout_s: float = 1.0) -> RGBDFrame:
+        """Block until the next frame, at most ``timeout_s`` seconds.
+
+        Raises ``FrameTimeout`` when none arrives in time, ``DeviceDisconnected`` when
+        the device went away. Never returns a frame it has returned before.
+        """
+        self._require_open()
+        return self._read(timeout_s)
+
+    @abc.abstractmethod
+    def _read(self, timeout_s: float) -> RGBDFrame: ...
+
+
+class Lidar2D(Device):
+    """A planar scanning LiDAR."""
+
+    def read(self, timeout_s: float = 1.0) -> LaserScan:
+        """Block until the next complete scan, at most ``timeout_s`` seconds."""
+        self._require_open()
+        return self._read(timeout_s)
+
+    @abc.abstractmethod
+    def _read(self, timeout_s: float) -> LaserScan: ...
+
+
+@dataclass(frozen=True)
+class ArmState:
+    """The arm's state at ``stamp_ns``.
+
+    ``tcp_pose`` is ``T_base_tool`` (the tool centre point in the ``base`` frame);
+    ``joints_rad`` is ``(n_joints,)`` float64; ``moving`` is True while a motion runs.
+    """
+
+    tcp_pose: Pose
+    joints_rad: np.ndarray
+    stamp_ns: int
+    host_stamp_ns: int
+    moving: bool = False
+
+
+class Arm(Device):
+    """A robot arm that takes Cartesian linear moves of its tool in the ``base`` frame."""
+
+    def read_state(self, timeout_s: float = 1.0) -> ArmState:
+        self._require_open()
+        return self._read_state(timeout_s)
+
+    def move_linear(self, pose: Pose, speed_mps: float, accel_mps2: float) -> bool:
+        """Move the tool in a straight line to ``pose`` (``T_base_tool``); blocks.
+
+        Returns True when the pose was reached, False when the motion was stopped
+        (by :meth:`stop` from another thread, or by the controller).
+        """
+        self._require_open()
+        if not (speed_mps > 0 and accel_mps2 > 0):
+            raise DriverError(f"{self.name}: speed and acceleration must be positive")
+        return self._move_linear(pose, speed_mps, accel_mps2)
+
+    def stop(self, decel_mps2: float = 1.0) -> None:
+        """Decelerate to a standstill; safe to call from any thread, and when idle."""
+        if self._open:
+            self._stop(decel_mps2)
+
+    @abc.abstractmethod
+    def _read_state(self, timeout_s: float) -> ArmState: ...
+
+    @abc.abstractmethod
+    def _move_linear(self, pose: Pose, speed_mps: float, accel_mps2: float) -> bool: ...
+
+    @abc.abstractmethod
+    def _stop(self, decel_mps2: float) -> None: ...
