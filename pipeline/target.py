@@ -1,0 +1,131 @@
+"""The pipeline's output: one :class:`Target` per grasp / plucking target, and the
+``harvestd.targets/1`` message of a processed frame (documented in docs/messages.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.types import RGBDFrame
+
+SCHEMA = "harvestd.targets/1"
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    n = np.linalg.norm(v)
+    if not np.isfinite(n) or n == 0:
+        raise ValueError("zero or non-finite direction")
+    return v / n
+
+
+def tool_rotation(approach: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Tool orientation at the action point: tool z along ``approach``, tool x as close
+    to the organ ``axis`` as it can be while orthogonal to z (so the gripper's jaws
+    close across the organ). Returns a 3x3 rotation whose columns are the tool axes."""
+    z = _unit(approach)
+    x = np.asarray(axis, dtype=np.float64) - np.dot(axis, z) * z
+    if np.linalg.norm(x) < 1e-6:  # axis parallel to approach: any perpendicular will do
+        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x = _unit(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+@dataclass
+class Target:
+    """One target, every point and vector in the frame's optical frame (metres).
+
+    ``action_point`` is where the tool acts; ``approach`` the unit direction the tool
+    travels as it reaches it; ``axis`` the organ axis through ``axis_point`` (tea: the
+    pose line D->C through D); ``tool_rotation`` the suggested 3x3 tool orientation.
+    """
+
+    class_name: str
+    score: float
+    box_xyxy: tuple[float, float, float, float]
+    action: str
+    action_point: np.ndarray
+    approach: np.ndarray
+    axis: np.ndarray
+    axis_point: np.ndarray
+    tool_rotation: np.ndarray
+    n_points: int
+    n_views: int = 1
+    residual_mm: float = 0.0
+    extras: dict = field(default_factory=dict)
+
+    def to_dict(self, index: int) -> dict:
+        from scipy.spatial.transform import Rotation
+
+        return {
+            "id": index,
+            "class": self.class_name,
+            "score": float(np.clip(self.score, 0.0, 1.0)),
+            "box_xyxy": [float(v) for v in self.box_xyxy],
+            "action": self.action,
+            "action_point": [float(v) for v in self.action_point],
+            "approach": [float(v) for v in _unit(self.approach)],
+            "axis": [float(v) for v in _unit(self.axis)],
+            "axis_point": [float(v) for v in self.axis_point],
+            "tool_pose": {
+                "position": [float(v) for v in self.action_point],
+                "quaternion_xyzw": [float(v) for v in Rotation.from_matrix(self.tool_rotation).as_quat()],
+            },
+            "quality": {
+                "n_points": int(self.n_points),
+                "n_views": int(self.n_views),
+                "residual_mm": float(max(self.residual_mm, 0.0)),
+            },
+        }
+
+
+@dataclass
+class FrameResult:
+    """What the pipeline made of one frame: targets and the wall time of each stage."""
+
+    profile: str
+    targets: list[Target]
+    timings_ms: dict[str, float]
+    seq: int
+    stamp_ns: int
+    host_stamp_ns: int
+    frame_id: str
+    width: int
+    height: int
+    T_base_frame: np.ndarray | None = None
+
+    @classmethod
+    def empty_for(cls, frame: RGBDFrame, profile: str) -> FrameResult:
+        return cls(
+            profile,
+            [],
+            {},
+            frame.seq,
+            frame.stamp_ns,
+            frame.host_stamp_ns,
+            frame.frame_id,
+            frame.intrinsics.width,
+            frame.intrinsics.height,
+            frame.T_world_camera,
+        )
+
+    def to_message(self, robot: str, camera: str, publish_stamp_ns: int) -> dict:
+        """The ``harvestd.targets/1`` message (a plain dict, JSON-ready)."""
+        T = None if self.T_base_frame is None else [float(v) for v in np.asarray(self.T_base_frame).reshape(16)]
+        return {
+            "schema": SCHEMA,
+            "robot": robot,
+            "camera": camera,
+            "profile": self.profile,
+            "seq": int(self.seq),
+            "stamp_ns": int(self.stamp_ns),
+            "host_stamp_ns": int(self.host_stamp_ns),
+            "publish_stamp_ns": int(publish_stamp_ns),
+            "frame_id": self.frame_id,
+            "T_base_frame": T,
+            "image": {"width": int(self.width), "height": int(self.height)},
+            "targets": [t.to_dict(i) for i, t in enumerate(self.targets)],
+            "timings_ms": {k: round(float(v), 4) for k, v in self.timings_ms.items()},
+        }

@@ -1,0 +1,187 @@
+"""The service configuration: one YAML file, validated with pydantic.
+
+Every section has defaults, so an empty file is a valid config (the embedded
+default in ``service/defaults/harvestd.yaml`` spells them out; ``deploy/`` holds the
+same file and commented examples). A wrong field is reported as one line naming it,
+e.g. ``config error: camera.fps: Input should be greater than 0``.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from drivers.errors import ConfigError
+from pipeline.config import PipelineConfig
+
+DEFAULT_CONFIG = "harvestd.yaml"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DeviceSection(BaseModel):
+    """A device: ``type`` picks the model, every other key goes to its constructor."""
+
+    model_config = ConfigDict(extra="allow")
+    name: str = Field(min_length=1)
+    type: str = Field(min_length=1)
+
+    def params(self) -> dict[str, Any]:
+        return {"type": self.type, **(self.model_extra or {})}
+
+
+class ZenohSection(_Strict):
+    """Zenoh session settings; keys set here override those of ``config_file``."""
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: list[str] = []
+    multicast: bool = False
+    config_file: Path | None = None
+    #: reconnect back-off of Zenoh's own transport (its default 1-2-4 s is slow)
+    retry_init_ms: int = Field(100, ge=1)
+    retry_max_ms: int = Field(500, ge=1)
+
+
+class BackoffSection(_Strict):
+    initial_s: float = Field(0.2, gt=0)
+    max_s: float = Field(5.0, gt=0)
+    factor: float = Field(2.0, ge=1)
+
+
+class ServiceSection(_Strict):
+    read_timeout_s: float = Field(1.0, gt=0)
+    status_period_s: float = Field(1.0, gt=0)
+    #: a frame older than this (host clock) when processing would start is dropped
+    max_frame_age_s: float = Field(0.5, gt=0)
+    reconnect: BackoffSection = BackoffSection()
+
+
+def _matrix(v: Any, field: str) -> list[float] | None:
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.size != 16 or not np.all(np.isfinite(a)):
+        raise ValueError(f"{field} must be 16 finite numbers (row-major 4x4)")
+    T = a.reshape(4, 4)
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+        raise ValueError(f"{field} must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
+    return [float(x) for x in a]
+
+
+class WorkspaceSection(_Strict):
+    """Axis-aligned box in the ``base`` frame, metres; no commanded pose leaves it."""
+
+    min: tuple[float, float, float] = (-0.40, 0.15, -0.10)
+    max: tuple[float, float, float] = (0.40, 0.75, 0.45)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> WorkspaceSection:
+        if not all(a < b for a, b in zip(self.min, self.max)):
+            raise ValueError(f"min must be below max on every axis, got min={self.min} max={self.max}")
+        return self
+
+
+class ArmClientSection(_Strict):
+    #: cameras whose targets are consumed; "*" = every camera of this robot
+    cameras: list[str] = ["*"]
+    max_age_s: float = Field(0.5, gt=0, description="targets older than this are stale")
+    workspace: WorkspaceSection = WorkspaceSection()
+    speed_mps: float = Field(0.25, gt=0)
+    accel_mps2: float = Field(0.5, gt=0)
+    max_speed_mps: float = Field(0.5, gt=0)
+    max_accel_mps2: float = Field(1.5, gt=0)
+    pre_approach_m: float = Field(0.06, ge=0)
+    retreat_m: float = Field(0.08, ge=0)
+    #: static pose of the camera in base (fixed mount); used when a message has none
+    T_base_camera: list[float] | None = None
+    #: hand-eye extrinsic (eye-in-hand): camera pose in the tool frame
+    T_tool_camera: list[float] | None = None
+    #: with no message on the bus for this long while moving, the arm is stopped
+    input_timeout_s: float = Field(2.0, gt=0)
+    state_period_s: float = Field(0.1, gt=0)
+
+    _tb = field_validator("T_base_camera")(lambda v: _matrix(v, "T_base_camera"))
+    _tt = field_validator("T_tool_camera")(lambda v: _matrix(v, "T_tool_camera"))
+
+    @model_validator(mode="after")
+    def _limits(self) -> ArmClientSection:
+        if self.speed_mps > self.max_speed_mps:
+            raise ValueError(f"speed_mps {self.speed_mps} exceeds max_speed_mps {self.max_speed_mps}")
+        if self.accel_mps2 > self.max_accel_mps2:
+            raise ValueError(
+                f"accel_mps2 {self.accel_mps2} exceeds max_accel_mps2 {self.max_accel_mps2}"
+            )
+        return self
+
+
+class Config(_Strict):
+    robot: str = Field("robot1", min_length=1, pattern=r"^[A-Za-z0-9_\-]+$")
+    camera: DeviceSection = DeviceSection(name="d405", type="sim")
+    pipeline: PipelineConfig = PipelineConfig()
+    service: ServiceSection = ServiceSection()
+    zenoh: ZenohSection = ZenohSection()
+    arm: DeviceSection = DeviceSection(name="arm", type="mock")
+    arm_client: ArmClientSection = ArmClientSection()
+
+    @field_validator("camera", "arm")
+    @classmethod
+    def _key_safe(cls, v: DeviceSection) -> DeviceSection:
+        if any(c in v.name for c in "/*$?# "):
+            raise ValueError(f"name {v.name!r} must not contain '/', '*', '$', '?', '#' or spaces")
+        return v
+
+
+def _one_line(e: ValidationError, prefix: str = "") -> ConfigError:
+    err = e.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"])
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        msg = "unknown field (check the spelling; see deploy/ for every field)"
+    msg = msg.removeprefix("Value error, ")
+    return ConfigError(prefix + loc if loc else prefix.rstrip(".") or "config", msg)
+
+
+def parse(data: Any, source: str = "config") -> Config:
+    """Validate a parsed YAML document; ``ConfigError`` names the first wrong field."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(source, "must be a mapping of sections (robot, camera, pipeline, ...)")
+    try:
+        return Config.model_validate(data)
+    except ValidationError as e:
+        raise _one_line(e) from None
+
+
+def load(path: str | Path | None = None) -> Config:
+    """Load ``path``, or the embedded default when None."""
+    if path is None:
+        text = default_text()
+        source = "embedded default"
+    else:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(str(p), "no such file")
+        text = p.read_text()
+        source = str(p)
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark else ""
+        raise ConfigError(source, f"not valid YAML{where}: {getattr(e, 'problem', e)}") from None
+    return parse(data, source)
+
+
+def default_text() -> str:
+    """The embedded default config (the same file as ``deploy/harvestd.yaml``)."""
+    return resources.files("service").joinpath("defaults", DEFAULT_CONFIG).read_text()
