@@ -113,7 +113,9 @@ class FrameResult:
 
     def to_message(self, robot: str, camera: str, publish_stamp_ns: int) -> dict:
         """The ``harvestd.targets/1`` message (a plain dict, JSON-ready)."""
-        T = None if self.T_base_frame is None else [float(v) for v in np.asarray(self.T_base_frame).reshape(16)]
+        T = None
+        if self.T_base_frame is not None:
+            T = [float(v) for v in np.asarray(self.T_base_frame).reshape(16)]
         return {
             "schema": SCHEMA,
             "robot": robot,

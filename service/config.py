@@ -85,7 +85,7 @@ class WorkspaceSection(_Strict):
 
     @model_validator(mode="after")
     def _ordered(self) -> WorkspaceSection:
-        if not all(a < b for a, b in zip(self.min, self.max)):
+        if not all(a < b for a, b in zip(self.min, self.max, strict=True)):
             raise ValueError(f"min must be below max on every axis, got min={self.min} max={self.max}")
         return self
 

@@ -8,7 +8,7 @@ is what harvestd's own nodes use to encode, decode and validate them.
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 from importlib import resources
 from typing import Any
 
@@ -28,7 +28,7 @@ class MessageError(ValueError):
     """A message that is not valid JSON or does not follow its schema."""
 
 
-@lru_cache(maxsize=None)
+@cache
 def schema(name: str) -> dict[str, Any]:
     """The JSON Schema of message type ``name`` (e.g. ``"harvestd.targets/1"``)."""
     if name not in SCHEMAS:
@@ -37,7 +37,7 @@ def schema(name: str) -> dict[str, Any]:
     return json.loads(text)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _validator(name: str) -> jsonschema.protocols.Validator:
     s = schema(name)
     cls = jsonschema.validators.validator_for(s)
