@@ -1,0 +1,23 @@
+# The arm and arm_client sections (`harvestd arm --config`).
+robot: robot1
+arm:
+  name: arm
+  type: mock                 # mock UR arm that records every command
+  time_scale: 1.0            # 0 = moves complete instantly
+arm_client:
+  cameras: ["*"]             # consume targets of every camera of this robot
+  max_age_s: 0.5             # older targets (host clock) are rejected as stale
+  workspace:                 # base frame, metres: no commanded pose leaves this box
+    min: [-0.40, 0.15, -0.10]
+    max: [0.40, 0.75, 0.45]
+  speed_mps: 0.25            # commanded tool speed and acceleration ...
+  accel_mps2: 0.5
+  max_speed_mps: 0.5         # ... never above these limits (checked at start-up)
+  max_accel_mps2: 1.5
+  pre_approach_m: 0.06       # stop this far before the action point, along the approach
+  retreat_m: 0.08            # back out this far after acting
+  # T_base_camera: fixed camera pose in base (16 numbers, row-major), used when a
+  #   targets message carries no T_base_frame.
+  # T_tool_camera: hand-eye extrinsic for an eye-in-hand camera.
+  input_timeout_s: 2.0       # no bus input this long while moving: stop the arm
+  state_period_s: 0.1        # arm state publish period

@@ -1,0 +1,20 @@
+# The pipeline section. Unknown keys are refused with a one-line error.
+pipeline:
+  profile: tea
+  segmenter:
+    type: color            # weight-free: young-tissue colour + valid depth + components
+    hue: [25, 50]          # OpenCV HSV hue window of young shoots (0-179)
+    min_saturation: 60
+    min_value: 110
+    depth_edge_m: 0.006    # a depth jump this large separates two touching shoots
+    min_area_px: 150       # at 848x480; scaled with the image area
+    morph_kernel_px: 3
+  depth_range_m: [0.07, 0.50]   # D405's useful range; other depths are ignored
+  voxel_m: 0.001           # voxel down-sampling before outlier removal (0 = off)
+  sor:                     # statistical outlier removal (tea seed, Eq. 7)
+    neighbors: 20
+    std_ratio: 2.0
+  min_points: 30           # fewer cleaned points than this: no target
+  max_targets: 20          # per frame, best score first
+  estimator: pca           # tea pose line estimator
+  pick_offset_m: 0.005     # picking point: this far up the stem from its lowest point

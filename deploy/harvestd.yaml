@@ -1,0 +1,53 @@
+# harvestd embedded default: a simulated D405 over a tea row, the weight-free
+# tea pipeline, an in-process Zenoh peer on loopback and a mock UR arm.
+# `harvestd demo`, and `harvestd run` / `harvestd arm` without --config, use exactly
+# this file. deploy/harvestd.yaml is the same file; deploy/examples/ explains each part.
+robot: robot1
+
+camera:
+  name: d405
+  type: sim             # sim | (realsense, zed, oak: real drivers)
+  profile: tea
+  seed: 0
+  sensor: d405
+  width: 848
+  height: 480
+  fps: 15.0
+
+pipeline:
+  profile: tea
+  segmenter:
+    type: color
+  depth_range_m: [0.07, 0.50]
+  voxel_m: 0.001
+  sor: {neighbors: 20, std_ratio: 2.0}
+  min_points: 30
+  max_targets: 20
+  estimator: pca
+
+service:
+  read_timeout_s: 1.0
+  status_period_s: 1.0
+  max_frame_age_s: 0.5
+
+zenoh:
+  mode: peer
+  listen: ["tcp/127.0.0.1:7447"]
+  connect: []
+  multicast: false
+
+arm:
+  name: arm
+  type: mock
+
+arm_client:
+  cameras: ["*"]
+  max_age_s: 0.5
+  workspace: {min: [-0.40, 0.15, -0.10], max: [0.40, 0.75, 0.45]}
+  speed_mps: 0.25
+  accel_mps2: 0.5
+  max_speed_mps: 0.5
+  max_accel_mps2: 1.5
+  pre_approach_m: 0.06
+  retreat_m: 0.08
+  input_timeout_s: 2.0
