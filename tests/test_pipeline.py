@@ -1,0 +1,145 @@
+"""The pipeline's stages on inputs whose answer is known by construction."""
+
+import numpy as np
+import pytest
+
+from drivers.types import Intrinsics, RGBDFrame
+from pipeline.clean import clean, statistical_outliers, voxel_down
+from pipeline.config import ColorSegmenterConfig, PipelineConfig
+from pipeline.core import Pipeline, down_in_camera
+from pipeline.geometry import line_residual_rms, principal_axis
+from pipeline.instances import Instance
+from pipeline.isolate import backproject_instance
+from pipeline.segment import ColorSegmenter
+from pipeline.target import tool_rotation
+from service.messages import validate
+
+K = Intrinsics(848, 480, 434.5, 433.9, 424.3, 240.7)
+YOUNG = (150, 200, 80)  # light yellow-green
+OLD = (45, 85, 35)  # dark mature-leaf green
+
+
+def _scene(depths=(0.25, 0.25), touching=False):
+    """Two young-tissue rectangles on a dark canopy; depth per rectangle."""
+    color = np.zeros((480, 848, 3), np.uint8)
+    color[:] = OLD
+    depth = np.full((480, 848), 0.40, np.float32)
+    x1 = 420 if touching else 440
+    color[200:300, 300:420] = YOUNG
+    depth[200:300, 300:420] = depths[0]
+    color[200:300, x1:540] = YOUNG
+    depth[200:300, x1:540] = depths[1]
+    return color, depth
+
+
+def test_backprojection_recovers_the_points_that_made_the_pixels():
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.1, 0.4, (480, 848)).astype(np.float32)
+    mask = rng.random((50, 60)) > 0.5
+    inst = Instance("x", 1.0, (100, 200, 160, 250), mask)
+    pts, pix = backproject_instance(depth, K, inst, (0.07, 0.5))
+    assert len(pts) == mask.sum()
+    # projecting the points again must land on the pixels they came from
+    u = K.fx * pts[:, 0] / pts[:, 2] + K.cx
+    v = K.fy * pts[:, 1] / pts[:, 2] + K.cy
+    np.testing.assert_allclose(u, pix[:, 0], atol=1e-6)
+    np.testing.assert_allclose(v, pix[:, 1], atol=1e-6)
+    np.testing.assert_allclose(pts[:, 2], depth[pix[:, 1], pix[:, 0]], rtol=1e-6)
+
+
+def test_backprojection_ignores_nan_and_out_of_range_depth():
+    depth = np.full((480, 848), 0.2, np.float32)
+    depth[0:5, :] = np.nan
+    depth[5:10, :] = 0.9
+    inst = Instance("x", 1.0, (0, 0, 848, 20), np.ones((20, 848), bool))
+    pts, _ = backproject_instance(depth, K, inst, (0.07, 0.5))
+    assert len(pts) == 10 * 848
+    assert np.all(np.isfinite(pts))
+
+
+def test_voxel_and_sor_remove_far_outliers_and_keep_the_body():
+    rng = np.random.default_rng(2)
+    body = rng.normal(0, 0.003, (3000, 3)) + [0, 0, 0.25]
+    outliers = rng.uniform(-0.05, 0.05, (30, 3)) + [0, 0, 0.25]
+    outliers = outliers[np.linalg.norm(outliers - [0, 0, 0.25], axis=1) > 0.03]
+    pts = np.vstack([body, outliers])
+    keep = statistical_outliers(pts, 20, 2.0)
+    assert keep[: len(body)].mean() > 0.95
+    assert keep[len(body) :].mean() < 0.2
+    down = voxel_down(body, 0.002)
+    assert len(down) < len(body)
+    assert np.all(np.abs(down.mean(axis=0) - body.mean(axis=0)) < 5e-4)
+    assert len(clean(pts, 0.001, 20, 2.0)) > 0
+
+
+def test_principal_axis_of_a_noisy_cylinder_is_its_axis():
+    rng = np.random.default_rng(3)
+    axis = np.array([0.3, -0.2, 0.93])
+    axis /= np.linalg.norm(axis)
+    t = rng.uniform(-0.02, 0.02, 4000)
+    a = rng.uniform(0, 2 * np.pi, 4000)
+    u = np.cross(axis, [1, 0, 0])
+    u /= np.linalg.norm(u)
+    w = np.cross(axis, u)
+    pts = (
+        np.outer(t, axis)
+        + 0.002 * (np.outer(np.cos(a), u) + np.outer(np.sin(a), w))
+        + rng.normal(0, 2e-4, (4000, 3))
+    )
+    c, axes, var = principal_axis(pts)
+    assert abs(abs(axes[:, 0] @ axis) - 1) < 1e-4
+    assert var[0] > 10 * var[1]
+    assert line_residual_rms(pts, c, axes[:, 0]) == pytest.approx(0.002, rel=0.1)
+
+
+def test_tool_rotation_points_z_along_approach_and_x_along_the_organ():
+    R = tool_rotation(np.array([0, 0, 1.0]), np.array([0.1, 1.0, 0.3]))
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(R[:, 2], [0, 0, 1])
+    assert R[:, 0] @ np.array([0.1, 1.0, 0]) / np.linalg.norm([0.1, 1.0]) > 0.999
+    # a degenerate axis (parallel to the approach) still gives a rotation
+    R = tool_rotation(np.array([0, 0, 1.0]), np.array([0, 0, 2.0]))
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+
+
+def test_color_segmenter_finds_young_tissue_and_splits_at_depth_jumps():
+    seg = ColorSegmenter(ColorSegmenterConfig())
+    color, depth = _scene()
+    found = seg.segment(color, depth)
+    assert len(found) == 2
+    # touching in the image but 3 cm apart in depth: still two
+    color, depth = _scene(depths=(0.22, 0.25), touching=True)
+    assert len(seg.segment(color, depth)) == 2
+    # touching and at the same depth: one
+    color, depth = _scene(touching=True)
+    assert len(seg.segment(color, depth)) == 1
+    # no valid depth: nothing
+    assert seg.segment(color, np.full_like(depth, np.nan)) == []
+    # dark canopy only: nothing
+    assert seg.segment(np.full_like(color, OLD), depth) == []
+
+
+def test_pipeline_gives_a_valid_message_with_a_target_per_shoot():
+    color, depth_m = _scene(depths=(0.22, 0.25))
+    frame = RGBDFrame(
+        color, (depth_m / 1e-4).astype(np.uint16), 1e-4, K, 10, 20, 3, "cam_optical",
+        T_world_camera=np.diag([1.0, -1.0, -1.0, 1.0]),  # looking straight down
+    )
+    result = Pipeline(PipelineConfig()).process(frame)
+    assert len(result.targets) == 2
+    for t in result.targets:
+        # a flat patch seen face-on: the pose line lies in the patch, down = +z cam
+        assert abs(t.axis[2]) < 0.2
+        assert t.n_points >= 30
+    msg = validate(result.to_message("robot1", "d405", 30))
+    assert msg["seq"] == 3 and len(msg["targets"]) == 2
+    assert set(msg["timings_ms"]) >= {"segment", "isolate", "clean", "estimate", "total"}
+
+
+def test_down_in_camera_follows_the_camera_pose():
+    frame = RGBDFrame(
+        np.zeros((480, 848, 3), np.uint8), np.zeros((480, 848), np.uint16), 1e-3, K, 0, 0, 0, "c",
+        T_world_camera=np.diag([1.0, -1.0, -1.0, 1.0]),
+    )
+    np.testing.assert_allclose(down_in_camera(frame), [0, 0, 1])
