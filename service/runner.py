@@ -1,0 +1,433 @@
+"""The perception service: camera → pipeline → Zenoh, with a newest-frame policy.
+
+Two threads do the work. The *capture* thread reads the camera continuously into a
+one-slot mailbox that always holds the newest frame; a frame overwritten before it
+was processed is counted ``frames_dropped_stale``. The *process* thread takes the
+newest frame, drops it if it is already older than ``service.max_frame_age_s`` by the
+host clock (``frames_dropped_old``), runs the pipeline and publishes one
+``harvestd.targets/1`` message per processed frame, even when it found nothing, on
+``harvestd/<robot>/<camera>/targets``. A third thread publishes ``harvestd.status/1``
+on ``.../status`` every ``service.status_period_s`` and on every change of state.
+
+Device errors never end the service: a ``FrameTimeout`` is counted and reading goes
+on; any other driver error closes the camera and reopens it with exponential
+back-off (``service.reconnect``) while the status says ``reconnecting``. A pipeline
+exception costs one frame (``pipeline_errors``) and is reported in the status.
+
+Once the service is stopped its counters add up::
+
+    frames_captured == frames_processed + frames_dropped_stale + frames_dropped_old
+                       + pipeline_errors + publish_errors
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+from drivers.errors import DriverError, FrameTimeout
+from drivers.interfaces import RGBDCamera
+from drivers.types import RGBDFrame
+from service.bus import Bus, status_key, targets_key
+from service.config import Config
+
+if TYPE_CHECKING:
+    from pipeline.target import FrameResult
+
+log = logging.getLogger(__name__)
+
+STATUS_SCHEMA = "harvestd.status/1"
+
+#: counters every status message carries, in this order
+COUNTERS = (
+    "frames_captured",
+    "frames_processed",
+    "frames_dropped_stale",
+    "frames_dropped_old",
+    "frames_repeated",
+    "read_timeouts",
+    "disconnects",
+    "open_failures",
+    "reconnects",
+    "pipeline_errors",
+    "publish_errors",
+    "targets_published",
+)
+
+#: how many recent frames the latency percentiles and rates are computed over
+_WINDOW = 300
+_RATE_WINDOW_S = 2.0
+
+
+class FramePipeline(Protocol):
+    """What the service needs of :class:`pipeline.core.Pipeline`."""
+
+    def process(self, frame: RGBDFrame) -> FrameResult: ...
+
+
+def node_name(camera: str) -> str:
+    """The liveliness node name of the perception service of ``camera``."""
+    return f"{camera}-perception"
+
+
+class NewestFrame:
+    """A one-slot mailbox: :meth:`put` replaces, :meth:`take` waits for a frame.
+
+    Holding only the newest frame bounds latency when the pipeline is slower than
+    the camera: the process thread never works through a backlog of old frames.
+    """
+
+    def __init__(self) -> None:
+        self._frame: RGBDFrame | None = None
+        self._cond = threading.Condition()
+
+    def put(self, frame: RGBDFrame) -> bool:
+        """Store ``frame``; True when it overwrote one that was never taken."""
+        with self._cond:
+            overwrote = self._frame is not None
+            self._frame = frame
+            self._cond.notify()
+        return overwrote
+
+    def take(self, timeout_s: float) -> RGBDFrame | None:
+        """The newest frame, or None when none arrived within ``timeout_s``."""
+        with self._cond:
+            if self._frame is None:
+                self._cond.wait(timeout_s)
+            frame, self._frame = self._frame, None
+        return frame
+
+    def clear(self) -> bool:
+        """Discard the frame held, if any; True when there was one."""
+        with self._cond:
+            had, self._frame = self._frame is not None, None
+        return had
+
+
+class _Rate:
+    """Events per second over the last ``_RATE_WINDOW_S`` seconds (monotonic clock)."""
+
+    def __init__(self) -> None:
+        self._t: deque[tuple[float, int]] = deque(maxlen=_WINDOW)
+
+    def tick(self, now: float, n: int = 1) -> None:
+        self._t.append((now, n))
+
+    def hz(self, now: float) -> float:
+        start = now - _RATE_WINDOW_S
+        return sum(n for t, n in list(self._t) if t >= start) / _RATE_WINDOW_S
+
+
+def _percentiles(values: deque[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    p50, p95 = np.percentile(np.fromiter(values, dtype=np.float64), [50, 95])
+    return round(float(p50), 3), round(float(p95), 3)
+
+
+class PerceptionService:
+    """Runs one camera through the pipeline and publishes its targets and status.
+
+    ``bus`` must be open; the service declares its publishers on :meth:`start` and
+    never closes the bus (its owner does, after :meth:`stop`). ``camera`` must be
+    closed: the service opens it in its capture thread, so a camera that is not
+    there at start-up is retried like one that went away.
+    """
+
+    def __init__(self, cfg: Config, bus: Bus, camera: RGBDCamera, pipeline: FramePipeline) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.camera = camera
+        self.pipeline = pipeline
+        self.camera_name = cfg.camera.name
+        self.node = node_name(cfg.camera.name)
+        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self._lock = threading.Lock()
+        self._status_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._state_changed = threading.Event()
+        self._mailbox = NewestFrame()
+        self._state = "stopped"
+        self._error: str | None = None
+        self._error_reported = True
+        self._device: dict[str, Any] = {}
+        self._latency_ms: deque[float] = deque(maxlen=_WINDOW)
+        self._pipeline_ms: deque[float] = deque(maxlen=_WINDOW)
+        self._rates = {"capture": _Rate(), "process": _Rate(), "targets": _Rate()}
+        self._threads: list[threading.Thread] = []
+        self._started_at = 0.0
+        self._targets_pub = None
+        self._status_pub = None
+
+    # -- lifecycle -----------------------------------------------------------------
+
+    def start(self) -> None:
+        """Declare the publishers and start the capture, process and status threads."""
+        if self._threads:
+            raise RuntimeError("PerceptionService.start: already started")
+        robot = self.cfg.robot
+        self._targets_pub = self.bus.publisher(targets_key(robot, self.camera_name))
+        self._status_pub = self.bus.publisher(status_key(robot, self.camera_name))
+        self._stop.clear()
+        self._started_at = time.monotonic()
+        self._set_state("starting")
+        for name, target in (
+            ("capture", self._capture_loop),
+            ("process", self._process_loop),
+            ("status", self._status_loop),
+        ):
+            t = threading.Thread(target=target, name=f"{self.node}-{name}", daemon=True)
+            self._threads.append(t)
+            t.start()
+        log.info("%s: started (robot %s)", self.node, robot)
+
+    def stop(self, timeout_s: float | None = None) -> None:
+        """Stop the threads, close the camera and publish a final ``stopped`` status.
+
+        ``timeout_s`` bounds the wait for each thread (default: the read timeout plus
+        a margin, the longest a camera read can block).
+        """
+        if not self._threads:
+            return
+        self._set_state("stopping")
+        self._stop.set()
+        wait = timeout_s if timeout_s is not None else self.cfg.service.read_timeout_s + 0.5
+        deadline = time.monotonic() + wait
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+            if t.is_alive():
+                log.warning("%s: thread %s did not stop within %.1f s", self.node, t.name, wait)
+        self._threads.clear()
+        # A frame captured but never processed is stale by now: count it so that the
+        # counters add up.
+        if self._mailbox.clear():
+            self._count("frames_dropped_stale")
+        self._set_state("stopped")
+        log.info("%s: stopped %s", self.node, self._counters_text())
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    def wait_matched(self, timeout_s: float) -> bool:
+        """True once a remote subscriber of the targets key is known (after start)."""
+        if self._targets_pub is None:
+            return False
+        return self._targets_pub.wait_matched(timeout_s)
+
+    def summary(self) -> dict[str, Any]:
+        """State, last error, counters, rates and latency: the body of a status message."""
+        now = time.monotonic()
+        with self._lock:
+            counters = dict(self.counters)
+            lat50, lat95 = _percentiles(self._latency_ms)
+            pipe50, pipe95 = _percentiles(self._pipeline_ms)
+        return {
+            "state": self._state,
+            "error": self._error,
+            "uptime_s": round(now - self._started_at, 3) if self._started_at else 0.0,
+            "device": dict(self._device),
+            "counters": counters,
+            "rates_hz": {k: round(r.hz(now), 3) for k, r in self._rates.items()},
+            "latency_ms": {
+                "capture_to_publish_p50": lat50,
+                "capture_to_publish_p95": lat95,
+                "pipeline_p50": pipe50,
+                "pipeline_p95": pipe95,
+            },
+        }
+
+    def status_message(self) -> dict[str, Any]:
+        """The ``harvestd.status/1`` message of this moment."""
+        s = self.summary()
+        return {
+            "schema": STATUS_SCHEMA,
+            "robot": self.cfg.robot,
+            "node": self.node,
+            "camera": self.camera_name,
+            "stamp_ns": time.time_ns(),
+            "state": s["state"],
+            "error": s["error"],
+            "device": s["device"],
+            "counters": s["counters"],
+            "rates_hz": s["rates_hz"],
+            "latency_ms": s["latency_ms"],
+        }
+
+    # -- bookkeeping ---------------------------------------------------------------
+
+    def _count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.counters[name] += n
+
+    def _counters_text(self) -> str:
+        with self._lock:
+            return " ".join(f"{k}={v}" for k, v in self.counters.items() if v)
+
+    def _set_error(self, text: str) -> None:
+        self._error = text
+        self._error_reported = False
+
+    def _set_state(self, state: str) -> None:
+        # Once stopping, only "stopped" may follow: a late reopen must not say "running".
+        if state == self._state or (self._state == "stopping" and state != "stopped"):
+            return
+        self._state = state
+        self._publish_status()
+
+    def _publish_status(self) -> None:
+        if self._status_pub is None:
+            return
+        # One at a time, so that the final "stopped" is also the last one sent.
+        with self._status_lock:
+            # An error is reported at least once; while running it is cleared after a
+            # status period without a new one, so "error" means "recent".
+            if self._error_reported and self._state == "running":
+                self._error = None
+            self._error_reported = True
+            msg = self.status_message()
+            try:
+                self._status_pub.put(msg)
+            except Exception as e:  # a dying session must not take the service with it
+                log.warning("%s: status not published: %s", self.node, e)
+
+    # -- threads -------------------------------------------------------------------
+
+    def _status_loop(self) -> None:
+        period = self.cfg.service.status_period_s
+        while not self._stop.wait(period):
+            self._publish_status()
+
+    def _backoff_s(self, attempt: int) -> float:
+        b = self.cfg.service.reconnect
+        return min(b.initial_s * b.factor**attempt, b.max_s)
+
+    def _capture_loop(self) -> None:
+        timeout = self.cfg.service.read_timeout_s
+        attempt = 0  # failed opens since the last good one: the back-off exponent
+        opened_before = False
+        last: tuple[int, int] | None = None  # (stamp_ns, seq) of the last frame taken
+        session_stamp = -1  # newest device stamp since the camera was (re)opened
+        try:
+            while not self._stop.is_set():
+                if not self.camera.is_open:
+                    try:
+                        self.camera.open()
+                    except Exception as e:
+                        self._count("open_failures")
+                        delay = self._backoff_s(attempt)
+                        attempt += 1
+                        self._device_failed(f"cannot open: {_describe(e)}", delay, e)
+                        self._stop.wait(delay)
+                        continue
+                    attempt = 0
+                    if opened_before:
+                        self._count("reconnects")
+                        log.info("%s: camera %s reopened", self.node, self.camera_name)
+                    opened_before = True
+                    self._device = self._device_info()
+                    self._set_state("running")
+                    # A new session may restart the device clock: only an exact repeat
+                    # of the last frame is refused across a reopen.
+                    session_stamp = -1
+                try:
+                    frame = self.camera.read(timeout)
+                except FrameTimeout as e:
+                    self._count("read_timeouts")
+                    self._set_error(f"camera {self.camera_name}: {_describe(e)}")
+                    continue
+                except Exception as e:
+                    self._count("disconnects")
+                    delay = self._backoff_s(0)
+                    self._device_failed(_describe(e), delay, e)
+                    self._close_camera()
+                    self._stop.wait(delay)
+                    continue
+                key = (frame.stamp_ns, frame.seq)
+                if key == last or frame.stamp_ns <= session_stamp:
+                    # The interface promises never to return a frame twice; a driver
+                    # that does must not make the service publish a stale result.
+                    self._count("frames_repeated")
+                    continue
+                last, session_stamp = key, frame.stamp_ns
+                self._count("frames_captured")
+                self._rates["capture"].tick(time.monotonic())
+                if self._mailbox.put(frame):
+                    self._count("frames_dropped_stale")
+        finally:
+            self._close_camera()
+
+    def _device_failed(self, text: str, delay_s: float, e: BaseException) -> None:
+        self._set_error(f"camera {self.camera_name}: {text}")
+        if self._state != "reconnecting":
+            log.warning(
+                "%s: camera %s: %s; reconnecting (next try in %.2f s)",
+                self.node,
+                self.camera_name,
+                text,
+                delay_s,
+                exc_info=not isinstance(e, DriverError),
+            )
+        self._set_state("reconnecting")
+
+    def _close_camera(self) -> None:
+        try:
+            self.camera.close()
+        except Exception as e:  # closing a device that went away may fail too
+            log.debug("%s: camera close: %s", self.node, e)
+
+    def _device_info(self) -> dict[str, Any]:
+        try:
+            info = self.camera.info()
+        except Exception as e:
+            return {"error": f"info() failed: {_describe(e)}"}
+        # Keep only JSON-ready scalars: the status is JSON and info() is free-form.
+        return {k: v for k, v in info.items() if isinstance(v, (str, int, float, bool))}
+
+    def _process_loop(self) -> None:
+        max_age_ns = int(self.cfg.service.max_frame_age_s * 1e9)
+        robot = self.cfg.robot
+        while not self._stop.is_set():
+            frame = self._mailbox.take(0.05)
+            if frame is None:
+                continue
+            if time.time_ns() - frame.host_stamp_ns > max_age_ns:
+                self._count("frames_dropped_old")
+                continue
+            t0 = time.perf_counter()
+            try:
+                result = self.pipeline.process(frame)
+                msg = result.to_message(robot, self.camera_name, 0)
+            except Exception as e:
+                self._count("pipeline_errors")
+                self._set_error(f"pipeline: frame seq {frame.seq}: {_describe(e)}")
+                log.warning("%s: pipeline failed on frame seq %d", self.node, frame.seq, exc_info=True)
+                continue
+            pipeline_ms = (time.perf_counter() - t0) * 1e3
+            msg["publish_stamp_ns"] = stamp = time.time_ns()
+            try:
+                self._targets_pub.put(msg)
+            except Exception as e:  # includes a message that fails its schema
+                self._count("publish_errors")
+                self._set_error(f"publish: frame seq {frame.seq}: {_describe(e)}")
+                log.warning("%s: targets of frame seq %d not published: %s", self.node, frame.seq, e)
+                continue
+            n = len(msg["targets"])
+            now = time.monotonic()
+            with self._lock:
+                self.counters["frames_processed"] += 1
+                self.counters["targets_published"] += n
+                self._latency_ms.append((stamp - frame.host_stamp_ns) / 1e6)
+                self._pipeline_ms.append(pipeline_ms)
+            self._rates["process"].tick(now)
+            self._rates["targets"].tick(now, n)
+
+
+def _describe(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
