@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -50,6 +51,16 @@ def alive_key(robot: str, node: str) -> str:
     return f"harvestd/{robot}/@alive/{node}"
 
 
+def zenoh_error_text(e: BaseException) -> str:
+    """Zenoh's error text without its Rust source locations and JSON5 wrapping."""
+    text = str(e)
+    m = re.search(r'msg: "(.*?)", location', text)
+    if m:
+        text = m.group(1)
+    text = re.sub(r" at /\S+\.rs:\d+\.?", "", text)
+    return " ".join(text.split())
+
+
 def zenoh_config(section: ZenohSection) -> zenoh.Config:
     """A ``zenoh.Config`` from our section; with ``config_file`` (Zenoh's own JSON5),
     only the fields set explicitly in our section override the file."""
@@ -59,7 +70,7 @@ def zenoh_config(section: ZenohSection) -> zenoh.Config:
         try:
             cfg = zenoh.Config.from_file(str(section.config_file))
         except Exception as e:  # zenoh raises ZError with the JSON5 parser's message
-            raise ConfigError("zenoh.config_file", f"{section.config_file}: {e}") from None
+            raise ConfigError("zenoh.config_file", f"{section.config_file}: {zenoh_error_text(e)}") from None
         explicit = section.model_fields_set
     else:
         cfg = zenoh.Config()
@@ -69,7 +80,7 @@ def zenoh_config(section: ZenohSection) -> zenoh.Config:
         try:
             cfg.insert_json5(key, json.dumps(value))
         except Exception as e:
-            raise ConfigError(f"zenoh.{field}", f"{value!r}: {e}") from None
+            raise ConfigError(f"zenoh.{field}", f"{value!r}: {zenoh_error_text(e)}") from None
 
     if "mode" in explicit:
         put("mode", section.mode, "mode")
@@ -128,7 +139,7 @@ class Bus:
         try:
             self._session = zenoh.open(cfg)
         except Exception as e:
-            raise ConfigError("zenoh", f"cannot open a Zenoh session: {e}") from None
+            raise ConfigError("zenoh", f"cannot open a Zenoh session: {zenoh_error_text(e)}") from None
         self._declared.append(
             self._session.liveliness().declare_token(alive_key(self.robot, self.node))
         )
