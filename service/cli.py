@@ -1,0 +1,561 @@
+"""The ``harvestd`` command line: ``run``, ``arm``, ``demo`` and ``echo``.
+
+``run`` is the perception service (camera → pipeline → targets on Zenoh), ``arm``
+the arm client, ``demo`` both in one process on the embedded default config with a
+live summary, and ``echo`` a plain Zenoh subscriber that prints every message as
+one JSON line. Every command takes Zenoh's usual options (``--zenoh-config``,
+``--connect``, ``--listen``, ``--mode``), which override the config's ``zenoh``
+section. A configuration problem prints one line, ``harvestd: config error:
+<field>: <problem>``, and exits with status 2; SIGINT and SIGTERM shut down
+gracefully and exit with status 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import logging
+import queue
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from importlib import metadata
+from types import FrameType
+from typing import Any
+
+from pydantic import ValidationError
+
+from drivers.errors import ConfigError, DriverError
+from service.config import Config, DeviceSection, ZenohSection, load
+
+log = logging.getLogger("harvestd")
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_CONFIG = 2
+
+DEFAULT_ECHO_KEY = "harvestd/**"
+
+_LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+# -- options ---------------------------------------------------------------------------
+
+
+def _version() -> str:
+    try:
+        return metadata.version("harvestd")
+    except metadata.PackageNotFoundError:  # running from a source tree, not installed
+        return "unknown"
+
+
+def _common_options() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument(
+        "--log-level",
+        choices=_LOG_LEVELS,
+        default=argparse.SUPPRESS,
+        help="log to stderr at this level (default: info for run/arm, warning otherwise)",
+    )
+    z = p.add_argument_group("Zenoh (override the config's zenoh section)")
+    z.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        default=None,
+        help="Zenoh JSON5 config file; it replaces the config's zenoh section "
+        "(only --mode/--listen/--connect below override it)",
+    )
+    z.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    z.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    z.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh session mode")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``harvestd`` (exposed for tests and documentation)."""
+    common = _common_options()
+    parser = argparse.ArgumentParser(
+        prog="harvestd",
+        description="Edge perception service for harvesting robots: RGB-D frames to "
+        "grasp / plucking targets on Eclipse Zenoh.",
+    )
+    parser.add_argument("--version", action="version", version=f"harvestd {_version()}")
+    parser.add_argument(
+        "--log-level", choices=_LOG_LEVELS, default=None, help="log to stderr at this level"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser(
+        "run",
+        parents=[common],
+        help="run the perception service",
+        description="Read the camera, run the pipeline, publish targets and status on Zenoh.",
+    )
+    p.add_argument("--config", metavar="FILE", help="service config (default: the embedded one)")
+
+    p = sub.add_parser(
+        "arm",
+        parents=[common],
+        help="run the arm client",
+        description="Consume targets, plan and command the arm inside its workspace. Where "
+        "the zenoh section has no connect endpoints, the client connects to its listen "
+        "endpoints (those of the perception service) instead of listening on them.",
+    )
+    p.add_argument("--config", metavar="FILE", help="service config (default: the embedded one)")
+
+    p = sub.add_parser(
+        "demo",
+        parents=[common],
+        help="perception service and arm client in one process, on the embedded default",
+        description="Run the simulated camera, the pipeline and the mock arm in one process "
+        "(two Zenoh sessions on loopback) and print a live summary every second.",
+    )
+    p.add_argument("--duration", type=float, default=20.0, metavar="S", help="seconds (20)")
+    p.add_argument("--seed", type=int, default=None, metavar="N", help="scene seed of the camera")
+
+    p = sub.add_parser(
+        "echo",
+        parents=[common],
+        help="print the messages on a key expression, one JSON line each",
+        description="Subscribe to KEYEXPR and print every message as one JSON line. By default "
+        "it connects to the embedded default's endpoint (where `harvestd run` listens). Exits "
+        "with 0 after --count messages or at --timeout, 1 if --timeout came before --count.",
+    )
+    p.add_argument("keyexpr", nargs="?", default=DEFAULT_ECHO_KEY, metavar="KEYEXPR")
+    p.add_argument("--count", type=int, default=None, metavar="N", help="stop after N messages")
+    p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop after S seconds")
+    return parser
+
+
+def apply_zenoh_options(
+    section: ZenohSection,
+    zenoh_config: str | None = None,
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    mode: str | None = None,
+) -> ZenohSection:
+    """``section`` with the command-line Zenoh options applied on top.
+
+    ``zenoh_config`` replaces the section (the file is the Zenoh config as written);
+    ``connect``, ``listen`` and ``mode`` then override single keys. ``ConfigError``
+    names the option that is wrong.
+    """
+    data: dict[str, Any] = {} if zenoh_config else section.model_dump(exclude_unset=True)
+    if zenoh_config:
+        data["config_file"] = zenoh_config
+    if connect is not None:
+        data["connect"] = list(connect)
+    if listen is not None:
+        data["listen"] = list(listen)
+    if mode is not None:
+        data["mode"] = mode
+    try:
+        return ZenohSection.model_validate(data)
+    except ValidationError as e:
+        err = e.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "zenoh"
+        raise ConfigError(f"zenoh.{field}", err["msg"]) from None
+
+
+def connecting_side(section: ZenohSection) -> ZenohSection:
+    """The section a client node (arm client, echo) uses beside the perception service.
+
+    The listen endpoints of a shared config belong to the perception service; a
+    second node on the same host cannot listen on them too, so where no connect
+    endpoints are given it connects to them instead.
+    """
+    if section.connect or not section.listen:
+        return section
+    data = section.model_dump(exclude_unset=True)
+    data["connect"], data["listen"] = list(section.listen), []
+    return ZenohSection.model_validate(data)
+
+
+def _zenoh_args(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "zenoh_config": args.zenoh_config,
+        "connect": args.connect,
+        "listen": args.listen,
+        "mode": args.mode,
+    }
+
+
+def _with_zenoh(cfg: Config, section: ZenohSection) -> Config:
+    return cfg.model_copy(update={"zenoh": section})
+
+
+# -- shared plumbing ---------------------------------------------------------------------
+
+
+class _Shutdown:
+    """SIGINT / SIGTERM set an event the commands wait on, instead of raising.
+
+    A signal then never lands in the middle of a Zenoh call or a device close, and
+    the commands run their ordinary clean-up path.
+    """
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signal: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.signal = signal.Signals(signum).name
+        self.event.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        """True once a stop was asked for; wakes up in small steps so signals land."""
+        deadline = time.monotonic() + timeout_s
+        while not self.event.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self.event.wait(min(left, 0.2))
+        return True
+
+
+def _make_camera(section: DeviceSection):
+    import drivers
+
+    try:
+        return drivers.create("camera", section.params(), name=section.name)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as e:  # a model refusing its parameters
+        raise ConfigError("camera", f"{section.type}: {e}") from None
+
+
+def _make_arm(section: DeviceSection):
+    import drivers
+
+    try:
+        return drivers.create("arm", section.params(), name=section.name)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as e:
+        raise ConfigError("arm", f"{section.type}: {e}") from None
+
+
+def _make_pipeline(cfg: Config):
+    from pipeline.core import Pipeline
+
+    try:
+        return Pipeline(cfg.pipeline)
+    except (ValueError, FileNotFoundError) as e:  # e.g. a model file that is not there
+        raise ConfigError("pipeline", str(e)) from None
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (the OS's pick for port 0)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+# -- commands ------------------------------------------------------------------------------
+
+
+def cmd_run(args: argparse.Namespace, shutdown: _Shutdown) -> int:
+    from service.bus import Bus, zenoh_config
+    from service.runner import PerceptionService, node_name
+
+    cfg = load(args.config)
+    cfg = _with_zenoh(cfg, apply_zenoh_options(cfg.zenoh, **_zenoh_args(args)))
+    zenoh_config(cfg.zenoh)  # a bad Zenoh option is reported before the slow set-up
+    camera = _make_camera(cfg.camera)
+    pipeline = _make_pipeline(cfg)
+    with Bus(cfg.zenoh, cfg.robot, node_name(cfg.camera.name)) as bus:
+        service = PerceptionService(cfg, bus, camera, pipeline)
+        service.start()
+        try:
+            shutdown.wait(float("inf"))
+            log.info("%s: shutting down", shutdown.signal or "stop")
+        finally:
+            service.stop()
+    return EXIT_OK
+
+
+def cmd_arm(args: argparse.Namespace, shutdown: _Shutdown) -> int:
+    from service.arm_client import ArmClient
+    from service.bus import Bus, zenoh_config
+
+    cfg = load(args.config)
+    section = apply_zenoh_options(connecting_side(cfg.zenoh), **_zenoh_args(args))
+    cfg = _with_zenoh(cfg, section)
+    zenoh_config(cfg.zenoh)
+    arm = _make_arm(cfg.arm)
+    with Bus(cfg.zenoh, cfg.robot, f"{cfg.arm.name}-client") as bus:
+        client = ArmClient(cfg, bus, arm)
+        client.start()
+        try:
+            shutdown.wait(float("inf"))
+            log.info("%s: shutting down", shutdown.signal or "stop")
+        finally:
+            client.stop(timeout_s=1.5)
+        log.info("arm client: %s", client.summary()["counters"])
+    return EXIT_OK
+
+
+def _fmt(v: float | None, unit: str = "") -> str:
+    return "-" if v is None else f"{v:.1f}{unit}"
+
+
+def _first_target_line(msg: dict[str, Any], after_s: float) -> str:
+    t = msg["targets"][0]
+    x, y, z = t["action_point"]
+    return (
+        f"first targets after {after_s:.2f} s: frame {msg['seq']}, {len(msg['targets'])} "
+        f"target(s); #0 {t['class']} {t['action']} at ({x:+.3f}, {y:+.3f}, {z:+.3f}) m "
+        f"in {msg['frame_id']}"
+    )
+
+
+class _DemoMonitor:
+    """Watches the bus from the arm client's session: first target, arm events."""
+
+    def __init__(self, started: float, out: Callable[[str], None]) -> None:
+        self._started = started
+        self._out = out
+        self._lock = threading.Lock()
+        self.first_target_s: float | None = None
+        self.target_messages = 0
+        self.events: dict[str, int] = {}
+
+    def on_targets(self, msg: dict[str, Any], sample: Any) -> None:
+        with self._lock:
+            self.target_messages += 1
+            if self.first_target_s is not None or not msg["targets"]:
+                return
+            self.first_target_s = time.monotonic() - self._started
+        self._out(_first_target_line(msg, self.first_target_s))
+
+    def on_event(self, msg: dict[str, Any], sample: Any) -> None:
+        with self._lock:
+            self.events[msg["event"]] = self.events.get(msg["event"], 0) + 1
+
+
+def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
+    from service.arm_client import ArmClient
+    from service.bus import Bus, arm_events_key, targets_key, zenoh_config
+    from service.runner import PerceptionService, node_name
+
+    if not args.duration > 0:
+        raise ConfigError("--duration", f"must be a positive number of seconds, got {args.duration}")
+    started = time.monotonic()
+    cfg = load(None)
+    if args.seed is not None:
+        camera = {**cfg.camera.model_dump(), "seed": args.seed}
+        cfg = cfg.model_copy(update={"camera": DeviceSection.model_validate(camera)})
+    perception = apply_zenoh_options(cfg.zenoh, **_zenoh_args(args))
+    if args.listen is None:
+        # Its own free port, so a demo never collides with a service already running.
+        data = perception.model_dump(exclude_unset=True)
+        data["listen"] = [f"tcp/127.0.0.1:{free_tcp_port()}"]
+        perception = ZenohSection.model_validate(data)
+    arm_side = ZenohSection.model_validate(
+        {
+            "mode": "peer",
+            "listen": [],
+            "connect": list(perception.listen),
+            "multicast": False,
+        }
+    )
+    zenoh_config(perception)
+    out_lock = threading.Lock()
+
+    def out(line: str) -> None:
+        with out_lock:
+            print(line, flush=True)
+
+    camera = _make_camera(cfg.camera)
+    pipeline = _make_pipeline(cfg)
+    arm = _make_arm(cfg.arm)
+    monitor = _DemoMonitor(started, out)
+    cam = cfg.camera.name
+    out(
+        f"harvestd demo: robot {cfg.robot}, camera {cam} ({cfg.camera.type} "
+        f"{cfg.pipeline.profile}), arm {cfg.arm.name} ({cfg.arm.type}), "
+        f"perception on {', '.join(perception.listen)}, {args.duration:g} s"
+    )
+    with (
+        Bus(perception, cfg.robot, node_name(cam)) as pbus,
+        Bus(arm_side, cfg.robot, f"{cfg.arm.name}-client") as abus,
+    ):
+        client = ArmClient(_with_zenoh(cfg, arm_side), abus, arm)
+        abus.subscribe(targets_key(cfg.robot, "*"), monitor.on_targets, expected="harvestd.targets/1")
+        abus.subscribe(arm_events_key(cfg.robot), monitor.on_event, expected="harvestd.arm_event/1")
+        client.start()
+        service = PerceptionService(_with_zenoh(cfg, perception), pbus, camera, pipeline)
+        service.start()
+        try:
+            deadline = started + args.duration
+            next_line = time.monotonic() + 1.0
+            while not shutdown.event.is_set() and time.monotonic() < deadline:
+                if shutdown.wait(max(0.0, min(next_line, deadline) - time.monotonic())):
+                    break
+                if time.monotonic() >= next_line:
+                    out(_demo_line(time.monotonic() - started, service.summary(), monitor))
+                    next_line += 1.0
+        finally:
+            client.stop(timeout_s=1.5)
+            service.stop()
+        final = service.summary()
+        arm_summary = client.summary()
+    elapsed = time.monotonic() - started
+    for line in _demo_report(elapsed, final, monitor, arm_summary):
+        out(line)
+    if shutdown.signal is None and monitor.first_target_s is None:
+        out("harvestd demo: no targets reached the arm client (see the log above)")
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def _demo_line(t: float, s: dict[str, Any], m: _DemoMonitor) -> str:
+    c, lat, ev = s["counters"], s["latency_ms"], m.events
+    return (
+        f"[{t:5.1f} s] {s['state']:<12} frames {c['frames_processed']:>4} "
+        f"({s['rates_hz']['process']:4.1f} fps)  targets {c['targets_published']:>5}  "
+        f"latency p95 {_fmt(lat['capture_to_publish_p95'], ' ms'):>9}  arm accepted "
+        f"{ev.get('accepted', 0)} rejected {ev.get('rejected', 0)} executed "
+        f"{ev.get('executed', 0)}"
+    )
+
+
+def _demo_report(
+    elapsed: float, s: dict[str, Any], m: _DemoMonitor, arm: dict[str, Any]
+) -> list[str]:
+    c, lat = s["counters"], s["latency_ms"]
+    first = "never" if m.first_target_s is None else f"after {m.first_target_s:.2f} s"
+    return [
+        f"harvestd demo finished after {elapsed:.1f} s",
+        f"  camera:   {c['frames_captured']} frames captured, {c['frames_dropped_stale']} "
+        f"dropped (newer frame waiting), {c['frames_dropped_old']} too old, "
+        f"{c['read_timeouts']} timeouts, {c['disconnects']} disconnects",
+        f"  pipeline: {c['frames_processed']} frames processed, {c['pipeline_errors']} errors, "
+        f"{c['targets_published']} targets published (first {first})",
+        f"  latency:  capture -> publish p50 {_fmt(lat['capture_to_publish_p50'], ' ms')}, "
+        f"p95 {_fmt(lat['capture_to_publish_p95'], ' ms')}; pipeline p50 "
+        f"{_fmt(lat['pipeline_p50'], ' ms')}",
+        f"  arm:      events {json.dumps(m.events, sort_keys=True)}",
+        f"  arm client summary: {json.dumps(arm, sort_keys=True, default=str)}",
+    ]
+
+
+def _sample_json(sample: Any) -> str:
+    """One JSON line for a sample: the message itself when the payload is JSON."""
+    raw = sample.payload.to_bytes()
+    try:
+        return json.dumps(json.loads(raw), separators=(",", ":"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        # Not ours: still one JSON line, so the output stays machine-readable.
+        try:
+            payload: dict[str, str] = {"payload": raw.decode()}
+        except UnicodeDecodeError:
+            payload = {"payload_base64": base64.b64encode(raw).decode()}
+        return json.dumps({"key": str(sample.key_expr), **payload}, separators=(",", ":"))
+
+
+def cmd_echo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
+    import zenoh
+
+    from service.bus import zenoh_config, zenoh_error_text
+
+    if args.count is not None and args.count < 1:
+        raise ConfigError("--count", f"must be at least 1, got {args.count}")
+    if args.timeout is not None and not args.timeout > 0:
+        raise ConfigError("--timeout", f"must be a positive number of seconds, got {args.timeout}")
+    section = apply_zenoh_options(connecting_side(load(None).zenoh), **_zenoh_args(args))
+    try:
+        key = zenoh.KeyExpr(args.keyexpr)
+    except Exception as e:
+        raise ConfigError("KEYEXPR", f"{args.keyexpr!r} is not a Zenoh key expression: {e}") from None
+    try:
+        session = zenoh.open(zenoh_config(section))
+    except ConfigError:
+        raise
+    except Exception as e:
+        raise ConfigError("zenoh", f"cannot open a Zenoh session: {zenoh_error_text(e)}") from None
+    lines: queue.SimpleQueue[str] = queue.SimpleQueue()
+    received = 0
+    try:
+        sub = session.declare_subscriber(key, lambda s: lines.put(_sample_json(s)))
+        deadline = None if args.timeout is None else time.monotonic() + args.timeout
+        while not shutdown.event.is_set():
+            if args.count is not None and received >= args.count:
+                break
+            wait = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
+            if wait <= 0:
+                break
+            try:
+                line = lines.get(timeout=wait)
+            except queue.Empty:
+                continue
+            print(line, flush=True)
+            received += 1
+        sub.undeclare()
+    finally:
+        session.close()
+    if args.count is not None and received < args.count and shutdown.signal is None:
+        log.warning("echo: %d of %d message(s) before the timeout", received, args.count)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+_COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
+    "run": cmd_run,
+    "arm": cmd_arm,
+    "demo": cmd_demo,
+    "echo": cmd_echo,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``harvestd`` console script; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    level = getattr(args, "log_level", None) or (
+        "info" if args.command in ("run", "arm") else "warning"
+    )
+    logging.basicConfig(
+        level=level.upper(),
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    shutdown = _Shutdown()
+    shutdown.install()
+    try:
+        return _COMMANDS[args.command](args, shutdown)
+    except ConfigError as e:
+        print(f"harvestd: config error: {' '.join(str(e).split())}", file=sys.stderr)
+        return EXIT_CONFIG
+    except DriverError as e:
+        # Only the arm client gets here (an arm it cannot open at start-up); the
+        # perception service retries its camera instead.
+        print(f"harvestd: device error: {' '.join(str(e).split())}", file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        shutdown.restore()
