@@ -1,0 +1,375 @@
+"""Specification of service.arm_client.ArmClient, end to end on real Zenoh sessions.
+
+Each test runs the client on its own Zenoh peer (127.0.0.1, a free port, multicast
+off) with a MockArm, and a second, separate Zenoh session that plays the perception
+node: it publishes hand-made ``harvestd.targets/1`` messages and listens to the arm's
+events and state. What is checked is behaviour (which poses the arm was commanded,
+which events and counters came out), never how fast.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+from helpers_messages import look_down, target, targets_message
+
+from drivers.errors import DriverError
+from service.arm_client import MESSAGE_OUTCOMES, ArmClient
+from service.bus import Bus, arm_events_key, arm_state_key, targets_key
+from service.config import Config, ZenohSection, parse
+from service.messages import validate
+from service.planning import Box
+from sim_drivers.mock_arm import MockArm
+
+CAMERA = "d405"
+# Camera 40 cm above the plants looking down; a target 25 cm in front of it sits at
+# z = 0.15 in base, so the plan is pre-approach z 0.21, approach 0.15, retreat 0.23.
+T_CAM = look_down((0.0, 0.45, 0.40))
+EXPECTED = {"pre_approach": [0.0, 0.45, 0.21], "approach": [0.0, 0.45, 0.15], "retreat": [0.0, 0.45, 0.23]}
+
+
+def wait_until(pred: Callable[[], Any], timeout_s: float = 5.0) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.01)
+    return pred()
+
+
+class Rig:
+    """The arm client with a MockArm on one Zenoh peer, and a perception stand-in on
+    another."""
+
+    def __init__(
+        self,
+        robot: str,
+        zenoh_pair: tuple[ZenohSection, ZenohSection],
+        arm_client: dict[str, Any],
+        arm: dict[str, Any],
+    ) -> None:
+        listener, connector = zenoh_pair
+        self.robot = robot
+        self.cfg: Config = parse(
+            {"robot": robot, "zenoh": listener.model_dump(mode="json"), "arm_client": arm_client}
+        )
+        self.arm = MockArm(**arm)
+        self.client_bus = Bus(self.cfg.zenoh, robot, "arm-client")
+        self.client = ArmClient(self.cfg, self.client_bus, self.arm)
+        self.peer = Bus(connector, robot, "perception")
+        self.events: list[dict[str, Any]] = []
+        self.states: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._pubs: dict[str, Any] = {}
+
+    def __enter__(self) -> Rig:
+        self.client_bus.open()
+        self.client.start()
+        self.peer.open()
+        # Events first: once a state arrives, the earlier declaration has reached the
+        # client's session too (puts before that would be lost).
+        self.peer.subscribe(arm_events_key(self.robot), self._keep(self.events))
+        self.peer.subscribe(arm_state_key(self.robot), self._keep(self.states))
+        assert wait_until(lambda: self.states), "no arm state from the client"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.client.stop()
+        self.peer.close()
+        self.client_bus.close()
+
+    def _keep(self, into: list[dict[str, Any]]) -> Callable[..., None]:
+        def cb(msg: dict[str, Any], _sample: Any) -> None:
+            with self._lock:
+                into.append(msg)
+
+        return cb
+
+    def publisher(self, camera: str = CAMERA, wait: bool = True):
+        if camera not in self._pubs:
+            pub = self.peer.publisher(targets_key(self.robot, camera))
+            assert not wait or pub.wait_matched(5.0), "the client never subscribed"
+            self._pubs[camera] = pub
+        return self._pubs[camera]
+
+    def send(self, camera: str = CAMERA, wait: bool = True, **kw: Any) -> dict[str, Any]:
+        kw.setdefault("T_base_frame", T_CAM)
+        msg = targets_message(robot=self.robot, camera=camera, **kw)
+        self.publisher(camera, wait).put(msg)
+        return msg
+
+    def send_raw(self, payload: bytes, camera: str = CAMERA) -> None:
+        self.publisher(camera)  # waits until the client's subscriber is known
+        self.peer.session.put(targets_key(self.robot, camera), payload)
+
+    def events_of(self, event: str, reason: str | None = None) -> list[dict[str, Any]]:
+        with self._lock:
+            return [
+                e for e in self.events if e["event"] == event and (reason is None or e["reason"] == reason)
+            ]
+
+    def movels(self) -> list[Any]:
+        return [c for c in self.arm.commands if c.kind == "movel"]
+
+
+@pytest.fixture
+def rig(request, zenoh_pair) -> Iterator[Callable[..., Rig]]:
+    """Factory: ``rig(arm_client_section, **mock_arm_kwargs)``, started; one per test."""
+    made: list[Rig] = []
+
+    def make(arm_client: dict[str, Any] | None = None, **arm: Any) -> Rig:
+        assert not made, "one rig per test (it owns the test's Zenoh port)"
+        arm.setdefault("time_scale", 0.02)
+        robot = request.node.name[:40].replace("[", "_").replace("]", "")
+        made.append(Rig(robot, zenoh_pair, arm_client or {}, arm))
+        return made[0].__enter__()
+
+    yield make
+    for r in made:
+        r.__exit__(None, None, None)
+
+
+def assert_every_message_counted(counters: dict[str, int]) -> None:
+    assert counters["received"] == sum(counters[k] for k in MESSAGE_OUTCOMES), counters
+
+
+# -- the happy path --------------------------------------------------------------------
+
+
+def test_a_valid_target_is_executed_pre_approach_approach_retreat_inside_the_workspace(rig):
+    r = rig()
+    r.send(seq=7)
+    assert wait_until(lambda: r.events_of("executed")), r.events
+
+    box = Box(np.array(r.cfg.arm_client.workspace.min), np.array(r.cfg.arm_client.workspace.max))
+    moves = r.movels()
+    assert [c.outcome for c in moves] == ["reached"] * 3
+    for cmd, name in zip(moves, EXPECTED, strict=True):
+        np.testing.assert_allclose(cmd.pose.position, EXPECTED[name], atol=1e-9)
+        np.testing.assert_allclose(cmd.pose.rotation[:, 2], [0.0, 0.0, -1.0], atol=1e-9)  # tool down
+        assert box.contains(cmd.pose.position)
+        assert (cmd.speed_mps, cmd.accel_mps2) == (r.cfg.arm_client.speed_mps, r.cfg.arm_client.accel_mps2)
+
+    (accepted,) = r.events_of("accepted")
+    assert accepted["target"]["camera"] == CAMERA and accepted["target"]["seq"] == 7
+    assert accepted["target"]["frame_source"] == "message"
+    assert [p["name"] for p in accepted["poses"]] == list(EXPECTED)
+    for p in accepted["poses"]:
+        np.testing.assert_allclose(p["position"], EXPECTED[p["name"]], atol=1e-9)
+    for e in r.events:
+        validate(e, "harvestd.arm_event/1")
+    c = r.client.counters
+    assert (c["accepted"], c["executed"], c["moves"], c["aborted"]) == (1, 1, 3, 0)
+    assert_every_message_counted(c)
+
+
+def test_the_best_feasible_target_is_chosen(rig):
+    r = rig()
+    r.send(
+        targets=[
+            target(id=0, action_point=(0.0, 0.0, 0.25), score=0.5),
+            target(id=1, action_point=(0.1, 0.0, 0.25), score=0.8),
+            target(id=2, action_point=(0.0, 0.0, 1.50), score=0.99),  # 1.1 m below base z
+        ]
+    )
+    assert wait_until(lambda: r.events_of("executed"))
+    (accepted,) = r.events_of("accepted")
+    assert accepted["target"]["id"] == 1
+    np.testing.assert_allclose(r.movels()[1].pose.position, [0.1, 0.45, 0.15], atol=1e-9)
+
+
+def test_arm_state_is_published_with_the_tcp_pose(rig):
+    r = rig()
+    state = validate(r.states[-1], "harvestd.arm_state/1")
+    np.testing.assert_allclose(state["tcp_pose"]["position"], r.arm.home.position, atol=1e-9)
+    assert len(state["joints_rad"]) == 6 and state["moving"] is False
+
+
+def test_eye_in_hand_uses_the_arm_pose_at_capture(rig):
+    # Camera on the tool, looking along the tool z (down at home): hand-eye = identity
+    # but 10 cm along tool z. A target 15 cm in front lands 25 cm below the TCP.
+    T_tool_camera = np.eye(4)
+    T_tool_camera[2, 3] = 0.10
+    r = rig({"T_tool_camera": [float(v) for v in T_tool_camera.reshape(16)]})
+    r.send(T_base_frame=None, targets=[target(action_point=(0.0, 0.0, 0.15))])
+    assert wait_until(lambda: r.events_of("executed")), r.events
+    (accepted,) = r.events_of("accepted")
+    assert accepted["target"]["frame_source"] == "eye_in_hand"
+    np.testing.assert_allclose(r.movels()[1].pose.position, [0.0, 0.45, 0.10], atol=1e-6)
+
+
+def test_only_configured_cameras_are_consumed(rig):
+    r = rig({"cameras": ["left"]})
+    r.send(camera="left", seq=1)
+    assert wait_until(lambda: r.events_of("executed"))
+    # Nobody subscribes to "right": Zenoh does not even deliver it to the client.
+    r.send(camera="right", seq=2, wait=False)
+    r.send(camera="left", seq=3)
+    assert wait_until(lambda: len(r.events_of("executed")) == 2)
+    assert r.client.counters["received"] == 2
+    assert [e["target"]["seq"] for e in r.events_of("accepted")] == [1, 3]
+    assert r.client.keys == [targets_key(r.robot, "left")]
+
+
+# -- rejections: each its own counted reason, and no motion ----------------------------
+
+
+def _bad_json(r: Rig) -> None:
+    r.send_raw(b"{not json")
+
+
+def _bad_schema(r: Rig) -> None:
+    msg = targets_message(robot=r.robot, camera=CAMERA)
+    del msg["frame_id"]
+    r.send_raw(__import__("json").dumps(msg).encode())
+
+
+def _non_rigid_transform(r: Rig) -> None:
+    r.send(T_base_frame=np.diag([2.0, 2.0, 2.0, 1.0]))
+
+
+def _stale(r: Rig) -> None:
+    r.send(host_stamp_ns=time.time_ns() - 10_000_000_000)
+
+
+def _from_the_future(r: Rig) -> None:
+    r.send(host_stamp_ns=time.time_ns() + 10_000_000_000)
+
+
+def _out_of_workspace(r: Rig) -> None:
+    r.send(targets=[target(action_point=(0.0, 0.0, 0.80)), target(id=1, action_point=(1.0, 0.0, 0.25))])
+
+
+def _nan_target(r: Rig) -> None:
+    # json.dumps(allow_nan=True) writes NaN, which Python's json reads back and the
+    # schema takes for a number: the client must still never plan with it.
+    msg = targets_message(robot=r.robot, camera=CAMERA, T_base_frame=T_CAM)
+    msg["targets"][0]["action_point"] = [math.nan, 0.0, 0.25]
+    r.send_raw(__import__("json").dumps(msg).encode())
+
+
+def _no_transform(r: Rig) -> None:
+    r.send(T_base_frame=None)
+
+
+@pytest.mark.parametrize(
+    "send, reason",
+    [
+        (_bad_json, "malformed"),
+        (_bad_schema, "malformed"),
+        (_non_rigid_transform, "malformed"),
+        (_stale, "stale"),
+        (_from_the_future, "clock_skew"),
+        (_out_of_workspace, "out_of_workspace"),
+        (_nan_target, "invalid_target"),
+        (_no_transform, "no_transform"),
+    ],
+)
+def test_unusable_messages_are_rejected_with_their_reason_and_no_motion(rig, send, reason):
+    r = rig()
+    send(r)
+    assert wait_until(lambda: r.events_of("rejected", reason)), r.events
+    assert r.arm.commands == []
+    c = r.client.counters
+    assert c[reason] == 1 and c["received"] == 1 and c["accepted"] == 0
+    assert_every_message_counted(c)
+
+
+def test_an_empty_message_is_counted_without_an_event(rig):
+    r = rig()
+    r.send(targets=[])
+    assert wait_until(lambda: r.client.counters["empty"] == 1)
+    r.send(seq=1)  # events are ordered: once this one is out, none came for the empty one
+    assert wait_until(lambda: r.events_of("executed"))
+    assert [e["event"] for e in r.events] == ["accepted", "executed"]
+
+
+# -- while moving ----------------------------------------------------------------------
+
+
+def test_messages_while_busy_are_counted_with_one_event_and_keep_the_watchdog_fed(rig):
+    # ~2 s of motion, watchdog at 0.6 s: only the fresh messages keep it from tripping.
+    r = rig({"input_timeout_s": 0.6}, time_scale=0.8)
+    r.send(seq=0)
+    assert wait_until(lambda: r.events_of("accepted"))
+    seq = 1
+    while not (r.events_of("executed") or r.events_of("aborted")) and seq < 200:
+        r.send(seq=seq)
+        seq += 1
+        time.sleep(0.05)
+    c = r.client.counters
+    assert r.events_of("executed") and not r.events_of("aborted"), (c, r.events)
+    assert c["busy"] >= 2 and c["inputs_stale"] == 0, c
+    # A message sent after the arm finished but before the event reached us may start
+    # a second execution: at most one busy event per accepted target, not one per message.
+    busy_events = len(r.events_of("rejected", "busy"))
+    assert 1 <= busy_events <= c["accepted"] and busy_events < c["busy"], c
+    assert [m.outcome for m in r.movels()[:3]] == ["reached"] * 3
+
+
+def test_the_watchdog_stops_a_moving_arm_when_inputs_go_stale(rig):
+    # One message, then silence: a 1 s move must be stopped after ~0.3 s.
+    r = rig({"input_timeout_s": 0.3}, time_scale=1.0)
+    r.send()
+    assert wait_until(lambda: r.events_of("aborted"), timeout_s=5.0), r.events
+    (aborted,) = r.events_of("aborted")
+    assert aborted["reason"] == "inputs_stale" and aborted["target"]["at"] == "pre_approach"
+    kinds = [(c.kind, c.outcome) for c in r.arm.commands]
+    assert kinds[0] == ("movel", "stopped") and ("stop", "issued") in kinds
+    assert not r.arm.read_state().moving
+    assert len(r.movels()) == 1  # approach and retreat never commanded
+    c = r.client.counters
+    assert (c["inputs_stale"], c["aborted"], c["executed"]) == (1, 1, 0)
+
+
+def test_a_driver_error_during_a_move_aborts(rig, monkeypatch):
+    r = rig()
+
+    def broken(*_a: Any) -> bool:
+        raise DriverError("arm: protective stop")
+
+    monkeypatch.setattr(r.arm, "_move_linear", broken)
+    r.send()
+    assert wait_until(lambda: r.events_of("aborted", "arm_error")), r.events
+    assert r.client.counters["aborted"] == 1
+
+
+# -- shutdown --------------------------------------------------------------------------
+
+
+def test_stop_commands_a_stop_and_publishes_stopped(rig):
+    r = rig()
+    r.client.stop()
+    assert any(c.kind == "stop" for c in r.arm.commands)
+    assert wait_until(lambda: r.events_of("stopped")), r.events
+    assert not r.arm.is_open
+    r.client.stop()  # idempotent
+    assert r.client.summary()["state"] == "stopped"
+    assert len(r.events_of("stopped")) == 1
+
+
+def test_stop_during_a_move_stops_the_arm_and_aborts_the_target(rig):
+    r = rig(time_scale=1.0)
+    r.send()
+    assert wait_until(lambda: r.arm.read_state().moving)
+    r.client.stop()
+    assert r.movels()[0].outcome == "stopped" and len(r.movels()) == 1
+    assert wait_until(lambda: r.events_of("stopped"))
+    assert r.events_of("aborted", "shutdown")
+    assert [e["event"] for e in r.events][-2:] == ["aborted", "stopped"]
+
+
+def test_summary_reports_state_and_counters(rig):
+    r = rig()
+    r.send()
+    assert wait_until(lambda: r.events_of("executed"))
+    s = r.client.summary()
+    assert s["state"] == "running" and s["counters"]["executed"] == 1
+    assert s["last_event"]["event"] == "executed" and s["arm"]["type"] == "mock"
