@@ -197,14 +197,14 @@ class ArmClient:
             self._abort_reason = self._abort_reason or "shutdown"
             self._stopping.set()
             self._wake.notify_all()
-        self.arm.stop()
+        self._stop_arm()
         deadline = time.monotonic() + timeout_s
         for t in self._threads:
             t.join(0.05)
             # Keep commanding stops until the worker is out: a move it was about to start
             # when the first stop went out is stopped too.
             while t.is_alive() and time.monotonic() < deadline:
-                self.arm.stop()
+                self._stop_arm()
                 t.join(0.05)
             if t.is_alive():
                 log.error("arm client: %s did not finish within %.1f s", t.name, timeout_s)
@@ -328,7 +328,7 @@ class ArmClient:
             self._plan_and_execute(msg, ref, progress)
         except Exception:
             log.exception("arm client: error executing camera %s seq %s", msg["camera"], msg["seq"])
-            self.arm.stop()  # whatever went wrong, do not leave a move running
+            self._stop_arm()  # whatever went wrong, do not leave a move running
             if progress["accepted"]:
                 self._finish("aborted", "internal_error", ref)
             else:
@@ -390,7 +390,7 @@ class ArmClient:
                 return
             except DriverError as e:
                 self._warn_once("arm_error", f"moving to {name}: {e}")
-                self.arm.stop()
+                self._stop_arm()
                 self._finish("aborted", "arm_error", {**ref, "at": name})
                 return
             if not reached:
@@ -422,24 +422,35 @@ class ArmClient:
         tick = min(s.state_period_s, s.input_timeout_s / 5.0)
         next_state = time.monotonic()
         while not self._stopping.wait(tick):
-            now = time.monotonic()
-            if now >= next_state:
-                next_state = now + s.state_period_s
-                self._publish_state()
-            with self._lock:
-                executing = self._executing
-                if executing and self._abort_reason is None and now - self._last_input > s.input_timeout_s:
-                    self._abort_reason = "inputs_stale"
-                    self._counters["inputs_stale"] += 1
-                    log.warning(
-                        "arm client: no fresh targets for %.1f s while moving: stopping the arm",
-                        now - self._last_input,
-                    )
-                stop_now = executing and self._abort_reason is not None
-            if stop_now:
-                # Repeated each tick until the worker has seen it: a move started just
-                # after an earlier stop is stopped too.
-                self.arm.stop()
+            # The watchdog goes first: a slow state read must not delay a stop.
+            try:
+                self._watchdog()
+            except Exception:  # the watchdog thread must outlive any one failure
+                log.exception("arm client: watchdog")
+            if time.monotonic() >= next_state:
+                next_state = time.monotonic() + s.state_period_s
+                try:
+                    self._publish_state()
+                except Exception:
+                    log.exception("arm client: publishing the arm state")
+                    self._count("state_errors")
+
+    def _watchdog(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            executing = self._executing
+            silent_s = now - self._last_input
+            if executing and self._abort_reason is None and silent_s > self.section.input_timeout_s:
+                self._abort_reason = "inputs_stale"
+                self._counters["inputs_stale"] += 1
+                log.warning(
+                    "arm client: no fresh targets for %.1f s while moving: stopping the arm", silent_s
+                )
+            stop_now = executing and self._abort_reason is not None
+        if stop_now:
+            # Repeated each tick until the worker has seen it: a move started just
+            # after an earlier stop is stopped too.
+            self._stop_arm()
 
     def _publish_state(self) -> None:
         try:
@@ -480,6 +491,14 @@ class ArmClient:
         with self._lock:
             samples = list(self._history)
         return planning.interpolate_pose(samples, host_stamp_ns, max_gap_ns)
+
+    def _stop_arm(self) -> None:
+        """Command a stop; a driver that fails at it is logged, never a reason to skip
+        the rest of a shutdown or an abort."""
+        try:
+            self.arm.stop()
+        except DriverError as e:
+            self._warn_once("stop_failed", f"arm.stop(): {e}")
 
     # -- events and counters --------------------------------------------------------
 
