@@ -1,0 +1,225 @@
+"""Generic containers of the simulator: triangle meshes with their labels, the scene
+they make up with its profile-specific ground truth, and the per-frame ground truth
+that the evaluation harness reads beside the pipeline's output.
+
+A scene is nothing more than a list of :class:`Mesh` (each with an instance id, a
+part id, a category and a material) plus a list of ground-truth objects whose type
+belongs to the profile (``tea.ShootGeometry`` for tea). New profiles (flowers, corn)
+add a builder and a truth function in their own module and describe themselves with
+a :class:`SceneProfile`; nothing here changes.
+
+Everything is in the world frame (z up, metres) unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+from drivers.types import Intrinsics
+
+
+class Part(IntEnum):
+    """Part ids of the part-id image. 0 is "nothing" (a ray that hit no mesh).
+
+    Tea uses 1-7; later profiles append their own values (never renumber).
+    """
+
+    NONE = 0
+    STEM = 1
+    BUD = 2
+    LEAF = 3
+    OLD_LEAF = 4
+    BRANCH = 5
+    SOIL = 6
+    FOLIAGE = 7  # the dense, shadowed interior of a bush seen through gaps
+
+
+@dataclass(frozen=True)
+class Material:
+    """How a surface shades (see :func:`sim_drivers.render.shade`).
+
+    ``albedo`` is RGB in 0..1 (display space: a surface lit head-on from the light
+    shows roughly ``albedo * 255``); ``specular`` scales a Blinn-Phong highlight of
+    exponent ``shininess``; ``translucency`` is how much light a thin leaf lets
+    through when lit from behind.
+    """
+
+    albedo: tuple[float, float, float]
+    specular: float = 0.0
+    shininess: float = 20.0
+    translucency: float = 0.0
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """One labelled triangle mesh in the world frame.
+
+    Attributes:
+        vertices: ``(N, 3)`` float, metres.
+        triangles: ``(M, 3)`` int vertex indices.
+        part_id: a :class:`Part` value.
+        material: its :class:`Material`.
+        instance_id: the ground-truth instance this mesh belongs to, 0 when it is
+            not a target (old leaves, branches, soil).
+        category: a short name for what it is (``"shoot"``, ``"old_leaf"``, ...).
+        normals: optional ``(N, 3)`` unit vertex normals; computed from the faces
+            (area-weighted, so the surface shades smoothly) when omitted.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    part_id: int
+    material: Material
+    instance_id: int = 0
+    category: str = ""
+    normals: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        v = np.asarray(self.vertices, dtype=np.float64)
+        t = np.asarray(self.triangles, dtype=np.int64)
+        if v.ndim != 2 or v.shape[1] != 3 or t.ndim != 2 or t.shape[1] != 3:
+            raise ValueError(f"Mesh: expected (N, 3) vertices and (M, 3) triangles, got {v.shape} {t.shape}")
+        if len(t) and (t.min() < 0 or t.max() >= len(v)):
+            raise ValueError("Mesh: triangle index out of range")
+        object.__setattr__(self, "vertices", v)
+        object.__setattr__(self, "triangles", t)
+        if self.normals is not None:
+            n = np.asarray(self.normals, dtype=np.float64)
+            if n.shape != v.shape:
+                raise ValueError(f"Mesh: normals must match vertices {v.shape}, got {n.shape}")
+            object.__setattr__(self, "normals", n)
+
+
+@dataclass
+class Scene:
+    """A procedural scene: what to ray-cast and what is true about it.
+
+    Attributes:
+        profile: which profile built it (``"tea"``).
+        seed: the seed it was built from; the same seed builds the same scene.
+        meshes: every surface, targets and distractors.
+        targets: the profile's ground-truth objects in world frame (for tea, one
+            ``tea.ShootGeometry`` per shoot, ``instance_id`` 1..n).
+        light_dir: ``(3,)`` unit vector from the surfaces towards the light (world).
+        occlusion: optional function ``(N, 3)`` world points -> ``(N,)`` factor in
+            0..1 that darkens surfaces deep inside a canopy (a cheap stand-in for
+            shadows and ambient occlusion).
+        look_at: ``(3,)`` world point a default camera looks at.
+        params: the builder's parameters, for reports.
+    """
+
+    profile: str
+    seed: int
+    meshes: list[Mesh]
+    targets: list[Any]
+    light_dir: np.ndarray
+    occlusion: Callable[[np.ndarray], np.ndarray] | None = None
+    look_at: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    params: Any = None
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.light_dir, dtype=np.float64).reshape(3)
+        self.light_dir = d / np.linalg.norm(d)
+        self.look_at = np.asarray(self.look_at, dtype=np.float64).reshape(3)
+
+    @property
+    def n_triangles(self) -> int:
+        return int(sum(len(m.triangles) for m in self.meshes))
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    """What is true about one rendered frame (never part of the frame itself).
+
+    Attributes:
+        seq: the frame's sequence number.
+        T_world_camera: ``(4, 4)`` pose of the camera optical frame in the world.
+        intrinsics: of the rendered image.
+        depth_m: ``(H, W)`` float32 noise-free z-depth in metres, NaN where no surface.
+        instance_ids: ``(H, W)`` int32, the target instance seen at each pixel, 0 for
+            background and non-target surfaces (tea: shoot ``k`` is ``k``, 1-based).
+        part_ids: ``(H, W)`` uint8 :class:`Part` seen at each pixel.
+        targets: the profile's per-frame truth objects (tea: ``tea.ShootTruth``), one
+            per scene target, in instance-id order, visible or not.
+    """
+
+    seq: int
+    T_world_camera: np.ndarray
+    intrinsics: Intrinsics
+    depth_m: np.ndarray
+    instance_ids: np.ndarray
+    part_ids: np.ndarray
+    targets: tuple[Any, ...]
+
+    def labelled(self) -> list[Any]:
+        """The targets that carry a class in this frame (those seen well enough)."""
+        return [t for t in self.targets if getattr(t, "class_name", None)]
+
+
+@dataclass(frozen=True)
+class SceneProfile:
+    """How a profile plugs into :class:`sim_drivers.camera.SimCamera`.
+
+    ``params_from_dict(d, field)`` validates the config's ``scene:`` mapping and
+    raises ``drivers.ConfigError`` naming ``field.<key>``; ``build(seed, params)``
+    returns a :class:`Scene`; ``truth(scene, renderer, buffers, seq)`` returns a
+    :class:`FrameTruth` for a render of that scene.
+    """
+
+    name: str
+    params_from_dict: Callable[[dict, str], Any]
+    build: Callable[[int, Any], Scene]
+    truth: Callable[..., FrameTruth]
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals, ``(N, 3)`` float64, for ``(N, 3)`` vertices
+    and ``(M, 3)`` triangles. A vertex of only degenerate triangles gets ``(0, 0, 1)``."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])  # length = 2 * area
+    n = np.zeros_like(v)
+    for axis in range(3):  # scatter-add each face normal onto its three corners
+        n[:, axis] = np.bincount(t.ravel(), np.repeat(face[:, axis], 3), minlength=len(v))
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+    n[length[:, 0] == 0] = (0.0, 0.0, 1.0)
+    return n
+
+
+def grid_triangles(n_rows: int, n_cols: int) -> np.ndarray:
+    """Triangles of a ``n_rows x n_cols`` vertex grid stored row-major, ``(2(r-1)(c-1), 3)``."""
+    i, j = np.meshgrid(np.arange(n_rows - 1), np.arange(n_cols - 1), indexing="ij")
+    a = (i * n_cols + j).ravel()
+    return np.concatenate(
+        [np.stack([a, a + n_cols, a + 1], axis=1), np.stack([a + 1, a + n_cols, a + n_cols + 1], axis=1)]
+    )
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``T @ p`` for ``(..., 3)`` points and a ``(4, 4)`` transform."""
+    p = np.asarray(points, dtype=np.float64)
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def project(intrinsics: Intrinsics, points_cam: np.ndarray) -> np.ndarray:
+    """Pinhole projection of ``(..., 3)`` camera-frame points to ``(..., 2)`` pixel
+    coordinates ``(u, v)`` (centre of the top-left pixel is ``(0, 0)``)."""
+    p = np.asarray(points_cam, dtype=np.float64)
+    z = p[..., 2]
+    return np.stack(
+        [intrinsics.fx * p[..., 0] / z + intrinsics.cx, intrinsics.fy * p[..., 1] / z + intrinsics.cy],
+        axis=-1,
+    )
+
+
+def mesh_bounds(meshes: Sequence[Mesh]) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned ``(min, max)`` corners, each ``(3,)``, of a set of meshes."""
+    lo = np.min([m.vertices.min(axis=0) for m in meshes], axis=0)
+    hi = np.max([m.vertices.max(axis=0) for m in meshes], axis=0)
+    return lo, hi
