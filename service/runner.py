@@ -22,6 +22,7 @@ Once the service is stopped its counters add up::
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -386,8 +387,15 @@ class PerceptionService:
             info = self.camera.info()
         except Exception as e:
             return {"error": f"info() failed: {_describe(e)}"}
-        # Keep only JSON-ready scalars: the status is JSON and info() is free-form.
-        return {k: v for k, v in info.items() if isinstance(v, (str, int, float, bool))}
+        # info() is free-form; the status is JSON, so keep only what serialises.
+        kept = {}
+        for k, v in info.items():
+            try:
+                json.dumps(v, allow_nan=False)
+            except (TypeError, ValueError):
+                continue
+            kept[str(k)] = v
+        return kept
 
     def _process_loop(self) -> None:
         max_age_ns = int(self.cfg.service.max_frame_age_s * 1e9)
