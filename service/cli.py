@@ -392,16 +392,18 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
         with out_lock:
             print(line, flush=True)
 
-    camera = _make_camera(cfg.camera)
-    pipeline = _make_pipeline(cfg)
-    arm = _make_arm(cfg.arm)
-    monitor = _DemoMonitor(started, out)
     cam = cfg.camera.name
+    # Say what is coming before the slow part (the first import of the simulator and
+    # the pipeline), so the terminal is never silent.
     out(
         f"harvestd demo: robot {cfg.robot}, camera {cam} ({cfg.camera.type} "
         f"{cfg.pipeline.profile}), arm {cfg.arm.name} ({cfg.arm.type}), "
         f"perception on {', '.join(perception.listen)}, {args.duration:g} s"
     )
+    camera = _make_camera(cfg.camera)
+    pipeline = _make_pipeline(cfg)
+    arm = _make_arm(cfg.arm)
+    monitor = _DemoMonitor(started, out)
     with (
         Bus(perception, cfg.robot, node_name(cam)) as pbus,
         Bus(arm_side, cfg.robot, f"{cfg.arm.name}-client") as abus,
@@ -450,6 +452,7 @@ def _demo_report(
     elapsed: float, s: dict[str, Any], m: _DemoMonitor, arm: dict[str, Any]
 ) -> list[str]:
     c, lat = s["counters"], s["latency_ms"]
+    nonzero = {k: v for k, v in arm.get("counters", {}).items() if v}
     first = "never" if m.first_target_s is None else f"after {m.first_target_s:.2f} s"
     return [
         f"harvestd demo finished after {elapsed:.1f} s",
@@ -461,8 +464,8 @@ def _demo_report(
         f"  latency:  capture -> publish p50 {_fmt(lat['capture_to_publish_p50'], ' ms')}, "
         f"p95 {_fmt(lat['capture_to_publish_p95'], ' ms')}; pipeline p50 "
         f"{_fmt(lat['pipeline_p50'], ' ms')}",
-        f"  arm:      events {json.dumps(m.events, sort_keys=True)}",
-        f"  arm client summary: {json.dumps(arm, sort_keys=True, default=str)}",
+        f"  arm:      events on the bus {json.dumps(m.events, sort_keys=True)}",
+        f"  arm client: {arm.get('state')}, counters {json.dumps(nonzero, sort_keys=True)}",
     ]
 
 

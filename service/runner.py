@@ -327,11 +327,19 @@ class PerceptionService:
                         self._stop.wait(delay)
                         continue
                     attempt = 0
+                    self._device = self._device_info()
                     if opened_before:
                         self._count("reconnects")
                         log.info("%s: camera %s reopened", self.node, self.camera_name)
+                    else:
+                        log.info(
+                            "%s: camera %s open (%s %s)",
+                            self.node,
+                            self.camera_name,
+                            self._device.get("model", self._device.get("type", "?")),
+                            self._device.get("serial", ""),
+                        )
                     opened_before = True
-                    self._device = self._device_info()
                     self._set_state("running")
                     # A new session may restart the device clock: only an exact repeat
                     # of the last frame is refused across a reopen.
