@@ -14,6 +14,10 @@ on; any other driver error closes the camera and reopens it with exponential
 back-off (``service.reconnect``) while the status says ``reconnecting``. A pipeline
 exception costs one frame (``pipeline_errors``) and is reported in the status.
 
+The status ``error`` is the most recent problem (``camera <name>: ...``, ``pipeline:
+frame seq <n>: ...``); every error appears in at least one status, and while the
+service runs it is cleared after a status period without a new one.
+
 Once the service is stopped its counters add up::
 
     frames_captured == frames_processed + frames_dropped_stale + frames_dropped_old
@@ -121,7 +125,7 @@ class _Rate:
 
     def hz(self, now: float) -> float:
         start = now - _RATE_WINDOW_S
-        return sum(n for t, n in list(self._t) if t >= start) / _RATE_WINDOW_S
+        return sum(n for t, n in self._t if t >= start) / _RATE_WINDOW_S
 
 
 def _percentiles(values: deque[float]) -> tuple[float | None, float | None]:
@@ -190,14 +194,16 @@ class PerceptionService:
     def stop(self, timeout_s: float | None = None) -> None:
         """Stop the threads, close the camera and publish a final ``stopped`` status.
 
-        ``timeout_s`` bounds the wait for each thread (default: the read timeout plus
-        a margin, the longest a camera read can block).
+        ``timeout_s`` bounds the wait for the threads (default: the read timeout plus a
+        margin, the longest a camera read should block, but at most 1.5 s so that a
+        SIGTERM is done within 2 s even with a driver that ignores its timeout; such a
+        thread is left behind as a daemon and the camera is closed when it returns).
         """
         if not self._threads:
             return
         self._set_state("stopping")
         self._stop.set()
-        wait = timeout_s if timeout_s is not None else self.cfg.service.read_timeout_s + 0.5
+        wait = timeout_s if timeout_s is not None else min(self.cfg.service.read_timeout_s + 0.5, 1.5)
         deadline = time.monotonic() + wait
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))
@@ -224,17 +230,18 @@ class PerceptionService:
     def summary(self) -> dict[str, Any]:
         """State, last error, counters, rates and latency: the body of a status message."""
         now = time.monotonic()
-        with self._lock:
+        with self._lock:  # the deques are appended to by the worker threads
             counters = dict(self.counters)
             lat50, lat95 = _percentiles(self._latency_ms)
             pipe50, pipe95 = _percentiles(self._pipeline_ms)
+            rates = {k: round(r.hz(now), 3) for k, r in self._rates.items()}
         return {
             "state": self._state,
             "error": self._error,
             "uptime_s": round(now - self._started_at, 3) if self._started_at else 0.0,
             "device": dict(self._device),
             "counters": counters,
-            "rates_hz": {k: round(r.hz(now), 3) for k, r in self._rates.items()},
+            "rates_hz": rates,
             "latency_ms": {
                 "capture_to_publish_p50": lat50,
                 "capture_to_publish_p95": lat95,
@@ -353,6 +360,7 @@ class PerceptionService:
                 except Exception as e:
                     self._count("disconnects")
                     delay = self._backoff_s(0)
+                    attempt = 1  # a reopen that fails next waits one step longer
                     self._device_failed(_describe(e), delay, e)
                     self._close_camera()
                     self._stop.wait(delay)
@@ -364,8 +372,9 @@ class PerceptionService:
                     self._count("frames_repeated")
                     continue
                 last, session_stamp = key, frame.stamp_ns
-                self._count("frames_captured")
-                self._rates["capture"].tick(time.monotonic())
+                with self._lock:
+                    self.counters["frames_captured"] += 1
+                    self._rates["capture"].tick(time.monotonic())
                 if self._mailbox.put(frame):
                     self._count("frames_dropped_stale")
         finally:
@@ -440,8 +449,8 @@ class PerceptionService:
                 self.counters["targets_published"] += n
                 self._latency_ms.append((stamp - frame.host_stamp_ns) / 1e6)
                 self._pipeline_ms.append(pipeline_ms)
-            self._rates["process"].tick(now)
-            self._rates["targets"].tick(now, n)
+                self._rates["process"].tick(now)
+                self._rates["targets"].tick(now, n)
 
 
 def _describe(e: BaseException) -> str:

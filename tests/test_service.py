@@ -78,6 +78,7 @@ class TickCamera(RGBDCamera):
         self.raise_every = raise_every
         self.open_failures_left = open_failures
         self.opens = 0
+        self.open_attempts_s: list[float] = []  # monotonic time of every open()
         self.reads = 0
         self.seq = 0
         self._next = 0.0
@@ -85,6 +86,7 @@ class TickCamera(RGBDCamera):
         self.K = Intrinsics(32, 24, 30.0, 30.0, 15.5, 11.5)
 
     def _do_open(self) -> None:
+        self.open_attempts_s.append(time.monotonic())
         if self.open_failures_left > 0:
             self.open_failures_left -= 1
             raise DeviceNotFound(f"{self.name}: no tick camera plugged in (test)")
@@ -396,6 +398,20 @@ def test_a_camera_missing_at_start_is_retried_until_it_appears(zenoh_pair, plain
     assert counters["open_failures"] == 3
     assert counters["reconnects"] == 0  # the first good open is a connect, not a reconnect
     assert camera.opens == 1
+
+
+def test_reopen_attempts_back_off_exponentially_up_to_the_maximum(zenoh_pair, plain_subscriber):
+    listener, _ = zenoh_pair
+    cfg = make_cfg(listener, reconnect={"initial_s": 0.02, "factor": 2.0, "max_s": 0.1})
+    sub = plain_subscriber(listener.listen, f"harvestd/{ROBOT}/**")
+    camera = TickCamera(fps=50, open_failures=6)
+    with running(cfg, camera, StandInPipeline()):
+        assert sub.wait_for(lambda ms: len(ms) >= 1, 10.0, "/targets")
+    intervals = np.diff(camera.open_attempts_s)
+    expected = [0.02, 0.04, 0.08, 0.1, 0.1, 0.1]  # initial * factor**n, capped at max_s
+    assert len(intervals) == len(expected)
+    # A wait is never shorter than asked (how much longer depends on the machine).
+    assert all(got >= want * 0.95 for got, want in zip(intervals, expected, strict=True)), intervals
 
 
 def test_an_unexpected_driver_exception_means_reconnect_not_a_dead_service(
