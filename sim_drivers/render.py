@@ -1,14 +1,20 @@
 """Ray-cast rendering of a :class:`~sim_drivers.scene.Scene`: noise-free z-depth,
-instance id, part id and a Lambert-shaded colour image from one
+instance id, part id and a shaded colour image from one
 ``open3d.t.geometry.RaycastingScene`` cast per frame.
 
-All meshes are merged into one Open3D geometry, built once per scene; per-triangle
-lookup arrays turn the cast's primitive id into the mesh, its instance, part and
-material, and its barycentric coordinates into an interpolated vertex normal, so a
-leaf shades smoothly instead of faceted. Rays are built here rather than with
-Open3D's ``create_rays_pinhole``, which puts pixel centres at ``u + 0.5``; the
-project's convention (``drivers.types``) has the top-left pixel's centre at (0, 0).
-Ray directions have camera-frame z = 1, so ``t_hit`` is the z-depth.
+All meshes are merged into one Open3D geometry, built once per scene, with lookup
+tables per triangle: its mesh, instance and part, and the colour of each of its
+corners seen from either side, with the scene's occlusion (darkening inside a
+canopy) baked in. Shading is Gouraud: a corner's colour is Lambert light on its
+vertex normal plus a Blinn-Phong highlight for the view of the current camera pose
+(so the corner table is rebuilt when the camera moves), and a pixel blends its
+triangle's three corners with the hit's barycentric coordinates. A pixel thus costs
+one cast, one table gather and one blend.
+
+Rays are built here rather than with Open3D's ``create_rays_pinhole``, which puts
+pixel centres at ``u + 0.5``; the project's convention (``drivers.types``) has the
+top-left pixel's centre at (0, 0). Ray directions have camera-frame z = 1, so
+``t_hit`` is the z-depth.
 """
 
 from __future__ import annotations
@@ -51,57 +57,53 @@ class RenderBuffers:
     T_world_camera: np.ndarray
 
 
-def shade(
-    albedo: np.ndarray,
-    normals: np.ndarray,
-    ray_dirs: np.ndarray,
+@dataclass(frozen=True)
+class _View:
+    """What a renderer keeps of one camera pose: the ``(H, W, 6)`` float32 rays (origin,
+    direction with camera z = 1), the directions again as a contiguous ``(H*W, 3)``, and
+    the corner colours of every triangle for that view as ``(2M + 2, 3, 3)`` rows
+    ``(c0, c1 - c0, c2 - c0)`` of RGB, so that a hit at barycentric ``(u, v)`` is
+    ``c0 + u (c1 - c0) + v (c2 - c0)`` (rows ``2t``/``2t + 1``: triangle ``t`` seen from
+    the side its normal points to / from behind; the last two rows: no hit)."""
+
+    key: tuple[Intrinsics, bytes]
+    rays: np.ndarray
+    directions: np.ndarray
+    corner_rgb: np.ndarray
+
+
+def diffuse_light(normals_facing: np.ndarray, light_dir: np.ndarray, translucency: np.ndarray) -> np.ndarray:
+    """Diffuse light factor ``(N,)`` for unit normals ``(N, 3)`` turned towards the
+    viewer: sky (``AMBIENT`` plus ``SKY_UP`` times how much the normal faces up), the sun
+    ``light_dir`` on the side facing it and a ``translucency`` share of it through a
+    thin blade lit from behind. An albedo times 255 times this is the diffuse colour."""
+    n_dot_l = normals_facing @ light_dir
+    sun = np.maximum(n_dot_l, 0.0) + translucency * np.maximum(-n_dot_l, 0.0)
+    return AMBIENT + SKY_UP * normals_facing[:, 2] + DIFFUSE * sun
+
+
+def highlight(
+    normals_facing: np.ndarray,
+    view_dirs: np.ndarray,
     light_dir: np.ndarray,
     specular: np.ndarray,
     shininess: np.ndarray,
-    translucency: np.ndarray,
-    occlusion: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Lambert + Blinn-Phong colour of ``N`` surface points, ``(N, 3)`` float32 in 0..255.
-
-    Light is a sky term (stronger on surfaces facing up), a sun ``light_dir`` lighting
-    the side facing it and, through thin leaves, a ``translucency`` share of it lighting
-    the other side, plus a white highlight.
-
-    Args:
-        albedo: ``(N, 3)`` RGB 0..1.
-        normals: ``(N, 3)`` unit surface normals (world), either orientation: each is
-            turned towards the viewer here (leaves are two-sided).
-        ray_dirs: ``(N, 3)`` viewing rays, camera to surface (world), any length.
-        light_dir: ``(3,)`` unit vector towards the light (world).
-        specular, shininess, translucency: ``(N,)`` material terms.
-        occlusion: optional ``(N,)`` factor 0..1 darkening the whole result.
-    """
-    light = light_dir.astype(np.float32)
-    ray_len = np.sqrt(np.einsum("ij,ij->i", ray_dirs, ray_dirs))
-    n_dot_ray = np.einsum("ij,ij->i", normals, ray_dirs)
-    flip = np.where(n_dot_ray > 0, np.float32(-1.0), np.float32(1.0))
-    n_dot_l = (normals @ light) * flip
-    n_dot_v = np.abs(n_dot_ray) / ray_len
-    v_dot_l = -(ray_dirs @ light) / ray_len
-    # n.h with h = (v + l) / |v + l| and |v + l| = sqrt(2 + 2 v.l)
-    n_dot_h = np.maximum((n_dot_v + n_dot_l) / np.sqrt(np.maximum(2.0 + 2.0 * v_dot_l, 1e-6)), 0.0)
-    lit = np.maximum(n_dot_l, 0.0)
-    diffuse = (
-        AMBIENT + SKY_UP * (normals[:, 2] * flip) + DIFFUSE * (lit + translucency * np.maximum(-n_dot_l, 0.0))
-    )
-    highlight = specular * np.power(n_dot_h, shininess) * (n_dot_l > 0)
-    if occlusion is not None:
-        diffuse *= occlusion
-        highlight *= occlusion
-    rgb = albedo * (255.0 * diffuse)[:, None]
-    rgb += (255.0 * highlight)[:, None]
-    return rgb.astype(np.float32, copy=False)
+    """Blinn-Phong highlight ``(N,)`` in 8-bit levels: ``255 * specular * (n.h)^shininess``
+    with ``h`` halfway between the unit ``view_dirs`` (surface to camera, ``(N, 3)``) and
+    ``light_dir``, zero where the sun does not light the side seen."""
+    h = view_dirs + light_dir
+    h /= np.linalg.norm(h, axis=-1, keepdims=True)
+    n_dot_h = np.maximum(np.einsum("ij,ij->i", normals_facing, h), 0.0)
+    lit = (normals_facing @ light_dir) > 0
+    return 255.0 * specular * np.power(n_dot_h, shininess) * lit
 
 
 class Renderer:
     """Renders one scene from any pinhole camera; build once per scene, reuse per frame.
 
-    Thread-safe: a lock serialises casts (Open3D parallelises each cast itself).
+    ``n_threads`` is Open3D's thread count per cast (0: all cores). Thread-safe: a lock
+    serialises casts and view updates (Open3D parallelises each cast itself).
     """
 
     def __init__(self, scene: Scene, n_threads: int = 0) -> None:
@@ -113,27 +115,52 @@ class Renderer:
         counts_v = np.array([len(m.vertices) for m in meshes])
         counts_t = np.array([len(m.triangles) for m in meshes])
         offsets = np.concatenate([[0], np.cumsum(counts_v)[:-1]])
-        self._vertices = np.concatenate([m.vertices for m in meshes]).astype(np.float32)
+        vertices = np.concatenate([m.vertices for m in meshes])
+        self._vertices = vertices.astype(np.float32)
         self._triangles = np.concatenate(
             [m.triangles + off for m, off in zip(meshes, offsets, strict=True)]
         ).astype(np.int32)
-        normals = [
-            m.normals if m.normals is not None else vertex_normals(m.vertices, m.triangles) for m in meshes
-        ]
-        # (M, 3, 3): the three corner normals of every triangle, for one gather per pixel
-        self._corner_normals = np.concatenate(normals).astype(np.float32)[self._triangles]
-        self._tri_mesh = np.repeat(np.arange(len(meshes), dtype=np.int32), counts_t)
-        # per-mesh lookups
+        tri_mesh = np.repeat(np.arange(len(meshes), dtype=np.int32), counts_t)
         self.mesh_instance = np.array([m.instance_id for m in meshes], dtype=np.int32)
         self.mesh_part = np.array([int(m.part_id) for m in meshes], dtype=np.uint8)
-        self._albedo = np.array([m.material.albedo for m in meshes], dtype=np.float32)
-        self._specular = np.array([m.material.specular for m in meshes], dtype=np.float32)
-        self._shininess = np.array([m.material.shininess for m in meshes], dtype=np.float32)
-        self._translucency = np.array([m.material.translucency for m in meshes], dtype=np.float32)
+        # per triangle, plus the "no hit" row at the end (a miss maps there)
+        self._tri_mesh = np.append(tri_mesh, -1).astype(np.int32)
+        self._tri_instance = np.append(self.mesh_instance[tri_mesh], 0).astype(np.int32)
+        self._tri_part = np.append(self.mesh_part[tri_mesh], 0).astype(np.uint8)
+
+        # per triangle: albedo r, g, b and specular with occlusion baked in; shininess; translucency
+        mat = np.array(
+            [
+                (*m.material.albedo, m.material.specular, m.material.shininess, m.material.translucency)
+                for m in meshes
+            ],
+            dtype=np.float64,
+        )[tri_mesh]
+        corners = vertices[self._triangles]  # (M, 3 corners, 3)
+        if scene.occlusion is not None:
+            mat[:, :4] *= np.asarray(scene.occlusion(corners.mean(axis=1)), dtype=np.float64)[:, None]
+        normals = np.concatenate(
+            [m.normals if m.normals is not None else vertex_normals(m.vertices, m.triangles) for m in meshes]
+        )
+        # every corner seen from both sides: (M, 2 sides, 3 corners) flattened
+        corner_n = normals[self._triangles]
+        self._corner_points = np.repeat(corners[:, None], 2, axis=1).reshape(-1, 3)
+        self._corner_normals = np.stack([corner_n, -corner_n], axis=1).reshape(-1, 3)
+        self._corner_specular = np.repeat(mat[:, 3], 6)
+        self._corner_shininess = np.repeat(mat[:, 4], 6)
+        light = scene.light_dir
+        diffuse = diffuse_light(self._corner_normals, light, np.repeat(mat[:, 5], 6))
+        rgb = 255.0 * mat[:, None, None, :3] * diffuse.reshape(-1, 2, 3, 1)  # (M, 2, corner, channel)
+        self._diffuse_rgb = np.concatenate([rgb.reshape(-1, 3, 3), np.zeros((2, 3, 3))]).astype(np.float32)
+        # only corners whose highlight can reach half an 8-bit level are evaluated per view
+        self._glossy = np.flatnonzero(
+            (self._corner_specular * 255.0 >= 0.5) & ((self._corner_normals @ light) > 0)
+        )
+
         self._rc = self._raycasting_scene(self._triangles)
-        self._part_scenes: dict[int, tuple[o3d.t.geometry.RaycastingScene, np.ndarray]] = {}
-        self._last_rays: tuple[tuple[Intrinsics, bytes], np.ndarray] | None = None
-        self._lock = threading.Lock()
+        self._part_scenes: dict[int, tuple[o3d.t.geometry.RaycastingScene, np.ndarray, np.ndarray]] = {}
+        self._view: _View | None = None
+        self._lock = threading.RLock()
 
     @property
     def n_triangles(self) -> int:
@@ -144,78 +171,67 @@ class Renderer:
         rc.add_triangles(o3d.core.Tensor(self._vertices), o3d.core.Tensor(triangles.astype(np.uint32)))
         return rc
 
-    def _camera_rays(self, intrinsics: Intrinsics, T_world_camera: np.ndarray) -> np.ndarray:
-        """World rays ``(H, W, 6)`` float32 (origin, direction with camera z = 1); the
-        last one is kept, so a static camera builds its rays once."""
+    def _view_of(self, intrinsics: Intrinsics, T_world_camera: np.ndarray) -> _View:
+        """Rays and corner colours of a camera pose; the last one is kept, so a static
+        camera builds them once."""
         T = np.asarray(T_world_camera, dtype=np.float64)
         key = (intrinsics, T.tobytes())
-        if self._last_rays is not None and self._last_rays[0] == key:
-            return self._last_rays[1]
-        R = T[:3, :3].astype(np.float32)
-        u = ((np.arange(intrinsics.width) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
-        v = ((np.arange(intrinsics.height) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
-        rays = np.empty((intrinsics.height, intrinsics.width, 6), dtype=np.float32)
-        rays[..., :3] = T[:3, 3]
-        # R @ (u, v, 1) = u * R[:, 0] + v * R[:, 1] + R[:, 2]: one broadcast add
-        np.add((u[:, None] * R[:, 0])[None], (v[:, None] * R[:, 1] + R[:, 2])[:, None], out=rays[..., 3:])
-        self._last_rays = (key, rays)
-        return rays
+        with self._lock:
+            if self._view is not None and self._view.key == key:
+                return self._view
+            R = T[:3, :3].astype(np.float32)
+            u = ((np.arange(intrinsics.width) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
+            v = ((np.arange(intrinsics.height) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
+            rays = np.empty((intrinsics.height, intrinsics.width, 6), dtype=np.float32)
+            rays[..., :3] = T[:3, 3]
+            # R @ (u, v, 1) = u * R[:, 0] + v * R[:, 1] + R[:, 2]: one broadcast add
+            np.add((u[:, None] * R[:, 0])[None], (v[:, None] * R[:, 1] + R[:, 2])[:, None], out=rays[..., 3:])
+            corner_rgb = self._diffuse_rgb.copy()
+            g = self._glossy
+            to_camera = T[:3, 3] - self._corner_points[g]
+            to_camera /= np.linalg.norm(to_camera, axis=1, keepdims=True)
+            glint = highlight(
+                self._corner_normals[g],
+                to_camera,
+                self.scene.light_dir,
+                self._corner_specular[g],
+                self._corner_shininess[g],
+            )
+            # corner k of table row r is corner 3 * r + k
+            corner_rgb.reshape(-1, 3)[g] += glint[:, None].astype(np.float32)
+            corner_rgb[:, 1:] -= corner_rgb[:, :1]
+            directions = np.ascontiguousarray(rays.reshape(-1, 6)[:, 3:])
+            self._view = _View(key, rays, directions, corner_rgb)
+            return self._view
 
     def _cast(self, rc: o3d.t.geometry.RaycastingScene, rays: np.ndarray) -> dict[str, np.ndarray]:
         with self._lock:
-            out = rc.cast_rays(o3d.core.Tensor(rays), nthreads=self.n_threads)
+            out = rc.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.n_threads)
         return {k: v.numpy() for k, v in out.items()}
 
     def cast(self, intrinsics: Intrinsics, T_world_camera: np.ndarray) -> dict[str, np.ndarray]:
         """The raw Open3D cast of every pixel: ``t_hit`` ``(H, W)`` (z-depth, inf on a
         miss), ``primitive_ids``, ``primitive_uvs``, ... as numpy arrays."""
-        return self._cast(self._rc, self._camera_rays(intrinsics, T_world_camera))
+        return self._cast(self._rc, self._view_of(intrinsics, T_world_camera).rays)
 
     def render(self, intrinsics: Intrinsics, T_world_camera: np.ndarray) -> RenderBuffers:
         """Depth, ids and shaded colour of the scene seen from ``T_world_camera``."""
-        rays = self._camera_rays(intrinsics, T_world_camera)
-        hit = self._cast(self._rc, rays)
-        depth = hit["t_hit"]
-        shape = depth.shape
-        valid = np.isfinite(depth)
-        # work on every pixel (nearly all hit something); misses use triangle 0, masked below
-        prim = np.where(valid, hit["primitive_ids"], 0).astype(np.intp).ravel()
-        mesh = self._tri_mesh[prim]
-        mesh_index = np.where(valid, mesh.reshape(shape), -1).astype(np.int32)
-        instance_ids = np.where(valid, self.mesh_instance[mesh].reshape(shape), 0).astype(np.int32)
-        part_ids = np.where(valid, self.mesh_part[mesh].reshape(shape), 0).astype(np.uint8)
-
-        # vertex normals interpolated with the hit's barycentric coordinates
-        uv = hit["primitive_uvs"].reshape(-1, 2)
-        weights = np.empty((len(prim), 3), dtype=np.float32)
-        weights[:, 1:] = uv
-        weights[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
-        n = np.einsum("nk,nkj->nj", weights, np.take(self._corner_normals, prim, axis=0))
-        n *= (1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12))[:, None]
-
-        flat_rays = rays.reshape(-1, 6)
-        ray_d = flat_rays[:, 3:]
-        occlusion = None
-        if self.scene.occlusion is not None:
-            z = np.where(valid, depth, 0.0).reshape(-1, 1)
-            occlusion = self.scene.occlusion(flat_rays[:, :3] + z * ray_d).astype(np.float32)
-        rgb = shade(
-            np.take(self._albedo, mesh, axis=0),
-            n,
-            ray_d,
-            self.scene.light_dir,
-            self._specular[mesh],
-            self._shininess[mesh],
-            self._translucency[mesh],
-            occlusion,
-        )
-        rgb[~valid.ravel()] = 0.0
+        view = self._view_of(intrinsics, T_world_camera)
+        hit = self._cast(self._rc, view.rays)
+        h, w = intrinsics.height, intrinsics.width
+        # a miss (INVALID_ID) becomes the "no hit" row of every table
+        prim = np.minimum(hit["primitive_ids"].reshape(-1), self.n_triangles).astype(np.intp)
+        # the side of the surface seen (Open3D's primitive normal is the face normal)
+        behind = np.einsum("ij,ij->i", hit["primitive_normals"].reshape(-1, 3), view.directions) > 0
+        corners = np.take(view.corner_rgb, 2 * prim + behind, axis=0)
+        rgb = np.einsum("nkc,nk->nc", corners[:, 1:], hit["primitive_uvs"].reshape(-1, 2))
+        rgb += corners[:, 0]
         return RenderBuffers(
-            depth_m=depth.astype(np.float32, copy=False),
-            mesh_index=mesh_index,
-            instance_ids=instance_ids,
-            part_ids=part_ids,
-            color=rgb.reshape(*shape, 3),
+            depth_m=hit["t_hit"].astype(np.float32, copy=False),
+            mesh_index=self._tri_mesh[prim].reshape(h, w),
+            instance_ids=self._tri_instance[prim].reshape(h, w),
+            part_ids=self._tri_part[prim].reshape(h, w),
+            color=rgb.reshape(h, w, 3),
             intrinsics=intrinsics,
             T_world_camera=np.asarray(T_world_camera, dtype=np.float64),
         )
@@ -228,9 +244,9 @@ class Renderer:
         part = int(part)
         entry = self._part_scenes.get(part)
         if entry is None:
-            tri_sel = np.flatnonzero(self.mesh_part[self._tri_mesh] == part)
+            tri_sel = np.flatnonzero(self._tri_part[:-1] == part)
             rc = self._raycasting_scene(self._triangles[tri_sel])
-            entry = self._part_scenes[part] = (rc, self.mesh_instance[self._tri_mesh[tri_sel]], tri_sel)
+            entry = self._part_scenes[part] = (rc, self._tri_instance[tri_sel], tri_sel)
         rc, tri_instance, tri_sel = entry
         h, w = intrinsics.height, intrinsics.width
         out = np.zeros((h, w), dtype=np.int32)
@@ -240,7 +256,7 @@ class Renderer:
         corners = self._vertices[self._triangles[tri_sel]].reshape(-1, 3).astype(np.float64)
         p_cam = (corners - T[:3, 3]) @ T[:3, :3]
         corner_instance = np.repeat(tri_instance, 3)
-        rays = self._camera_rays(intrinsics, T).reshape(-1, 6)
+        rays = self._view_of(intrinsics, T).rays.reshape(-1, 6)
         if np.any(p_cam[:, 2] <= 1e-6):
             pixels = np.arange(h * w)  # something behind the camera: no box, cast all
         else:

@@ -108,7 +108,7 @@ class Scene:
         light_dir: ``(3,)`` unit vector from the surfaces towards the light (world).
         occlusion: optional function ``(N, 3)`` world points -> ``(N,)`` factor in
             0..1 that darkens surfaces deep inside a canopy (a cheap stand-in for
-            shadows and ambient occlusion).
+            shadows and ambient occlusion); the renderer bakes it per triangle.
         look_at: ``(3,)`` world point a default camera looks at.
         params: the builder's parameters, for reports.
     """
