@@ -61,37 +61,43 @@ class StereoDepthNoise:
         from the true z-depth ``(H, W)`` (``inf`` or NaN where no surface)."""
         h, w = depth_m.shape
         valid = np.isfinite(depth_m) & (depth_m > 0)
-        z = np.where(valid, depth_m, 0.0).astype(np.float32)
+        z = np.where(valid, depth_m, np.float32(0.0)).astype(np.float32, copy=False)
 
         # occlusion shadow: pixel u is hidden from the second imager when a pixel u' to
         # its right has disparity d(u') - d(u) >= u' - u, i.e. max_{u'>u} (d - u') > d(u) - u
-        disparity = np.where(valid, np.float32(focal_px * self.baseline_m) / np.where(valid, z, 1.0), 0.0)
-        g = (disparity - np.arange(w, dtype=np.float32)[None, :]).astype(np.float32)
-        reach = int(np.ceil(disparity.max())) + 1 if valid.any() else 1
+        disparity = np.divide(np.float32(focal_px * self.baseline_m), z, out=np.zeros_like(z), where=valid)
+        g = disparity - np.arange(w, dtype=np.float32)[None, :]
+        reach = int(np.ceil(disparity.max())) + 1
         kernel = np.ones((1, reach + 1), np.uint8)
         kernel[0, 0] = 0  # strictly to the right
         g_right = cv2.dilate(g, kernel, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=-1e9)
-        shadow = valid & (g_right > g + 0.5)
+        shadow = g_right > g + np.float32(0.5)
 
         # flying pixels: on depth edges, a random mix of the nearest and farthest neighbour
         box = np.ones((3, 3), np.uint8)
         z_max = cv2.dilate(z, box)
         z_min = cv2.erode(np.where(valid, z, np.float32(1e3)), box)
-        edge = valid & (z_max - z_min > self.edge_step_m) & (z_min < 1e3)
-        fly = edge & (rng.random((h, w), dtype=np.float32) < self.flying_prob)
-        mix = rng.random((h, w), dtype=np.float32)
-        z = np.where(fly, z_min + mix * (z_max - z_min), z)
+        edge = np.flatnonzero(valid & (z_max - z_min > self.edge_step_m) & (z_min < 1e3))
+        draw = rng.random((2, edge.size), dtype=np.float32)
+        fly = edge[draw[0] < self.flying_prob]
+        mix = draw[1][draw[0] < self.flying_prob]
+        zf = z.reshape(-1)
+        zf[fly] = z_min.reshape(-1)[fly] + mix * (z_max.reshape(-1)[fly] - z_min.reshape(-1)[fly])
 
-        # z²-growing noise, half white and half smooth
-        white = rng.standard_normal((h, w), dtype=np.float32)
+        # z^2-growing noise, part white and part smooth
+        white = unit_noise(rng, h * w).reshape(h, w)
         cell = max(1, int(self.correlation_px))
         coarse = rng.standard_normal((h // cell + 2, w // cell + 2), dtype=np.float32)
         # bilinear interpolation keeps (2/3)^2 of the variance of iid cells: scale back up
         smooth = cv2.resize(coarse, (w + 2 * cell, h + 2 * cell), interpolation=cv2.INTER_LINEAR)
-        smooth = smooth[cell : cell + h, cell : cell + w] * np.float32(1.5)
         f = self.correlated_fraction
-        noise = np.float32(np.sqrt(1.0 - f)) * white + np.float32(np.sqrt(f)) * smooth
-        z = z + self.sigma_m(z).astype(np.float32) * noise
+        noise = np.float32(np.sqrt(1.0 - f)) * white
+        noise += np.float32(1.5 * np.sqrt(f)) * smooth[cell : cell + h, cell : cell + w]
+        sigma = z * z
+        sigma *= np.float32(self.sigma_quad_per_m)
+        sigma += np.float32(self.sigma_const_m)
+        noise *= sigma
+        z += noise
 
         # random small holes
         holes = np.zeros((h, w), np.uint8)
@@ -101,37 +107,46 @@ class StereoDepthNoise:
         for (cu, cv), r in zip(centres, radii, strict=True):
             cv2.circle(holes, (int(cu), int(cv)), max(1, round(r)), 1, thickness=-1)
 
-        ok = valid & ~shadow & (holes == 0)
-        return np.where(ok, z, np.float32(0.0))
+        z[~valid | shadow | (holes > 0)] = 0.0
+        return z
+
+
+def unit_noise(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``(n,)`` float32 noise of mean 0 and standard deviation 1: the sum of four
+    uniform random bytes, centred and scaled (Irwin-Hall, close to Gaussian and bounded
+    at 3.45 sigma). Three times cheaper than ``standard_normal`` for a frame's worth."""
+    b = np.frombuffer(rng.bytes(4 * n), dtype=np.uint8).reshape(4, n)
+    s = b[0].astype(np.int16)
+    s += b[1]
+    s += b[2]
+    s += b[3]
+    # four uniform bytes: mean 510, variance 4 * (256^2 - 1) / 12
+    out = s.astype(np.float32)
+    out -= np.float32(510.0)
+    out *= np.float32(1.0 / np.sqrt(4 * (256**2 - 1) / 12))
+    return out
 
 
 @dataclass(frozen=True)
 class ColorNoise:
     """Per-channel sensor noise of the colour imager: ``sigma = sqrt(read**2 + gain * I)``
-    in 8-bit levels for intensity ``I`` (shot noise grows with brightness).
-
-    The unit noise is the sum of four uniform random bytes, centred and scaled
-    (Irwin-Hall: close to Gaussian, bounded at 3.5 sigma); it draws three times faster
-    than ``standard_normal`` for the 1.2 M values of a 848x480 frame.
-    """
+    in 8-bit levels for intensity ``I`` (shot noise grows with brightness), drawn with
+    :func:`unit_noise`."""
 
     read_sigma: float = 1.5
     gain: float = 0.02
 
     def apply(self, color: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """``(H, W, 3)`` uint8 RGB from a ``(H, W, 3)`` float image in 0..255."""
-        c = np.maximum(color, 0.0, dtype=np.float32)
-        n = c.size
-        b = np.frombuffer(rng.bytes(4 * n), dtype=np.uint8).reshape(4, n)
-        s = b[0].astype(np.int16)
-        s += b[1]
-        s += b[2]
-        s += b[3]
-        unit = (s.astype(np.float32) - np.float32(510.0)) * np.float32(1.0 / 147.8)  # mean 0, sigma 1
-        sigma = np.sqrt(np.float32(self.read_sigma**2) + np.float32(self.gain) * c)
-        c += sigma * unit.reshape(c.shape)
-        np.clip(c, 0.0, 255.0, out=c)
-        return np.rint(c, out=c).astype(np.uint8)
+        c = np.add(color, np.float32(0.5), dtype=np.float32)  # round, not truncate, to 8 bits
+        c = np.clip(c, 0.0, 255.0, out=c).astype(np.uint8)
+        # sigma per 8-bit level, looked up rather than computed per value
+        sigma = np.sqrt(self.read_sigma**2 + self.gain * np.arange(256, dtype=np.float32)).astype(np.float32)
+        noisy = unit_noise(rng, c.size).reshape(c.shape)
+        noisy *= sigma[c]
+        noisy += c
+        np.clip(noisy, 0.0, 255.0, out=noisy)
+        return np.rint(noisy, out=noisy).astype(np.uint8)
 
 
 @dataclass(frozen=True)
