@@ -29,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any
 
+import cv2
 import numpy as np
 import open3d as o3d
 from scipy.ndimage import find_objects
@@ -493,7 +494,8 @@ def build_tea_scene(seed: int, params: TeaSceneParams | None = None) -> Scene:
     gx, gy = np.meshgrid(
         np.linspace(cx - L / 2, cx + L / 2, nx), np.linspace(cy - W / 2, cy + W / 2, ny), indexing="ij"
     )
-    gz = canopy.height(gx, gy) - 0.035 + rng.uniform(-0.012, 0.012, gx.shape)
+    lumps = cv2.GaussianBlur(rng.standard_normal(gx.shape), (0, 0), 1.5)  # lumps ~3 cm across
+    gz = canopy.height(gx, gy) - 0.035 + 0.012 * lumps / lumps.std()
     meshes.append(
         Mesh(
             np.stack([gx, gy, gz], -1).reshape(-1, 3),
@@ -515,6 +517,9 @@ def build_tea_scene(seed: int, params: TeaSceneParams | None = None) -> Scene:
         s = np.linspace(0, 1, 7)
         axis = start + s[:, None] * length * d + (s**2)[:, None] * bend
         r = rng.uniform(0.0012, 0.0028) * (1 - 0.4 * s)
+        # twigs stay inside the bush: lower any part that would poke out of its top
+        ceiling = canopy.height(axis[:, 0], axis[:, 1]) - 0.004
+        axis[:, 2] = np.minimum(axis[:, 2], ceiling)
         v, t = tube(axis, r, n_sides=6)
         mat = Material(_jitter(rng, BRANCH_RGB, p.color_jitter, (0.8, 1.15)), specular=0.03, shininess=10.0)
         meshes.append(Mesh(v, t, Part.BRANCH, mat, category="branch"))
@@ -524,7 +529,7 @@ def build_tea_scene(seed: int, params: TeaSceneParams | None = None) -> Scene:
     if n:
         lengths = rng.uniform(*p.old_leaf_length_mm, n) / 1000.0
         widths = lengths * rng.uniform(0.36, 0.46, n)
-        n_s, n_t = 11, 5
+        n_s, n_t = 15, 5
         local, _ = leaf_grid(
             lengths, widths, rng.uniform(0.05, 0.35, n), rng.uniform(0, 12, n), (0.6, 0.75), n_s, n_t, True
         )
