@@ -203,7 +203,7 @@ class SimCamera(RGBDCamera):
         self.profile: SceneProfile = profiles[profile]
         self.scene_params = self.profile.params_from_dict(scene, "camera.scene")
         self._path_settings = (height_m, tilt, jm, jd)
-        self.path: CameraPath | None = None  # set with the scene (it needs its look-at point)
+        self._path: CameraPath | None = None  # made with the scene (it needs its look-at point)
 
         self._scene: Scene | None = None
         self._renderer: Renderer | None = None
@@ -222,6 +222,13 @@ class SimCamera(RGBDCamera):
         return self._scene
 
     @property
+    def path(self) -> CameraPath:
+        """The camera path, ``seq -> (4, 4) T_world_camera``."""
+        self._ensure_scene()
+        assert self._path is not None
+        return self._path
+
+    @property
     def renderer(self) -> Renderer:
         self._ensure_scene()
         assert self._renderer is not None
@@ -234,8 +241,8 @@ class SimCamera(RGBDCamera):
             scene = self.profile.build(self.seed, self.scene_params)
             self._renderer = Renderer(scene)
             height_m, tilt, jm, jd = self._path_settings
-            if self.path is None:
-                self.path = StaticView(tuple(scene.look_at), height_m, tilt, jm, jd, self.seed)
+            if self._path is None:
+                self._path = StaticView(tuple(scene.look_at), height_m, tilt, jm, jd, self.seed)
             self._scene = scene
 
     # ------------------------------------------------------------------ device
@@ -307,8 +314,8 @@ class SimCamera(RGBDCamera):
                 self._cache.move_to_end(seq)
                 return hit
             self._ensure_scene()
-            assert self.path is not None and self._renderer is not None
-            buffers = self._renderer.render(self.intrinsics, self.path(seq))
+            assert self._path is not None and self._renderer is not None
+            buffers = self._renderer.render(self.intrinsics, self._path(seq))
             color, depth = self.sensor.measure(
                 buffers.depth_m, buffers.color, frame_rng(self.seed, seq, _STREAM_SENSOR)
             )
