@@ -166,6 +166,8 @@ class SimCamera(RGBDCamera):
         frame_id: str | None = None,
         cache_frames: int = 4,
     ) -> None:
+        if not isinstance(name, str) or not name:
+            raise ConfigError("camera.name", f"expected a non-empty string, got {name!r}")
         super().__init__(name=name)
         profiles = scene_profiles()
         if profile not in profiles:

@@ -72,12 +72,23 @@ class _View:
     corner_rgb: np.ndarray
 
 
+def pixel_grid(intrinsics: Intrinsics) -> np.ndarray:
+    """``(H*W, 3)`` float32 camera-frame ray directions ``((u - cx) / fx, (v - cy) / fy, 1)``
+    through every pixel centre ``(u, v)``, row-major."""
+    u = ((np.arange(intrinsics.width) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
+    v = ((np.arange(intrinsics.height) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
+    grid = np.ones((intrinsics.height * intrinsics.width, 3), dtype=np.float32)
+    grid[:, 0] = np.tile(u, intrinsics.height)
+    grid[:, 1] = np.repeat(v, intrinsics.width)
+    return grid
+
+
 def diffuse_light(normals_facing: np.ndarray, light_dir: np.ndarray, translucency: np.ndarray) -> np.ndarray:
     """Diffuse light factor ``(N,)`` for unit normals ``(N, 3)`` turned towards the
     viewer: sky (``AMBIENT`` plus ``SKY_UP`` times how much the normal faces up), the sun
     ``light_dir`` on the side facing it and a ``translucency`` share of it through a
     thin blade lit from behind. An albedo times 255 times this is the diffuse colour."""
-    n_dot_l = normals_facing @ light_dir
+    n_dot_l = np.einsum("ij,j->i", normals_facing, light_dir)
     sun = np.maximum(n_dot_l, 0.0) + translucency * np.maximum(-n_dot_l, 0.0)
     return AMBIENT + SKY_UP * normals_facing[:, 2] + DIFFUSE * sun
 
@@ -93,10 +104,9 @@ def highlight(
     with ``h`` halfway between the unit ``view_dirs`` (surface to camera, ``(N, 3)``) and
     ``light_dir``, zero where the sun does not light the side seen."""
     h = view_dirs + light_dir
-    h /= np.linalg.norm(h, axis=-1, keepdims=True)
-    n_dot_h = np.maximum(np.einsum("ij,ij->i", normals_facing, h), 0.0)
-    lit = (normals_facing @ light_dir) > 0
-    return 255.0 * specular * np.power(n_dot_h, shininess) * lit
+    n_dot_h = np.einsum("ij,ij->i", normals_facing, h) / np.sqrt(np.einsum("ij,ij->i", h, h))
+    lit = np.einsum("ij,j->i", normals_facing, light_dir) > 0
+    return 255.0 * specular * np.power(np.maximum(n_dot_h, 0.0), shininess) * lit
 
 
 class Renderer:
@@ -144,18 +154,22 @@ class Renderer:
         )
         # every corner seen from both sides: (M, 2 sides, 3 corners) flattened
         corner_n = normals[self._triangles]
-        self._corner_points = np.repeat(corners[:, None], 2, axis=1).reshape(-1, 3)
-        self._corner_normals = np.stack([corner_n, -corner_n], axis=1).reshape(-1, 3)
-        self._corner_specular = np.repeat(mat[:, 3], 6)
-        self._corner_shininess = np.repeat(mat[:, 4], 6)
+        side_normals = np.stack([corner_n, -corner_n], axis=1).reshape(-1, 3)
         light = scene.light_dir
-        diffuse = diffuse_light(self._corner_normals, light, np.repeat(mat[:, 5], 6))
+        diffuse = diffuse_light(side_normals, light, np.repeat(mat[:, 5], 6))
         rgb = 255.0 * mat[:, None, None, :3] * diffuse.reshape(-1, 2, 3, 1)  # (M, 2, corner, channel)
         self._diffuse_rgb = np.concatenate([rgb.reshape(-1, 3, 3), np.zeros((2, 3, 3))]).astype(np.float32)
-        # only corners whose highlight can reach half an 8-bit level are evaluated per view
-        self._glossy = np.flatnonzero(
-            (self._corner_specular * 255.0 >= 0.5) & ((self._corner_normals @ light) > 0)
-        )
+        # the corners whose highlight can show (lit, and able to reach half an 8-bit level),
+        # kept contiguous since every new camera pose evaluates them
+        specular = np.repeat(mat[:, 3], 6)
+        glossy = np.flatnonzero((specular * 255.0 >= 0.5) & ((side_normals @ light) > 0))
+        self._glossy = glossy
+        self._glossy_points = np.repeat(corners[:, None], 2, axis=1).reshape(-1, 3)[glossy].astype(np.float32)
+        self._glossy_normals = side_normals[glossy].astype(np.float32)
+        self._glossy_specular = specular[glossy].astype(np.float32)
+        self._glossy_shininess = np.repeat(mat[:, 4], 6)[glossy].astype(np.float32)
+        self._glossy_diffuse = self._diffuse_rgb.reshape(-1, 3)[glossy]
+        self._pixels: dict[Intrinsics, np.ndarray] = {}
 
         self._rc = self._raycasting_scene(self._triangles)
         self._part_scenes: dict[int, tuple[o3d.t.geometry.RaycastingScene, np.ndarray, np.ndarray]] = {}
@@ -179,28 +193,29 @@ class Renderer:
         with self._lock:
             if self._view is not None and self._view.key == key:
                 return self._view
-            R = T[:3, :3].astype(np.float32)
-            u = ((np.arange(intrinsics.width) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
-            v = ((np.arange(intrinsics.height) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
-            rays = np.empty((intrinsics.height, intrinsics.width, 6), dtype=np.float32)
-            rays[..., :3] = T[:3, 3]
-            # R @ (u, v, 1) = u * R[:, 0] + v * R[:, 1] + R[:, 2]: one broadcast add
-            np.add((u[:, None] * R[:, 0])[None], (v[:, None] * R[:, 1] + R[:, 2])[:, None], out=rays[..., 3:])
-            corner_rgb = self._diffuse_rgb.copy()
-            g = self._glossy
-            to_camera = T[:3, 3] - self._corner_points[g]
-            to_camera /= np.linalg.norm(to_camera, axis=1, keepdims=True)
+            pixels = self._pixels.get(intrinsics)
+            if pixels is None:
+                pixels = self._pixels[intrinsics] = pixel_grid(intrinsics)
+            # direction R (u, v, 1); einsum, not matmul: BLAS's worker threads keep spinning
+            # after a call and slow the cast that follows on a small machine
+            directions = np.einsum("nk,jk->nj", pixels, T[:3, :3].astype(np.float32))
+            rays = np.empty((len(directions), 6), dtype=np.float32)
+            rays[:, :3] = T[:3, 3]
+            rays[:, 3:] = directions
+            rays = rays.reshape(intrinsics.height, intrinsics.width, 6)
+            to_camera = T[:3, 3].astype(np.float32) - self._glossy_points
+            to_camera *= (1.0 / np.sqrt(np.einsum("ij,ij->i", to_camera, to_camera)))[:, None]
             glint = highlight(
-                self._corner_normals[g],
+                self._glossy_normals,
                 to_camera,
-                self.scene.light_dir,
-                self._corner_specular[g],
-                self._corner_shininess[g],
+                self.scene.light_dir.astype(np.float32),
+                self._glossy_specular,
+                self._glossy_shininess,
             )
+            corner_rgb = self._diffuse_rgb.copy()
             # corner k of table row r is corner 3 * r + k
-            corner_rgb.reshape(-1, 3)[g] += glint[:, None].astype(np.float32)
+            corner_rgb.reshape(-1, 3)[self._glossy] = self._glossy_diffuse + glint[:, None]
             corner_rgb[:, 1:] -= corner_rgb[:, :1]
-            directions = np.ascontiguousarray(rays.reshape(-1, 6)[:, 3:])
             self._view = _View(key, rays, directions, corner_rgb)
             return self._view
 
@@ -254,7 +269,7 @@ class Renderer:
             return out
         T = np.asarray(T_world_camera, dtype=np.float64)
         corners = self._vertices[self._triangles[tri_sel]].reshape(-1, 3).astype(np.float64)
-        p_cam = (corners - T[:3, 3]) @ T[:3, :3]
+        p_cam = np.einsum("nk,kj->nj", corners - T[:3, 3], T[:3, :3])
         corner_instance = np.repeat(tri_instance, 3)
         rays = self._view_of(intrinsics, T).rays.reshape(-1, 6)
         if np.any(p_cam[:, 2] <= 1e-6):

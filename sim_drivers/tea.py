@@ -26,7 +26,7 @@ bud and leaf overlap in the view, else ``tea_Y``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import cv2
@@ -99,7 +99,7 @@ class TeaSceneParams:
     def from_dict(cls, d: dict[str, Any] | None, prefix: str = "camera.scene") -> TeaSceneParams:
         """Validated parameters from a config mapping; ``ConfigError("<prefix>.<key>", ...)``."""
         d = dict(d or {})
-        known = {f.name: f for f in fields(cls)}
+        known = [f.name for f in fields(cls)]
         unknown = sorted(set(d) - set(known))
         if unknown:
             raise ConfigError(
@@ -110,9 +110,7 @@ class TeaSceneParams:
         for key, value in d.items():
             default = getattr(defaults, key)
             name = f"{prefix}.{key}"
-            if isinstance(default, bool) or not isinstance(default, (int, float, tuple)):
-                values[key] = value
-            elif isinstance(default, int):
+            if isinstance(default, int):
                 if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                     raise ConfigError(name, f"expected an integer, got {value!r}")
                 values[key] = int(value)
@@ -126,32 +124,29 @@ class TeaSceneParams:
                 if not ok or not all(np.isfinite(value)):
                     raise ConfigError(name, f"expected a pair of numbers [a, b], got {value!r}")
                 values[key] = (float(value[0]), float(value[1]))
-        params = cls(**{**{f: getattr(defaults, f) for f in known}, **values})
+        params = replace(defaults, **values)
         params._validate(prefix)
         return params
 
     def _validate(self, prefix: str) -> None:
-        counts = {"n_shoots": (1, 60), "n_old_leaves": (0, 3000), "n_branches": (0, 500)}
-        for key, (lo, hi) in counts.items():
-            v = getattr(self, key)
-            if not lo <= v <= hi:
-                raise ConfigError(f"{prefix}.{key}", f"must be in {lo}..{hi}, got {v}")
+        def bad(key: str, problem: str) -> ConfigError:
+            return ConfigError(f"{prefix}.{key}", problem)
+
+        for key, (lo, hi) in {"n_shoots": (1, 60), "n_old_leaves": (0, 3000), "n_branches": (0, 500)}.items():
+            if not lo <= getattr(self, key) <= hi:
+                raise bad(key, f"must be in {lo}..{hi}, got {getattr(self, key)}")
+        for key in ("row_length_m", "row_width_m"):
+            if getattr(self, key) <= 0:
+                raise bad(key, f"must be positive, got {getattr(self, key)}")
+        for key in ("min_shoot_spacing_m", "color_jitter"):
+            if getattr(self, key) < 0:
+                raise bad(key, f"must not be negative, got {getattr(self, key)}")
+        if not 0 <= self.max_growth_tilt_deg <= 80:
+            raise bad("max_growth_tilt_deg", f"must be in [0, 80], got {self.max_growth_tilt_deg}")
+        ax, ay = self.shoot_area_m
+        if not (0 < ax <= self.row_length_m and 0 < ay <= self.row_width_m):
+            raise bad("shoot_area_m", f"must be positive and fit inside the row, got [{ax}, {ay}]")
         for key in (
-            "row_length_m",
-            "row_width_m",
-            "min_shoot_spacing_m",
-            "max_growth_tilt_deg",
-            "color_jitter",
-        ):
-            v = getattr(self, key)
-            if v < 0 or (key.startswith("row") and v <= 0):
-                raise ConfigError(f"{prefix}.{key}", f"must be positive, got {v}")
-        if self.max_growth_tilt_deg > 80:
-            raise ConfigError(
-                f"{prefix}.max_growth_tilt_deg", f"must be at most 80, got {self.max_growth_tilt_deg}"
-            )
-        for key in (
-            "shoot_area_m",
             "stem_length_mm",
             "stem_diameter_mm",
             "bud_length_mm",
@@ -162,13 +157,10 @@ class TeaSceneParams:
             "old_leaf_length_mm",
         ):
             lo, hi = getattr(self, key)
-            if key == "shoot_area_m":
-                if not (0 < lo <= self.row_length_m and 0 < hi <= self.row_width_m):
-                    raise ConfigError(f"{prefix}.{key}", "must be positive and fit inside the row")
-            elif not 0 < lo <= hi:
-                raise ConfigError(f"{prefix}.{key}", f"expected 0 < lo <= hi, got [{lo}, {hi}]")
+            if not 0 < lo <= hi:
+                raise bad(key, f"expected 0 < lo <= hi, got [{lo}, {hi}]")
         if self.leaf_splay_deg[1] > 90:
-            raise ConfigError(f"{prefix}.leaf_splay_deg", "must be at most 90 degrees")
+            raise bad("leaf_splay_deg", f"must be at most 90 degrees, got {self.leaf_splay_deg[1]}")
 
 
 @dataclass(frozen=True)
@@ -295,42 +287,22 @@ def _rotate(v: np.ndarray, axis: np.ndarray, angle_rad: float) -> np.ndarray:
     return Rotation.from_rotvec(_unit(axis) * angle_rad).apply(v)
 
 
+@dataclass(frozen=True, eq=False)
 class CanopySurface:
     """The canopy top ``z = height(x, y)`` (world, metres): a dome across the row, a
     few gentle bumps, and a steep fall-off past the row's ends.
 
-    ``bumps`` is ``(k, 4)``: amplitude m, kx rad/m, ky rad/m, phase rad. A 2 mm grid
-    of the height makes :meth:`occlusion` cheap enough to run on every pixel.
+    ``bumps`` is ``(k, 4)``: amplitude m, kx rad/m, ky rad/m, phase rad.
     """
 
-    GRID_M = 0.002
-
-    def __init__(
-        self,
-        center_xy: tuple[float, float],
-        length_m: float,
-        width_m: float,
-        dome_m: float,
-        bumps: np.ndarray,
-    ) -> None:
-        self.center_xy = center_xy
-        self.length_m = length_m
-        self.width_m = width_m
-        self.dome_m = dome_m
-        self.bumps = np.asarray(bumps, dtype=np.float64)
-        margin = 0.1
-        self._origin = np.array([center_xy[0] - length_m / 2 - margin, center_xy[1] - width_m / 2 - margin])
-        nx = int(np.ceil((length_m + 2 * margin) / self.GRID_M)) + 1
-        ny = int(np.ceil((width_m + 2 * margin) / self.GRID_M)) + 1
-        gx, gy = np.meshgrid(
-            self._origin[0] + self.GRID_M * np.arange(nx),
-            self._origin[1] + self.GRID_M * np.arange(ny),
-            indexing="ij",
-        )
-        self._grid = self.height(gx, gy).astype(np.float32)
+    center_xy: tuple[float, float]
+    length_m: float
+    width_m: float
+    dome_m: float
+    bumps: np.ndarray
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Exact canopy height at world ``(x, y)`` (any matching shapes), metres."""
+        """Canopy height at world ``(x, y)`` (any matching shapes), metres."""
         x = np.asarray(x, dtype=np.float64) - self.center_xy[0]
         y = np.asarray(y, dtype=np.float64) - self.center_xy[1]
         h = -self.dome_m * np.square(y / (0.5 * self.width_m))
@@ -338,18 +310,11 @@ class CanopySurface:
         h = h + np.sum(amp * np.sin(x[..., None] * kx + y[..., None] * ky + phase), axis=-1)
         return h - 0.5 * np.maximum(np.abs(x) - 0.5 * self.length_m, 0.0)
 
-    def height_lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Height from the 2 mm grid (nearest cell, clamped at the grid's edge), float32."""
-        nx, ny = self._grid.shape
-        i = np.clip(np.rint((x - self._origin[0]) * (1 / self.GRID_M)), 0, nx - 1).astype(np.intp)
-        j = np.clip(np.rint((y - self._origin[1]) * (1 / self.GRID_M)), 0, ny - 1).astype(np.intp)
-        return self._grid[i, j]
-
     def occlusion(self, points: np.ndarray) -> np.ndarray:
-        """Light reaching ``(N, 3)`` world points, 0..1: 1 on and above the canopy top,
+        """Light reaching ``(N, 3)`` world points, 0.2..1: 1 on and above the canopy top,
         falling with depth below it (the bush shades its own interior)."""
-        below = self.height_lookup(points[:, 0], points[:, 1]) - points[:, 2]
-        return 0.2 + 0.8 * np.exp(np.minimum(-below, 0.0) * (1 / 0.025))
+        below = self.height(points[:, 0], points[:, 1]) - points[:, 2]
+        return 0.2 + 0.8 * np.exp(-np.maximum(below, 0.0) / 0.025)
 
 
 def leaf_grid(
