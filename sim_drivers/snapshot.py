@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from drivers.types import RGBDFrame
+from sim_drivers.camera import SimCamera
 from sim_drivers.scene import FrameTruth
 
 #: overlay colours (RGB) per class and per keypoint
@@ -79,7 +80,7 @@ def snapshot_image(frame: RGBDFrame, truth: FrameTruth) -> np.ndarray:
     return np.concatenate([frame.color, depth_colormap(frame), overlay(frame, truth)], axis=1)
 
 
-def snapshot(camera, seq: int = 0, path: str | Path | None = None) -> np.ndarray:
+def snapshot(camera: SimCamera, seq: int = 0, path: str | Path | None = None) -> np.ndarray:
     """The side-by-side picture of frame ``seq`` of a ``SimCamera`` (``(H, 3W, 3)`` RGB),
     written to ``path`` (PNG, JPEG, ... by its suffix) when given."""
     image = snapshot_image(camera.frame_at(seq), camera.ground_truth(seq))

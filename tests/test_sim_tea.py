@@ -343,6 +343,13 @@ def test_a_finite_sequence_ends_with_device_disconnected():
             c.read()
 
 
+def test_a_realtime_read_that_would_wait_past_its_timeout_raises_frame_timeout():
+    with small_camera(fps=0.5, realtime=True) as c:
+        assert c.read(timeout_s=0.1).seq == 0
+        with pytest.raises(drivers.FrameTimeout):
+            c.read(timeout_s=0.1)  # the next frame is due 2 s after the first
+
+
 def test_snapshot_writes_colour_depth_and_overlay_side_by_side(cam, tmp_path):
     path = tmp_path / "snap.png"
     img = snapshot(cam, 0, path)
