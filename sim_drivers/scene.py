@@ -201,6 +201,16 @@ def grid_triangles(n_rows: int, n_cols: int) -> np.ndarray:
     )
 
 
+def ring_triangles(n_rings: int, n_sides: int) -> np.ndarray:
+    """Triangles of a tube of ``n_rings`` closed rings of ``n_sides`` vertices each,
+    stored ring after ring, ``(2 (n_rings - 1) n_sides, 3)``."""
+    i, j = np.meshgrid(np.arange(n_rings - 1), np.arange(n_sides), indexing="ij")
+    a0 = i * n_sides + j
+    a1 = i * n_sides + (j + 1) % n_sides
+    quads = np.stack([np.stack([a0, a0 + n_sides, a1], -1), np.stack([a1, a0 + n_sides, a1 + n_sides], -1)])
+    return quads.reshape(-1, 3)
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``T @ p`` for ``(..., 3)`` points and a ``(4, 4)`` transform."""
     p = np.asarray(points, dtype=np.float64)

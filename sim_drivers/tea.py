@@ -46,6 +46,7 @@ from sim_drivers.scene import (
     SceneProfile,
     grid_triangles,
     project,
+    ring_triangles,
     transform_points,
 )
 
@@ -372,13 +373,7 @@ def tube(
     ring = np.cos(ang)[None, :, None] * n[:, None] + np.sin(ang)[None, :, None] * b[:, None]
     verts = (axis[:, None] + radii[:, None, None] * ring).reshape(-1, 3)
     k = len(axis)
-    i, j = np.meshgrid(np.arange(k - 1), np.arange(n_sides), indexing="ij")
-    a0 = i * n_sides + j
-    a1 = i * n_sides + (j + 1) % n_sides
-    tris = np.concatenate(
-        [np.stack([a0, a0 + n_sides, a1], -1), np.stack([a1, a0 + n_sides, a1 + n_sides], -1)]
-    )
-    tris = tris.reshape(-1, 3)
+    tris = ring_triangles(k, n_sides)
     if cap_top:
         centre = len(verts)
         verts = np.vstack([verts, axis[-1]])
@@ -409,13 +404,7 @@ def spindle(
     ang = np.linspace(0.0, 2 * np.pi, n_sides, endpoint=False)
     ring = np.cos(ang)[:, None] * u[None] + flatten * np.sin(ang)[:, None] * w[None]
     verts = (centre[:, None] + r[:, None, None] * ring[None]).reshape(-1, 3)
-    i, j = np.meshgrid(np.arange(n_s - 1), np.arange(n_sides), indexing="ij")
-    a0 = i * n_sides + j
-    a1 = i * n_sides + (j + 1) % n_sides
-    tris = np.concatenate(
-        [np.stack([a0, a0 + n_sides, a1], -1), np.stack([a1, a0 + n_sides, a1 + n_sides], -1)]
-    )
-    tris = tris.reshape(-1, 3)
+    tris = ring_triangles(n_s, n_sides)
     # close the base with a fan; the apex ring (r = 0) closes itself
     bottom = len(verts)
     verts = np.vstack([verts, base])
