@@ -11,6 +11,7 @@ default static view builds them once).
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import time
 from collections.abc import Callable
@@ -62,25 +63,26 @@ def main(argv: list[str] | None = None) -> None:
     poses = [cam.path(i) for i in range(n)]
     for i in range(3):  # warm up caches and Open3D's thread pool
         renderer.render(K, poses[i])
-    it = iter(range(10**9))
-    cast = _time(lambda: renderer.cast(K, poses[next(it) % n]), n)
-    it = iter(range(10**9))
-    render = _time(lambda: renderer.render(K, poses[next(it) % n]), n)
+    frame = itertools.count()
+    cast = _time(lambda: renderer.cast(K, poses[next(frame) % n]), n)
+    frame = itertools.count()
+    render = _time(lambda: renderer.render(K, poses[next(frame) % n]), n)
     buffers = renderer.render(K, poses[0])
-    it = iter(range(10**9))
-    sensor = _time(lambda: cam.sensor.measure(buffers.depth_m, buffers.color, frame_rng(0, next(it), 0)), n)
+    frame = itertools.count()
+    sensor = _time(
+        lambda: cam.sensor.measure(buffers.depth_m, buffers.color, frame_rng(0, next(frame), 0)), n
+    )
     cam.open()
-    read = _time(lambda: cam.read(), n)
-    seqs = iter(range(n, 2 * n))
-    truth = _time(lambda: cam.ground_truth(next(seqs)), n)  # renders again: not cached
+    read = _time(cam.read, n)
+    frame = itertools.count(n)  # frames not read yet: ground truth renders them
+    truth = _time(lambda: cam.ground_truth(next(frame)), n)
     cam.close()
-    cached = iter(range(2 * n - 1, 2 * n))
     print(_row("open3d cast", cast))
     print(_row("render (cast + ids + shading)", render))
     print(_row("sensor model (noise, holes, ...)", sensor))
     print(_row("SimCamera.read() end to end", read))
     print(_row("ground_truth(seq) incl. render", truth))
-    print(_row("ground_truth(seq) cached", _time(lambda: cam.ground_truth(next(cached, 2 * n - 1)), 5)))
+    print(_row("ground_truth(seq) cached", _time(lambda: cam.ground_truth(2 * n - 1), 5)))
 
 
 if __name__ == "__main__":
