@@ -13,7 +13,7 @@ Everything is in the world frame (z up, metres) unless a name says otherwise.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any
@@ -226,10 +226,3 @@ def project(intrinsics: Intrinsics, points_cam: np.ndarray) -> np.ndarray:
         [intrinsics.fx * p[..., 0] / z + intrinsics.cx, intrinsics.fy * p[..., 1] / z + intrinsics.cy],
         axis=-1,
     )
-
-
-def mesh_bounds(meshes: Sequence[Mesh]) -> tuple[np.ndarray, np.ndarray]:
-    """Axis-aligned ``(min, max)`` corners, each ``(3,)``, of a set of meshes."""
-    lo = np.min([m.vertices.min(axis=0) for m in meshes], axis=0)
-    hi = np.max([m.vertices.max(axis=0) for m in meshes], axis=0)
-    return lo, hi

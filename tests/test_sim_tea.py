@@ -19,6 +19,7 @@ from sim_drivers.camera import SimCamera
 from sim_drivers.scene import Part
 from sim_drivers.sensors import sensor_models
 from sim_drivers.snapshot import snapshot
+from sim_drivers.tea import CLASSES
 
 SMALL_SCENE = {"n_shoots": 4, "n_old_leaves": 60, "n_branches": 5}
 SHOOT_PARTS = (Part.STEM, Part.BUD, Part.LEAF)
@@ -249,7 +250,7 @@ def test_depth_at_the_stem_bottom_back_projects_to_C(truth, frame):
 
 def test_classes_follow_the_visibility_rule(truth):
     names = [t.class_name for t in truth.targets]
-    assert set(names) - {None} <= {"tea_Y", "tea_I", "tea_V"}
+    assert set(names) - {None} <= set(CLASSES)
     assert len(set(names) - {None}) >= 2
     for t in truth.targets:
         if t.class_name is None:
