@@ -20,13 +20,21 @@ class ColorSegmenterConfig(_Strict):
 
     type: Literal["color"] = "color"
     #: HSV window of young shoots (OpenCV ranges: H 0-179, S and V 0-255)
-    hue: tuple[int, int] = (25, 50)
-    min_saturation: int = Field(60, ge=0, le=255)
-    min_value: int = Field(110, ge=0, le=255)
+    hue: tuple[int, int] = (30, 50)
+    min_saturation: int = Field(50, ge=0, le=255)
+    min_value: int = Field(80, ge=0, le=255)
+    #: mature leaves are bluer *and* darker: above ``value_knee_hue`` the brightness
+    #: a pixel needs rises by ``value_slope`` per hue step
+    value_knee_hue: int = Field(44, ge=0, le=179)
+    value_slope: float = Field(15.0, ge=0)
+    #: hysteresis: darker, greyer pixels (stems, shaded buds) join an instance when
+    #: they connect to a strong pixel without crossing a depth edge
+    weak_min_saturation: int = Field(40, ge=0, le=255)
+    weak_min_value: int = Field(50, ge=0, le=255)
     #: depth jump (metres) between neighbouring pixels that separates two instances
     depth_edge_m: float = Field(0.006, gt=0)
     #: smallest instance kept, in pixels at 848x480 (scaled with image area)
-    min_area_px: int = Field(150, ge=1)
+    min_area_px: int = Field(80, ge=1)
     morph_kernel_px: int = Field(3, ge=1, le=15)
 
 

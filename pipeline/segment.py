@@ -29,13 +29,17 @@ class ColorSegmenter:
     def __init__(self, config: ColorSegmenterConfig | None = None) -> None:
         self.config = config or ColorSegmenterConfig()
 
-    def shoot_pixels(self, color: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
-        """``(H, W)`` bool: pixels whose colour is young tissue and whose depth is valid."""
+    def shoot_pixels(self, color: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(strong, weak)``, each ``(H, W)`` bool: pixels whose colour is surely / possibly
+        young tissue and whose depth is valid (``strong`` is a subset of ``weak``)."""
         c = self.config
         hsv = cv2.cvtColor(color, cv2.COLOR_RGB2HSV)
         h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-        young = (h >= c.hue[0]) & (h <= c.hue[1]) & (s >= c.min_saturation) & (v >= c.min_value)
-        return young & np.isfinite(depth_m)
+        rise = c.value_slope * np.maximum(h.astype(np.float32) - c.value_knee_hue, 0)
+        hue_ok = (h >= c.hue[0]) & (h <= c.hue[1]) & np.isfinite(depth_m)
+        weak = hue_ok & (s >= c.weak_min_saturation) & (v >= c.weak_min_value + rise)
+        strong = weak & (s >= c.min_saturation) & (v >= c.min_value + rise)
+        return strong, weak
 
     def depth_edges(self, depth_m: np.ndarray) -> np.ndarray:
         """``(H, W)`` bool: pixels next to a depth jump larger than ``depth_edge_m``."""
@@ -48,9 +52,16 @@ class ColorSegmenter:
         """Instances in ``color`` (``(H, W, 3)`` uint8 RGB) with ``depth_m`` (metres, NaN = none)."""
         c = self.config
         H, W = depth_m.shape
-        fg = self.shoot_pixels(color, depth_m) & ~self.depth_edges(depth_m)
+        strong, weak = self.shoot_pixels(color, depth_m)
+        edges = self.depth_edges(depth_m)
         k = np.ones((c.morph_kernel_px, c.morph_kernel_px), np.uint8)
-        fg8 = cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_OPEN, k)
+        # seeds: strong pixels, opened so that glints on old leaves do not seed
+        seeds = cv2.morphologyEx((strong & ~edges).astype(np.uint8), cv2.MORPH_OPEN, k) > 0
+        n, labels = cv2.connectedComponents((weak & ~edges).astype(np.uint8), connectivity=4)
+        seeded = np.zeros(n, dtype=bool)
+        seeded[labels[seeds]] = True
+        seeded[0] = False
+        fg8 = seeded[labels].astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(fg8, connectivity=4)
         min_area = max(1, int(round(c.min_area_px * (H * W) / (848 * 480))))
         out: list[Instance] = []

@@ -143,3 +143,25 @@ def test_down_in_camera_follows_the_camera_pose():
         T_world_camera=np.diag([1.0, -1.0, -1.0, 1.0]),
     )
     np.testing.assert_allclose(down_in_camera(frame), [0, 0, 1])
+
+
+def test_color_segmenter_on_the_simulated_tea_row_finds_most_shoots():
+    """Good enough for a weight-free fallback on a row it was not tuned on (seed 7):
+    most shoots matched at mask IoU >= 0.5, almost nothing that is not a shoot."""
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(realtime=False, seed=7)
+    with cam:
+        frame = cam.read()
+        truth = cam.ground_truth(frame.seq)
+    found = ColorSegmenter().segment(frame.color, frame.depth_m())
+    ids = truth.instance_ids
+    gt_ids = [t.instance_id for t in truth.targets if (ids == t.instance_id).any()]
+    masks = [i.full_mask(*ids.shape) for i in found]
+    best = []
+    for g in gt_ids:
+        gm = ids == g
+        best.append(max(((gm & m).sum() / (gm | m).sum() for m in masks), default=0.0))
+    on_shoots = [(m & (ids > 0)).sum() / m.sum() for m in masks]
+    assert np.mean(np.array(best) >= 0.5) >= 0.6
+    assert sum(f < 0.5 for f in on_shoots) <= 2

@@ -3,11 +3,15 @@ pipeline:
   profile: tea
   segmenter:
     type: color            # weight-free: young-tissue colour + valid depth + components
-    hue: [25, 50]          # OpenCV HSV hue window of young shoots (0-179)
-    min_saturation: 60
-    min_value: 110
+    hue: [30, 50]          # OpenCV HSV hue window of young shoots (0-179)
+    min_saturation: 50     # strong (seed) pixels ...
+    min_value: 80
+    value_knee_hue: 44     # mature leaves are bluer and darker: above this hue the
+    value_slope: 15.0      #   brightness needed rises by value_slope per hue step
+    weak_min_saturation: 40  # weak pixels (stems, shaded buds) join a seeded instance
+    weak_min_value: 50       #   when connected to it without crossing a depth edge
     depth_edge_m: 0.006    # a depth jump this large separates two touching shoots
-    min_area_px: 150       # at 848x480; scaled with the image area
+    min_area_px: 80        # at 848x480; scaled with the image area
     morph_kernel_px: 3
   depth_range_m: [0.07, 0.50]   # D405's useful range; other depths are ignored
   voxel_m: 0.001           # voxel down-sampling before outlier removal (0 = off)
