@@ -1,20 +1,49 @@
-"""The tea estimator: from one shoot's cleaned cloud to its pose line and picking point.
+"""The tea estimators: from one shoot's cleaned cloud to its pose line D->C.
 
-This first estimator is the principal-axis one: the pose line is taken along the
-cloud's direction of largest spread, oriented down the plant (towards the stem),
-and the picking point sits ``pick_offset_m`` up the line from the cloud's lowest
-extent. It is a baseline — the seed's D->C line is not the principal axis when the
-leaf splays away from the bud — and the methods of the tea pose issue will sit
-beside it, selectable by config.
+The tea seed's pose of a one-bud-one-leaf shoot is the line from ``D``, the centroid
+of the leaf apex ``A``, the bud apex ``B`` and the lowest stem point ``C``, to ``C``
+(its Fig. 1). Three estimators of that line sit side by side here, each a pure function
+of the cloud and the "up" direction, selectable by name through :data:`METHODS` and
+:func:`estimate`:
+
+- ``lsq``: the seed's baseline, the unweighted least-squares 3D line (orthogonal
+  regression: the principal axis through the centroid);
+- ``pso-wls``: the seed's method (Eqs. 8-13): layer centroids along the up axis,
+  weighted least squares ``x(z), y(z)`` with weights ``exp(alpha z)``, ``alpha`` per
+  shoot by particle swarm on the boundary-distance fitness;
+- ``harvestd``: ours. It does not fit an axis at all: D->C is not the cloud's axis
+  (the leaf apex pulls D sideways, by tens of degrees when the leaf splays), so it
+  finds the three keypoints from the cloud's shape and computes D->C from them. The
+  cloud is treated as a graph: sparse points (flying pixels, stray depth) are dropped
+  by a density test, the rest joined to their neighbours; C is the lowest point, and
+  the two apices are the two ends of the geodesic branches that grow from it (the
+  farthest point, then the point that branches off farthest from the path to it). An
+  optional per-point part label (1 stem, 2 bud, 3 leaf) lets it see that the stem is
+  hidden and place C below the bud by a prior stem length instead of at the bud's foot.
+
+Every function works in the frame of the points it is given (camera optical frame or
+world, metres) and returns a :class:`PoseLine` in that frame, its direction pointing
+D->C (down the shoot, towards the stem). The readings of the seed and the measured
+accuracy are in docs/tea-pose.md. The principal-axis :func:`estimate_pca` and
+:class:`TeaPose` of the first pipeline stay as they were; :func:`to_tea_pose` turns a
+:class:`PoseLine` into a :class:`TeaPose`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from pipeline import pso
 from pipeline.geometry import line_residual_rms, perpendicular_part, principal_axis
+
+#: part labels of a shoot's points (the simulator's ``Part`` values for the shoot)
+STEM, BUD, LEAF = 1, 2, 3
 
 
 @dataclass
@@ -52,10 +81,472 @@ def estimate_pca(points: np.ndarray, down_camera: np.ndarray, pick_offset_m: flo
     # the 98th percentile, not the max: one surviving outlier must not move C
     stem = c + np.percentile(t, 98.0) * axis
     pick = stem - pick_offset_m * axis
+    return TeaPose(axis, c, stem, pick, _approach(pick, axis), line_residual_rms(points, c, axis))
+
+
+def _approach(pick: np.ndarray, axis: np.ndarray) -> np.ndarray:
     # The cutter comes from the camera's side, across the stem: the viewing ray to
     # the picking point with its component along the stem removed.
     ray = pick / np.linalg.norm(pick)
     approach = perpendicular_part(ray, axis)
     n = np.linalg.norm(approach)
-    approach = ray if n < 1e-6 else approach / n
-    return TeaPose(axis, c, stem, pick, approach, line_residual_rms(points, c, axis))
+    return ray if n < 1e-6 else approach / n
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class PoseLine:
+    """A pose line estimated from one shoot's cloud, in the frame of that cloud (metres).
+
+    Attributes:
+        method: the :data:`METHODS` name that made it.
+        point: ``(3,)`` a point on the line: D for ``harvestd``, the centroid for
+            ``lsq``, the fitted line at the layers' mean height for ``pso-wls``.
+        direction: ``(3,)`` unit direction, D->C sense (down the shoot; its dot product
+            with "up" is negative unless the shoot lies flat).
+        stem_point: ``(3,)`` the estimated lowest stem point C.
+        keypoints: ``(3, 3)`` rows A, B, C for keypoint methods (``harvestd``), None
+            for line fits. Without part labels A and B are the two apices in no
+            particular order (D, and so the line, does not depend on which is which).
+        residual_m: RMS perpendicular distance of the cloud to the line.
+        info: method details (``pso-wls``: ``alpha``, ``fitness_m``, ``n_layers``;
+            ``harvestd``: ``n_used``, ``stem_hidden``, ...), JSON-ready scalars.
+    """
+
+    method: str
+    point: np.ndarray
+    direction: np.ndarray
+    stem_point: np.ndarray
+    keypoints: np.ndarray | None = None
+    residual_m: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+def to_tea_pose(line: PoseLine, points: np.ndarray, pick_offset_m: float) -> TeaPose:
+    """The :class:`TeaPose` of a pose line estimated in the camera optical frame: the
+    picking point ``pick_offset_m`` up the line from C, the approach across the line
+    from the camera's side. ``points`` is unused but kept for symmetry with the
+    estimators (the residual is already in ``line``)."""
+    del points
+    pick = line.stem_point - pick_offset_m * line.direction
+    return TeaPose(
+        line.direction, line.point, line.stem_point, pick, _approach(pick, line.direction), line.residual_m
+    )
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _check(points: np.ndarray, up: np.ndarray, parts: np.ndarray | None, min_points: int):
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"tea pose: points must be (N, 3), got shape {pts.shape}")
+    if len(pts) < min_points:
+        raise ValueError(f"tea pose: need at least {min_points} points, got {len(pts)}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("tea pose: points contain NaN or inf (drop invalid depth before estimating)")
+    u = np.asarray(up, dtype=np.float64).reshape(-1)
+    n = np.linalg.norm(u) if u.shape == (3,) else 0.0
+    if not (np.isfinite(n) and n > 0):
+        raise ValueError(f"tea pose: up must be a non-zero (3,) vector, got {up!r}")
+    lab = None
+    if parts is not None:
+        lab = np.asarray(parts).reshape(-1)
+        if lab.shape != (len(pts),):
+            raise ValueError(f"tea pose: parts must be ({len(pts)},) labels, got shape {np.shape(parts)}")
+        lab = lab.astype(np.int64, copy=False)
+    return pts, u / n, lab
+
+
+def up_frame(up: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` rotation whose rows are a right-handed frame ``(x', y', up)``: points
+    ``p`` have coordinates ``R @ p`` in it, the third being the height along ``up``."""
+    z = _unit(np.asarray(up, dtype=np.float64))
+    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = _unit(ref - (ref @ z) * z)
+    return np.stack([x, np.cross(z, x), z])
+
+
+def carry_labels(ref_points: np.ndarray, ref_labels: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Labels of ``points`` ``(M, 3)`` taken from their nearest neighbour in
+    ``ref_points`` ``(N, 3)`` with ``ref_labels`` ``(N,)``: the part labels of a cloud
+    after voxel down-sampling, which averages points and so loses per-point labels."""
+    _, j = cKDTree(np.asarray(ref_points, dtype=np.float64)).query(np.asarray(points, dtype=np.float64))
+    return np.asarray(ref_labels)[j]
+
+
+# --------------------------------------------------------------------------- lsq
+
+
+def fit_lsq(points: np.ndarray, up: np.ndarray, parts: np.ndarray | None = None) -> PoseLine:
+    """The seed's baseline: the unweighted least-squares 3D line of the cloud.
+
+    Orthogonal regression, i.e. the principal axis through the centroid, oriented
+    against ``up``. C is where the line leaves the cloud at its lower end (the 98th
+    percentile of the points' projections, so one stray point does not move it).
+
+    Args:
+        points: ``(N, 3)`` cleaned shoot cloud, metres, any frame (N >= 3).
+        up: ``(3,)`` the direction opposite gravity in that frame.
+        parts: ignored (accepted so that every method has the same signature).
+    """
+    pts, u, _ = _check(points, up, parts, 3)
+    c, axes, _ = principal_axis(pts)
+    d = axes[:, 0]
+    if d @ u > 0:
+        d = -d
+    stem = c + np.percentile((pts - c) @ d, 98.0) * d
+    return PoseLine("lsq", c, d, stem, None, line_residual_rms(pts, c, d))
+
+
+# --------------------------------------------------------------------------- pso-wls
+
+
+def layer_centroids(height: np.ndarray, xy: np.ndarray, layer_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids of the points in slabs ``layer_m`` thick along ``height`` (the seed's
+    longitudinal layers). ``height`` ``(N,)``, ``xy`` ``(N, 2)``; returns the
+    non-empty layers' ``(L,)`` mean heights and ``(L, 2)`` mean ``xy``, bottom first."""
+    k = np.floor((height - height.min()) / layer_m).astype(np.int64)
+    n = np.bincount(k)
+    used = n > 0
+    z = np.bincount(k, height)[used] / n[used]
+    x = np.bincount(k, xy[:, 0])[used] / n[used]
+    y = np.bincount(k, xy[:, 1])[used] / n[used]
+    return z, np.stack([x, y], axis=1)
+
+
+def wls_lines(z: np.ndarray, xy: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least squares of ``x(z) = a_x z + b_x`` and ``y(z) = a_y z + b_y``
+    (Eqs. 8-11) with weights ``exp(alpha * zn)``, for a batch of ``alpha`` at once.
+
+    ``z`` ``(L,)`` layer heights, ``xy`` ``(L, 2)`` layer centroids, ``alpha`` ``(P,)``;
+    ``zn`` is ``z`` rescaled to 0..1 over the layers (see :func:`fit_pso_wls`). Returns
+    slopes ``(P, 2)`` ``(a_x, a_y)`` and intercepts ``(P, 2)`` ``(b_x, b_y)`` in the
+    coordinates of ``z`` and ``xy``.
+    """
+    span = z.max() - z.min()
+    zn = (z - z.min()) / span if span > 0 else np.zeros_like(z)
+    w = np.exp(np.clip(np.asarray(alpha, dtype=np.float64)[:, None] * zn[None, :], -50.0, 50.0))
+    s0 = w.sum(axis=1)
+    sz = w @ z
+    szz = w @ (z * z)
+    sxy = w @ xy  # (P, 2)
+    szxy = w @ (z[:, None] * xy)
+    # normal equations A^T W A M = A^T W X with A = [z 1] (Eq. 11), solved in closed form
+    det = s0 * szz - sz * sz
+    det = np.where(np.abs(det) > 1e-30, det, np.inf)
+    slope = (s0[:, None] * szxy - sz[:, None] * sxy) / det[:, None]
+    intercept = (szz[:, None] * sxy - sz[:, None] * szxy) / det[:, None]
+    return slope, intercept
+
+
+def boundary_points(points: np.ndarray) -> np.ndarray:
+    """Indices of the cloud's convex-hull vertices, or of every point when the hull is
+    degenerate (a flat or tiny cloud). A point-to-line distance is convex in the point,
+    so its maximum over any boundary set that contains the hull's vertices (Eq. 12)
+    is its maximum over those vertices."""
+    try:
+        return ConvexHull(points).vertices
+    except (QhullError, ValueError):
+        return np.arange(len(points))
+
+
+def fit_pso_wls(
+    points: np.ndarray,
+    up: np.ndarray,
+    parts: np.ndarray | None = None,
+    *,
+    layer_m: float = 0.002,
+    axis: str = "up",
+    alpha_bound: float = 10.0,
+    n_particles: int = 16,
+    iterations: int = 25,
+    seed: int = 0,
+    alpha: float | None = None,
+) -> PoseLine:
+    """The seed's dynamic-weight adaptive estimate (Eqs. 8-13).
+
+    The cloud is cut into layers ``layer_m`` thick along the growth axis; the layers'
+    centroids are fitted by weighted least squares ``x(z)``, ``y(z)`` with weights
+    ``exp(alpha zn)`` (``zn`` the layer height rescaled to 0..1 over the shoot: the
+    seed's ``exp(alpha z)`` up to a constant factor, which least squares ignores, and
+    a rescaling of ``alpha`` that makes it unit-free); ``alpha`` in
+    ``[-alpha_bound, alpha_bound]`` minimises the largest distance from the cloud's
+    boundary points to the fitted line (Eq. 12), found by PSO (Eq. 13).
+
+    Args:
+        points: ``(N, 3)`` cleaned shoot cloud, metres, any frame (N >= 3).
+        up: ``(3,)`` the direction opposite gravity in that frame.
+        parts: ignored.
+        layer_m: layer thickness, metres.
+        axis: the growth axis the layers follow: ``"up"`` (the world vertical, default)
+            or ``"pca"`` (the cloud's principal axis, oriented upwards).
+        alpha_bound, n_particles, iterations, seed: the swarm's search box and size;
+            the same ``seed`` always gives the same ``alpha``.
+        alpha: a fixed weight exponent instead of the swarm's (``alpha = 0`` is plain
+            least squares on the layer centroids).
+
+    C is the line at the lowest layer; ``point`` the line at the layers' mean height.
+    """
+    pts, u, _ = _check(points, up, parts, 3)
+    if axis not in ("up", "pca"):
+        raise ValueError(f"pso-wls: axis must be 'up' or 'pca', got {axis!r}")
+    if not layer_m > 0:
+        raise ValueError(f"pso-wls: layer_m must be positive, got {layer_m}")
+    zaxis = u
+    if axis == "pca":
+        zaxis = principal_axis(pts)[1][:, 0]
+        zaxis = zaxis if zaxis @ u >= 0 else -zaxis
+    R = up_frame(zaxis)
+    c0 = pts.mean(axis=0)
+    local = (pts - c0) @ R.T  # (x', y', height)
+    z, xy = layer_centroids(local[:, 2], local[:, :2], layer_m)
+    if len(z) < 2:  # a shoot thinner than one layer along the axis: nothing to regress on
+        line = fit_lsq(pts, u)
+        return PoseLine(
+            "pso-wls",
+            line.point,
+            line.direction,
+            line.stem_point,
+            None,
+            line.residual_m,
+            {"fallback": "lsq", "n_layers": int(len(z))},
+        )
+    hull = local[boundary_points(local)]
+
+    def fitness(alpha: np.ndarray) -> np.ndarray:
+        slope, icpt = wls_lines(z, xy, alpha[:, 0])
+        d = np.concatenate([slope, np.ones((len(slope), 1))], axis=1)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        p0 = np.concatenate([icpt, np.zeros((len(icpt), 1))], axis=1)
+        r = hull[None, :, :] - p0[:, None, :]  # (P, M, 3)
+        along = np.einsum("pmk,pk->pm", r, d)
+        dist2 = np.einsum("pmk,pmk->pm", r, r) - along * along
+        return np.sqrt(np.maximum(dist2.max(axis=1), 0.0))
+
+    if alpha is None:
+        res = pso.minimize(fitness, -alpha_bound, alpha_bound, n_particles, iterations, seed=seed)
+        best, cost = res.x, res.cost
+    else:
+        best = np.array([float(alpha)])
+        cost = float(fitness(best[None, :])[0])
+    slope, icpt = wls_lines(z, xy, best)
+    d_local = _unit(np.array([slope[0, 0], slope[0, 1], 1.0]))
+    direction = -(R.T @ d_local)  # the fit runs up the shoot; D->C runs down
+
+    def at(h: float) -> np.ndarray:
+        return c0 + R.T @ np.array([slope[0, 0] * h + icpt[0, 0], slope[0, 1] * h + icpt[0, 1], h])
+
+    point, stem = at(float(z.mean())), at(float(z.min()))
+    info = {"alpha": float(best[0]), "fitness_m": cost, "n_layers": int(len(z)), "axis": axis}
+    return PoseLine("pso-wls", point, direction, stem, None, line_residual_rms(pts, point, direction), info)
+
+
+# --------------------------------------------------------------------------- harvestd
+
+
+def shoot_graph(
+    points: np.ndarray,
+    neighbors: int = 8,
+    density_k: int = 4,
+    density_factor: float = 2.0,
+    edge_factor: float = 2.5,
+    min_fragment: int = 6,
+    link_max_m: float = 0.04,
+) -> tuple[np.ndarray, csr_matrix, float]:
+    """The neighbourhood graph of a shoot cloud, cleaned of sparse points and connected.
+
+    One k-d tree query gives every point's ``neighbors`` nearest. The cloud's spacing
+    ``s`` is the median distance to the ``density_k``-th neighbour; points farther than
+    ``density_factor * s`` from theirs are sparse (flying pixels and stray depth are;
+    a surface or a 2 mm stem sampled at the spacing is not) and dropped. Kept points
+    are joined to kept neighbours within ``edge_factor * s``. A shoot seen past an
+    occluder falls apart into pieces: the largest is kept, and every other piece of at
+    least ``min_fragment`` points is joined to it by its shortest gap if that gap is at
+    most ``link_max_m`` (smaller pieces are dropped: a few surviving stray points are
+    the likeliest of them).
+
+    Returns ``(used, graph, s)``: indices ``(M,)`` into ``points`` of the nodes, the
+    symmetric ``(M, M)`` sparse graph of edge lengths in metres (connected), and ``s``.
+    """
+    n = len(points)
+    k = min(neighbors, n - 1)
+    dk = min(density_k, k)
+    tree = cKDTree(points)
+    dist, nb = tree.query(points, k + 1)
+    dist, nb = dist[:, 1:], nb[:, 1:]
+    spacing = float(np.median(dist[:, dk - 1]))
+    if not spacing > 0:  # duplicated points: any positive scale will do
+        spacing = float(dist[dist > 0].min()) if np.any(dist > 0) else 1e-3
+    dense = dist[:, dk - 1] <= density_factor * spacing
+    if dense.sum() < max(10, n // 4):  # too sparse to judge: keep everything
+        dense[:] = True
+    node = np.full(n, -1)
+    kept = np.flatnonzero(dense)
+    node[kept] = np.arange(len(kept))
+    ok = dense[:, None] & dense[nb] & (dist <= edge_factor * spacing)
+    rows = node[np.broadcast_to(np.arange(n)[:, None], nb.shape)[ok]]
+    cols = node[nb[ok]]
+    vals = dist[ok]
+    m = len(kept)
+    graph = csr_matrix((vals, (rows, cols)), shape=(m, m))
+    n_comp, comp = connected_components(graph, directed=False)
+    keep = np.ones(m, dtype=bool)
+    if n_comp > 1:
+        sizes = np.bincount(comp)
+        main = int(np.argmax(sizes))
+        in_main = comp == main
+        frag = np.flatnonzero(~in_main & (sizes[comp] >= min_fragment))
+        keep = in_main.copy()
+        if len(frag):
+            main_idx = np.flatnonzero(in_main)
+            gap, j = cKDTree(points[kept[main_idx]]).query(points[kept[frag]])
+            # the shortest gap of each fragment: sort by (fragment, gap), take each first
+            order = np.lexsort((gap, comp[frag]))
+            _, first = np.unique(comp[frag][order], return_index=True)
+            best = order[first]
+            link = best[gap[best] <= link_max_m]
+            keep |= np.isin(comp, comp[frag[link]])
+            rows = np.concatenate([rows, frag[link]])
+            cols = np.concatenate([cols, main_idx[j[link]]])
+            vals = np.concatenate([vals, gap[link]])
+        graph = csr_matrix((vals, (rows, cols)), shape=(m, m))
+    graph = graph.maximum(graph.T)
+    sel = np.flatnonzero(keep)
+    if len(sel) < m:
+        graph = graph[sel][:, sel]
+    return kept[sel], graph.tocsr(), spacing
+
+
+def fit_harvestd(
+    points: np.ndarray,
+    up: np.ndarray,
+    parts: np.ndarray | None = None,
+    *,
+    neighbors: int = 8,
+    density_k: int = 4,
+    density_factor: float = 2.0,
+    edge_factor: float = 2.5,
+    min_fragment: int = 6,
+    link_max_m: float = 0.04,
+    hidden_stem_m: float = 0.022,
+    min_stem_points: int = 5,
+    min_bud_points: int = 5,
+    min_branch_m: float = 0.005,
+    c_radius_m: float = 0.003,
+    apex_radius_m: float = 0.003,
+) -> PoseLine:
+    """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
+
+    1. :func:`shoot_graph`: drop sparse points, join the rest to their neighbours.
+    2. C is the lowest node along ``up`` (the stem leaves the canopy at the shoot's
+       bottom; the density test has removed the flying pixels that hang below it).
+    3. The geodesic (along-the-graph) distance ``g_C`` from C: its farthest node is one
+       apex, ``T1``. With ``g_1`` the distance from ``T1``, the other apex ``T2``
+       maximises ``g_C + g_1 - g_C(T1)``, twice the length of the branch that leaves
+       the path C->T1 to reach it; the leaf and the bud are the two branches of a
+       shoot, so ``T1`` and ``T2`` are A and B. (Euclidean extremes do not work: a
+       point on a splayed leaf's edge is often farther from C than the bud apex.) A
+       branch shorter than ``min_branch_m`` is no branch: the cloud is one rod (or
+       bud and leaf seen as one), and both apices are ``T1``.
+    4. Each keypoint is the mean of the nodes near its extreme node (C: within
+       ``c_radius_m`` along the graph; an apex: within ``apex_radius_m``), which
+       takes out the surface noise and the radius of the stem at its foot.
+    5. With ``parts`` (``(N,)``, 1 stem, 2 bud, 3 leaf): fewer than ``min_stem_points``
+       stem nodes but at least ``min_bud_points`` bud nodes means the stem is hidden
+       and the lowest node is the bud's or leaf's foot; C is then put
+       ``hidden_stem_m`` below the bud's base along the bud's axis (the stem continues
+       the bud). The labels also tell A from B.
+    6. D = (A + B + C) / 3; the direction is D->C.
+
+    Args:
+        points: ``(N, 3)`` cleaned shoot cloud, metres, any frame (N >= 10).
+        up: ``(3,)`` the direction opposite gravity in that frame.
+        parts: optional ``(N,)`` int part labels.
+        neighbors, density_k, density_factor, edge_factor, min_fragment, link_max_m:
+            see :func:`shoot_graph`.
+        min_branch_m: shortest second branch (3).
+        c_radius_m, apex_radius_m: keypoint averaging radii (4), metres; 0 takes the
+            extreme nodes themselves.
+        hidden_stem_m, min_stem_points, min_bud_points: the hidden-stem rule (5).
+    """
+    pts, u, lab = _check(points, up, parts, 10)
+    used, graph, spacing = shoot_graph(
+        pts, neighbors, density_k, density_factor, edge_factor, min_fragment, link_max_m
+    )
+    q = pts[used]
+    s = int(np.argmin(q @ u))
+    g_c = dijkstra(graph, indices=s)
+    g_c[~np.isfinite(g_c)] = -1.0  # the graph is connected; this only guards argmax
+    t1 = int(np.argmax(g_c))
+    g_1 = dijkstra(graph, indices=t1)
+    branch = np.where(np.isfinite(g_1) & (g_c >= 0), g_c + g_1 - g_c[t1], -1.0)
+    t2 = int(np.argmax(branch))
+    info: dict = {"n_used": int(len(used)), "spacing_m": spacing, "stem_hidden": False, "one_apex": False}
+    if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
+        t2 = t1
+        info["one_apex"] = True
+    apex1, apex2, stem = q[t1], q[t2], q[s]
+    if c_radius_m > 0:
+        stem = q[(g_c >= 0) & (g_c <= c_radius_m)].mean(axis=0)
+    if apex_radius_m > 0:
+        apex1 = q[(g_1 >= 0) & (g_1 <= apex_radius_m)].mean(axis=0)
+        apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= apex_radius_m].mean(axis=0)
+    if lab is not None:
+        lq = lab[used]
+        if lq[t1] == BUD or (lq[t1] != LEAF and lq[t2] == LEAF):  # rows A (leaf), B (bud)
+            apex1, apex2 = apex2, apex1
+        bud = q[lq == BUD]
+        if np.count_nonzero(lq == STEM) < min_stem_points and len(bud) >= min_bud_points:
+            c_bud, axes, _ = principal_axis(bud)
+            a = axes[:, 0] if axes[:, 0] @ u >= 0 else -axes[:, 0]
+            base = c_bud + ((bud - c_bud) @ a).min() * a
+            stem = base - hidden_stem_m * a
+            info["stem_hidden"] = True
+    d_point = (apex1 + apex2 + stem) / 3.0
+    v = stem - d_point
+    if np.linalg.norm(v) < 1e-6:  # all three keypoints together: a blob, no pose
+        line = fit_lsq(pts, u)
+        info["fallback"] = "lsq"
+        return PoseLine("harvestd", line.point, line.direction, line.stem_point, None, line.residual_m, info)
+    direction = _unit(v)
+    keypoints = np.stack([apex1, apex2, stem])
+    return PoseLine(
+        "harvestd", d_point, direction, stem, keypoints, line_residual_rms(pts, d_point, direction), info
+    )
+
+
+# --------------------------------------------------------------------------- registry
+
+#: every tea pose method by name; each is ``f(points, up, parts=None, **params) -> PoseLine``
+METHODS: dict[str, Callable[..., PoseLine]] = {
+    "lsq": fit_lsq,
+    "pso-wls": fit_pso_wls,
+    "harvestd": fit_harvestd,
+}
+
+
+def estimate(
+    method: str, points: np.ndarray, up: np.ndarray, parts: np.ndarray | None = None, **params
+) -> PoseLine:
+    """Run the tea pose method ``method`` (a :data:`METHODS` name) on one shoot cloud.
+
+    Args:
+        method: ``"lsq"``, ``"pso-wls"`` or ``"harvestd"``.
+        points: ``(N, 3)`` cleaned shoot cloud, metres, any frame.
+        up: ``(3,)`` the direction opposite gravity in the same frame (in the camera
+            frame: ``-pipeline.core.down_in_camera(frame)``).
+        parts: optional ``(N,)`` part labels (1 stem, 2 bud, 3 leaf); only
+            ``harvestd`` reads them.
+        params: the method's keyword parameters.
+    """
+    fn = METHODS.get(method)
+    if fn is None:
+        raise ValueError(f"tea pose: unknown method {method!r} (available: {', '.join(METHODS)})")
+    return fn(points, up, parts, **params)

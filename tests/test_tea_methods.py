@@ -1,0 +1,424 @@
+"""Tea pose methods (lsq, pso-wls, harvestd) pinned on analytic clouds and on the
+simulator, plus the particle swarm they use.
+
+Analytic clouds have exact answers: a noisy cylinder (its axis), a bent rod (its
+chord), and one-bud-one-leaf shoots built here from a stem tube, a bud spindle and a
+flat leaf blade splayed away from the bud (their keypoints A, B, C, so the seed's
+line D->C). The simulator gives the real thing: shoots back-projected from a noisy
+D405 frame through the pipeline's own isolation and cleaning, measured against the
+ground truth the simulator keeps beside the frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import find_objects
+from scipy.spatial.transform import Rotation
+
+from pipeline import pso
+from pipeline.clean import clean
+from pipeline.instances import Instance
+from pipeline.isolate import backproject_instance
+from pipeline.metrics import angle_error_deg, line_distance
+from pipeline.tea import (
+    BUD,
+    LEAF,
+    METHODS,
+    STEM,
+    PoseLine,
+    carry_labels,
+    estimate,
+    fit_pso_wls,
+    layer_centroids,
+    to_tea_pose,
+    up_frame,
+    wls_lines,
+)
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v)
+
+
+def tilted(tilt_deg: float, azimuth_deg: float) -> np.ndarray:
+    t, a = np.radians(tilt_deg), np.radians(azimuth_deg)
+    return np.array([np.sin(t) * np.cos(a), np.sin(t) * np.sin(a), np.cos(t)])
+
+
+def basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing ``axis`` to an orthonormal frame."""
+    ref = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = unit(ref - (ref @ axis) * axis)
+    return e1, np.cross(axis, e1)
+
+
+def tube(rng, centre_fn, length: float, radius: float, n: int) -> np.ndarray:
+    """``n`` points on a tube of ``radius`` around the curve ``centre_fn(s)``,
+    ``s`` in 0..1 (``centre_fn`` returns ``(n, 3)`` and the unit tangent frame)."""
+    s = rng.uniform(0.0, 1.0, n)
+    theta = rng.uniform(0.0, 2 * np.pi, n)
+    centre, e1, e2 = centre_fn(s)
+    return centre + radius * (np.cos(theta)[:, None] * e1 + np.sin(theta)[:, None] * e2)
+
+
+def cylinder(rng, axis, length=0.05, radius=0.0012, n=1500, noise=1e-4, base=(0.1, -0.05, 0.3)):
+    axis = unit(axis)
+    e1, e2 = basis(axis)
+
+    def centre(s):
+        return np.asarray(base) + np.outer(s * length, axis), e1, e2
+
+    pts = tube(rng, centre, length, radius, n)
+    return pts + rng.normal(0.0, noise, pts.shape)
+
+
+def shoot(
+    rng,
+    tilt_deg=15.0,
+    azimuth_deg=30.0,
+    splay_deg=45.0,
+    stem_m=0.028,
+    bud_m=0.020,
+    leaf_m=0.040,
+    leaf_w=0.018,
+    noise=1.5e-4,
+    density=1.0,
+):
+    """A one-bud-one-leaf shoot in the world frame (z up): ``(points (N, 3), parts (N,),
+    A, B, C)``; about one point per mm^2 of surface (``density``)."""
+    C = np.array([0.02, 0.45, 0.0])
+    g = tilted(tilt_deg, azimuth_deg)
+    e1, e2 = basis(g)
+    n_stem = int(density * 2 * np.pi * 1.2 * stem_m * 1e3)
+    stem = tube(rng, lambda s: (C + np.outer(s * stem_m, g), e1, e2), stem_m, 0.0012, n_stem)
+    top = C + stem_m * g
+    # bud: a spindle 2.5 mm in radius at its widest, pointed at the apex
+    n_bud = int(density * 2 * np.pi * 1.8 * bud_m * 1e3)
+    s = rng.uniform(0.0, 1.0, n_bud)
+    r = 0.0025 * np.sin(np.pi * np.clip(0.15 + 0.85 * s, 0, 1)) ** 0.8
+    th = rng.uniform(0, 2 * np.pi, n_bud)
+    bud = top + np.outer(s * bud_m, g) + r[:, None] * (np.cos(th)[:, None] * e1 + np.sin(th)[:, None] * e2)
+    B = top + bud_m * g
+    # leaf: a flat pointed blade from 88 % up the stem, splayed from the bud axis
+    q = unit(np.cos(rng.uniform(0, 2 * np.pi)) * e1 + np.sin(rng.uniform(0, 2 * np.pi)) * e2)
+    q = unit(q - (q @ g) * g)
+    u = np.cos(np.radians(splay_deg)) * g + np.sin(np.radians(splay_deg)) * q
+    lateral = unit(np.cross(u, q))
+    attach = C + 0.88 * stem_m * g
+    n_leaf = int(density * 0.6 * leaf_m * leaf_w * 1e6)
+    x = rng.uniform(0.0, 1.0, n_leaf)
+    half = 0.5 * leaf_w * np.sin(np.pi * x) ** 0.7
+    y = rng.uniform(-1.0, 1.0, n_leaf) * half
+    leaf = attach + np.outer(x * leaf_m, u) + np.outer(y, lateral)
+    A = attach + leaf_m * u
+    pts = np.concatenate([stem, bud, leaf])
+    parts = np.concatenate([np.full(len(stem), STEM), np.full(len(bud), BUD), np.full(len(leaf), LEAF)])
+    return pts + rng.normal(0.0, noise, pts.shape), parts, A, B, C
+
+
+def pose_line_truth(A, B, C) -> tuple[np.ndarray, np.ndarray]:
+    D = (A + B + C) / 3.0
+    return D, unit(C - D)
+
+
+# --------------------------------------------------------------------------- registry and API
+
+
+def test_every_method_is_registered_and_returns_a_down_pointing_unit_line():
+    pts, parts, *_ = shoot(np.random.default_rng(0))
+    assert set(METHODS) == {"lsq", "pso-wls", "harvestd"}
+    for name in METHODS:
+        line = estimate(name, pts, UP, parts)
+        assert isinstance(line, PoseLine) and line.method == name
+        assert np.linalg.norm(line.direction) == pytest.approx(1.0)
+        assert line.direction @ UP < 0, name  # D->C runs down the shoot
+        assert line.point.shape == line.stem_point.shape == (3,)
+        assert line.residual_m >= 0
+
+
+def test_unknown_method_and_bad_inputs_are_refused_with_a_reason():
+    pts, *_ = shoot(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="unknown method 'pca'.*lsq, pso-wls, harvestd"):
+        estimate("pca", pts, UP)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        estimate("lsq", pts[:, :2], UP)
+    bad = pts.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        estimate("harvestd", bad, UP)
+    with pytest.raises(ValueError, match="up must be"):
+        estimate("pso-wls", pts, np.zeros(3))
+    with pytest.raises(ValueError, match="parts must be"):
+        estimate("harvestd", pts, UP, np.ones(5))
+    with pytest.raises(ValueError, match="at least 10 points"):
+        estimate("harvestd", pts[:6], UP)
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_methods_work_in_any_frame(name):
+    """Rotating and moving the cloud together with "up" moves the line with them."""
+    pts, parts, *_ = shoot(np.random.default_rng(3))
+    R = Rotation.from_euler("xyz", [40, -70, 25], degrees=True).as_matrix()
+    t = np.array([0.3, -0.1, 0.25])
+    a = estimate(name, pts, UP, parts)
+    b = estimate(name, pts @ R.T + t, R @ UP, parts)
+    assert angle_error_deg(R @ a.direction, b.direction) < 0.05
+    np.testing.assert_allclose(R @ a.stem_point + t, b.stem_point, atol=2e-4)
+
+
+def test_to_tea_pose_puts_the_picking_point_up_the_line_from_c():
+    pts, parts, *_ = shoot(np.random.default_rng(1))
+    cam = pts + np.array([0.0, 0.0, 0.3])  # a camera 0.3 m away, looking along +z
+    line = estimate("harvestd", cam, UP, parts)
+    pose = to_tea_pose(line, cam, 0.005)
+    np.testing.assert_allclose(pose.pick_point, line.stem_point - 0.005 * line.direction)
+    assert abs(pose.approach @ pose.axis) < 1e-9 and np.linalg.norm(pose.approach) == pytest.approx(1.0)
+
+
+def test_labels_follow_points_through_down_sampling():
+    ref = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.02, 0, 0]])
+    labels = np.array([STEM, BUD, LEAF])
+    np.testing.assert_array_equal(carry_labels(ref, labels, ref[[2, 0]] + 1e-4), [LEAF, STEM])
+
+
+# --------------------------------------------------------------------------- analytic clouds
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+@pytest.mark.parametrize("tilt", [0.0, 25.0])
+def test_a_noisy_cylinder_gives_its_axis(name, tilt):
+    rng = np.random.default_rng(int(tilt))
+    axis = tilted(tilt, 120.0)
+    pts = cylinder(rng, axis)
+    line = estimate(name, pts, UP)
+    # a straight rod has its apices at the top: D->C runs down the axis
+    assert angle_error_deg(line.direction, -axis) < 2.0
+    assert line_distance(line.point, line.direction, pts.mean(axis=0), axis) < 1.5e-3
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_a_bent_shoot_gives_its_chord(name):
+    """A stem bowed by 4 mm over 50 mm: every method follows the chord, not the bow."""
+    rng = np.random.default_rng(7)
+    g = tilted(20.0, 60.0)
+    e1, e2 = basis(g)
+    length, bow = 0.05, 0.004
+
+    def centre(s):
+        c = np.outer(s * length, g) + np.outer(4 * bow * s * (1 - s), e1)
+        tangent = unit(length * g[None] + np.outer(4 * bow * (1 - 2 * s), e1))
+        n1 = np.cross(tangent, e2)
+        return c, n1 / np.linalg.norm(n1, axis=1, keepdims=True), np.broadcast_to(e2, c.shape)
+
+    pts = tube(rng, centre, length, 0.0012, 2000) + rng.normal(0, 1e-4, (2000, 3))
+    line = estimate(name, pts, UP)
+    assert angle_error_deg(line.direction, -g) < 4.0
+
+
+def test_harvestd_finds_the_keypoints_of_a_shoot_and_lsq_does_not():
+    rng = np.random.default_rng(11)
+    harvestd, lsq, pso_wls = [], [], []
+    for k in range(8):
+        tilt, az, splay = rng.uniform(0, 30), rng.uniform(0, 360), rng.uniform(30, 60)
+        pts, parts, A, B, C = shoot(rng, tilt, az, splay)
+        D, d = pose_line_truth(A, B, C)
+        line = estimate("harvestd", pts, UP)
+        harvestd.append(float(angle_error_deg(line.direction, d)))
+        lsq.append(float(angle_error_deg(estimate("lsq", pts, UP).direction, d)))
+        pso_wls.append(float(angle_error_deg(estimate("pso-wls", pts, UP).direction, d)))
+        # the keypoints themselves: C at the stem's foot, the two apices at A and B
+        apices = line.keypoints[:2]
+        assert np.linalg.norm(line.stem_point - C) < 3e-3, k
+        assert min(np.linalg.norm(apices - A, axis=1)) < 3e-3, k
+        assert min(np.linalg.norm(apices - B, axis=1)) < 3e-3, k
+        assert line_distance(line.point, line.direction, D, d) < 1.5e-3
+    assert max(harvestd) < 4.0
+    assert np.mean(harvestd) < 0.25 * np.mean(lsq)
+    assert np.mean(harvestd) < 0.5 * np.mean(pso_wls)
+    # the splayed leaf is what fools an axis fit: tens of degrees
+    assert np.mean(lsq) > 10.0
+
+
+def test_part_labels_name_the_apices():
+    pts, parts, A, B, C = shoot(np.random.default_rng(4), splay_deg=50.0)
+    line = estimate("harvestd", pts, UP, parts)
+    np.testing.assert_allclose(line.keypoints[0], A, atol=3e-3)  # row 0 is A (leaf)
+    np.testing.assert_allclose(line.keypoints[1], B, atol=3e-3)
+    np.testing.assert_allclose(line.keypoints[2], C, atol=3e-3)
+
+
+def test_a_hidden_stem_is_placed_below_the_bud_when_parts_say_it_is_hidden():
+    rng = np.random.default_rng(9)
+    pts, parts, A, B, C = shoot(rng, tilt_deg=20.0, splay_deg=40.0, stem_m=0.024)
+    seen = parts != STEM  # the stem is behind an old leaf: only bud and leaf are seen
+    D, d = pose_line_truth(A, B, C)
+    blind = estimate("harvestd", pts[seen], UP)
+    told = estimate("harvestd", pts[seen], UP, parts[seen], hidden_stem_m=0.024)
+    assert told.info["stem_hidden"] and not blind.info["stem_hidden"]
+    assert np.linalg.norm(told.stem_point - C) < 4e-3
+    assert angle_error_deg(told.direction, d) < 0.5 * angle_error_deg(blind.direction, d)
+
+
+def test_harvestd_ignores_flying_pixels_below_the_stem():
+    """A streak of sparse points under the shoot (depth mixed between the stem's edge
+    and the canopy behind it) must not become C."""
+    rng = np.random.default_rng(5)
+    pts, parts, A, B, C = shoot(rng, tilt_deg=10.0)
+    streak = C + np.outer(rng.uniform(0.004, 0.03, 25), unit([0.3, -0.2, -1.0]))
+    streak += rng.normal(0, 1e-3, streak.shape)
+    line = estimate("harvestd", np.concatenate([pts, streak]), UP)
+    assert np.linalg.norm(line.stem_point - C) < 3e-3
+
+
+# --------------------------------------------------------------------------- pso-wls pieces
+
+
+def test_wls_lines_solve_the_seeds_weighted_normal_equations():
+    rng = np.random.default_rng(2)
+    z = np.sort(rng.uniform(-0.02, 0.03, 25))
+    xy = np.stack([0.3 * z + 0.01, -0.2 * z], axis=1) + rng.normal(0, 1e-3, (25, 2))
+    alphas = np.array([-4.0, 0.0, 3.0])
+    slope, icpt = wls_lines(z, xy, alphas)
+    zn = (z - z.min()) / (z.max() - z.min())
+    for k, a in enumerate(alphas):
+        w = np.exp(a * zn)
+        for j in range(2):
+            # np.polyfit minimises sum((w_p * residual)^2): w_p = sqrt(omega)
+            ref = np.polyfit(z, xy[:, j], 1, w=np.sqrt(w))
+            np.testing.assert_allclose([slope[k, j], icpt[k, j]], ref, rtol=1e-9, atol=1e-12)
+
+
+def test_layer_centroids_average_each_slab():
+    h = np.array([0.0, 0.0005, 0.0021, 0.0029, 0.0090])
+    xy = np.array([[1.0, 0], [3.0, 0], [0, 2.0], [0, 4.0], [5.0, 5.0]])
+    z, c = layer_centroids(h, xy, 0.002)
+    np.testing.assert_allclose(z, [0.00025, 0.0025, 0.009])
+    np.testing.assert_allclose(c, [[2.0, 0], [0, 3.0], [5.0, 5.0]])
+
+
+def test_pso_wls_alpha_minimises_the_boundary_distance_and_is_seeded():
+    pts, *_ = shoot(np.random.default_rng(6))
+    best = fit_pso_wls(pts, UP, seed=1)
+    again = fit_pso_wls(pts, UP, seed=1)
+    assert best.info["alpha"] == again.info["alpha"]
+    grid = [fit_pso_wls(pts, UP, alpha=a).info["fitness_m"] for a in np.linspace(-10, 10, 41)]
+    assert best.info["fitness_m"] <= min(grid) + 1e-5
+    assert -10.0 <= best.info["alpha"] <= 10.0
+
+
+def test_pso_wls_layers_can_follow_the_principal_axis():
+    axis = tilted(30.0, 0.0)
+    pts = cylinder(np.random.default_rng(8), axis)
+    line = fit_pso_wls(pts, UP, axis="pca")
+    assert line.info["axis"] == "pca" and angle_error_deg(line.direction, -axis) < 2.0
+    with pytest.raises(ValueError, match="axis must be"):
+        fit_pso_wls(pts, UP, axis="x")
+
+
+def test_up_frame_is_a_rotation_with_up_last():
+    for up in (UP, unit([0.2, -0.9, 0.3]), unit([1.0, 0.0, 0.0])):
+        R = up_frame(up)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_allclose(R[2], up)
+
+
+# --------------------------------------------------------------------------- the swarm
+
+
+def test_pso_finds_the_minimum_of_a_bowl_calling_the_cost_once_per_iteration():
+    calls = []
+
+    def bowl(x):
+        calls.append(x.shape)
+        return np.sum((x - [0.3, -1.2]) ** 2, axis=1)
+
+    res = pso.minimize(bowl, [-5.0, -5.0], [5.0, 5.0], n_particles=12, iterations=40, seed=0)
+    np.testing.assert_allclose(res.x, [0.3, -1.2], atol=1e-3)
+    assert len(calls) == 41 and all(s == (12, 2) for s in calls) and res.n_evaluations == 12 * 41
+    assert np.all(np.diff(res.history) <= 0)
+
+
+def test_pso_stays_in_its_box_and_is_reproducible():
+    def slope(x):
+        return x[:, 0]  # minimum beyond the lower bound
+
+    a = pso.minimize(slope, -2.0, 3.0, seed=4)
+    b = pso.minimize(slope, -2.0, 3.0, seed=4)
+    assert a.x[0] == pytest.approx(-2.0, abs=1e-6) and a.x[0] >= -2.0
+    assert a.x[0] == b.x[0] and a.cost == b.cost
+
+
+def test_pso_treats_non_finite_costs_as_worst_and_refuses_an_empty_box():
+    res = pso.minimize(lambda x: np.where(x[:, 0] > 0, np.nan, (x[:, 0] + 1) ** 2), -3.0, 3.0, seed=2)
+    assert res.x[0] == pytest.approx(-1.0, abs=1e-3)
+    with pytest.raises(ValueError, match="lower < upper"):
+        pso.minimize(lambda x: x[:, 0], 1.0, 1.0)
+
+
+def test_pso_stops_early_once_it_no_longer_improves():
+    res = pso.minimize(lambda x: np.zeros(len(x)), -1.0, 1.0, iterations=50, patience=3, seed=0)
+    assert len(res.history) == 4
+
+
+# --------------------------------------------------------------------------- the simulator
+
+
+def sim_shoot_clouds(seed: int):
+    """Every labelled shoot of frame 0 of a simulated D405 over the tea row: its cloud
+    back-projected from the noisy depth through the pipeline's isolation and cleaning
+    (camera frame), part labels carried through the voxel grid, "up" in the camera
+    frame, and its keypoints (camera frame)."""
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(seed=seed, realtime=False, cache_frames=1)
+    frame = cam.frame_at(0)
+    truth = cam.ground_truth(0)
+    depth = frame.depth_m()
+    up = frame.T_world_camera[:3, :3].T @ UP
+    boxes = find_objects(truth.instance_ids)
+    out = []
+    for t in truth.labelled():
+        sl = boxes[t.instance_id - 1]
+        box = (sl[1].start, sl[0].start, sl[1].stop, sl[0].stop)
+        inst = Instance(t.class_name, 1.0, box, truth.instance_ids[sl] == t.instance_id)
+        raw, px = backproject_instance(depth, frame.intrinsics, inst, (0.07, 0.50))
+        if len(raw) < 30:
+            continue
+        pts = clean(raw, 0.001, 20, 2.0)
+        if len(pts) < 30:
+            continue
+        parts = carry_labels(raw, truth.part_ids[px[:, 1], px[:, 0]], pts)
+        out.append((pts, parts, up, t.camera))
+    return out
+
+
+@pytest.fixture(scope="module")
+def sim_clouds():
+    # scenes not used while tuning harvestd (seeds 0-17 were)
+    return sim_shoot_clouds(31) + sim_shoot_clouds(32)
+
+
+def test_on_simulated_single_views_harvestd_beats_the_seeds_methods(sim_clouds):
+    assert len(sim_clouds) >= 25
+    errors = {}
+    for name, use_parts in (("lsq", False), ("pso-wls", False), ("harvestd", False), ("harvestd", True)):
+        key = name + (" +parts" if use_parts else "")
+        errors[key] = np.array(
+            [
+                float(
+                    angle_error_deg(estimate(name, p, up, lab if use_parts else None).direction, kp.direction)
+                )
+                for p, lab, up, kp in sim_clouds
+            ]
+        )
+    mean = {k: v.mean() for k, v in errors.items()}
+    assert mean["harvestd"] < mean["pso-wls"] and mean["harvestd"] < mean["lsq"], mean
+    assert mean["harvestd"] < 0.5 * min(mean["pso-wls"], mean["lsq"]), mean
+    assert np.median(errors["harvestd"]) < 3.0, mean
+    # knowing the parts, a hidden stem is extrapolated instead of cut short
+    assert mean["harvestd +parts"] <= mean["harvestd"], mean
