@@ -1,96 +1,62 @@
 """``SimCamera``: the simulator as an ``RGBDCamera`` model (config ``type: sim``).
 
 It builds a procedural scene for ``profile`` and ``seed`` (once, on first use), places
-the camera with a path (a function ``seq -> T_world_camera``), ray-casts every frame,
-and passes the render through a sensor model (``sensor: d405``). A frame is a pure
-function of (profile, scene parameters, seed, sensor, resolution, path, seq): the same
-config gives byte-identical frames whenever they are read. Ground truth for the
-evaluation harness comes from :meth:`SimCamera.ground_truth`, never through the frame.
+the camera with a path (:mod:`sim_drivers.paths`: static, arc or sweep; the frame is
+rendered from the path's true pose and carries the pose an arm would report),
+ray-casts every frame, passes the render through a sensor model (``sensor: d405``,
+``zed2i``, ``oakd``) and, on request, through faults (:mod:`sim_drivers.faults`). A
+frame's content is a pure function of (profile, scene parameters, seed, sensor,
+resolution, path, faults, seq): the same config gives byte-identical frames whenever
+they are read. Ground truth for the evaluation harness comes from
+:meth:`SimCamera.ground_truth`, never through the frame.
 
-Camera path for now: :class:`StaticView`, a fixed view above the scene's look-at point
-(the tea row's centre) at ``camera_height_m`` above it, the optical axis tilted
-``tilt_deg`` from straight down towards +y (the camera stands on the -y side of the
-row and looks slightly across it), image x along world +x (along the row), image y
-towards world -y; optional per-frame jitter of position and orientation.
+Renders are cached per distinct true pose (a static view renders once, an arc once
+per view), so a revisited pose costs only the sensor model.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from drivers.errors import ConfigError, DeviceDisconnected, FrameTimeout
+from drivers.errors import ConfigError, DeviceDisconnected, DeviceNotFound, DriverError, FrameTimeout
 from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
 from sim_drivers import tea
+from sim_drivers.faults import ContentFaults, FaultInjector, faults_from_config
+from sim_drivers.paths import ArcPath, CameraPath, StaticView, SweepPath, look_at, path_from_config
 from sim_drivers.render import RenderBuffers, Renderer
 from sim_drivers.scene import FrameTruth, Scene, SceneProfile
 from sim_drivers.sensors import SensorModel, sensor_models
+from sim_drivers.streams import STREAM_PATH, STREAM_SENSOR, frame_rng
+from sim_drivers.validate import check_int as _check_int
+from sim_drivers.validate import check_number as _check_number
 
-#: a camera path: frame sequence number -> (4, 4) T_world_camera
-CameraPath = Callable[[int], np.ndarray]
+__all__ = [
+    "ArcPath",
+    "CameraPath",
+    "SimCamera",
+    "StaticView",
+    "SweepPath",
+    "frame_rng",
+    "look_at",
+    "scene_profiles",
+]
 
-# independent random streams per frame, so that e.g. adding pose jitter does not
-# change the sensor noise of the same frame
-_STREAM_SENSOR = 0
-_STREAM_PATH = 1
+# kept under their old names for callers of this module
+_STREAM_SENSOR = STREAM_SENSOR
+_STREAM_PATH = STREAM_PATH
 
-
-def frame_rng(seed: int, seq: int, stream: int) -> np.random.Generator:
-    """The generator of one frame's random ``stream``: PCG64 seeded from
-    ``(seed, seq, stream)``, so a frame's noise does not depend on when it is read."""
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, seq, stream])))
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, right: np.ndarray = (1.0, 0.0, 0.0)) -> np.ndarray:
-    """``(4, 4)`` T_world_camera of an optical frame at ``eye`` whose z axis points at
-    ``target`` and whose x axis (image right) is as close to ``right`` as it can be."""
-    eye = np.asarray(eye, dtype=np.float64)
-    z = np.asarray(target, dtype=np.float64) - eye
-    z /= np.linalg.norm(z)
-    r = np.asarray(right, dtype=np.float64)
-    x = r - (r @ z) * z
-    if np.linalg.norm(x) < 1e-9:
-        raise ValueError("look_at: 'right' is parallel to the viewing direction")
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
-    return T
-
-
-@dataclass(frozen=True)
-class StaticView:
-    """A fixed view ``height_m`` above ``target``, tilted ``tilt_deg`` from straight
-    down towards +y, image x along world +x; each frame optionally jittered by
-    ``jitter_m`` (1 sigma per axis, metres) and ``jitter_deg`` (1 sigma per axis,
-    about the camera's own axes), drawn from ``(seed, seq)``."""
-
-    target: tuple[float, float, float]
-    height_m: float
-    tilt_deg: float = 20.0
-    jitter_m: float = 0.0
-    jitter_deg: float = 0.0
-    seed: int = 0
-
-    def __call__(self, seq: int) -> np.ndarray:
-        tilt = math.radians(self.tilt_deg)
-        target = np.asarray(self.target, dtype=np.float64)
-        eye = target + np.array([0.0, -self.height_m * math.tan(tilt), self.height_m])
-        T = look_at(eye, target)
-        if self.jitter_m > 0 or self.jitter_deg > 0:
-            rng = frame_rng(self.seed, seq, _STREAM_PATH)
-            T[:3, 3] += rng.normal(0.0, self.jitter_m, 3)
-            rot = Rotation.from_rotvec(np.radians(rng.normal(0.0, self.jitter_deg, 3))).as_matrix()
-            T[:3, :3] = T[:3, :3] @ rot
-        return T
+#: a read gives up (FrameTimeout) after this many frames in a row taken by faults
+_MAX_TAKEN_IN_A_ROW = 10_000
 
 
 def scene_profiles() -> Mapping[str, SceneProfile]:
@@ -103,46 +69,54 @@ class _Rendered:
     buffers: RenderBuffers
     color: np.ndarray
     depth: np.ndarray
+    reported: np.ndarray  # (4, 4) T_world_camera the arm reports for the frame
+    faults: ContentFaults
     truth: FrameTruth | None = None
 
 
-def _check_int(field: str, value: Any, lo: int, hi: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ConfigError(field, f"expected an integer, got {value!r}")
-    if value < lo or (hi is not None and value > hi):
-        raise ConfigError(field, f"must be in {lo}..{hi if hi is not None else 'inf'}, got {value}")
-    return int(value)
-
-
-def _check_number(field: str, value: Any, lo: float, hi: float, lo_open: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(field, f"expected a number, got {value!r}")
-    if value < lo or value > hi or (lo_open and value == lo):
-        raise ConfigError(field, f"must be in {'(' if lo_open else '['}{lo}, {hi}], got {value}")
-    return float(value)
+def _buffers_nbytes(b: RenderBuffers) -> int:
+    return sum(a.nbytes for a in (b.depth_m, b.mesh_index, b.instance_ids, b.part_ids, b.color))
 
 
 class SimCamera(RGBDCamera):
     """A simulated RGB-D camera looking at a procedural scene.
 
     Config (all optional; a bad value raises ``ConfigError("camera.<key>", ...)``):
-        profile: scene profile, ``"tea"``.
+        profile: scene profile, one of :func:`scene_profiles` (``"tea"``).
         seed: scene and noise seed, integer >= 0.
-        sensor: sensor model, ``"d405"``; ``width`` x ``height`` one of its modes
-            (d405: 1280x720, 848x480, 640x360, 424x240).
+        sensor: sensor model, one of :func:`~sim_drivers.sensors.sensor_models`;
+            ``width`` x ``height`` one of its modes (d405: 1280x720, 848x480,
+            640x360, 424x240; zed2i: 2208x1242, 1280x720, 672x376; oakd: 1280x720,
+            640x400).
         fps: frame rate; ``stamp_ns = seq * 1e9 / fps`` (simulated device clock).
         realtime: if True, ``read()`` paces frames to ``fps`` on the monotonic clock
             and, like a real camera with a one-frame queue, skips the sequence
-            numbers whose exposure time has passed while nobody read (``seq`` gaps);
-            if False, frames come as fast as they render, ``seq`` 0, 1, 2, ...
+            numbers whose exposure time has passed while nobody read (``seq`` gaps,
+            counted in ``stream_counts["overrun"]``); if False, frames come as fast as
+            they render, ``seq`` 0, 1, 2, ... (gaps only where faults took frames).
         n_frames: None for an endless stream; else reads after ``seq = n_frames - 1``
             raise ``DeviceDisconnected`` ("end of simulated sequence").
-        camera_height_m: height of the camera above the look-at point, metres.
-        tilt_deg: optical axis tilt from straight down (see :class:`StaticView`).
-        jitter_m, jitter_deg: per-frame pose jitter (1 sigma).
+        camera_height_m, tilt_deg: the static view (see
+            :class:`~sim_drivers.paths.StaticView`); default the profile's
+            ``default_view``, else 0.30 m and 20 degrees. Also the defaults of the
+            other paths' height, tilt and radius.
+        jitter_m, jitter_deg: per-frame true pose jitter of the static view (1 sigma).
+        path: the camera path, ``{"type": "static" | "arc" | "sweep", ...}`` (see
+            :func:`~sim_drivers.paths.path_from_config`; errors name
+            ``camera.path.<key>``), with ``pose_noise_m`` / ``pose_noise_deg`` for
+            the error of the reported pose.
+        faults: faults on request (see :func:`~sim_drivers.faults.faults_from_config`;
+            errors name ``camera.faults.<fault>.<key>``); none by default.
         scene: the profile's scene parameters (tea: :class:`~sim_drivers.tea.TeaSceneParams`).
         frame_id: optical frame name (default the sensor's, ``d405_color_optical_frame``).
-        cache_frames: how many recent renders to keep for :meth:`ground_truth`.
+        cache_frames: how many recent frames to keep for :meth:`ground_truth`.
+        pose_cache_mb: memory for renders kept per distinct true pose, MiB (at least
+            one render is always kept).
+
+    Counters: :attr:`fault_counts` (see :mod:`sim_drivers.faults`) and
+    :attr:`stream_counts` (``generated``: sequence numbers the stream went through,
+    ``delivered``: frames ``read()`` returned, ``overrun``: realtime frames nobody read
+    in time). Always ``generated == delivered + frames_taken_by_faults + overrun``.
     """
 
     type_name = "sim"
@@ -158,13 +132,16 @@ class SimCamera(RGBDCamera):
         fps: float = 15.0,
         realtime: bool = True,
         n_frames: int | None = None,
-        camera_height_m: float = 0.30,
-        tilt_deg: float = 20.0,
+        camera_height_m: float | None = None,
+        tilt_deg: float | None = None,
         jitter_m: float = 0.0,
         jitter_deg: float = 0.0,
+        path: dict[str, Any] | None = None,
+        faults: dict[str, Any] | None = None,
         scene: dict[str, Any] | None = None,
         frame_id: str | None = None,
         cache_frames: int = 4,
+        pose_cache_mb: float = 128.0,
     ) -> None:
         if not isinstance(name, str) or not name:
             raise ConfigError("camera.name", f"expected a non-empty string, got {name!r}")
@@ -192,6 +169,12 @@ class SimCamera(RGBDCamera):
             raise ConfigError("camera.realtime", f"expected true or false, got {realtime!r}")
         self.realtime = realtime
         self.n_frames = None if n_frames is None else _check_int("camera.n_frames", n_frames, 1)
+        self.profile: SceneProfile = profiles[profile]
+        default_height, default_tilt = getattr(self.profile, "default_view", (0.30, 20.0))
+        if camera_height_m is None:
+            camera_height_m = default_height
+        if tilt_deg is None:
+            tilt_deg = default_tilt
         height_m = _check_number("camera.camera_height_m", camera_height_m, 0.02, 2.0)
         tilt = _check_number("camera.tilt_deg", tilt_deg, 0.0, 60.0)
         jm = _check_number("camera.jitter_m", jitter_m, 0.0, 0.1)
@@ -202,17 +185,33 @@ class SimCamera(RGBDCamera):
             raise ConfigError("camera.frame_id", f"expected a non-empty string, got {frame_id!r}")
         self.frame_id = frame_id or self.sensor.frame_id
         self._cache_size = _check_int("camera.cache_frames", cache_frames, 1, 1000)
-        self.profile: SceneProfile = profiles[profile]
+        self._pose_cache_bytes = int(
+            _check_number("camera.pose_cache_mb", pose_cache_mb, 0.0, 65536.0) * 2**20
+        )
         self.scene_params = self.profile.params_from_dict(scene, "camera.scene")
-        self._path_settings = (height_m, tilt, jm, jd)
-        self._path: CameraPath | None = None  # made with the scene (it needs its look-at point)
+        # the path's target is the scene's look-at point unless given: resolved with the scene
+        self._path: StaticView | ArcPath | SweepPath = path_from_config(
+            path,
+            "camera.path",
+            seed=self.seed,
+            fps=self.fps,
+            height_m=height_m,
+            tilt_deg=tilt,
+            jitter_m=jm,
+            jitter_deg=jd,
+        )
+        self._faults = FaultInjector(faults_from_config(faults, "camera.faults", self.seed))
 
         self._scene: Scene | None = None
         self._renderer: Renderer | None = None
         self._cache: OrderedDict[int, _Rendered] = OrderedDict()
+        self._pose_cache: OrderedDict[bytes, RenderBuffers] = OrderedDict()
         self._lock = threading.RLock()
         self._next_seq = 0
         self._anchor = 0.0  # monotonic time of seq 0's exposure
+        self._stall_until = 0.0  # monotonic time a stalled device delivers again
+        self._delivered = 0
+        self._overrun = 0
 
     # ------------------------------------------------------------------ scene
 
@@ -225,9 +224,9 @@ class SimCamera(RGBDCamera):
 
     @property
     def path(self) -> CameraPath:
-        """The camera path, ``seq -> (4, 4) T_world_camera``."""
+        """The camera path: ``path(seq)`` the true ``(4, 4)`` T_world_camera,
+        ``path.reported(seq)`` the pose the frame carries."""
         self._ensure_scene()
-        assert self._path is not None
         return self._path
 
     @property
@@ -242,14 +241,44 @@ class SimCamera(RGBDCamera):
                 return
             scene = self.profile.build(self.seed, self.scene_params)
             self._renderer = Renderer(scene)
-            height_m, tilt, jm, jd = self._path_settings
-            if self._path is None:
-                self._path = StaticView(tuple(scene.look_at), height_m, tilt, jm, jd, self.seed)
+            self._path = self._path.with_target(scene.look_at)
             self._scene = scene
+
+    # ------------------------------------------------------------------ counters
+
+    @property
+    def fault_counts(self) -> dict[str, int]:
+        """Every fault counted (a copy): frames taken (``dropped``, ``stalled``,
+        ``disconnected``, ``rejected``), events and changed frames."""
+        return dict(self._faults.counts)
+
+    @property
+    def fault_log(self) -> list[tuple[int, str]]:
+        """``(seq, counter)`` of every frame a fault took or changed, oldest first."""
+        return list(self._faults.log)
+
+    @property
+    def frames_taken_by_faults(self) -> int:
+        return self._faults.frames_taken
+
+    @property
+    def stream_counts(self) -> dict[str, int]:
+        """``generated`` (= next seq), ``delivered`` and ``overrun`` frames of ``read()``."""
+        return {"generated": self._next_seq, "delivered": self._delivered, "overrun": self._overrun}
 
     # ------------------------------------------------------------------ device
 
     def _do_open(self) -> None:
+        down_until = self._faults.down_until
+        if down_until is not None:
+            left = down_until - time.monotonic()
+            if left > 0:
+                self._faults.count("reopen_refused")
+                raise DeviceNotFound(
+                    f"{self.name}: no camera {self._serial()} on the bus "
+                    f"(simulated disconnect, back in {left:.2f} s)"
+                )
+            self._faults.down_until = None
         self._ensure_scene()
         # keep the sequence going across close/open; re-anchor the device clock to now
         self._anchor = time.monotonic() - self._next_seq / self.fps
@@ -257,10 +286,14 @@ class SimCamera(RGBDCamera):
     def _do_close(self) -> None:
         pass
 
+    def _serial(self) -> str:
+        return f"SIM-{self.profile.name}-{self.seed:06d}"
+
     def _info(self) -> dict[str, Any]:
+        path_type = {StaticView: "static", ArcPath: "arc", SweepPath: "sweep"}.get(type(self._path), "custom")
         return {
             "model": self.sensor.model,
-            "serial": f"SIM-{self.profile.name}-{self.seed:06d}",
+            "serial": self._serial(),
             "profile": self.profile.name,
             "sensor": self.sensor.name,
             "seed": self.seed,
@@ -269,45 +302,124 @@ class SimCamera(RGBDCamera):
             "intrinsics": self.intrinsics.to_dict(),
             "depth_scale": self.sensor.depth_scale,
             "depth_range_m": [self.sensor.min_depth_m, self.sensor.max_depth_m],
+            "path": path_type,
+            "faults": list(self._faults.enabled),
         }
 
+    def _wait_stall(self, deadline: float, timeout_s: float) -> None:
+        """Wait out a stall that ends before ``deadline``; else wait until the deadline
+        and raise ``FrameTimeout``, as a real driver's read would."""
+        now = time.monotonic()
+        if self._stall_until <= now:
+            return
+        if self._stall_until > deadline:
+            time.sleep(max(deadline - now, 0.0))
+            self._faults.count("stall_timeouts")
+            raise FrameTimeout(f"{self.name}: no frame within {timeout_s} s (device stalled)")
+        time.sleep(self._stall_until - now)
+
     def _read(self, timeout_s: float) -> RGBDFrame:
-        seq = self._next_seq
-        if self.realtime:
-            now = time.monotonic()
-            seq = max(seq, math.floor((now - self._anchor) * self.fps))
-            wait = self._anchor + seq / self.fps - now
-            if wait > timeout_s:
-                time.sleep(max(timeout_s, 0.0))
-                raise FrameTimeout(f"{self.name}: no frame within {timeout_s} s (fps {self.fps})")
-        if self.n_frames is not None and seq >= self.n_frames:
-            raise DeviceDisconnected(f"{self.name}: end of simulated sequence ({self.n_frames} frames)")
-        rendered = self._rendered(seq)
-        if self.realtime:
-            wait = self._anchor + seq / self.fps - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-        self._next_seq = seq + 1
-        return self._frame(seq, rendered)
+        faults = self._faults
+        if faults.down_until is not None:
+            raise DeviceDisconnected(f"{self.name}: device is gone (simulated disconnect); close and reopen")
+        deadline = time.monotonic() + timeout_s
+        self._wait_stall(deadline, timeout_s)
+        for _ in range(_MAX_TAKEN_IN_A_ROW):
+            seq = self._next_seq
+            if self.realtime:
+                now = time.monotonic()
+                due = max(seq, math.floor((now - self._anchor) * self.fps))
+                self._overrun += due - seq
+                seq = self._next_seq = due
+                wait = self._anchor + seq / self.fps - now
+                if now + wait > deadline:
+                    time.sleep(max(deadline - now, 0.0))
+                    raise FrameTimeout(f"{self.name}: no frame within {timeout_s} s (fps {self.fps})")
+            if self.n_frames is not None and seq >= self.n_frames:
+                raise DeviceDisconnected(f"{self.name}: end of simulated sequence ({self.n_frames} frames)")
+            kind = "disconnect" if faults.disconnect_due(seq) else faults.stream_fault(seq)
+            if kind == "disconnect":
+                self._next_seq = seq + 1
+                faults.count("disconnected", seq)
+                faults.down_until = time.monotonic() + faults.config.disconnect_down_s
+                raise DeviceDisconnected(f"{self.name}: USB link lost at frame {seq} (simulated disconnect)")
+            if kind == "stall":
+                faults.count("stalls")
+                start = (
+                    max(time.monotonic(), self._anchor + seq / self.fps)
+                    if self.realtime
+                    else time.monotonic()
+                )
+                self._stall_until = start + faults.config.stall_s
+                # the frames exposed while the device stalls are lost with it
+                last = math.ceil((self._stall_until - self._anchor) * self.fps) if self.realtime else seq + 1
+                last = max(last, seq + 1)
+                faults.count("stalled", seq, last - seq)
+                self._next_seq = last
+                self._wait_stall(deadline, timeout_s)
+                continue
+            if kind == "drop":
+                self._next_seq = seq + 1
+                faults.count("dropped", seq)
+                continue
+            rendered = self._rendered(seq)
+            if rendered.faults.rejected:
+                self._next_seq = seq + 1
+                faults.count("rejected", seq)
+                raise DriverError(
+                    f"{self.name}: frame {seq} rejected: depth corrupt "
+                    f"({rendered.faults.nan_fraction:.0%} NaN from the device)"
+                )
+            if self.realtime:
+                wait = self._anchor + seq / self.fps - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+            self._next_seq = seq + 1
+            self._delivered += 1
+            for kind in rendered.faults.kinds:
+                faults.count(kind, seq)
+            return self._frame(seq, rendered)
+        raise FrameTimeout(f"{self.name}: {_MAX_TAKEN_IN_A_ROW} frames in a row taken by faults")
 
     # ------------------------------------------------------------------ frames and truth
 
     def frame_at(self, seq: int) -> RGBDFrame:
         """The frame ``seq`` of this camera, without pacing and without moving the
-        stream (what ``read()`` returns for that ``seq``, up to ``host_stamp_ns``)."""
+        stream: what ``read()`` returns for that ``seq`` (up to ``host_stamp_ns``),
+        content faults included; stream faults (drops, stalls, disconnects, the
+        rejection of a corrupt frame) belong to ``read()`` and are not applied."""
         seq = _check_int("seq", seq, 0)
         return self._frame(seq, self._rendered(seq))
 
     def ground_truth(self, seq: int) -> FrameTruth:
-        """Ground truth of frame ``seq``: id and part images, noise-free depth, and the
-        profile's per-target truth (tea: :class:`~sim_drivers.tea.ShootTruth`).
+        """Ground truth of frame ``seq``: id and part images, noise-free depth, the true
+        pose (``T_world_camera``) and the reported one (``T_world_camera_reported``),
+        and the profile's per-target truth (tea: :class:`~sim_drivers.tea.ShootTruth`).
         Recently read frames come from a cache; others are re-rendered identically."""
         seq = _check_int("seq", seq, 0)
         with self._lock:
             rendered = self._rendered(seq)
             if rendered.truth is None:
-                rendered.truth = self.profile.truth(self.scene, self.renderer, rendered.buffers, seq)
+                truth = self.profile.truth(self.scene, self.renderer, rendered.buffers, seq)
+                rendered.truth = dataclasses.replace(truth, T_world_camera_reported=rendered.reported.copy())
             return rendered.truth
+
+    def _render_pose(self, T_true: np.ndarray) -> RenderBuffers:
+        """The noise-free render from ``T_true``, cached per distinct pose (read-only arrays)."""
+        key = T_true.tobytes()
+        hit = self._pose_cache.get(key)
+        if hit is not None:
+            self._pose_cache.move_to_end(key)
+            return hit
+        assert self._renderer is not None
+        buffers = self._renderer.render(self.intrinsics, T_true)
+        for a in (buffers.depth_m, buffers.mesh_index, buffers.instance_ids, buffers.part_ids, buffers.color):
+            a.flags.writeable = False
+        self._pose_cache[key] = buffers
+        size = _buffers_nbytes(buffers)
+        while len(self._pose_cache) > max(1, self._pose_cache_bytes // max(size, 1)):
+            self._pose_cache.popitem(last=False)
+        return buffers
 
     def _rendered(self, seq: int) -> _Rendered:
         with self._lock:
@@ -316,12 +428,19 @@ class SimCamera(RGBDCamera):
                 self._cache.move_to_end(seq)
                 return hit
             self._ensure_scene()
-            assert self._path is not None and self._renderer is not None
-            buffers = self._renderer.render(self.intrinsics, self._path(seq))
+            buffers = self._render_pose(np.asarray(self._path(seq), dtype=np.float64))
+            color = buffers.color
+            gain = self._faults.color_gain(seq)
+            if gain != 1.0:
+                color = color * np.float32(gain)
             color, depth = self.sensor.measure(
-                buffers.depth_m, buffers.color, frame_rng(self.seed, seq, _STREAM_SENSOR)
+                buffers.depth_m, color, frame_rng(self.seed, seq, STREAM_SENSOR)
             )
-            rendered = _Rendered(buffers, color, depth)
+            depth, content = self._faults.apply_depth(seq, depth, self.sensor.depth_scale)
+            if gain != 1.0:
+                content = dataclasses.replace(content, kinds=(*content.kinds, "exposure"))
+            reported = np.asarray(self._path.reported(seq), dtype=np.float64)
+            rendered = _Rendered(buffers, color, depth, reported, content)
             self._cache[seq] = rendered
             while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
@@ -337,5 +456,5 @@ class SimCamera(RGBDCamera):
             host_stamp_ns=time.time_ns(),
             seq=seq,
             frame_id=self.frame_id,
-            T_world_camera=rendered.buffers.T_world_camera.copy(),
+            T_world_camera=rendered.reported.copy(),
         )

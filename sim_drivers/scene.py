@@ -138,7 +138,8 @@ class FrameTruth:
 
     Attributes:
         seq: the frame's sequence number.
-        T_world_camera: ``(4, 4)`` pose of the camera optical frame in the world.
+        T_world_camera: ``(4, 4)`` true pose of the camera optical frame in the world
+            (the one the frame was rendered from).
         intrinsics: of the rendered image.
         depth_m: ``(H, W)`` float32 noise-free z-depth in metres, NaN where no surface.
         instance_ids: ``(H, W)`` int32, the target instance seen at each pixel, 0 for
@@ -146,6 +147,9 @@ class FrameTruth:
         part_ids: ``(H, W)`` uint8 :class:`Part` seen at each pixel.
         targets: the profile's per-frame truth objects (tea: ``tea.ShootTruth``), one
             per scene target, in instance-id order, visible or not.
+        T_world_camera_reported: ``(4, 4)`` the pose the frame itself carries (what an
+            arm reports: ``T_world_camera`` plus the path's pose noise); None when the
+            truth was made outside a camera.
     """
 
     seq: int
@@ -155,6 +159,7 @@ class FrameTruth:
     instance_ids: np.ndarray
     part_ids: np.ndarray
     targets: tuple[Any, ...]
+    T_world_camera_reported: np.ndarray | None = None
 
     def labelled(self) -> list[Any]:
         """The targets that carry a class in this frame (those seen well enough)."""
