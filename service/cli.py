@@ -1,13 +1,19 @@
-"""The ``harvestd`` command line: ``run``, ``arm``, ``demo`` and ``echo``.
+"""The ``harvestd`` command line: ``run``, ``arm``, ``demo``, ``echo`` and ``sim``.
 
 ``run`` is the perception service (camera → pipeline → targets on Zenoh), ``arm``
 the arm client, ``demo`` both in one process on the embedded default config with a
 live summary, and ``echo`` a plain Zenoh subscriber that prints every message as
-one JSON line. Every command takes Zenoh's usual options (``--zenoh-config``,
-``--connect``, ``--listen``, ``--mode``), which override the config's ``zenoh``
-section. A configuration problem prints one line, ``harvestd: config error:
-<field>: <problem>``, and exits with status 2; SIGINT and SIGTERM shut down
-gracefully and exit with status 0.
+one JSON line. These take Zenoh's usual options (``--zenoh-config``, ``--connect``,
+``--listen``, ``--mode``), which override the config's ``zenoh`` section.
+``sim export`` writes a YOLO-seg / COCO dataset from the simulator and ``sim
+snapshot`` a picture of one simulated frame; they are the only commands that use
+``sim_drivers`` directly (imported inside them), the others reach every device
+through the driver registry.
+
+A configuration problem prints one line, ``harvestd: config error: <field>:
+<problem>``, and exits with status 2; so does a bad command line (``<prog>: error:
+<problem> (see <prog> --help)``). SIGINT and SIGTERM shut down gracefully and exit
+with status 0.
 """
 
 from __future__ import annotations
@@ -24,8 +30,9 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from importlib import metadata
+from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, NoReturn
 
 from pydantic import ValidationError
 
@@ -87,10 +94,18 @@ def _common_options() -> argparse.ArgumentParser:
     return p
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr and exit status 2
+    (argparse's default prints the whole usage first)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_CONFIG, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``harvestd`` (exposed for tests and documentation)."""
     common = _common_options()
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="harvestd",
         description="Edge perception service for harvesting robots: RGB-D frames to "
         "grasp / plucking targets on Eclipse Zenoh.",
@@ -140,7 +155,65 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("keyexpr", nargs="?", default=DEFAULT_ECHO_KEY, metavar="KEYEXPR")
     p.add_argument("--count", type=int, default=None, metavar="N", help="stop after N messages")
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop after S seconds")
+
+    _add_sim_parser(sub)
     return parser
+
+
+def _add_sim_parser(sub: Any) -> None:
+    sim = sub.add_parser(
+        "sim",
+        help="simulator tools: export a dataset, snapshot a frame",
+        description="Tools on the simulator (sim_drivers): `sim export` writes a YOLO-seg and "
+        "COCO dataset of fresh simulated scenes, `sim snapshot` a picture of one frame.",
+    )
+    simsub = sim.add_subparsers(dest="sim_command", metavar="SIMCOMMAND", required=True)
+
+    def camera_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--seed", type=int, default=0, metavar="S", help="scene seed (0)")
+        p.add_argument("--sensor", default=None, metavar="NAME", help="sensor model (default d405)")
+        p.add_argument("--width", type=int, default=None, metavar="PX", help="image width (848)")
+        p.add_argument("--height", type=int, default=None, metavar="PX", help="image height (480)")
+
+    p = simsub.add_parser(
+        "export",
+        help="write a YOLO-seg + COCO dataset of simulated frames",
+        description="Render N fresh scenes (image i: scene seed S + i, a camera pose drawn "
+        "per image) and write images/, depth/, labels/ (YOLO-seg), annotations/ (COCO), "
+        "data.yaml and export.json under DIR. Classes are the global list of "
+        "sim_drivers.classes, so exports of several profiles merge. Deterministic for a seed.",
+    )
+    p.add_argument("--profile", required=True, metavar="P", help="scene profile, or 'all' to mix them")
+    p.add_argument("--n", type=int, required=True, metavar="N", help="number of images")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset directory")
+    camera_options(p)
+    p.add_argument(
+        "--split", default="0.8,0.1,0.1", metavar="T,V,T", help="train,val,test fractions (0.8,0.1,0.1)"
+    )
+    p.add_argument(
+        "--formats", default="yolo,coco", metavar="F,F", help="label formats: yolo, coco (both)"
+    )
+    p.add_argument(
+        "--min-instance-px",
+        type=int,
+        default=None,
+        metavar="PX",
+        help="smallest visible mask exported as an instance (12)",
+    )
+    p.add_argument("--workers", type=int, default=1, metavar="K", help="render processes (1)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier export in DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+
+    p = simsub.add_parser(
+        "snapshot",
+        help="write colour | depth | ground-truth overlay of one simulated frame",
+        description="Render frame SEQ of a simulated camera and write colour, depth colour "
+        "map and ground-truth overlay side by side (3W x H) to FILE (format by suffix).",
+    )
+    p.add_argument("--profile", required=True, metavar="P", help="scene profile")
+    p.add_argument("--out", required=True, metavar="FILE", help="image file, e.g. frame.png")
+    camera_options(p)
+    p.add_argument("--seq", type=int, default=0, metavar="N", help="frame sequence number (0)")
 
 
 def apply_zenoh_options(
@@ -529,11 +602,158 @@ def cmd_echo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
     return EXIT_OK
 
 
+# -- sim ---------------------------------------------------------------------------------
+
+
+#: SimCamera's config fields -> the options of the sim commands that set them
+_SIM_OPTION = {
+    "camera.profile": "--profile",
+    "camera.seed": "--seed",
+    "camera.sensor": "--sensor",
+    "camera.width": "--width",
+    "camera.height": "--height",
+}
+
+
+def _sim_config_error(e: ConfigError) -> ConfigError:
+    """A SimCamera ``ConfigError`` renamed to the command-line option that set it."""
+    return ConfigError(_SIM_OPTION.get(e.field, e.field), e.problem)
+
+
+def _sim_camera_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    if (args.width is None) != (args.height is None):
+        raise ConfigError("--width", "give --width and --height together")
+    kwargs: dict[str, Any] = {}
+    if args.sensor is not None:
+        kwargs["sensor"] = args.sensor
+    if args.width is not None:
+        kwargs["width"], kwargs["height"] = args.width, args.height
+    if args.seed < 0:
+        raise ConfigError("--seed", f"must be an integer >= 0, got {args.seed}")
+    return kwargs
+
+
+def _sim_profiles(allow_all: bool) -> list[str]:
+    from sim_drivers.camera import scene_profiles
+
+    names = list(scene_profiles())
+    return [*names, "all"] if allow_all else names
+
+
+def _check_profile(profile: str, allow_all: bool) -> None:
+    names = _sim_profiles(allow_all)
+    if profile not in names:
+        raise ConfigError("--profile", f"unknown profile {profile!r} (available: {', '.join(names)})")
+
+
+def _parse_list(option: str, text: str, n: int | None = None) -> list[str]:
+    items = [t.strip() for t in text.split(",")]
+    if any(not t for t in items) or (n is not None and len(items) != n):
+        want = f"{n} comma-separated values" if n else "comma-separated values"
+        raise ConfigError(option, f"expected {want}, got {text!r}")
+    return items
+
+
+def cmd_sim_export(args: argparse.Namespace, shutdown: _Shutdown) -> int:
+    from sim_drivers import export
+
+    _check_profile(args.profile, allow_all=True)
+    if args.n < 1:
+        raise ConfigError("--n", f"must be at least 1 image, got {args.n}")
+    kwargs = _sim_camera_kwargs(args)
+    try:
+        split = [float(v) for v in _parse_list("--split", args.split, 3)]
+    except ValueError:
+        raise ConfigError("--split", f"expected three numbers train,val,test, got {args.split!r}") from None
+    formats = _parse_list("--formats", args.formats)
+    if args.workers < 1:
+        raise ConfigError("--workers", f"must be at least 1, got {args.workers}")
+    if args.min_instance_px is not None and args.min_instance_px < 1:
+        raise ConfigError("--min-instance-px", f"must be at least 1, got {args.min_instance_px}")
+    try:
+        summary = export.export_dataset(
+            args.profile,
+            args.n,
+            args.out,
+            seed=args.seed,
+            split=split,
+            camera_kwargs=kwargs,
+            progress=not args.quiet,
+            formats=formats,
+            min_instance_px=args.min_instance_px or export.MIN_INSTANCE_PX,
+            workers=args.workers,
+            overwrite=args.overwrite,
+        )
+    except ConfigError as e:
+        raise _sim_config_error(e) from None
+    except FileExistsError:
+        raise ConfigError(
+            "--out", f"{args.out} already holds an export; choose a new directory or pass --overwrite"
+        ) from None
+    except ValueError as e:  # export_dataset's "<argument>: <problem>", e.g. the split's sum
+        field, _, problem = str(e).partition(": ")
+        known = field in ("profile", "n", "seed", "split", "formats", "workers")
+        raise ConfigError(f"--{field}" if known else "sim export", problem if known else str(e)) from None
+    sizes = ", ".join(f"{k} {v}" for k, v in summary.split_sizes.items() if v)
+    classes = ", ".join(f"{k} {v}" for k, v in summary.class_counts.items()) or "none"
+    iou = (
+        ""
+        if summary.polygon_iou_mean is None
+        else f"; YOLO polygon IoU mean {summary.polygon_iou_mean:.4f}, min {summary.polygon_iou_min:.4f}"
+    )
+    print(
+        f"harvestd sim export: {summary.n_images} images ({sizes}), {summary.n_instances} instances "
+        f"({classes}), {summary.skipped_small} under {args.min_instance_px or export.MIN_INSTANCE_PX} px "
+        f"left out{iou}; {summary.seconds:.1f} s, {summary.images_per_s:.2f} images/s -> {summary.out_dir}",
+        flush=True,
+    )
+    return EXIT_OK
+
+
+def cmd_sim_snapshot(args: argparse.Namespace, shutdown: _Shutdown) -> int:
+    import cv2
+
+    from sim_drivers.camera import SimCamera
+    from sim_drivers.snapshot import snapshot
+
+    _check_profile(args.profile, allow_all=False)
+    kwargs = _sim_camera_kwargs(args)
+    if args.seq < 0:
+        raise ConfigError("--seq", f"must be an integer >= 0, got {args.seq}")
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise ConfigError("--out", f"{out.parent} is not a directory")
+    if not cv2.haveImageWriter(str(out)):
+        raise ConfigError("--out", f"cannot write images of type {out.suffix or '(no suffix)'!r}; use .png")
+    try:
+        camera = SimCamera(name="snapshot", profile=args.profile, seed=args.seed, realtime=False, **kwargs)
+    except ConfigError as e:
+        raise _sim_config_error(e) from None
+    try:
+        image = snapshot(camera, args.seq, out)
+    except OSError as e:
+        raise ConfigError("--out", str(e)) from None
+    h, w = image.shape[:2]
+    print(f"harvestd sim snapshot: {args.profile} seed {args.seed} frame {args.seq}, {w}x{h} -> {out}")
+    return EXIT_OK
+
+
+_SIM_COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
+    "export": cmd_sim_export,
+    "snapshot": cmd_sim_snapshot,
+}
+
+
+def cmd_sim(args: argparse.Namespace, shutdown: _Shutdown) -> int:
+    return _SIM_COMMANDS[args.sim_command](args, shutdown)
+
+
 _COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
     "run": cmd_run,
     "arm": cmd_arm,
     "demo": cmd_demo,
     "echo": cmd_echo,
+    "sim": cmd_sim,
 }
 
 
