@@ -26,7 +26,8 @@ from drivers.types import Intrinsics
 class Part(IntEnum):
     """Part ids of the part-id image. 0 is "nothing" (a ray that hit no mesh).
 
-    Tea uses 1-7; later profiles append their own values (never renumber).
+    Tea uses 1-7, corn 3 (its leaf blades), 6 and 8-9; later profiles append their
+    own values (never renumber).
     """
 
     NONE = 0
@@ -37,6 +38,8 @@ class Part(IntEnum):
     BRANCH = 5
     SOIL = 6
     FOLIAGE = 7  # the dense, shadowed interior of a bush seen through gaps
+    STALK = 8  # a corn stalk (with the leaf sheaths wrapped round it)
+    WHORL = 9  # the furled young leaves at the top of a corn plant, not yet collared
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,9 @@ class Scene:
             shadows and ambient occlusion); the renderer bakes it per triangle.
         look_at: ``(3,)`` world point a default camera looks at.
         params: the builder's parameters, for reports.
+        lidar_pose: optional ``(4, 4)`` T_world_laser of a default 2D LiDAR (laser
+            frame x forward, y left, z up; the scan plane is its x-y plane); None lets
+            the LiDAR model choose (see :class:`sim_drivers.lidar.SimLidar`).
     """
 
     profile: str
@@ -121,11 +127,14 @@ class Scene:
     occlusion: Callable[[np.ndarray], np.ndarray] | None = None
     look_at: np.ndarray = field(default_factory=lambda: np.zeros(3))
     params: Any = None
+    lidar_pose: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         d = np.asarray(self.light_dir, dtype=np.float64).reshape(3)
         self.light_dir = d / np.linalg.norm(d)
         self.look_at = np.asarray(self.look_at, dtype=np.float64).reshape(3)
+        if self.lidar_pose is not None:
+            self.lidar_pose = np.asarray(self.lidar_pose, dtype=np.float64).reshape(4, 4)
 
     @property
     def n_triangles(self) -> int:
@@ -173,13 +182,16 @@ class SceneProfile:
     ``params_from_dict(d, field)`` validates the config's ``scene:`` mapping and
     raises ``drivers.ConfigError`` naming ``field.<key>``; ``build(seed, params)``
     returns a :class:`Scene`; ``truth(scene, renderer, buffers, seq)`` returns a
-    :class:`FrameTruth` for a render of that scene.
+    :class:`FrameTruth` for a render of that scene. ``default_view`` is the camera's
+    height above ``Scene.look_at`` (metres) and its tilt from straight down (degrees)
+    when the config gives neither (see :class:`sim_drivers.camera.StaticView`).
     """
 
     name: str
     params_from_dict: Callable[[dict, str], Any]
     build: Callable[[int, Any], Scene]
     truth: Callable[..., FrameTruth]
+    default_view: tuple[float, float] = (0.30, 20.0)
 
 
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
