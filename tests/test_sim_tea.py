@@ -302,7 +302,7 @@ def test_depth_outside_the_valid_range_reads_zero(frame, truth):
     [
         ("seed", -1, "camera.seed"),
         ("seed", "7", "camera.seed"),
-        ("profile", "corn", "camera.profile"),
+        ("profile", "potato", "camera.profile"),
         ("sensor", "zed9", "camera.sensor"),
         ("width", 1000, "camera.width"),
         ("fps", 0, "camera.fps"),
