@@ -124,12 +124,10 @@ class PoseLine:
     info: dict = field(default_factory=dict)
 
 
-def to_tea_pose(line: PoseLine, points: np.ndarray, pick_offset_m: float) -> TeaPose:
+def to_tea_pose(line: PoseLine, pick_offset_m: float) -> TeaPose:
     """The :class:`TeaPose` of a pose line estimated in the camera optical frame: the
     picking point ``pick_offset_m`` up the line from C, the approach across the line
-    from the camera's side. ``points`` is unused but kept for symmetry with the
-    estimators (the residual is already in ``line``)."""
-    del points
+    from the camera's side (as :func:`estimate_pca` does)."""
     pick = line.stem_point - pick_offset_m * line.direction
     return TeaPose(
         line.direction, line.point, line.stem_point, pick, _approach(pick, line.direction), line.residual_m

@@ -174,7 +174,7 @@ def test_to_tea_pose_puts_the_picking_point_up_the_line_from_c():
     pts, parts, *_ = shoot(np.random.default_rng(1))
     cam = pts + np.array([0.0, 0.0, 0.3])  # a camera 0.3 m away, looking along +z
     line = estimate("harvestd", cam, UP, parts)
-    pose = to_tea_pose(line, cam, 0.005)
+    pose = to_tea_pose(line, 0.005)
     np.testing.assert_allclose(pose.pick_point, line.stem_point - 0.005 * line.direction)
     assert abs(pose.approach @ pose.axis) < 1e-9 and np.linalg.norm(pose.approach) == pytest.approx(1.0)
 
