@@ -1,6 +1,7 @@
 """Tea pose methods on simulated shoots: per-shoot time and accuracy, single- and multi-view.
 
-    python benchmarks/bench_tea_methods.py [--seeds 100-105] [--views 3] [--repeat 3] [--json out.json]
+    python benchmarks/bench_tea_methods.py [--seeds 100-105] [--views 3] [--repeat 5]
+        [--readings] [--worst N] [--json out.json]
 
 For every scene seed the simulated D405 renders the tea row from ``--views`` poses:
 view 0 is the camera's own static view (0.30 m above the row centre, tilted 20 deg),
@@ -17,8 +18,9 @@ voxel grid by nearest neighbour.
 Errors are against the simulator's keypoints (D->C): the directed angle (Eq. 18) and
 the line-to-line distance (Eq. 19), as max / mean / median / MAD with a bootstrap 95 %
 interval of the mean ("undir" is the mean undirected angle, which forgives a line
-pointing up the shoot); timings are the median of ``--repeat`` runs per shoot, then the
-median and 95th percentile over shoots. The last block checks the 3-view targets.
+pointing up the shoot); a shoot's time is the fastest of ``--repeat`` runs (the CPU is
+shared: the minimum drops the time slices lost to other processes), then the median
+and 95th percentile over shoots. The last block checks the 3-view targets.
 Scenes 0-17 were used to choose harvestd's defaults and 31-32 are in the tests; the
 default seeds are neither.
 """
@@ -160,7 +162,7 @@ def measure(clouds: list[ShootCloud], repeat: int, rows=ROWS) -> dict[str, dict]
                 t0 = time.perf_counter()
                 line = estimate(method, s.points, s.up, parts, **params)
                 times.append(time.perf_counter() - t0)
-            ms.append(1e3 * float(np.median(times)))
+            ms.append(1e3 * float(np.min(times)))
             ang.append(float(angle_error_deg(line.direction, s.direction)))
             undirected.append(float(angle_error_deg(line.direction, s.direction, directed=False)))
             dist.append(1e3 * float(line_distance(line.point, line.direction, s.D, s.direction)))
@@ -236,7 +238,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="100-105", help="scene seeds, e.g. 100-105 or 3,7,9")
     ap.add_argument("--views", type=int, default=3, choices=range(1, len(AZIMUTHS_DEG) + 1))
-    ap.add_argument("--repeat", type=int, default=3, help="timed runs per shoot and method")
+    ap.add_argument("--repeat", type=int, default=5, help="timed runs per shoot and method (fastest kept)")
     ap.add_argument("--readings", action="store_true", help="add rows for other readings of pso-wls")
     ap.add_argument("--worst", type=int, default=0, help="list the N shoots harvestd gets most wrong")
     ap.add_argument("--json", help="also write the figures to this file")
