@@ -120,12 +120,11 @@ def pose_range(profile: str) -> PoseRange:
 
 def mask_contours(mask: np.ndarray) -> list[np.ndarray]:
     """External contours of a boolean ``(H, W)`` mask, each ``(K, 2)`` int32 pixel
-    indices ``(u, v)`` of boundary pixels, largest area first (a contour of one or
-    two pixels has zero area and comes last)."""
+    indices ``(u, v)`` of boundary pixels, the piece with the most pixels first."""
     padded = np.pad(mask.astype(np.uint8), 1)  # contours never touch the image edge
     found, _ = cv2.findContours(padded, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(-1, -1))
     pieces = [c.reshape(-1, 2) for c in found]
-    return sorted(pieces, key=lambda c: (cv2.contourArea(c), len(c)), reverse=True)
+    return sorted(pieces, key=piece_area_px, reverse=True)
 
 
 def piece_area_px(contour: np.ndarray) -> float:
@@ -138,17 +137,26 @@ def piece_area_px(contour: np.ndarray) -> float:
 
 def join_pieces(pieces: Sequence[np.ndarray]) -> np.ndarray:
     """One polygon ``(K, 2)`` through ``pieces`` (each ``(Ki, 2)``, the first the main
-    one): each further piece is spliced in at the vertex of the polygon so far that is
-    nearest to it, walked round from its own nearest vertex and back. A rasterised
-    cut covers about ``max(|du|, |dv|) - 1`` pixels that are not the mask's, so a piece
-    smaller than its cut is left out (it would cost more IoU than it brings)."""
+    one), grown like a minimum spanning tree: the piece nearest to the polygon so far
+    is spliced in at the polygon's nearest vertex, walked round from its own nearest
+    vertex and back along a zero-width cut. A rasterised cut covers about
+    ``max(|du|, |dv|) - 1`` pixels that are not the mask's, so a piece smaller than its
+    cut is left out (it would cost more IoU than it brings)."""
     poly = np.asarray(pieces[0])
-    for piece in pieces[1:]:
-        d = np.abs(piece[:, None, :].astype(np.int64) - poly[None, :, :]).max(axis=-1)
-        j, m = np.unravel_index(int(np.argmin(d)), d.shape)
-        if d[j, m] - 1 >= piece_area_px(piece):
-            continue
-        loop = np.roll(piece, -int(j), axis=0)
+    rest = [np.asarray(p) for p in pieces[1:]]
+    areas = [piece_area_px(p) for p in rest]
+    while rest:
+        best = None  # (cut length, piece, vertex in piece, vertex in poly)
+        for k, piece in enumerate(rest):
+            d = np.abs(piece[:, None, :].astype(np.int64) - poly[None, :, :]).max(axis=-1)
+            j, m = np.unravel_index(int(np.argmin(d)), d.shape)
+            if d[j, m] - 1 < areas[k] and (best is None or d[j, m] < best[0]):
+                best = (int(d[j, m]), k, int(j), int(m))
+        if best is None:
+            break
+        _, k, j, m = best
+        loop = np.roll(rest.pop(k), -j, axis=0)
+        areas.pop(k)
         poly = np.concatenate([poly[: m + 1], loop, loop[:1], poly[m : m + 1], poly[m + 1 :]])
     return poly
 
