@@ -6,7 +6,7 @@ the pipeline itself only ever sees the validated object.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -38,6 +38,68 @@ class ColorSegmenterConfig(_Strict):
     morph_kernel_px: int = Field(3, ge=1, le=15)
 
 
+#: ``model: bundled`` names the model shipped in ``pipeline/models`` (docs/models.md)
+BUNDLED_MODEL = "bundled"
+
+
+class DetectorConfig(_Strict):
+    """An Ultralytics YOLO ONNX export (detection or segmentation; layout, classes and
+    input size read from the model). ``model`` is a path or ``bundled``."""
+
+    model: str = BUNDLED_MODEL
+    #: score threshold and NMS IoU, as Ultralytics' predict (conf 0.25, iou 0.7)
+    conf: float = Field(0.25, ge=0, le=1)
+    iou: float = Field(0.7, ge=0, le=1)
+    max_det: int = Field(300, ge=1)
+    #: input size for models with a dynamic input (fixed-size models use their own)
+    imgsz: int | tuple[int, int] | None = None
+    #: onnxruntime execution providers in order of preference: tensorrt, cuda, cpu
+    #: (unavailable ones are skipped with a warning; cpu is always the last resort)
+    providers: tuple[str, ...] = ("cpu",)
+    threads: int = Field(0, ge=0, description="intra-op threads (0: onnxruntime's default)")
+    #: rename model classes: model class name or index -> pipeline class name
+    class_map: dict[str, str] = Field(default_factory=dict)
+    #: keep only these classes (pipeline names, after class_map); None keeps all
+    classes: tuple[str, ...] | None = None
+    #: force the output layout instead of detecting it
+    layout: Literal["v8", "v5", "end2end"] | None = None
+
+
+class YoloSegmenterConfig(DetectorConfig):
+    """Instance segmentation with a YOLO-seg ONNX (default: the bundled model)."""
+
+    type: Literal["yolo"] = "yolo"
+
+
+class GrabCutSegmenterConfig(_Strict):
+    """Boxes from a detector, a mask per box from GrabCut seeded by box and depth (no weights)."""
+
+    type: Literal["grabcut"] = "grabcut"
+    detector: DetectorConfig = DetectorConfig()
+    iterations: int = Field(4, ge=1, le=20)
+    margin: float = Field(0.25, ge=0, le=2)
+    depth_band_m: float = Field(0.03, gt=0)
+    behind_m: float = Field(0.05, gt=0)
+    min_area_px: int = Field(4, ge=1)
+
+
+class SamSegmenterConfig(_Strict):
+    """Boxes from a detector, a mask per box from a SAM-style encoder + decoder ONNX pair."""
+
+    type: Literal["sam"] = "sam"
+    encoder: str
+    decoder: str
+    detector: DetectorConfig = DetectorConfig()
+    providers: tuple[str, ...] = ("cpu",)
+    threads: int = Field(0, ge=0)
+
+
+SegmenterConfig = Annotated[
+    ColorSegmenterConfig | YoloSegmenterConfig | GrabCutSegmenterConfig | SamSegmenterConfig,
+    Field(discriminator="type"),
+]
+
+
 class SORConfig(_Strict):
     """Statistical outlier removal (tea seed, Eq. 7)."""
 
@@ -47,7 +109,7 @@ class SORConfig(_Strict):
 
 class PipelineConfig(_Strict):
     profile: Literal["tea"] = "tea"
-    segmenter: ColorSegmenterConfig = ColorSegmenterConfig()
+    segmenter: SegmenterConfig = ColorSegmenterConfig()
     depth_range_m: tuple[float, float] = (0.07, 0.50)
     voxel_m: float = Field(0.001, ge=0, description="0 disables down-sampling")
     sor: SORConfig = SORConfig()

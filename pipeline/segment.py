@@ -5,16 +5,33 @@ than the mature canopy around them, so a colour window in HSV, restricted to pix
 with valid depth, finds shoot pixels; depth discontinuities then cut shoots that
 touch in the image apart, and connected components become instances. It needs no
 model file, so the service runs on a fresh install. Model-based segmenters (ONNX)
-sit beside it behind the same ``segment(color, depth_m)`` call.
+sit beside it behind the same ``segment(color, depth_m)`` call: ``yolo`` (a YOLO-seg
+export, by default the bundled model), and the box-prompted ``grabcut`` and ``sam``,
+which take boxes from a YOLO detector (any Ultralytics detection or segmentation
+export) and make a mask per box.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 
-from pipeline.config import ColorSegmenterConfig
+from pipeline.config import (
+    BUNDLED_MODEL,
+    ColorSegmenterConfig,
+    DetectorConfig,
+    GrabCutSegmenterConfig,
+    SamSegmenterConfig,
+    YoloSegmenterConfig,
+)
+from pipeline.grabcut import GrabCutParams, GrabCutSegmenter
 from pipeline.instances import Instance
+from pipeline.onnx_runtime import ModelError
+
+#: the model ``model: bundled`` loads (pipeline/models, package data; docs/models.md)
+BUNDLED_MODEL_PATH = Path(__file__).resolve().parent / "models" / "harvestd-seg-n.onnx"
 
 
 class ColorSegmenter:
@@ -75,8 +92,99 @@ class ColorSegmenter:
         return out
 
 
-def make_segmenter(config: ColorSegmenterConfig):
+def model_path(model: str) -> Path:
+    """The ONNX file a config's ``model`` names (``bundled``: the shipped model)."""
+    return BUNDLED_MODEL_PATH if model == BUNDLED_MODEL else Path(model).expanduser()
+
+
+class YoloDetector:
+    """A configured YOLO ONNX model: boxes, scores and pipeline class names (after
+    ``class_map`` and the ``classes`` filter), and masks when it is a seg model."""
+
+    def __init__(self, config: DetectorConfig, field: str = "pipeline.segmenter") -> None:
+        from pipeline.yolo import YoloModel, apply_class_map
+
+        self.config = config
+        path = model_path(config.model)
+        try:
+            self.model = YoloModel(
+                path, config.providers, config.imgsz, layout=config.layout, threads=config.threads
+            )
+        except ModelError as e:
+            raise ModelError(f"{field}.model: {e}") from e
+        self.names = apply_class_map(self.model.names, config.class_map)
+        self.model.names = self.names
+        keep = None
+        if config.classes is not None:
+            unknown = [c for c in config.classes if c not in self.names]
+            if unknown:
+                raise ModelError(
+                    f"{field}.classes: {unknown[0]!r} is not a class of {path.name} "
+                    f"(classes: {', '.join(self.names)})"
+                )
+            keep = [i for i, n in enumerate(self.names) if n in config.classes]
+        self.keep = keep
+
+    def detect(self, color: np.ndarray):
+        """:class:`pipeline.yolo.Detections` for an RGB image."""
+        c = self.config
+        return self.model(color, conf=c.conf, iou=c.iou, max_det=c.max_det, classes=self.keep)
+
+
+class YoloSegmenter:
+    """Instance masks from a YOLO-seg ONNX export (box-cropped)."""
+
+    def __init__(self, config: YoloSegmenterConfig | None = None) -> None:
+        self.config = config or YoloSegmenterConfig()
+        self.detector = YoloDetector(self.config)
+        if self.detector.model.task != "segment":
+            raise ModelError(
+                f"pipeline.segmenter.model: {self.detector.model.path.name} is a detection model "
+                "(no prototype output); use segmenter type grabcut or sam with detector.model pointing at it"
+            )
+
+    def segment(self, color: np.ndarray, depth_m: np.ndarray | None = None) -> list[Instance]:
+        return self.detector.detect(color).instances()
+
+
+class BoxPromptSegmenter:
+    """Boxes from a YOLO detector, one mask per box from GrabCut or SAM."""
+
+    def __init__(self, config: GrabCutSegmenterConfig | SamSegmenterConfig) -> None:
+        self.config = config
+        self.detector = YoloDetector(config.detector, "pipeline.segmenter.detector")
+        if isinstance(config, SamSegmenterConfig):
+            from pipeline.sam import SamModel
+
+            self.sam: SamModel | None = SamModel(
+                model_path(config.encoder), model_path(config.decoder), config.providers, config.threads
+            )
+            self.grabcut = None
+        else:
+            self.sam = None
+            p = GrabCutParams(
+                iterations=config.iterations,
+                margin=config.margin,
+                depth_band_m=config.depth_band_m,
+                behind_m=config.behind_m,
+            )
+            self.grabcut = GrabCutSegmenter(p, config.min_area_px)
+
+    def segment(self, color: np.ndarray, depth_m: np.ndarray | None = None) -> list[Instance]:
+        det = self.detector.detect(color)
+        names = [det.names[int(c)] for c in det.class_ids]
+        if self.sam is not None:
+            return self.sam.segment(color, det.boxes, names, det.scores)
+        assert self.grabcut is not None
+        return self.grabcut.segment_boxes(color, depth_m, det.boxes, names, det.scores)
+
+
+def make_segmenter(config):
     """The segmenter a ``pipeline.segmenter`` config section names."""
     if config.type == "color":
         return ColorSegmenter(config)
+    if config.type == "yolo":
+        return YoloSegmenter(config)
+    if config.type in ("grabcut", "sam"):
+        return BoxPromptSegmenter(config)
     raise ValueError(f"pipeline.segmenter.type: unknown segmenter {config.type!r}")

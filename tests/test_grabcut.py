@@ -1,0 +1,71 @@
+"""GrabCut box-prompt fallback: a synthetic flower on a textured bench, and simulated
+flowers against the simulator's ground truth (boxes from the ground-truth masks)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.grabcut import GrabCutSegmenter, grabcut_box
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def test_a_disc_in_front_of_a_textured_background_is_cut_out_with_depth_and_without():
+    rng = np.random.default_rng(0)
+    H, W = 120, 160
+    yy, xx = np.mgrid[:H, :W]
+    disc = (xx - 80) ** 2 + (yy - 60) ** 2 < 30**2
+    color = rng.integers(20, 110, (H, W, 3)).astype(np.uint8)  # dark green-brown clutter
+    color[..., 1] = np.clip(color[..., 1].astype(int) + 40, 0, 255)
+    color[disc] = (230, 160, 30) + rng.integers(-15, 15, (disc.sum(), 3))
+    depth = np.where(disc, 0.25, 0.32).astype(np.float32)
+    depth[rng.random((H, W)) < 0.05] = np.nan  # holes
+    box = (47.0, 27.0, 113.0, 93.0)
+    for d in (depth, None):
+        (x0, y0, x1, y1), m = grabcut_box(color, d, box)
+        full = np.zeros((H, W), bool)
+        full[y0:y1, x0:x1] = m
+        assert iou(full, disc) > 0.9
+
+
+def test_instances_are_cropped_to_their_own_mask_and_empty_ones_dropped():
+    color = np.zeros((60, 60, 3), np.uint8)
+    color[20:40, 20:40] = 255
+    seg = GrabCutSegmenter()
+    inst = seg.segment_boxes(color, None, np.array([[15.0, 15, 45, 45], [1, 1, 2, 2]]), ["a", "b"], np.ones(2))
+    assert [i.class_name for i in inst] == ["a"]
+    x0, y0, x1, y1 = inst[0].box
+    assert abs(x0 - 20) <= 1 and abs(x1 - 40) <= 1 and abs(y0 - 20) <= 1 and abs(y1 - 40) <= 1
+
+
+def _flowers_available() -> bool:
+    from sim_drivers.camera import scene_profiles
+
+    return "flower" in scene_profiles()
+
+
+@pytest.mark.skipif(not _flowers_available(), reason="the flower scene profile is not registered yet")
+def test_simulated_flowers_are_segmented_with_mean_iou_above_0_8():
+    from sim_drivers.camera import SimCamera
+
+    ious = []
+    for seed in (0, 1):
+        cam = SimCamera(name="grabcut-test", profile="flower", seed=seed, realtime=False)
+        frame, truth = cam.frame_at(0), cam.ground_truth(0)
+        depth = frame.depth_m()
+        for t in truth.labelled():
+            mask = truth.instance_ids == t.instance_id
+            if mask.sum() < 150:
+                continue
+            vs, us = np.nonzero(mask)
+            box = (us.min() - 2.0, vs.min() - 2.0, us.max() + 3.0, vs.max() + 3.0)  # a detector's box
+            (x0, y0, x1, y1), m = grabcut_box(frame.color, depth, box)
+            full = np.zeros(mask.shape, bool)
+            full[y0:y1, x0:x1] = m
+            ious.append(iou(full, mask))
+    print(f"grabcut on {len(ious)} simulated flowers: mean IoU {np.mean(ious):.3f}, min {np.min(ious):.3f}")
+    assert len(ious) >= 5
+    assert np.mean(ious) >= 0.8
