@@ -357,7 +357,7 @@ def shoot_graph(
     edge_factor: float = 2.5,
     min_fragment: int = 6,
     link_max_m: float = 0.04,
-) -> tuple[np.ndarray, csr_matrix, float]:
+) -> tuple[np.ndarray, csr_matrix, float, np.ndarray]:
     """The neighbourhood graph of a shoot cloud, cleaned of sparse points and connected.
 
     One k-d tree query gives every point's ``neighbors`` nearest. The cloud's spacing
@@ -370,8 +370,9 @@ def shoot_graph(
     most ``link_max_m`` (smaller pieces are dropped: a few surviving stray points are
     the likeliest of them).
 
-    Returns ``(used, graph, s)``: indices ``(M,)`` into ``points`` of the nodes, the
-    symmetric ``(M, M)`` sparse graph of edge lengths in metres (connected), and ``s``.
+    Returns ``(used, graph, s, piece)``: indices ``(M,)`` into ``points`` of the
+    nodes, the symmetric ``(M, M)`` sparse graph of edge lengths in metres (connected),
+    ``s``, and ``(M,)`` the number of nodes of the piece each node came from.
     """
     n = len(points)
     k = min(neighbors, n - 1)
@@ -396,10 +397,9 @@ def shoot_graph(
     graph = csr_matrix((vals, (rows, cols)), shape=(m, m))
     n_comp, comp = connected_components(graph, directed=False)
     keep = np.ones(m, dtype=bool)
+    sizes = np.bincount(comp)
     if n_comp > 1:
-        sizes = np.bincount(comp)
-        main = int(np.argmax(sizes))
-        in_main = comp == main
+        in_main = comp == int(np.argmax(sizes))
         frag = np.flatnonzero(~in_main & (sizes[comp] >= min_fragment))
         keep = in_main.copy()
         if len(frag):
@@ -419,7 +419,19 @@ def shoot_graph(
     sel = np.flatnonzero(keep)
     if len(sel) < m:
         graph = graph[sel][:, sel]
-    return kept[sel], graph.tocsr(), spacing
+    return kept[sel], graph.tocsr(), spacing, sizes[comp[sel]]
+
+
+def _apices(graph: csr_matrix, s: int) -> tuple[int, np.ndarray, int, np.ndarray, int, np.ndarray]:
+    """From node ``s`` (C): ``(s, g_C, T1, g_1, T2, branch)``, the geodesic distances
+    from C and from the first apex ``T1``, and the second apex ``T2`` maximising the
+    branch excess ``g_C + g_1 - g_C(T1)`` (see :func:`fit_harvestd`)."""
+    g_c = dijkstra(graph, indices=s)
+    g_c[~np.isfinite(g_c)] = -1.0  # the graph is connected; this only guards argmax
+    t1 = int(np.argmax(g_c))
+    g_1 = dijkstra(graph, indices=t1)
+    branch = np.where(np.isfinite(g_1) & (g_c >= 0), g_c + g_1 - g_c[t1], -1.0)
+    return s, g_c, t1, g_1, int(np.argmax(branch)), branch
 
 
 def fit_harvestd(
@@ -475,24 +487,26 @@ def fit_harvestd(
         hidden_stem_m, min_stem_points, min_bud_points: the hidden-stem rule (5).
     """
     pts, u, lab = _check(points, up, parts, 10)
-    used, graph, spacing = shoot_graph(
+    used, graph, spacing, _ = shoot_graph(
         pts, neighbors, density_k, density_factor, edge_factor, min_fragment, link_max_m
     )
     q = pts[used]
-    s = int(np.argmin(q @ u))
-    g_c = dijkstra(graph, indices=s)
-    g_c[~np.isfinite(g_c)] = -1.0  # the graph is connected; this only guards argmax
-    t1 = int(np.argmax(g_c))
-    g_1 = dijkstra(graph, indices=t1)
-    branch = np.where(np.isfinite(g_1) & (g_c >= 0), g_c + g_1 - g_c[t1], -1.0)
-    t2 = int(np.argmax(branch))
-    info: dict = {"n_used": int(len(used)), "spacing_m": spacing, "stem_hidden": False, "one_apex": False}
+    h = q @ u
+    s = int(np.argmin(h))
+    info: dict = {
+        "n_used": int(len(used)),
+        "spacing_m": spacing,
+        "stem_hidden": False,
+        "one_apex": False,
+    }
+    s, g_c, t1, g_1, t2, branch = _apices(graph, s)
     if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
         t2 = t1
         info["one_apex"] = True
     apex1, apex2, stem = q[t1], q[t2], q[s]
+    near_c = (g_c >= 0) & (g_c <= c_radius_m)
     if c_radius_m > 0:
-        stem = q[(g_c >= 0) & (g_c <= c_radius_m)].mean(axis=0)
+        stem = q[near_c].mean(axis=0)
     if apex_radius_m > 0:
         apex1 = q[(g_1 >= 0) & (g_1 <= apex_radius_m)].mean(axis=0)
         apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= apex_radius_m].mean(axis=0)
