@@ -6,10 +6,16 @@ All meshes are merged into one Open3D geometry, built once per scene, with looku
 tables per triangle: its mesh, instance and part, and the colour of each of its
 corners seen from either side, with the scene's occlusion (darkening inside a
 canopy) baked in. Shading is Gouraud: a corner's colour is Lambert light on its
-vertex normal plus a Blinn-Phong highlight for the view of the current camera pose
-(so the corner table is rebuilt when the camera moves), and a pixel blends its
-triangle's three corners with the hit's barycentric coordinates. A pixel thus costs
-one cast, one table gather and one blend.
+vertex normal plus a Blinn-Phong highlight for the view of the current camera pose,
+and a pixel blends its triangle's three corners with the hit's barycentric
+coordinates. A pixel thus costs one cast, one table gather and one blend.
+
+What depends on the camera pose is built once per pose and kept for the last few
+(:class:`_View`): the rays (one outer sum of a per-row and a per-column vector, since
+``R (u, v, 1) = (u R_x + R_z) + v R_y``), the side of every triangle the camera is on
+(one dot product per triangle instead of one per pixel), and, on the first render from
+the pose, the corner colour table for the sides seen, with highlights evaluated only on
+the glossy corners of the triangles that render hit (about a third of them).
 
 Rays are built here rather than with Open3D's ``create_rays_pinhole``, which puts
 pixel centres at ``u + 0.5``; the project's convention (``drivers.types``) has the
@@ -20,6 +26,7 @@ top-left pixel's centre at (0, 0). Ray directions have camera-frame z = 1, so
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,30 +64,41 @@ class RenderBuffers:
     T_world_camera: np.ndarray
 
 
-@dataclass(frozen=True)
+#: how many camera poses a renderer keeps the rays and colour tables of
+VIEW_CACHE = 2
+
+
+@dataclass
 class _View:
     """What a renderer keeps of one camera pose: the ``(H, W, 6)`` float32 rays (origin,
-    direction with camera z = 1), the directions again as a contiguous ``(H*W, 3)``, and
-    the corner colours of every triangle for that view as ``(2M + 2, 3, 3)`` rows
+    direction with camera z = 1), ``behind`` ``(M + 1,)`` intp (1 where the camera sees a
+    triangle's back; the last entry, "no hit", 0), and, once rendered, the corner colours
+    of every triangle seen from that side as ``(M + 1, 3, 3)`` rows
     ``(c0, c1 - c0, c2 - c0)`` of RGB, so that a hit at barycentric ``(u, v)`` is
-    ``c0 + u (c1 - c0) + v (c2 - c0)`` (rows ``2t``/``2t + 1``: triangle ``t`` seen from
-    the side its normal points to / from behind; the last two rows: no hit)."""
+    ``c0 + u (c1 - c0) + v (c2 - c0)`` (the last row: no hit)."""
 
-    key: tuple[Intrinsics, bytes]
+    eye: np.ndarray
     rays: np.ndarray
-    directions: np.ndarray
-    corner_rgb: np.ndarray
+    behind: np.ndarray
+    corner_rgb: np.ndarray | None = None
 
 
-def pixel_grid(intrinsics: Intrinsics) -> np.ndarray:
-    """``(H*W, 3)`` float32 camera-frame ray directions ``((u - cx) / fx, (v - cy) / fy, 1)``
-    through every pixel centre ``(u, v)``, row-major."""
-    u = ((np.arange(intrinsics.width) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
-    v = ((np.arange(intrinsics.height) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
-    grid = np.ones((intrinsics.height * intrinsics.width, 3), dtype=np.float32)
-    grid[:, 0] = np.tile(u, intrinsics.height)
-    grid[:, 1] = np.repeat(v, intrinsics.width)
-    return grid
+def camera_rays(intrinsics: Intrinsics, T_world_camera: np.ndarray) -> np.ndarray:
+    """``(H, W, 6)`` float32 world rays ``(origin, direction)`` through every pixel
+    centre, directions ``R (u', v', 1)`` with ``u' = (u - cx) / fx``, ``v' = (v - cy) / fy``
+    (camera-frame z = 1, so a hit's ``t`` is its z-depth). The direction is separable,
+    ``(u' R_x + R_z) + v' R_y``: one broadcast sum of a ``(W, 3)`` and a ``(H, 3)`` table."""
+    T = np.asarray(T_world_camera, dtype=np.float64)
+    R = T[:3, :3]
+    u = (np.arange(intrinsics.width) - intrinsics.cx) / intrinsics.fx
+    v = (np.arange(intrinsics.height) - intrinsics.cy) / intrinsics.fy
+    # (origin, v R_y) per row plus (0, u R_x + R_z) per column: one contiguous broadcast
+    per_row = np.empty((intrinsics.height, 6), dtype=np.float32)
+    per_row[:, :3] = T[:3, 3]
+    per_row[:, 3:] = v[:, None] * R[:, 1]
+    per_column = np.zeros((intrinsics.width, 6), dtype=np.float32)
+    per_column[:, 3:] = u[:, None] * R[:, 0] + R[:, 2]
+    return per_row[:, None, :] + per_column[None, :, :]
 
 
 def diffuse_light(normals_facing: np.ndarray, light_dir: np.ndarray, translucency: np.ndarray) -> np.ndarray:
@@ -158,22 +176,32 @@ class Renderer:
         light = scene.light_dir
         diffuse = diffuse_light(side_normals, light, np.repeat(mat[:, 5], 6))
         rgb = 255.0 * mat[:, None, None, :3] * diffuse.reshape(-1, 2, 3, 1)  # (M, 2, corner, channel)
-        self._diffuse_rgb = np.concatenate([rgb.reshape(-1, 3, 3), np.zeros((2, 3, 3))]).astype(np.float32)
+        # (M + 1, 2 sides, 3 corners, RGB); the last row: no hit
+        self._diffuse_rgb = np.concatenate([rgb, np.zeros((1, 2, 3, 3))]).astype(np.float32)
         # the corners whose highlight can show (lit, and able to reach half an 8-bit level),
-        # kept contiguous since every new camera pose evaluates them
+        # kept contiguous since every new camera pose evaluates those of the sides it sees
         specular = np.repeat(mat[:, 3], 6)
         glossy = np.flatnonzero((specular * 255.0 >= 0.5) & ((side_normals @ light) > 0))
-        self._glossy = glossy
+        self._glossy_tri = (glossy // 6).astype(np.intp)
+        self._glossy_side = ((glossy // 3) % 2).astype(bool)
+        self._glossy_slot = (3 * self._glossy_tri + glossy % 3).astype(
+            np.intp
+        )  # corner in a (M + 1, 3) table
         self._glossy_points = np.repeat(corners[:, None], 2, axis=1).reshape(-1, 3)[glossy].astype(np.float32)
         self._glossy_normals = side_normals[glossy].astype(np.float32)
         self._glossy_specular = specular[glossy].astype(np.float32)
         self._glossy_shininess = np.repeat(mat[:, 4], 6)[glossy].astype(np.float32)
-        self._glossy_diffuse = self._diffuse_rgb.reshape(-1, 3)[glossy]
-        self._pixels: dict[Intrinsics, np.ndarray] = {}
+        self._glossy_diffuse = self._diffuse_rgb[:-1].reshape(-1, 3)[glossy]
+        # the plane of every triangle (as Open3D casts it: float32 corners): a camera at
+        # ``eye`` sees its back when n . (v0 - eye) > 0
+        v32 = self._vertices.astype(np.float64)[self._triangles]
+        self._face_n = np.cross(v32[:, 1] - v32[:, 0], v32[:, 2] - v32[:, 0])
+        self._face_d = np.einsum("ij,ij->i", self._face_n, v32[:, 0])
+        self._rows = np.arange(len(self._triangles) + 1)
 
         self._rc = self._raycasting_scene(self._triangles)
         self._part_scenes: dict[int, tuple[o3d.t.geometry.RaycastingScene, np.ndarray, np.ndarray]] = {}
-        self._view: _View | None = None
+        self._views: OrderedDict[tuple[Intrinsics, bytes], _View] = OrderedDict()
         self._lock = threading.RLock()
 
     @property
@@ -186,38 +214,49 @@ class Renderer:
         return rc
 
     def _view_of(self, intrinsics: Intrinsics, T_world_camera: np.ndarray) -> _View:
-        """Rays and corner colours of a camera pose; the last one is kept, so a static
-        camera builds them once."""
+        """Rays and triangle sides of a camera pose; the last :data:`VIEW_CACHE` poses
+        are kept, so a static camera builds them once."""
         T = np.asarray(T_world_camera, dtype=np.float64)
         key = (intrinsics, T.tobytes())
         with self._lock:
-            if self._view is not None and self._view.key == key:
-                return self._view
-            pixels = self._pixels.get(intrinsics)
-            if pixels is None:
-                pixels = self._pixels[intrinsics] = pixel_grid(intrinsics)
-            # direction R (u, v, 1); einsum, not matmul: BLAS's worker threads keep spinning
-            # after a call and slow the cast that follows on a small machine
-            directions = np.einsum("nk,jk->nj", pixels, T[:3, :3].astype(np.float32))
-            rays = np.empty((len(directions), 6), dtype=np.float32)
-            rays[:, :3] = T[:3, 3]
-            rays[:, 3:] = directions
-            rays = rays.reshape(intrinsics.height, intrinsics.width, 6)
-            to_camera = T[:3, 3].astype(np.float32) - self._glossy_points
-            to_camera *= (1.0 / np.sqrt(np.einsum("ij,ij->i", to_camera, to_camera)))[:, None]
-            glint = highlight(
-                self._glossy_normals,
-                to_camera,
-                self.scene.light_dir.astype(np.float32),
-                self._glossy_specular,
-                self._glossy_shininess,
-            )
-            corner_rgb = self._diffuse_rgb.copy()
-            # corner k of table row r is corner 3 * r + k
-            corner_rgb.reshape(-1, 3)[self._glossy] = self._glossy_diffuse + glint[:, None]
-            corner_rgb[:, 1:] -= corner_rgb[:, :1]
-            self._view = _View(key, rays, directions, corner_rgb)
-            return self._view
+            view = self._views.get(key)
+            if view is not None:
+                self._views.move_to_end(key)
+                return view
+            eye = T[:3, 3].copy()
+            behind = np.zeros(len(self._rows), dtype=np.intp)
+            behind[:-1] = self._face_d - self._face_n @ eye > 0
+            view = _View(eye, camera_rays(intrinsics, T), behind)
+            self._views[key] = view
+            while len(self._views) > VIEW_CACHE:
+                self._views.popitem(last=False)
+            return view
+
+    def _corner_table(self, view: _View, prim: np.ndarray) -> np.ndarray:
+        """The view's ``(M + 1, 3, 3)`` corner colour table (see :class:`_View`), with
+        highlights on the glossy corners of the triangles in ``prim`` (the render's hits)."""
+        corner_rgb = self._diffuse_rgb[self._rows, view.behind]  # (M + 1, 3, 3)
+        hit = np.zeros(len(self._rows), dtype=bool)
+        hit[prim] = True
+        tri = self._glossy_tri
+        seen = np.flatnonzero(hit[tri] & (self._glossy_side == view.behind[tri].astype(bool)))
+        to_camera = view.eye.astype(np.float32) - self._glossy_points[seen]
+        to_camera *= (1.0 / np.sqrt(np.einsum("ij,ij->i", to_camera, to_camera)))[:, None]
+        glint = highlight(
+            self._glossy_normals[seen],
+            to_camera,
+            self.scene.light_dir.astype(np.float32),
+            self._glossy_specular[seen],
+            self._glossy_shininess[seen],
+        )
+        corner_rgb.reshape(-1, 3)[self._glossy_slot[seen]] = self._glossy_diffuse[seen] + glint[:, None]
+        corner_rgb[:, 1:] -= corner_rgb[:, :1]
+        return corner_rgb
+
+    def prepare(self, intrinsics: Intrinsics, T_world_camera: np.ndarray) -> None:
+        """Build (or find) what a render from this pose needs besides the cast: its rays
+        and the side of every triangle it sees (the colour table follows the first cast)."""
+        self._view_of(intrinsics, T_world_camera)
 
     def _cast(self, rc: o3d.t.geometry.RaycastingScene, rays: np.ndarray) -> dict[str, np.ndarray]:
         with self._lock:
@@ -236,9 +275,10 @@ class Renderer:
         h, w = intrinsics.height, intrinsics.width
         # a miss (INVALID_ID) becomes the "no hit" row of every table
         prim = np.minimum(hit["primitive_ids"].reshape(-1), self.n_triangles).astype(np.intp)
-        # the side of the surface seen (Open3D's primitive normal is the face normal)
-        behind = np.einsum("ij,ij->i", hit["primitive_normals"].reshape(-1, 3), view.directions) > 0
-        corners = np.take(view.corner_rgb, 2 * prim + behind, axis=0)
+        with self._lock:
+            if view.corner_rgb is None:  # the same pose always hits the same triangles
+                view.corner_rgb = self._corner_table(view, prim)
+        corners = np.take(view.corner_rgb, prim, axis=0)
         rgb = np.einsum("nkc,nk->nc", corners[:, 1:], hit["primitive_uvs"].reshape(-1, 2))
         rgb += corners[:, 0]
         return RenderBuffers(
