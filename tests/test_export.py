@@ -10,6 +10,7 @@ file loads in faster-coco-eval and scores the ground truth against itself at mAP
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import subprocess
@@ -57,6 +58,7 @@ def index_of(path: Path) -> int:
     return int(path.stem)
 
 
+@functools.cache
 def truth_of(index: int):
     """The camera the exporter used for image ``index``, rebuilt here, and its truth."""
     cam = SimCamera(**camera_kwargs_for("tea", SEED, index, SMALL))
@@ -285,19 +287,40 @@ def test_sim_snapshot_writes_colour_depth_and_overlay_side_by_side(harvestd_exe,
     np.testing.assert_array_equal(image[:, :424, ::-1], cam.frame_at(0).color)
 
 
-@pytest.mark.parametrize(
-    ("args", "fragment"),
-    [
-        (["--profile", "rice"], "--profile: unknown profile 'rice' (available: "),
-        (["--profile", "tea", "--split", "0.9,0.2,0.1"], "--split"),
-    ],
-)
-def test_sim_export_with_a_bad_argument_exits_2_with_one_line(harvestd_exe, tmp_path, args, fragment):
+def test_sim_export_with_a_bad_profile_exits_2_with_one_line(harvestd_exe, tmp_path):
     out = tmp_path / "ds"
-    cmd = [harvestd_exe, "sim", "export", *args, "--n", "2", "--out", str(out)]
+    cmd = [harvestd_exe, "sim", "export", "--profile", "rice", "--n", "2", "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("harvestd: config error: "), proc.stderr
-    assert fragment in lines[0]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("harvestd: config error: --profile: unknown profile 'rice' (available: tea")
+    assert lines[0].endswith(", all)")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["--split", "0.9,0.2,0.1"], "harvestd: config error: --split: the fractions must sum to 1"),
+        (["--split", "0.9,0.1"], "harvestd: config error: --split: expected three numbers"),
+        (["--n", "0"], "harvestd: config error: --n: must be at least 1"),
+        (["--width", "424"], "harvestd: config error: --width: give --width and --height together"),
+        (["--width", "400", "--height", "300"], "harvestd: config error: --width: d405 has no 400x300 mode"),
+        (["--sensor", "kinect"], "harvestd: config error: --sensor: unknown sensor model 'kinect'"),
+        (["--n", "two"], "harvestd sim export: error: argument --n: invalid int value: 'two'"),
+    ],
+)
+def test_sim_export_argument_errors_are_one_line_and_exit_2(tmp_path, capsys, args, fragment):
+    from service.cli import main
+
+    out = tmp_path / "ds"
+    argv = ["sim", "export", "--profile", "tea", "--n", "2", "--out", str(out), *args]
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own errors exit from inside parse_args
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and err.startswith(fragment), err
     assert not out.exists()
