@@ -446,7 +446,7 @@ def fit_harvestd(
     min_fragment: int = 6,
     link_max_m: float = 0.04,
     hidden_stem_m: float = 0.022,
-    min_stem_points: int = 5,
+    min_stem_points: int = 10,
     min_bud_points: int = 5,
     min_branch_m: float = 0.005,
     c_radius_m: float = 0.003,
@@ -468,11 +468,12 @@ def fit_harvestd(
     4. Each keypoint is the mean of the nodes near its extreme node (C: within
        ``c_radius_m`` along the graph; an apex: within ``apex_radius_m``), which
        takes out the surface noise and the radius of the stem at its foot.
-    5. With ``parts`` (``(N,)``, 1 stem, 2 bud, 3 leaf): fewer than ``min_stem_points``
-       stem nodes but at least ``min_bud_points`` bud nodes means the stem is hidden
-       and the lowest node is the bud's or leaf's foot; C is then put
-       ``hidden_stem_m`` below the bud's base along the bud's axis (the stem continues
-       the bud). The labels also tell A from B.
+    5. With ``parts`` (``(N,)``, 1 stem, 2 bud, 3 leaf): C is the lowest *stem* node
+       when there are at least ``min_stem_points`` (a drooping leaf apex can be lower
+       than the stem's foot). Fewer stem nodes but at least ``min_bud_points`` bud
+       nodes means the stem is hidden and the lowest node is the bud's or leaf's foot;
+       C is then put ``hidden_stem_m`` below the bud's base along the bud's axis (the
+       stem continues the bud). The labels also tell A from B.
     6. D = (A + B + C) / 3; the direction is D->C.
 
     Args:
@@ -484,7 +485,7 @@ def fit_harvestd(
         min_branch_m: shortest second branch (3).
         c_radius_m, apex_radius_m: keypoint averaging radii (4), metres; 0 takes the
             extreme nodes themselves.
-        hidden_stem_m, min_stem_points, min_bud_points: the hidden-stem rule (5).
+        hidden_stem_m, min_stem_points, min_bud_points: the rules of the labels (5).
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -493,6 +494,10 @@ def fit_harvestd(
     q = pts[used]
     h = q @ u
     s = int(np.argmin(h))
+    if lab is not None:  # labels say where the stem is: C is its lowest node, not a drooping leaf's
+        stem_nodes = np.flatnonzero(lab[used] == STEM)
+        if len(stem_nodes) >= min_stem_points:
+            s = int(stem_nodes[np.argmin(h[stem_nodes])])
     info: dict = {
         "n_used": int(len(used)),
         "spacing_m": spacing,

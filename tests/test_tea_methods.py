@@ -263,6 +263,14 @@ def test_a_hidden_stem_is_placed_below_the_bud_when_parts_say_it_is_hidden():
     assert angle_error_deg(told.direction, d) < 0.5 * angle_error_deg(blind.direction, d)
 
 
+def test_with_parts_a_leaf_hanging_below_the_stems_foot_is_not_taken_for_c():
+    pts, parts, A, B, C = shoot(np.random.default_rng(12), tilt_deg=0.0, splay_deg=140.0)
+    assert A[2] < C[2] - 0.003  # the leaf apex is the lowest point of this shoot
+    told = estimate("harvestd", pts, UP, parts)
+    assert np.linalg.norm(told.stem_point - C) < 3e-3
+    assert angle_error_deg(told.direction, pose_line_truth(A, B, C)[1]) < 3.0
+
+
 def test_harvestd_ignores_flying_pixels_below_the_stem():
     """A streak of sparse points under the shoot (depth mixed between the stem's edge
     and the canopy behind it) must not become C."""
