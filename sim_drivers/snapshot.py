@@ -1,6 +1,7 @@
 """A side-by-side picture of one simulated frame: colour | depth colour map | ground
-truth overlay (instance masks tinted by class, boxes, keypoints A, B, C, D and the
-pose line D->C). For a person to look at the simulator's output; it will back
+truth overlay (instance masks tinted by class, boxes; tea: keypoints A, B, C, D and the
+pose line D->C; corn: each leaf's segments tinted apart, their grasp points and
+rolling angles). For a person to look at the simulator's output; it will back
 ``harvestd sim snapshot``.
 """
 
@@ -18,6 +19,11 @@ from sim_drivers.scene import FrameTruth
 #: overlay colours (RGB) per class and per keypoint
 CLASS_RGB = {"tea_Y": (255, 60, 200), "tea_I": (40, 160, 255), "tea_V": (255, 140, 0), None: (150, 150, 150)}
 KEYPOINT_RGB = {"A": (255, 40, 40), "B": (255, 255, 0), "C": (0, 120, 255), "D": (255, 255, 255)}
+#: corn: tint per leaf segment (0, 1, 2 from the collar out), and of a twist between two
+SEGMENT_RGB = ((255, 60, 200), (40, 200, 255), (255, 170, 0))
+TWIST_RGB = (200, 200, 200)
+#: corn: rolling angles are written next to this many of the most visible leaves
+CORN_LABELS = 12
 
 
 def depth_colormap(frame: RGBDFrame, min_m: float | None = None, max_m: float | None = None) -> np.ndarray:
@@ -47,8 +53,15 @@ def overlay(frame: RGBDFrame, truth: FrameTruth) -> np.ndarray:
         mask = truth.instance_ids == t.instance_id
         tint[mask] = CLASS_RGB.get(t.class_name, CLASS_RGB[None])
         labelled |= mask
+    segment_ids = getattr(truth, "segment_ids", None)
+    if segment_ids is not None:  # corn: segments apart, twists grey
+        table = np.array([*SEGMENT_RGB, TWIST_RGB], np.uint8)
+        tint[labelled] = table[segment_ids[labelled]]
     img[labelled] = (0.45 * img[labelled] + 0.55 * tint[labelled]).astype(np.uint8)
     bgr = np.ascontiguousarray(img[..., ::-1])
+    if segment_ids is not None:
+        _draw_corn(bgr, truth)
+        return bgr[..., ::-1].copy()
     for t in truth.targets:
         if t.box_xyxy is None:
             continue
@@ -73,6 +86,29 @@ def overlay(frame: RGBDFrame, truth: FrameTruth) -> np.ndarray:
         for name, p in pt.items():
             cv2.circle(bgr, p, 2, KEYPOINT_RGB[name][::-1], -1, cv2.LINE_AA)
     return bgr[..., ::-1].copy()
+
+
+def _draw_corn(bgr: np.ndarray, truth: FrameTruth) -> None:
+    """On a BGR image: for the ``CORN_LABELS`` most visible leaves, their box, their
+    rolling angles (degrees, collar to tip) and the grasp points that are in sight
+    (the surface seen at the point's pixel is within 5 mm of it)."""
+    labelled = [t for t in truth.targets if t.class_name and t.box_xyxy is not None]
+    h, w = truth.depth_m.shape
+    for t in sorted(labelled, key=lambda t: -t.visible_px)[:CORN_LABELS]:
+        x0, y0, x1, y1 = t.box_xyxy
+        cv2.rectangle(bgr, (x0, y0), (x1 - 1, y1 - 1), (235, 235, 235), 1)
+        for seg in t.segments:
+            u, v = np.rint(seg.grasp_uv).astype(int) if np.all(np.isfinite(seg.grasp_uv)) else (-1, -1)
+            if not (0 <= u < w and 0 <= v < h) or not abs(truth.depth_m[v, u] - seg.grasp_camera[2]) < 0.005:
+                continue
+            cv2.circle(bgr, (int(u), int(v)), 5, (255, 255, 255), -1, cv2.LINE_AA)
+            cv2.circle(bgr, (int(u), int(v)), 3, SEGMENT_RGB[seg.index][::-1], -1, cv2.LINE_AA)
+        text = f"{t.instance_id}: " + "/".join(f"{s.rolling_angle_deg:.0f}" for s in t.segments)
+        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.42, 1)
+        cv2.rectangle(bgr, (x0, y0), (x0 + tw + 4, y0 + th + 6), (30, 30, 30), -1)
+        cv2.putText(
+            bgr, text, (x0 + 2, y0 + th + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA
+        )
 
 
 def snapshot_image(frame: RGBDFrame, truth: FrameTruth) -> np.ndarray:
