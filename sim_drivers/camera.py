@@ -119,7 +119,8 @@ class SimCamera(RGBDCamera):
     Counters: :attr:`fault_counts` (see :mod:`sim_drivers.faults`) and
     :attr:`stream_counts` (``generated``: sequence numbers the stream went through,
     ``delivered``: frames ``read()`` returned, ``overrun``: realtime frames nobody read
-    in time). Always ``generated == delivered + frames_taken_by_faults + overrun``.
+    in time, ``ended``: reads refused after the last of ``n_frames``). Always
+    ``generated == delivered + frames_taken_by_faults + overrun``.
     """
 
     type_name = "sim"
@@ -215,6 +216,7 @@ class SimCamera(RGBDCamera):
         self._stall_until = 0.0  # monotonic time a stalled device delivers again
         self._delivered = 0
         self._overrun = 0
+        self._ended = 0
 
     # ------------------------------------------------------------------ scene
 
@@ -266,8 +268,14 @@ class SimCamera(RGBDCamera):
 
     @property
     def stream_counts(self) -> dict[str, int]:
-        """``generated`` (= next seq), ``delivered`` and ``overrun`` frames of ``read()``."""
-        return {"generated": self._next_seq, "delivered": self._delivered, "overrun": self._overrun}
+        """``generated`` (= next seq), ``delivered``, ``overrun`` frames of ``read()``, and
+        ``ended``: reads that raised "end of simulated sequence"."""
+        return {
+            "generated": self._next_seq,
+            "delivered": self._delivered,
+            "overrun": self._overrun,
+            "ended": self._ended,
+        }
 
     # ------------------------------------------------------------------ device
 
@@ -339,6 +347,7 @@ class SimCamera(RGBDCamera):
                     time.sleep(max(deadline - now, 0.0))
                     raise FrameTimeout(f"{self.name}: no frame within {timeout_s} s (fps {self.fps})")
             if self.n_frames is not None and seq >= self.n_frames:
+                self._ended += 1
                 raise DeviceDisconnected(f"{self.name}: end of simulated sequence ({self.n_frames} frames)")
             kind = "disconnect" if faults.disconnect_due(seq) else faults.stream_fault(seq)
             if kind == "disconnect":
