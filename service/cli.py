@@ -1,4 +1,4 @@
-"""The ``harvestd`` command line: ``run``, ``arm``, ``demo``, ``echo`` and ``sim``.
+"""The ``harvestd`` command line: ``run``, ``arm``, ``demo``, ``echo``, ``sim`` and ``eval``.
 
 ``run`` is the perception service (camera → pipeline → targets on Zenoh), ``arm``
 the arm client, ``demo`` both in one process on the embedded default config with a
@@ -37,6 +37,7 @@ from typing import Any, NoReturn
 from pydantic import ValidationError
 
 from drivers.errors import ConfigError, DriverError
+from service import eval_seg
 from service.config import Config, DeviceSection, ZenohSection, load
 
 log = logging.getLogger("harvestd")
@@ -157,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop after S seconds")
 
     _add_sim_parser(sub)
+    eval_seg.add_parser(sub)
     return parser
 
 
@@ -754,6 +756,7 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
     "demo": cmd_demo,
     "echo": cmd_echo,
     "sim": cmd_sim,
+    "eval": lambda args, shutdown: eval_seg.cmd_eval(args),
 }
 
 
