@@ -701,5 +701,7 @@ def _write_data_yaml(out: Path, splits: list[str]) -> None:
         f"path: {json.dumps(str(out.resolve()))}",
     ]
     lines += [f"{s}: images/{s}" for s in splits]
+    if "val" not in splits:  # Ultralytics requires a val key
+        lines.append("val: images/train  # this export has no val split")
     lines += ["names:"] + [f"  {i}: {name}" for i, name in enumerate(CLASSES)]
     (out / "data.yaml").write_text("\n".join(lines) + "\n")
