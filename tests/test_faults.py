@@ -11,13 +11,13 @@ fault on through ``PerceptionService`` with the real pipeline on a real Zenoh bu
 from __future__ import annotations
 
 import time
-from typing import Any
 
 import numpy as np
 import pytest
+from helpers_sim import drain
 
 import drivers
-from drivers.errors import DeviceDisconnected, DeviceNotFound, DriverError, FrameTimeout
+from drivers.errors import DeviceDisconnected, DeviceNotFound, DriverError
 from service.bus import Bus, targets_key
 from service.config import Config, parse
 from service.runner import PerceptionService, node_name
@@ -30,31 +30,6 @@ SMALL_SCENE = {"n_shoots": 4, "n_old_leaves": 60, "n_branches": 5}
 def small_camera(**kw) -> SimCamera:
     args = {"realtime": False, "width": 424, "height": 240, "scene": SMALL_SCENE, "seed": 9, **kw}
     return SimCamera(**args)
-
-
-def drain(cam: SimCamera, n_reads: int, timeout_s: float = 0.05, max_s: float = 20.0) -> dict[str, Any]:
-    """Read like a driver's user: on a timeout read again, on any other error close
-    and reopen until it opens. Returns the frames and the errors, by type."""
-    frames, errors = [], {}
-    deadline = time.monotonic() + max_s
-    cam.open()
-    while len(frames) < n_reads and time.monotonic() < deadline:
-        try:
-            frames.append(cam.read(timeout_s))
-        except DriverError as e:
-            errors[type(e).__name__] = errors.get(type(e).__name__, 0) + 1
-            if isinstance(e, FrameTimeout):
-                continue
-            cam.close()
-            while time.monotonic() < deadline:
-                try:
-                    cam.open()
-                    break
-                except DeviceNotFound:
-                    errors["DeviceNotFound"] = errors.get("DeviceNotFound", 0) + 1
-                    time.sleep(0.01)
-    cam.close()
-    return {"frames": frames, "errors": errors}
 
 
 def assert_stream_adds_up(cam: SimCamera) -> None:
