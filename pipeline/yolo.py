@@ -25,6 +25,7 @@ matrix products per instance: masks come back box-cropped, never as a full-frame
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -149,6 +150,7 @@ def bilinear_matrix(n_in: int, n_out: int, scale: float | None = None) -> np.nda
     return m.astype(np.float32)
 
 
+@functools.lru_cache(maxsize=16)
 def mask_resample_matrices(
     proto_hw: tuple[int, int], image_hw: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -168,6 +170,7 @@ def mask_resample_matrices(
     ux = bilinear_matrix(mw, f * mw, 1.0 / f) if f > 1 else np.eye(mw, dtype=np.float32)
     h1, w1 = f * mh, f * mw
     if (h1, w1) == (h, w):
+        uy.flags.writeable = ux.flags.writeable = False
         return uy, ux
     g = min(h1 / h, w1 / w)
     pad_w, pad_h = (w1 - max(round(w * g), 1)) / 2, (h1 - max(round(h * g), 1)) / 2
@@ -175,6 +178,7 @@ def mask_resample_matrices(
     bottom, right = top + max(round(h * g), 1), left + max(round(w * g), 1)
     ay = bilinear_matrix(bottom - top, h) @ uy[top:bottom]
     ax = bilinear_matrix(right - left, w) @ ux[left:right]
+    ay.flags.writeable = ax.flags.writeable = False  # cached: shared by every call
     return ay, ax
 
 
@@ -207,8 +211,10 @@ def decode_masks(
         ry, rx = ay[y0:y1], ax[x0:x1]
         cy, cx = np.flatnonzero(ry.any(0)), np.flatnonzero(rx.any(0))
         r0, r1, c0, c1 = cy[0], cy[-1] + 1, cx[0], cx[-1] + 1
-        logits = coefs[k] @ protos[:, r0:r1, c0:c1].reshape(nm, -1)
-        full = ry[:, r0:r1] @ logits.reshape(r1 - r0, c1 - c0) @ rx[:, c0:c1].T
+        # einsum, not @: these products are small, and a multi-threaded BLAS call costs
+        # more in thread wake-ups than the arithmetic (10x on a busy 2-core machine)
+        logits = np.einsum("k,kyx->yx", coefs[k], protos[:, r0:r1, c0:c1])
+        full = np.einsum("ix,jx->ij", np.einsum("iy,yx->ix", ry[:, r0:r1], logits), rx[:, c0:c1])
         out.append(full > 0)
     return out, ibox
 

@@ -1,0 +1,329 @@
+"""Recipe of the bundled segmentation model: simulator export -> crops -> train -> ONNX.
+
+Run it with the *training* environment (torch + ultralytics + onnx + onnxslim, the
+``train`` extra), never the runtime one; Ultralytics is AGPL-3.0 and only ever a
+training tool here (see ``docs/models.md``). Steps:
+
+1. ``export`` — ``harvestd sim export`` (run with the runtime environment's
+   ``harvestd``, given by ``--harvestd``) writes a YOLO-seg + COCO dataset of fresh
+   simulated scenes. Skip it with ``--data`` pointing at existing exports.
+2. ``crops`` — every image is resized by ``--scale`` (default 640/848: the scale at
+   which a 848x480 frame enters a 640-wide letterbox, so the model learns objects at
+   the size it will see them) and cut into ``--crop`` x ``--crop`` tiles; each COCO
+   mask is resized and cropped with its tile and written back as one YOLO polygon.
+   Training at 320 px on tiles costs a quarter of training at 640 px on whole frames
+   for the same objects at the same scale.
+3. ``train`` — Ultralytics ``yolov8n-seg.yaml`` from scratch (no pretrained weights,
+   offline), for a wall-clock budget ``--hours`` (Ultralytics fits its epochs and
+   learning-rate schedule to it).
+4. ``onnx`` — export with a dynamic input (default size ``--imgsz`` 640: a 848x480
+   frame is letterboxed to 640x384), opset 17, simplified; copied to
+   ``pipeline/models/<name>.onnx`` with a ``<name>.json`` card (classes, input size,
+   data, recipe, wall times).
+
+Example (about an hour on 2 CPU cores)::
+
+    /work/trainvenv/bin/python tools/train_seg.py --harvestd /work/venv/bin/harvestd \\
+        --profiles tea --n 560 --hours 0.9 --work /tmp/harvestd-train
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+MODELS = REPO / "pipeline" / "models"
+
+
+def decode_rle(rle: dict, height: int, width: int) -> np.ndarray:
+    """A COCO RLE (uncompressed ``counts`` list, column-major) as an ``(H, W)`` bool mask."""
+    counts = np.asarray(rle["counts"], dtype=np.int64)
+    values = np.zeros(len(counts), dtype=bool)
+    values[1::2] = True
+    flat = np.repeat(values, counts)
+    return flat.reshape(width, height).T
+
+
+def join_pieces(pieces: list[np.ndarray]) -> np.ndarray:
+    """One polygon through several contours: each further piece is spliced in at the
+    nearest vertex by a zero-width cut (Ultralytics takes one polygon per line)."""
+    poly = pieces[0]
+    for piece in pieces[1:]:
+        d = np.abs(piece[:, None, :] - poly[None, :, :]).sum(-1)
+        j, m = np.unravel_index(int(np.argmin(d)), d.shape)
+        loop = np.roll(piece, -int(j), axis=0)
+        poly = np.concatenate([poly[: m + 1], loop, loop[:1], poly[m : m + 1], poly[m + 1 :]])
+    return poly
+
+
+def mask_to_polygon(mask: np.ndarray) -> np.ndarray | None:
+    """``(K, 2)`` float pixel-edge polygon of a bool mask (pieces joined), or None."""
+    found, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    pieces = sorted((c.reshape(-1, 2) for c in found if len(c) >= 1), key=lambda c: -cv2.contourArea(c))
+    if not pieces:
+        return None
+    poly = join_pieces(pieces).astype(np.float64) + 0.5
+    return poly if len(poly) >= 3 else None
+
+
+def tile_origins(length: int, crop: int) -> list[int]:
+    """Tile starts covering ``[0, length)`` with tiles of ``crop``, evenly overlapped."""
+    if length <= crop:
+        return [0]
+    n = int(np.ceil(length / crop))
+    return [int(round(v)) for v in np.linspace(0, length - crop, n)]
+
+
+def make_crops(exports: list[Path], out: Path, scale: float, crop: int, min_keep: float) -> dict:
+    """Write a YOLO-seg dataset of tiles under ``out`` from COCO exports; returns counts."""
+    if out.exists():
+        shutil.rmtree(out)
+    names = None
+    counts = {"train": 0, "val": 0, "instances": 0}
+    for export in exports:
+        manifest = json.loads((export / "export.json").read_text())
+        names = names or manifest["classes"]
+        if manifest["classes"] != names:
+            raise SystemExit(f"{export}: class list differs from the first export's")
+        for split in ("train", "val"):
+            ann_path = export / "annotations" / f"instances_{split}.json"
+            if not ann_path.exists():
+                continue
+            coco = json.loads(ann_path.read_text())
+            by_image: dict[int, list] = {}
+            for a in coco["annotations"]:
+                by_image.setdefault(a["image_id"], []).append(a)
+            (out / "images" / split).mkdir(parents=True, exist_ok=True)
+            (out / "labels" / split).mkdir(parents=True, exist_ok=True)
+            for img in coco["images"]:
+                H, W = img["height"], img["width"]
+                bgr = cv2.imread(str(export / "images" / split / img["file_name"]))
+                w, h = max(round(W * scale), 1), max(round(H * scale), 1)
+                small = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_LINEAR)
+                masks = []
+                for a in by_image.get(img["id"], []):
+                    m = decode_rle(a["segmentation"], H, W).astype(np.float32)
+                    masks.append(
+                        (a["category_id"] - 1, cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR) > 0.5)
+                    )
+                for ty in tile_origins(h, crop):
+                    for tx in tile_origins(w, crop):
+                        tile = small[ty : ty + crop, tx : tx + crop]
+                        lines = []
+                        for cls, m in masks:
+                            total = int(m.sum())
+                            part = m[ty : ty + crop, tx : tx + crop]
+                            kept = int(part.sum())
+                            if total == 0 or kept < 6 or kept < min_keep * total:
+                                continue
+                            poly = mask_to_polygon(part)
+                            if poly is None:
+                                continue
+                            th, tw = part.shape
+                            xy = poly / np.array([tw, th])
+                            lines.append(f"{cls} " + " ".join(f"{v:.5f}" for v in xy.clip(0, 1).ravel()))
+                        stem = f"{export.name}_{Path(img['file_name']).stem}_{ty}_{tx}"
+                        cv2.imwrite(str(out / "images" / split / f"{stem}.png"), tile)
+                        (out / "labels" / split / f"{stem}.txt").write_text(
+                            "\n".join(lines) + ("\n" if lines else "")
+                        )
+                        counts[split] += 1
+                        counts["instances"] += len(lines)
+    names_yaml = "\n".join(f"  {i}: {n}" for i, n in enumerate(names))
+    (out / "data.yaml").write_text(
+        f'path: "{out}"\ntrain: images/train\nval: images/val\nnames:\n{names_yaml}\n'
+    )
+    counts["names"] = names
+    return counts
+
+
+def offline_ultralytics(work: Path) -> None:
+    """Make Ultralytics run with no network: settings in ``work``, integrations off."""
+    os.environ["YOLO_OFFLINE"] = "1"
+    os.environ["YOLO_CONFIG_DIR"] = str(work / "ultralytics-config")
+    from ultralytics import settings
+
+    settings.update({k: False for k in settings if k in _INTEGRATIONS})
+    settings.update({"sync": False})
+
+
+_INTEGRATIONS = (
+    "clearml",
+    "comet",
+    "dvc",
+    "hub",
+    "mlflow",
+    "neptune",
+    "raytune",
+    "tensorboard",
+    "wandb",
+)
+
+
+def export_and_install(best: Path, work: Path, args: argparse.Namespace) -> Path:
+    """Export ``best`` (an Ultralytics .pt) to ONNX and, unless ``--no-install``, copy it
+    into pipeline/models with its JSON card (from ``work/train_log.json``)."""
+    from ultralytics import YOLO
+
+    offline_ultralytics(work)
+    t3 = time.monotonic()
+    onnx_path = Path(
+        YOLO(str(best)).export(
+            format="onnx", imgsz=args.imgsz, opset=17, simplify=True, dynamic=True, batch=1, device="cpu"
+        )
+    )
+    log = json.loads((work / "train_log.json").read_text())
+    log["onnx_s"] = time.monotonic() - t3
+    print(f"onnx: {onnx_path} ({onnx_path.stat().st_size / 1e6:.1f} MB)", flush=True)
+    if args.no_install:
+        return onnx_path
+    MODELS.mkdir(parents=True, exist_ok=True)
+    shutil.copy(onnx_path, MODELS / f"{args.name}.onnx")
+    card = {
+        "name": args.name,
+        "architecture": log["args"]["model"],
+        "task": "segment",
+        "imgsz": args.imgsz,
+        "dynamic_input": True,
+        "classes": log["crops"]["names"],
+        "trained_on": [
+            {k: e[k] for k in ("profile", "n", "seed", "split_sizes", "class_counts")} for e in log["exports"]
+        ],
+        "recipe": {k: log["args"][k] for k in ("scale", "crop", "min_keep", "hours", "batch", "model")},
+        "train_tiles": log["crops"]["train"],
+        "wall_s": {k: round(log[k], 1) for k in ("export_s", "crops_s", "train_s", "onnx_s")},
+        "trained_utc": log["finished_utc"],
+        "licence": "weights trained with Ultralytics (AGPL-3.0); see docs/models.md",
+    }
+    (MODELS / f"{args.name}.json").write_text(json.dumps(card, indent=2) + "\n")
+    print(f"installed {MODELS / args.name}.onnx", flush=True)
+    return onnx_path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--work", type=Path, default=Path("/tmp/harvestd-train"), help="scratch folder")
+    ap.add_argument(
+        "--data", type=Path, nargs="*", help="existing `harvestd sim export` folders (skips export)"
+    )
+    ap.add_argument("--harvestd", default="harvestd", help="the runtime environment's harvestd command")
+    ap.add_argument("--profiles", nargs="+", default=["tea"], help="profiles to export (or 'all')")
+    ap.add_argument("--n", type=int, default=560, help="images per exported profile")
+    ap.add_argument("--seed", type=int, default=0, help="export seed (eval uses 1_000_000 and up)")
+    ap.add_argument("--scale", type=float, default=640 / 848, help="image scale before cropping")
+    ap.add_argument("--crop", type=int, default=320, help="tile size, also the training imgsz")
+    ap.add_argument("--min-keep", type=float, default=0.3, help="least fraction of a mask a tile must hold")
+    ap.add_argument("--model", default="yolov8n-seg.yaml", help="Ultralytics architecture (from scratch)")
+    ap.add_argument("--hours", type=float, default=0.9, help="training wall-clock budget")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument(
+        "--imgsz", type=int, default=640, help="ONNX export size (dynamic input, letterbox long side)"
+    )
+    ap.add_argument("--export-only", action="store_true", help="only export + install --work's best.pt")
+    ap.add_argument("--name", default="harvestd-seg-n", help="bundled model name")
+    ap.add_argument("--no-install", action="store_true", help="do not copy into pipeline/models")
+    args = ap.parse_args(argv)
+
+    work = args.work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    log: dict = {"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "args": vars(args).copy()}
+    log["args"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in log["args"].items()}
+    log["args"]["data"] = [str(p) for p in args.data] if args.data else None
+
+    if args.export_only:
+        export_and_install(work / "runs" / "seg" / "weights" / "best.pt", work, args)
+        return 0
+
+    t0 = time.monotonic()
+    exports = [p.resolve() for p in args.data] if args.data else []
+    if not exports:
+        for i, profile in enumerate(args.profiles):
+            dest = work / f"export-{profile}"
+            cmd = [
+                args.harvestd,
+                "sim",
+                "export",
+                "--profile",
+                profile,
+                "--n",
+                str(args.n),
+                "--seed",
+                str(args.seed + 100_000 * i),
+                "--out",
+                str(dest),
+                "--split",
+                "0.93,0.07,0",
+                "--workers",
+                "2",
+                "--quiet",
+                "--overwrite",
+            ]
+            print("+", " ".join(cmd), flush=True)
+            subprocess.run(cmd, check=True)
+            exports.append(dest)
+    log["export_s"] = time.monotonic() - t0
+
+    t1 = time.monotonic()
+    crops = make_crops(exports, work / "crops", args.scale, args.crop, args.min_keep)
+    log["crops"] = crops
+    log["crops_s"] = time.monotonic() - t1
+    print("crops:", crops, flush=True)
+
+    offline_ultralytics(work)
+    from ultralytics import YOLO
+
+    t2 = time.monotonic()
+    model = YOLO(args.model)
+    model.train(
+        data=str(work / "crops" / "data.yaml"),
+        imgsz=args.crop,
+        batch=args.batch,
+        time=args.hours,
+        epochs=1000,
+        device="cpu",
+        workers=0,
+        amp=False,
+        pretrained=False,
+        cache=True,
+        plots=False,
+        project=str(work / "runs"),
+        name="seg",
+        exist_ok=True,
+        seed=0,
+        deterministic=False,
+        optimizer="AdamW",
+        lr0=0.002,
+        cos_lr=False,
+        warmup_epochs=1,
+        close_mosaic=2,
+        nbs=args.batch,
+        scale=0.3,
+        translate=0.1,
+        fliplr=0.5,
+        flipud=0.0,
+        mosaic=1.0,
+        patience=1000,
+        verbose=False,
+    )
+    log["train_s"] = time.monotonic() - t2
+    log["finished_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    log["exports"] = [json.loads((e / "export.json").read_text()) for e in exports]
+    best = work / "runs" / "seg" / "weights" / "best.pt"
+
+    (work / "train_log.json").write_text(json.dumps(log, indent=2, default=str) + "\n")
+    export_and_install(best, work, args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
