@@ -196,6 +196,7 @@ def table(title: str, results: dict[str, dict], n_points: np.ndarray) -> dict:
         report[label] = {
             "angle_deg": a.as_dict(),
             "undirected_angle_deg_mean": float(r["undirected_deg"].mean()),
+            "n_over_max_target": int(np.count_nonzero(r["angle_deg"] > TARGETS["max_deg"])),
             "distance_mm": d.as_dict(),
             "time_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95))},
         }
@@ -223,6 +224,9 @@ def check_targets(report: dict) -> dict[str, bool]:
     }
     for name, ok in checks.items():
         print(f"  {'PASS' if ok else 'FAIL'}  {name}")
+    for label in ("harvestd", "harvestd +parts"):
+        r, limit = report[label], TARGETS["max_deg"]
+        print(f"  {label}: {r['n_over_max_target']} of {r['angle_deg']['n']} shoots above {limit} deg")
     return checks
 
 
