@@ -18,8 +18,9 @@ of the cloud and the "up" direction, selectable by name through :data:`METHODS` 
   by a density test, the rest joined to their neighbours; C is the lowest point, and
   the two apices are the two ends of the geodesic branches that grow from it (the
   farthest point, then the point that branches off farthest from the path to it). An
-  optional per-point part label (1 stem, 2 bud, 3 leaf) lets it see that the stem is
-  hidden and place C below the bud by a prior stem length instead of at the bud's foot.
+  optional per-point part label (1 stem, 2 bud, 3 leaf) puts C on the stem, and lets
+  it see that the stem is hidden and place C below the bud by a prior stem length
+  instead of at the bud's foot.
 
 Every function works in the frame of the points it is given (camera optical frame or
 world, metres) and returns a :class:`PoseLine` in that frame, its direction pointing
@@ -422,16 +423,17 @@ def shoot_graph(
     return kept[sel], graph.tocsr(), spacing, sizes[comp[sel]]
 
 
-def _apices(graph: csr_matrix, s: int) -> tuple[int, np.ndarray, int, np.ndarray, int, np.ndarray]:
-    """From node ``s`` (C): ``(s, g_C, T1, g_1, T2, branch)``, the geodesic distances
-    from C and from the first apex ``T1``, and the second apex ``T2`` maximising the
-    branch excess ``g_C + g_1 - g_C(T1)`` (see :func:`fit_harvestd`)."""
+def _apices(graph: csr_matrix, s: int) -> tuple[np.ndarray, int, np.ndarray, int, np.ndarray]:
+    """From node ``s`` (C): ``(g_C, T1, g_1, T2, branch)``, the geodesic distances
+    ``(M,)`` from C and from the first apex ``T1``, the second apex ``T2``, and the
+    branch excess ``g_C + g_1 - g_C(T1)`` ``(M,)`` that ``T2`` maximises (see
+    :func:`fit_harvestd`); unreachable nodes get -1."""
     g_c = dijkstra(graph, indices=s)
     g_c[~np.isfinite(g_c)] = -1.0  # the graph is connected; this only guards argmax
     t1 = int(np.argmax(g_c))
     g_1 = dijkstra(graph, indices=t1)
     branch = np.where(np.isfinite(g_1) & (g_c >= 0), g_c + g_1 - g_c[t1], -1.0)
-    return s, g_c, t1, g_1, int(np.argmax(branch)), branch
+    return g_c, t1, g_1, int(np.argmax(branch)), branch
 
 
 def fit_harvestd(
@@ -504,7 +506,7 @@ def fit_harvestd(
         "stem_hidden": False,
         "one_apex": False,
     }
-    s, g_c, t1, g_1, t2, branch = _apices(graph, s)
+    g_c, t1, g_1, t2, branch = _apices(graph, s)
     if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
         t2 = t1
         info["one_apex"] = True
