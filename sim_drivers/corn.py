@@ -74,6 +74,10 @@ MIDRIB_RGB = (0.59, 0.71, 0.43)
 STALK_RGB = (0.45, 0.59, 0.26)
 WHORL_RGB = (0.40, 0.63, 0.20)
 SOIL_RGB = (0.43, 0.335, 0.235)
+COLLAR_RGB = (0.56, 0.65, 0.34)
+#: the lowest leaves of a V-stage plant are yellowing: their colour moves this far towards
+SENESCENT_RGB = (0.52, 0.50, 0.20)
+SENESCENCE = (0.5, 0.25)  # of the lowest and the second-lowest leaf
 
 #: blade rows every this many metres of midrib (finer in a twist)
 _ROW_STEP_M = 0.03
@@ -606,11 +610,14 @@ def _occlusion(rows_y: list[float], height: float):
     ys = np.asarray(rows_y)
 
     def occlusion(points: np.ndarray) -> np.ndarray:
-        """Light reaching ``(N, 3)`` world points, 0.55..1: less low down inside a row."""
+        """Light reaching ``(N, 3)`` world points, 0.55..1: less low down inside a row.
+        The soil gets a uniform 0.85 (a gradient across its 10 cm triangles, baked one
+        value per triangle, would show them as facets)."""
         d = np.min(np.abs(points[:, 1:2] - ys[None]), axis=1)
         inside = np.exp(-np.square(d / 0.2))
         low = np.clip(1.0 - points[:, 2] / (1.2 * height), 0.0, 1.0)
-        return 1.0 - 0.45 * inside * low
+        above = np.clip((points[:, 2] - 0.03) / 0.05, 0.0, 1.0)  # 0 on the soil, 1 from 8 cm up
+        return above * (1.0 - 0.45 * inside * low) + (1.0 - above) * 0.85
 
     return occlusion
 
@@ -619,10 +626,10 @@ def _soil(rng: np.random.Generator, p: CornSceneParams, rows_y: list[float]) -> 
     """Soil: a bumpy grid under and around the rows, on a flat plane out to 200 m."""
     x0, x1 = -0.5 * p.row_length_m - 3.0, 0.5 * p.row_length_m + 3.0
     y0, y1 = min(rows_y) - 2.0, max(rows_y) + 4.0
-    nx, ny = int((x1 - x0) / 0.15) + 1, int((y1 - y0) / 0.15) + 1
+    nx, ny = int((x1 - x0) / 0.10) + 1, int((y1 - y0) / 0.10) + 1
     gx, gy = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny), indexing="ij")
-    clods = cv2.GaussianBlur(rng.standard_normal(gx.shape), (0, 0), 0.7)
-    gz = 0.006 * clods / clods.std()
+    clods = cv2.GaussianBlur(rng.standard_normal(gx.shape), (0, 0), 2.0)  # undulations ~0.5 m across
+    gz = 0.012 * clods / clods.std()
     edge = np.minimum.reduce([gx - x0, x1 - gx, gy - y0, y1 - gy])
     gz = gz * np.clip(edge / 0.5, 0.0, 1.0)  # flat where the grid meets the far plane
     v = np.stack([gx, gy, gz], -1).reshape(-1, 3)
@@ -781,7 +788,9 @@ def _build_plant(
         )
         angle = float(leaf_angle[pick])
         instance_id = len(leaves) + 1
-        leaf_mat = Material(_jitter(rng, leaf_rgb, 0.3 * p.color_jitter), 0.12, 30.0, 0.35)
+        age = SENESCENCE[k] if k < len(SENESCENCE) else 0.0
+        rgb = tuple((1.0 - age) * c + age * o for c, o in zip(leaf_rgb, SENESCENT_RGB, strict=True))
+        leaf_mat = Material(_jitter(rng, rgb, 0.3 * p.color_jitter), 0.12, 30.0, 0.35)
         midrib_mat = Material(_jitter(rng, MIDRIB_RGB, 0.3 * p.color_jitter), 0.10, 30.0, 0.35)
         # segment cores and the twists between them, each as a margins mesh and a midrib mesh
         pieces = []
@@ -817,6 +826,14 @@ def _build_plant(
                 twist_m=p.twist_m,
             )
         )
+
+    # the collars: pale bands where each leaf's sheath ends on the stalk
+    band = Material(_jitter(rng, COLLAR_RGB, p.color_jitter, (tone, tone)), 0.05, 20.0, 0.1)
+    for z in collar_z:
+        ring_z = np.array([z - 0.005, z + 0.004])
+        axis = np.column_stack([np.full(2, x), np.full(2, y), ring_z])
+        v, t = tube(axis, 1.12 * radius_at(ring_z), n_sides=12, cap_top=False)
+        meshes.append(Mesh(v, t, Part.STALK, band, category="collar"))
 
 
 def _leaf_meshes(
