@@ -46,6 +46,7 @@ Counts (:attr:`FaultInjector.counts`): frames taken, per fault: ``dropped``,
 from __future__ import annotations
 
 import math
+import threading
 from collections import OrderedDict, deque
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -244,6 +245,7 @@ class FaultInjector:
         self.log: deque[tuple[int, str]] = deque(maxlen=100_000)
         self._pending_at = list(config.disconnect_at)
         self._draws: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._draws_lock = threading.Lock()  # frames render on any thread (ground truth)
         self.down_until: float | None = None  # monotonic time a disconnected camera is back
 
     @property
@@ -264,13 +266,14 @@ class FaultInjector:
 
     def _u(self, seq: int) -> np.ndarray:
         """The frame's ``(8,)`` uniform decision draws (cached: exposure looks back)."""
-        u = self._draws.get(seq)
-        if u is None:
-            u = frame_rng(self.config.seed, seq, STREAM_FAULT_DECISION).random(_N_SLOTS)
-            self._draws[seq] = u
-            if len(self._draws) > 4096:
-                self._draws.popitem(last=False)
-        return u
+        with self._draws_lock:
+            u = self._draws.get(seq)
+            if u is None:
+                u = frame_rng(self.config.seed, seq, STREAM_FAULT_DECISION).random(_N_SLOTS)
+                self._draws[seq] = u
+                if len(self._draws) > 4096:
+                    self._draws.popitem(last=False)
+            return u
 
     def _rng(self, seq: int, fault: str) -> np.random.Generator:
         ss = np.random.SeedSequence([self.config.seed, seq, STREAM_FAULT_CONTENT, _SLOT[fault]])
