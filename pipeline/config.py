@@ -107,6 +107,36 @@ class SORConfig(_Strict):
     std_ratio: float = Field(2.0, gt=0)
 
 
+class IcpConfig(_Strict):
+    """Registration of a view's local patch to its track when reported poses are noisy."""
+
+    enabled: bool = False
+    #: point_to_plane ICP, or Open3D's coloured ICP (uses the frame's colours)
+    method: Literal["point_to_plane", "colored"] = "point_to_plane"
+    #: the patch: every depth point within this radius of the shoot's centroid
+    patch_radius_m: float = Field(0.04, gt=0)
+    voxel_m: float = Field(0.002, gt=0)
+    max_correspondence_m: float = Field(0.01, gt=0)
+    max_iterations: int = Field(30, ge=1)
+    #: accept a correction only with this share of matched points, and this small
+    min_fitness: float = Field(0.5, ge=0, le=1)
+    max_correction_m: float = Field(0.02, gt=0)
+    max_correction_deg: float = Field(5.0, gt=0)
+
+
+class FuseConfig(_Strict):
+    """Multi-view fusion (``pipeline/fuse.py``): a window of the last ``views`` frames."""
+
+    #: 1: every frame on its own; N: each shoot's points from the last N frames, world frame
+    views: int = Field(1, ge=1, le=64)
+    #: association: centroids this close are candidates, scored by the share of the
+    #: new points within ``overlap_radius_m`` of the track's; at least ``min_overlap``
+    max_centroid_m: float = Field(0.03, gt=0)
+    overlap_radius_m: float = Field(0.004, gt=0)
+    min_overlap: float = Field(0.2, ge=0, le=1)
+    icp: IcpConfig = IcpConfig()
+
+
 class PipelineConfig(_Strict):
     profile: Literal["tea"] = "tea"
     segmenter: SegmenterConfig = ColorSegmenterConfig()
@@ -115,7 +145,9 @@ class PipelineConfig(_Strict):
     sor: SORConfig = SORConfig()
     min_points: int = Field(30, ge=3)
     max_targets: int = Field(20, ge=1)
-    estimator: Literal["pca"] = "pca"
+    #: tea pose method: ``pca`` (principal axis), or a pipeline.tea method (docs/tea-pose.md)
+    estimator: Literal["pca", "lsq", "pso-wls", "harvestd"] = "harvestd"
+    fuse: FuseConfig = FuseConfig()
     #: picking point: this far up the stem from its lowest point, metres
     pick_offset_m: float = Field(0.005, ge=0)
 

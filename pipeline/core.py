@@ -1,8 +1,14 @@
-"""The pipeline: segment -> isolate -> clean -> estimate -> target, each stage timed.
+"""The pipeline: segment -> isolate -> [fuse] -> clean -> estimate -> target, each stage timed.
 
-``Pipeline(config).process(frame)`` is a pure function of the frame (no I/O, no
-threads): the service calls it from its process loop, the evaluation harness from
-its own, with the same result.
+``Pipeline(config).process(frame)`` has no I/O and no threads: the service calls it
+from its process loop, the evaluation harness from its own, with the same result.
+With ``fuse.views == 1`` (the default) it is a pure function of the frame; with
+``fuse.views = N`` it keeps a :class:`~pipeline.fuse.FusionWindow` of the last N
+frames, and each shoot is estimated from its points of every view in the window
+(world frame, from the frames' ``T_world_camera``; a frame without a pose is
+processed on its own). ``estimator`` picks ``pca`` or one of the tea methods of
+:mod:`pipeline.tea` (default ``harvestd``); targets are always in the frame's
+optical frame.
 """
 
 from __future__ import annotations
@@ -12,10 +18,11 @@ import numpy as np
 from drivers.types import RGBDFrame
 from pipeline.clean import clean
 from pipeline.config import PipelineConfig
+from pipeline.fuse import FusionWindow, patch_points, to_camera
 from pipeline.isolate import backproject_instance
 from pipeline.segment import make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
-from pipeline.tea import estimate_pca
+from pipeline.tea import TeaPose, estimate, estimate_pca, to_tea_pose
 from pipeline.timing import StageTimer
 
 
@@ -28,12 +35,49 @@ def down_in_camera(frame: RGBDFrame) -> np.ndarray:
     return R_wc.T @ np.array([0.0, 0.0, -1.0])
 
 
+def estimate_pose(
+    method: str, points_camera: np.ndarray, down_camera: np.ndarray, pick_offset_m: float
+) -> tuple[TeaPose, dict]:
+    """A shoot's :class:`TeaPose` in the camera frame by ``method`` (``pca`` or a
+    :data:`pipeline.tea.METHODS` name), and the method's details."""
+    if method == "pca":
+        return estimate_pca(points_camera, down_camera, pick_offset_m), {"method": "pca"}
+    line = estimate(method, points_camera, -np.asarray(down_camera))
+    return to_tea_pose(line, pick_offset_m), {"method": method, **line.info}
+
+
 class Pipeline:
-    """The configured perception pipeline for one profile."""
+    """The configured perception pipeline for one profile (see the module docstring)."""
 
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = config or PipelineConfig()
         self.segmenter = make_segmenter(self.config.segmenter)
+        self.window = FusionWindow(self.config.fuse)
+
+    def _fused(self, frame: RGBDFrame, depth_m: np.ndarray, clouds: list) -> list:
+        """``(inst, fused raw cloud in the camera frame, n_views)`` of every instance,
+        its points from the window's views moved into this frame."""
+        cfg = self.config
+        T = frame.T_world_camera
+        patches = None
+        if cfg.fuse.icp.enabled:
+            patches = [
+                patch_points(
+                    depth_m,
+                    frame.intrinsics,
+                    inst.box,
+                    pts.mean(axis=0),
+                    cfg.fuse.icp.patch_radius_m,
+                    cfg.depth_range_m,
+                )
+                for inst, pts in clouds
+            ]
+        ids = self.window.add_view([pts for _, pts in clouds], T, patches_camera=patches)
+        out = []
+        for (inst, _), tid in zip(clouds, ids, strict=True):
+            track = self.window.track(tid)
+            out.append((inst, to_camera(track.points(), T), track.n_views))
+        return out
 
     def process(self, frame: RGBDFrame) -> FrameResult:
         cfg = self.config
@@ -50,16 +94,21 @@ class Pipeline:
                 pts, _ = backproject_instance(depth_m, frame.intrinsics, inst, cfg.depth_range_m)
                 if len(pts) >= cfg.min_points:
                     clouds.append((inst, pts))
+        if cfg.fuse.views > 1 and frame.T_world_camera is not None:
+            with timer.stage("fuse"):
+                fused = self._fused(frame, depth_m, clouds)
+        else:
+            fused = [(inst, pts, 1) for inst, pts in clouds]
         with timer.stage("clean"):
-            clouds = [
-                (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio))
-                for inst, pts in clouds
+            fused = [
+                (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), n_views)
+                for inst, pts, n_views in fused
             ]
         with timer.stage("estimate"):
-            for inst, pts in clouds:
-                if len(pts) < cfg.min_points or len(result.targets) >= cfg.max_targets:
+            for inst, pts, n_views in fused:
+                if len(pts) < max(cfg.min_points, 10) or len(result.targets) >= cfg.max_targets:
                     continue
-                pose = estimate_pca(pts, down, cfg.pick_offset_m)
+                pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m)
                 result.targets.append(
                     Target(
                         class_name=inst.class_name,
@@ -72,7 +121,9 @@ class Pipeline:
                         axis_point=pose.axis_point,
                         tool_rotation=tool_rotation(pose.approach, pose.axis),
                         n_points=len(pts),
+                        n_views=n_views,
                         residual_mm=pose.residual_m * 1e3,
+                        extras={"stem_point": pose.stem_point, **info},
                     )
                 )
         result.timings_ms = timer.total()

@@ -1,0 +1,285 @@
+"""Multi-view fusion: one shoot's points from several views in one world-frame cloud.
+
+Each view's instance clouds (camera optical frame) are moved into the world frame with
+the pose the frame carries (``T_world_camera``: in the field the arm's forward
+kinematics times the hand-eye calibration, on the simulator the path's reported
+pose). :class:`FusionWindow` keeps the last ``views`` views and associates every new
+instance with a *track* (the same shoot seen before) by 3D proximity: a candidate
+track's centroid must be within ``max_centroid_m`` and the share of the new points
+that lie within ``overlap_radius_m`` of the track's points decides, greedily, best
+first (one instance per track per view). A new instance nobody claims starts a track.
+
+When the reported poses are noisy, a view's instance can be registered to its track
+before it joins (:func:`refine_patch`): point-to-plane ICP (or Open3D's coloured ICP)
+of the *local patch* — every depth point around the shoot, canopy included, which has
+far more structure than a 3 mm stem — against the patches the track has gathered.
+The correction is accepted only when the fit is good and small (a wrong ICP minimum
+would move a shoot by centimetres).
+
+Pure numpy + Open3D; the window is the only state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from drivers.types import Intrinsics
+from pipeline.config import FuseConfig, IcpConfig
+
+
+def to_world(points: np.ndarray, T_world_camera: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` camera-frame points in the world frame of the ``(4, 4)`` pose."""
+    T = np.asarray(T_world_camera, dtype=np.float64)
+    return np.asarray(points, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def to_camera(points: np.ndarray, T_world_camera: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` world points in the camera frame of the ``(4, 4)`` pose."""
+    T = np.asarray(T_world_camera, dtype=np.float64)
+    return (np.asarray(points, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]
+
+
+def patch_points(
+    depth_m: np.ndarray,
+    intrinsics: Intrinsics,
+    box: tuple[int, int, int, int],
+    centre: np.ndarray,
+    radius_m: float,
+    depth_range_m: tuple[float, float],
+) -> np.ndarray:
+    """The local patch of a shoot: every valid depth point, camera frame, within
+    ``radius_m`` of ``centre`` (the shoot's centroid, camera frame), read from the
+    instance's ``box`` grown by the radius' size in pixels at the centroid's depth.
+    Returns ``(N, 3)`` metres."""
+    H, W = depth_m.shape
+    z0 = max(float(centre[2]), 1e-3)
+    grow = int(np.ceil(radius_m * intrinsics.fx / z0))
+    x0, y0, x1, y1 = box
+    x0, y0, x1, y1 = max(x0 - grow, 0), max(y0 - grow, 0), min(x1 + grow, W), min(y1 + grow, H)
+    z = depth_m[y0:y1, x0:x1]
+    near, far = depth_range_m
+    with np.errstate(invalid="ignore"):
+        vs, us = np.nonzero((z >= near) & (z <= far))
+    zz = z[vs, us].astype(np.float64)
+    x = (us + x0 - intrinsics.cx) * zz / intrinsics.fx
+    y = (vs + y0 - intrinsics.cy) * zz / intrinsics.fy
+    pts = np.stack([x, y, zz], axis=1)
+    return pts[np.sum((pts - centre) ** 2, axis=1) <= radius_m * radius_m]
+
+
+def _cloud(points: np.ndarray, colors: np.ndarray | None, voxel_m: float) -> o3d.geometry.PointCloud:
+    pc = o3d.geometry.PointCloud()
+    pc.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
+    if colors is not None:
+        pc.colors = o3d.utility.Vector3dVector(np.ascontiguousarray(colors, dtype=np.float64))
+    if voxel_m > 0:
+        pc = pc.voxel_down_sample(voxel_m)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * max(voxel_m, 1e-3), max_nn=20))
+    return pc
+
+
+def refine_patch(
+    source: np.ndarray,
+    target: np.ndarray,
+    config: IcpConfig,
+    source_colors: np.ndarray | None = None,
+    target_colors: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Register a view's local patch ``source`` ``(N, 3)`` (world frame, with the
+    reported pose) to a track's patch ``target`` ``(M, 3)`` (world frame).
+
+    Point-to-plane ICP from the identity (the reported pose is the initial guess), or
+    Open3D's coloured ICP when ``config.method == "colored"`` and both colour arrays
+    (``(N, 3)`` / ``(M, 3)`` floats 0..1) are given. The correction is kept only if
+    the fitness (share of source points with a correspondence) reaches
+    ``min_fitness`` and it moves the patch by at most ``max_correction_m`` /
+    ``max_correction_deg``; otherwise the identity comes back.
+
+    Returns ``(T (4, 4) correction to apply to the source's world points, info)``.
+    """
+    info: dict = {"accepted": False, "fitness": 0.0, "rmse_m": 0.0}
+    if len(source) < 30 or len(target) < 30:
+        return np.eye(4), info
+    reg = o3d.pipelines.registration
+    colored = config.method == "colored" and source_colors is not None and target_colors is not None
+    src = _cloud(source, source_colors if colored else None, config.voxel_m)
+    tgt = _cloud(target, target_colors if colored else None, config.voxel_m)
+    criteria = reg.ICPConvergenceCriteria(max_iteration=config.max_iterations)
+    if colored:
+        result = reg.registration_colored_icp(
+            src,
+            tgt,
+            config.max_correspondence_m,
+            np.eye(4),
+            reg.TransformationEstimationForColoredICP(),
+            criteria,
+        )
+    else:
+        result = reg.registration_icp(
+            src,
+            tgt,
+            config.max_correspondence_m,
+            np.eye(4),
+            reg.TransformationEstimationPointToPlane(),
+            criteria,
+        )
+    T = np.asarray(result.transformation, dtype=np.float64)
+    centre = np.asarray(src.get_center())
+    moved = float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - centre))
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1.0, 1.0))))
+    info.update(
+        fitness=float(result.fitness), rmse_m=float(result.inlier_rmse), moved_m=moved, angle_deg=angle
+    )
+    ok = result.fitness >= config.min_fitness and moved <= config.max_correction_m
+    ok = ok and angle <= config.max_correction_deg
+    if not ok:
+        return np.eye(4), info
+    info["accepted"] = True
+    return T, info
+
+
+@dataclass
+class ViewPiece:
+    """One instance seen in one view, world frame: ``points`` ``(N, 3)``, optional
+    ``patch`` ``(P, 3)`` (its local surroundings, for registration) with ``colors``
+    of the patch, and ``key``: whatever the caller wants back (an instance index)."""
+
+    view: int
+    points: np.ndarray
+    key: object = None
+    patch: np.ndarray | None = None
+    patch_colors: np.ndarray | None = None
+
+
+@dataclass
+class Track:
+    """The same shoot over the window: its pieces, newest last."""
+
+    track_id: int
+    pieces: list[ViewPiece] = field(default_factory=list)
+
+    @property
+    def n_views(self) -> int:
+        return len({p.view for p in self.pieces})
+
+    def points(self) -> np.ndarray:
+        """``(N, 3)`` every piece's points, world frame."""
+        return np.concatenate([p.points for p in self.pieces])
+
+    def centroid(self) -> np.ndarray:
+        return self.points().mean(axis=0)
+
+
+class FusionWindow:
+    """The last ``config.views`` views and the tracks their instances form.
+
+    ``add_view(pieces_camera, T_world_camera)`` moves one view's instance clouds into
+    the world, (optionally) registers each to its track and returns the track of
+    every instance; ``track(track_id)`` gives the fused cloud. ``config.views == 1``
+    makes every view its own (single-view) fusion.
+    """
+
+    def __init__(self, config: FuseConfig | None = None) -> None:
+        self.config = config or FuseConfig()
+        self.tracks: dict[int, Track] = {}
+        self._next_track = 0
+        self._view = -1
+        self.icp_log: list[dict] = []
+
+    def reset(self) -> None:
+        self.tracks.clear()
+        self._view = -1
+
+    def _expire(self) -> None:
+        oldest = self._view - self.config.views + 1
+        for t in list(self.tracks.values()):
+            t.pieces = [p for p in t.pieces if p.view >= oldest]
+            if not t.pieces:
+                del self.tracks[t.track_id]
+
+    def associate(self, clouds: list[np.ndarray]) -> list[int | None]:
+        """The existing track of each world-frame cloud, or None (greedy on overlap).
+
+        A pair is a candidate when the centroids are within ``max_centroid_m``; its
+        score is the share of the cloud's points within ``overlap_radius_m`` of the
+        track's points; pairs scoring at least ``min_overlap`` are taken best first,
+        each track and each cloud once."""
+        cfg = self.config
+        tracks = list(self.tracks.values())
+        out: list[int | None] = [None] * len(clouds)
+        if not tracks or not clouds:
+            return out
+        tc = np.stack([t.centroid() for t in tracks])
+        cc = np.stack([c.mean(axis=0) for c in clouds])
+        dist = np.linalg.norm(cc[:, None, :] - tc[None, :, :], axis=2)
+        ci, ti = np.nonzero(dist <= cfg.max_centroid_m)
+        if len(ci) == 0:
+            return out
+        trees = {int(j): cKDTree(tracks[j].points()) for j in np.unique(ti)}
+        score = np.array(
+            [
+                np.mean(trees[int(j)].query(clouds[i], distance_upper_bound=cfg.overlap_radius_m)[0] < np.inf)
+                for i, j in zip(ci, ti, strict=True)
+            ]
+        )
+        order = np.argsort(-score, kind="stable")
+        used_c, used_t = set(), set()
+        for k in order:
+            i, j = int(ci[k]), int(ti[k])
+            if score[k] < cfg.min_overlap:
+                break
+            if i in used_c or j in used_t:
+                continue
+            used_c.add(i)
+            used_t.add(j)
+            out[i] = tracks[j].track_id
+        return out
+
+    def add_view(
+        self,
+        clouds_camera: list[np.ndarray],
+        T_world_camera: np.ndarray,
+        keys: list | None = None,
+        patches_camera: list[np.ndarray | None] | None = None,
+        patch_colors: list[np.ndarray | None] | None = None,
+    ) -> list[int]:
+        """Add one view: ``clouds_camera`` the ``(N_i, 3)`` instance clouds in its
+        optical frame, ``T_world_camera`` its ``(4, 4)`` pose; optional ``keys`` (one
+        per cloud, kept on the pieces), local ``patches_camera`` (``(P_i, 3)``, for ICP)
+        and their colours. Returns the track id of every cloud."""
+        self._view += 1
+        self._expire()
+        n = len(clouds_camera)
+        keys = keys if keys is not None else list(range(n))
+        patches_camera = patches_camera or [None] * n
+        patch_colors = patch_colors or [None] * n
+        world = [to_world(c, T_world_camera) for c in clouds_camera]
+        owners = self.associate(world) if self.config.views > 1 else [None] * n
+        ids = []
+        for i, (pts, owner) in enumerate(zip(world, owners, strict=True)):
+            patch = None if patches_camera[i] is None else to_world(patches_camera[i], T_world_camera)
+            if owner is not None and self.config.icp.enabled and patch is not None:
+                target = [p.patch for p in self.tracks[owner].pieces if p.patch is not None]
+                target_colors = [p.patch_colors for p in self.tracks[owner].pieces if p.patch is not None]
+                if target:
+                    tc = None if any(c is None for c in target_colors) else np.concatenate(target_colors)
+                    T, info = refine_patch(
+                        patch, np.concatenate(target), self.config.icp, patch_colors[i], tc
+                    )
+                    self.icp_log.append(info)
+                    pts = pts @ T[:3, :3].T + T[:3, 3]
+                    patch = patch @ T[:3, :3].T + T[:3, 3]
+            if owner is None:
+                owner = self._next_track
+                self._next_track += 1
+                self.tracks[owner] = Track(owner)
+            self.tracks[owner].pieces.append(ViewPiece(self._view, pts, keys[i], patch, patch_colors[i]))
+            ids.append(owner)
+        return ids
+
+    def track(self, track_id: int) -> Track:
+        return self.tracks[track_id]
