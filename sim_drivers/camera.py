@@ -114,7 +114,7 @@ class SimCamera(RGBDCamera):
         frame_id: optical frame name (default the sensor's, ``d405_color_optical_frame``).
         cache_frames: how many recent frames to keep for :meth:`ground_truth`.
         pose_cache_mb: memory for renders kept per distinct true pose, MiB (at least
-            one render is always kept).
+            one render is always kept; only one for a path whose poses never repeat).
 
     Counters: :attr:`fault_counts` (see :mod:`sim_drivers.faults`) and
     :attr:`stream_counts` (``generated``: sequence numbers the stream went through,
@@ -428,8 +428,9 @@ class SimCamera(RGBDCamera):
         for a in (buffers.depth_m, buffers.mesh_index, buffers.instance_ids, buffers.part_ids, buffers.color):
             a.flags.writeable = False
         self._pose_cache[key] = buffers
-        size = _buffers_nbytes(buffers)
-        while len(self._pose_cache) > max(1, self._pose_cache_bytes // max(size, 1)):
+        # a path that never comes back (a sweep, a jittered view) keeps only the last one
+        keep = self._pose_cache_bytes // max(_buffers_nbytes(buffers), 1) if self._path.revisits else 1
+        while len(self._pose_cache) > max(1, keep):
             self._pose_cache.popitem(last=False)
         return buffers
 

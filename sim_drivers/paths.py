@@ -103,6 +103,11 @@ class _PathBase:
     def __call__(self, seq: int) -> np.ndarray:
         raise NotImplementedError
 
+    @property
+    def revisits(self) -> bool:
+        """Whether true poses come back bit for bit (so renders are worth keeping per pose)."""
+        return True
+
     def reported(self, seq: int) -> np.ndarray:
         """The pose an arm reports for frame ``seq``: the true pose with this path's
         pose noise, drawn from ``(seed, seq)``."""
@@ -139,6 +144,10 @@ class StaticView(_PathBase):
     jitter_m: float = 0.0
     jitter_deg: float = 0.0
     seed: int = 0
+
+    @property
+    def revisits(self) -> bool:
+        return self.jitter_m <= 0 and self.jitter_deg <= 0
 
     def __call__(self, seq: int) -> np.ndarray:
         tilt = math.radians(self.tilt_deg)
@@ -214,6 +223,10 @@ class SweepPath(_PathBase):
     fps: float = 15.0
     pingpong: bool = True
     seed: int = 0
+
+    @property
+    def revisits(self) -> bool:
+        return self.speed_mps <= 0 or self.length_m <= 0
 
     def offset_m(self, seq: int) -> float:
         """Signed distance of frame ``seq``'s look-at point from the target along the row."""

@@ -125,6 +125,12 @@ def test_each_distinct_pose_is_rendered_once(monkeypatch):
     assert np.array_equal(frames[0].T_world_camera, frames[3].T_world_camera)
 
 
+def test_only_paths_that_come_back_to_a_pose_are_worth_a_render_per_pose():
+    assert ArcPath(TARGET, 0.3).revisits and StaticView(TARGET, 0.3).revisits
+    assert not StaticView(TARGET, 0.3, jitter_m=0.001).revisits
+    assert not SweepPath(TARGET, 0.3).revisits and SweepPath(TARGET, 0.3, speed_mps=0.0).revisits
+
+
 def test_a_sweep_frame_is_rendered_from_its_own_pose_and_its_info_says_so():
     cam = small_camera(path={"type": "sweep", "speed_mps": 0.05}, fps=10.0)
     t0, t1 = cam.ground_truth(0), cam.ground_truth(10)
