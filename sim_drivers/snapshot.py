@@ -94,6 +94,7 @@ def _draw_corn(bgr: np.ndarray, truth: FrameTruth) -> None:
     (the surface seen at the point's pixel is within 5 mm of it)."""
     labelled = [t for t in truth.targets if t.class_name and t.box_xyxy is not None]
     h, w = truth.depth_m.shape
+    tags: list[tuple[int, int, int, int]] = []  # label boxes drawn so far
     for t in sorted(labelled, key=lambda t: -t.visible_px)[:CORN_LABELS]:
         x0, y0, x1, y1 = t.box_xyxy
         cv2.rectangle(bgr, (x0, y0), (x1 - 1, y1 - 1), (235, 235, 235), 1)
@@ -105,7 +106,11 @@ def _draw_corn(bgr: np.ndarray, truth: FrameTruth) -> None:
             cv2.circle(bgr, (int(u), int(v)), 3, SEGMENT_RGB[seg.index][::-1], -1, cv2.LINE_AA)
         text = f"{t.instance_id}: " + "/".join(f"{s.rolling_angle_deg:.0f}" for s in t.segments)
         (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.42, 1)
-        cv2.rectangle(bgr, (x0, y0), (x0 + tw + 4, y0 + th + 6), (30, 30, 30), -1)
+        tag = (x0, y0, x0 + tw + 4, y0 + th + 6)
+        if any(tag[0] < o[2] and o[0] < tag[2] and tag[1] < o[3] and o[1] < tag[3] for o in tags):
+            continue  # it would cover another leaf's label
+        tags.append(tag)
+        cv2.rectangle(bgr, tag[:2], tag[2:], (30, 30, 30), -1)
         cv2.putText(
             bgr, text, (x0 + 2, y0 + th + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA
         )
