@@ -80,6 +80,9 @@ class GrabCutSegmenterConfig(_Strict):
     margin: float = Field(0.25, ge=0, le=2)
     depth_band_m: float = Field(0.03, gt=0)
     behind_m: float = Field(0.05, gt=0)
+    #: sure foreground: this central fraction of the box where depth is within seed_band_m
+    seed: float = Field(0.6, gt=0, le=1)
+    seed_band_m: float = Field(0.012, gt=0)
     min_area_px: int = Field(4, ge=1)
 
 

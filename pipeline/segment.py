@@ -167,6 +167,8 @@ class BoxPromptSegmenter:
                 margin=config.margin,
                 depth_band_m=config.depth_band_m,
                 behind_m=config.behind_m,
+                seed=config.seed,
+                seed_band_m=config.seed_band_m,
             )
             self.grabcut = GrabCutSegmenter(p, config.min_area_px)
 
