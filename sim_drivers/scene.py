@@ -40,6 +40,11 @@ class Part(IntEnum):
     FOLIAGE = 7  # the dense, shadowed interior of a bush seen through gaps
     STALK = 8  # a corn stalk (with the leaf sheaths wrapped round it)
     WHORL = 9  # the furled young leaves at the top of a corn plant, not yet collared
+    PETAL = 10  # a flower's petals (flower profile)
+    FLOWER_CENTRE = 11  # a flower's centre: marigold centre, snapdragon mouth, pansy eye
+    CALYX = 12  # the green calyx (marigold involucre) under a flower's head
+    POT = 13  # a plant pot
+    BENCH = 14  # a greenhouse bench
 
 
 @dataclass(frozen=True)
