@@ -1,6 +1,7 @@
 """A side-by-side picture of one simulated frame: colour | depth colour map | ground
 truth overlay (instance masks tinted by class, boxes; tea: keypoints A, B, C, D and the
-pose line D->C; corn: each leaf's segments tinted apart, their grasp points and
+pose line D->C; flower: the main axis from the top centre (yellow) to the plucking
+point (red); corn: each leaf's segments tinted apart, their grasp points and
 rolling angles). For a person to look at the simulator's output; it will back
 ``harvestd sim snapshot``.
 """
@@ -17,7 +18,15 @@ from sim_drivers.camera import SimCamera
 from sim_drivers.scene import FrameTruth
 
 #: overlay colours (RGB) per class and per keypoint
-CLASS_RGB = {"tea_Y": (255, 60, 200), "tea_I": (40, 160, 255), "tea_V": (255, 140, 0), None: (150, 150, 150)}
+CLASS_RGB = {
+    "tea_Y": (255, 60, 200),
+    "tea_I": (40, 160, 255),
+    "tea_V": (255, 140, 0),
+    "marigold": (255, 150, 0),
+    "snapdragon": (255, 60, 200),
+    "pansy": (150, 90, 255),
+    None: (150, 150, 150),
+}
 KEYPOINT_RGB = {"A": (255, 40, 40), "B": (255, 255, 0), "C": (0, 120, 255), "D": (255, 255, 255)}
 #: corn: tint per leaf segment (0, 1, 2 from the collar out), and of a twist between two
 SEGMENT_RGB = ((255, 60, 200), (40, 200, 255), (255, 170, 0))
@@ -78,6 +87,14 @@ def overlay(frame: RGBDFrame, truth: FrameTruth) -> np.ndarray:
             1,
             cv2.LINE_AA,
         )
+        if hasattr(t, "pose_line_uv"):  # flower: the main axis from the top to the plucking point
+            top, pluck = t.pose_line_uv()
+            if np.all(np.isfinite(top)) and np.all(np.isfinite(pluck)):
+                a, b = (round(top[0]), round(top[1])), (round(pluck[0]), round(pluck[1]))
+                cv2.arrowedLine(bgr, a, b, (255, 255, 255), 1, cv2.LINE_AA, tipLength=0.25)
+                cv2.circle(bgr, a, 2, KEYPOINT_RGB["B"][::-1], -1, cv2.LINE_AA)
+                cv2.circle(bgr, b, 2, KEYPOINT_RGB["A"][::-1], -1, cv2.LINE_AA)
+            continue
         uv = {name: getattr(t.uv, name) for name in "ABCD"}
         if not all(np.all(np.isfinite(p)) for p in uv.values()):
             continue
