@@ -30,7 +30,7 @@ import numpy as np
 from drivers.errors import ConfigError, DeviceDisconnected, DeviceNotFound, DriverError, FrameTimeout
 from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
-from sim_drivers import corn, tea
+from sim_drivers import corn, flower, tea
 from sim_drivers.faults import ContentFaults, FaultInjector, faults_from_config
 from sim_drivers.paths import ArcPath, CameraPath, StaticView, SweepPath, look_at, path_from_config
 from sim_drivers.render import RenderBuffers, Renderer
@@ -64,6 +64,7 @@ def scene_profiles() -> Mapping[str, SceneProfile]:
     return {
         "tea": tea.PROFILE,
         "corn": corn.PROFILE,
+        "flower": flower.PROFILE,
     }
 
 
