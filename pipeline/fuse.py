@@ -109,24 +109,28 @@ def refine_patch(
     src = _cloud(source, source_colors if colored else None, config.voxel_m)
     tgt = _cloud(target, target_colors if colored else None, config.voxel_m)
     criteria = reg.ICPConvergenceCriteria(max_iteration=config.max_iterations)
-    if colored:
-        result = reg.registration_colored_icp(
-            src,
-            tgt,
-            config.max_correspondence_m,
-            np.eye(4),
-            reg.TransformationEstimationForColoredICP(),
-            criteria,
-        )
-    else:
-        result = reg.registration_icp(
-            src,
-            tgt,
-            config.max_correspondence_m,
-            np.eye(4),
-            reg.TransformationEstimationPointToPlane(),
-            criteria,
-        )
+    try:
+        if colored:
+            result = reg.registration_colored_icp(
+                src,
+                tgt,
+                config.max_correspondence_m,
+                np.eye(4),
+                reg.TransformationEstimationForColoredICP(),
+                criteria,
+            )
+        else:
+            result = reg.registration_icp(
+                src,
+                tgt,
+                config.max_correspondence_m,
+                np.eye(4),
+                reg.TransformationEstimationPointToPlane(),
+                criteria,
+            )
+    except RuntimeError as e:  # Open3D raises when no point has a correspondence
+        info["error"] = str(e).strip()
+        return np.eye(4), info
     T = np.asarray(result.transformation, dtype=np.float64)
     centre = np.asarray(src.get_center())
     moved = float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - centre))

@@ -37,7 +37,7 @@ from typing import Any, NoReturn
 from pydantic import ValidationError
 
 from drivers.errors import ConfigError, DriverError
-from service import eval_seg
+from service import eval_seg, eval_tea
 from service.config import Config, DeviceSection, ZenohSection, load
 
 log = logging.getLogger("harvestd")
@@ -158,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop after S seconds")
 
     _add_sim_parser(sub)
-    eval_seg.add_parser(sub)
+    eval_tea.add_parser(eval_seg.add_parser(sub))
     return parser
 
 
@@ -756,7 +756,9 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
     "demo": cmd_demo,
     "echo": cmd_echo,
     "sim": cmd_sim,
-    "eval": lambda args, shutdown: eval_seg.cmd_eval(args),
+    "eval": lambda args, shutdown: (
+        eval_tea.cmd_eval_tea(args) if args.eval_command == "tea" else eval_seg.cmd_eval(args)
+    ),
 }
 
 

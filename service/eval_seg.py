@@ -199,11 +199,12 @@ def format_table(result: dict[str, Any], title: str = "") -> str:
 # --------------------------------------------------------------------------- CLI
 
 
-def add_parser(sub: Any) -> None:
-    """``harvestd eval seg`` on the CLI's sub-command table."""
+def add_parser(sub: Any) -> Any:
+    """``harvestd eval seg`` on the CLI's sub-command table; returns the ``eval``
+    sub-command table (where ``harvestd eval tea`` goes)."""
     ev = sub.add_parser(
         "eval",
-        help="evaluate on the simulator: seg (segmentation mAP)",
+        help="evaluate on the simulator: seg (segmentation mAP), tea (pose errors)",
         description="Evaluation harnesses on held-out simulated data.",
     )
     evsub = ev.add_subparsers(dest="eval_command", metavar="EVALCOMMAND", required=True)
@@ -228,6 +229,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--providers", default="cpu", metavar="P,P", help="execution providers (cpu)")
     p.add_argument("--workers", type=int, default=1, metavar="K", help="render processes (1)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    return evsub
 
 
 def cmd_eval(args: Any) -> int:

@@ -1,0 +1,414 @@
+"""``harvestd eval tea``: the tea seed's pose-error tables (its Tables 5 and 6) for every
+tea pose method side by side, on a fixed simulated benchmark.
+
+For each scene seed the simulated camera (sensor noise of ``--sensor``, D405 by
+default) takes ``--views`` views on an arc round the row (the middle view is the
+camera's static view, 0.30 m above the row tilted 20 deg; the others 40 deg of
+azimuth apart at the same distance and elevation); each frame carries the pose an arm
+would report (``--pose-noise-mm`` / ``--pose-noise-deg`` make it wrong). Instance masks
+are the ground truth's (``--masks gt``) or the configured segmenter's (``--masks
+model``: ``make_segmenter(PipelineConfig().segmenter)``, each instance matched to a
+true shoot by mask IoU >= 0.5, one to one, best first). The pipeline's own stages do
+the rest: isolation, the :class:`~pipeline.fuse.FusionWindow` (world frame with the
+reported poses, association across views by 3D proximity, ICP of the local patch
+with ``--icp``), cleaning (voxel + SOR as configured). Every method of
+:data:`pipeline.tea.METHODS` then estimates the pose line of the same fused clouds.
+
+A shoot is in the benchmark when the simulator labels it in at least one view (seen
+by >= 30 pixels); it is posed when a track of the fusion is matched to it and its
+cleaned cloud has enough points; ``recall`` is posed / shoots. Errors against the
+simulator's keypoints: the directed angle (Eq. 18) and the line-to-line distance
+(Eq. 19), as max, mean, median and median absolute deviation (Eqs. 20-21) with a
+bootstrap 95 % interval of the mean (``pipeline.metrics.summarize``).
+
+Scenarios reproduce the seed's failure cases (its Figs. 12-13) by taking depth away
+from the shoots in every view: ``stem-missing`` (no depth on any stem),
+``partial`` (about half of each bud and each leaf gone, cut by a random line),
+``far`` (shoots 0.6x the size, camera 0.40 m above the row).
+
+Scene seeds :data:`EVAL_SEED` up are used by nothing else (harvestd's parameters
+were chosen on seeds 0-17; the tests use 31-32 and the method benchmark 100-111).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.clean import clean
+from pipeline.config import FuseConfig, IcpConfig, PipelineConfig
+from pipeline.fuse import FusionWindow, patch_points
+from pipeline.instances import Instance
+from pipeline.isolate import backproject_instance
+from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
+from pipeline.tea import METHODS, estimate
+
+#: first scene seed of the benchmark
+EVAL_SEED = 2000
+#: scenes in the default benchmark (18 shoots each)
+EVAL_SCENES = 12
+SCENARIOS = ("none", "stem-missing", "partial", "far")
+#: the seed's Tables 5 and 6 for its own method and its baseline (for the printout)
+SEED_TABLES = {
+    "angle_deg": {"pso-wls": (7.76, 3.41, 3.69, 1.42), "lsq": (20.97, 10.58, 10.06, 2.90)},
+    "distance_mm": {"pso-wls": (8.60, 2.83, 2.57, 0.81), "lsq": (19.75, 7.15, 6.69, 1.99)},
+}
+STEM, BUD, LEAF = 1, 2, 3
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """What a run measures; ``asdict`` of it is the JSON's ``benchmark`` object."""
+
+    seed: int = EVAL_SEED
+    scenes: int = EVAL_SCENES
+    views: int = 3
+    masks: str = "gt"
+    sensor: str = "d405"
+    scenario: str = "none"
+    pose_noise_mm: float = 0.0
+    pose_noise_deg: float = 0.0
+    icp: bool = False
+    #: ``configured``: ``PipelineConfig().segmenter``; or a segmenter type with its defaults
+    segmenter: str = "configured"
+    view_spacing_deg: float = 40.0
+    width: int = 848
+    height: int = 480
+
+
+@dataclass
+class FusedShoot:
+    """One true shoot's fused cloud (world frame) as the pipeline built it."""
+
+    seed: int
+    shoot: int
+    points: np.ndarray  # (N, 3) raw fused points, world
+    D: np.ndarray  # (3,) truth, world
+    direction: np.ndarray  # (3,) truth D->C, world
+    n_views: int
+
+
+def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
+    """The ``sim`` camera of one benchmark scene."""
+    path = {
+        "type": "arc",
+        "n_views": b.views,
+        "span_deg": b.view_spacing_deg * (b.views - 1),
+        "pose_noise_m": b.pose_noise_mm * 1e-3,
+        "pose_noise_deg": b.pose_noise_deg,
+    }
+    cfg: dict[str, Any] = {
+        "seed": seed,
+        "sensor": b.sensor,
+        "width": b.width,
+        "height": b.height,
+        "realtime": False,
+        "path": path,
+    }
+    if b.scenario == "far":
+        cfg["camera_height_m"] = 0.40
+        cfg["scene"] = {
+            "stem_length_mm": [9.0, 24.0],
+            "stem_diameter_mm": [1.5, 2.0],
+            "bud_length_mm": [9.0, 15.0],
+            "bud_diameter_mm": [2.5, 3.6],
+            "leaf_length_mm": [15.0, 27.0],
+            "leaf_width_mm": [7.0, 13.0],
+        }
+    return cfg
+
+
+def apply_scenario(scenario: str, depth_m: np.ndarray, truth: Any, rng: np.random.Generator) -> None:
+    """Take depth away from the shoots for a failure scenario, in place (NaN)."""
+    inst, part = truth.instance_ids, truth.part_ids
+    if scenario == "stem-missing":
+        depth_m[(inst > 0) & (part == STEM)] = np.nan
+    elif scenario == "partial":
+        v, u = np.nonzero((inst > 0) & ((part == BUD) | (part == LEAF)))
+        theta = rng.uniform(0, 2 * np.pi, inst.max() + 1)
+        k = inst[v, u]
+        s = u * np.cos(theta[k]) + v * np.sin(theta[k])
+        group = k * 4 + part[v, u]  # one cut per bud and per leaf
+        mean = np.bincount(group, s, minlength=group.max() + 1) / np.maximum(np.bincount(group), 1)
+        gone = s > mean[group]
+        depth_m[v[gone], u[gone]] = np.nan
+
+
+def truth_instances(truth: Any) -> list[tuple[Instance, int]]:
+    """Ground-truth masks of the labelled shoots of a view, with their shoot ids."""
+    from scipy.ndimage import find_objects
+
+    boxes = find_objects(truth.instance_ids)
+    out = []
+    for t in truth.labelled():
+        sl = boxes[t.instance_id - 1]
+        box = (sl[1].start, sl[0].start, sl[1].stop, sl[0].stop)
+        out.append((Instance(t.class_name, 1.0, box, truth.instance_ids[sl] == t.instance_id), t.instance_id))
+    return out
+
+
+def match_instances(instances: list[Instance], truth: Any, min_iou: float = 0.5) -> list[int | None]:
+    """The true shoot each predicted instance is (mask IoU >= ``min_iou``, one to one,
+    best first) among the view's labelled shoots; None for the others."""
+    ids = truth.instance_ids
+    labelled = {t.instance_id for t in truth.labelled()}
+    area = np.bincount(ids.ravel(), minlength=len(truth.targets) + 1)
+    pairs = []
+    for i, inst in enumerate(instances):
+        x0, y0, x1, y1 = inst.box
+        inter = np.bincount(ids[y0:y1, x0:x1][inst.mask], minlength=len(area))
+        for k in np.flatnonzero(inter[1:]) + 1:
+            if int(k) in labelled:
+                iou = inter[k] / (inst.area + area[k] - inter[k])
+                if iou >= min_iou:
+                    pairs.append((float(iou), i, int(k)))
+    out: list[int | None] = [None] * len(instances)
+    taken: set[int] = set()
+    for _, i, k in sorted(pairs, reverse=True):
+        if out[i] is None and k not in taken:
+            out[i] = k
+            taken.add(k)
+    return out
+
+
+def scene_shoots(
+    b: Benchmark, seed: int, pcfg: PipelineConfig, segmenter: Any
+) -> tuple[list[FusedShoot], int]:
+    """Every true shoot's fused cloud in one scene, and how many shoots it has."""
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(**camera_config(b, seed))
+    icp = IcpConfig(enabled=b.icp)
+    window = FusionWindow(FuseConfig(**{**pcfg.fuse.model_dump(), "views": b.views, "icp": icp}))
+    shoots: set[int] = set()
+    for seq in range(b.views):
+        frame = cam.frame_at(seq)
+        truth = cam.ground_truth(seq)
+        depth_m = frame.depth_m()
+        apply_scenario(b.scenario, depth_m, truth, np.random.default_rng([seed, seq, 0x7EA]))
+        shoots |= {t.instance_id for t in truth.labelled()}
+        if b.masks == "gt":
+            pairs = truth_instances(truth)
+        else:
+            found = segmenter.segment(frame.color, depth_m)
+            pairs = list(zip(found, match_instances(found, truth), strict=True))
+        clouds, keys = [], []
+        for inst, key in pairs:
+            pts, _ = backproject_instance(depth_m, frame.intrinsics, inst, pcfg.depth_range_m)
+            if len(pts) >= pcfg.min_points:
+                clouds.append((inst, pts))
+                keys.append(key)
+        patches = None
+        if b.icp:
+            radius = icp.patch_radius_m
+            patches = [
+                patch_points(depth_m, frame.intrinsics, i.box, p.mean(axis=0), radius, pcfg.depth_range_m)
+                for i, p in clouds
+            ]
+        window.add_view([p for _, p in clouds], frame.T_world_camera, keys, patches)
+    best: dict[int, tuple[int, Any]] = {}
+    for track in window.tracks.values():
+        votes = Counter(p.key for p in track.pieces if p.key is not None)
+        if not votes:
+            continue
+        k = votes.most_common(1)[0][0]
+        n = sum(len(p.points) for p in track.pieces)
+        if k not in best or n > best[k][0]:
+            best[k] = (n, track)
+    out = []
+    for k, (_, track) in sorted(best.items()):
+        kp = cam.scene.targets[k - 1].keypoints
+        out.append(FusedShoot(seed, k, track.points(), kp.D, kp.direction, track.n_views))
+    return out, len(shoots)
+
+
+def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, dict], int]:
+    """Per method: per-shoot angle (deg), distance (mm) and time (ms) arrays on the
+    same cleaned clouds; and how many shoots had a cloud to pose."""
+    up = np.array([0.0, 0.0, 1.0])
+    clouds = []
+    for s in fused:
+        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+        if len(pts) >= max(pcfg.min_points, 10):
+            clouds.append((s, pts))
+    out = {}
+    for method in METHODS:
+        ang, dist, ms = [], [], []
+        for s, pts in clouds:
+            t0 = time.perf_counter()
+            line = estimate(method, pts, up)
+            ms.append(1e3 * (time.perf_counter() - t0))
+            ang.append(float(angle_error_deg(line.direction, s.direction)))
+            dist.append(1e3 * float(line_distance(line.point, line.direction, s.D, s.direction)))
+        out[method] = {"angle_deg": np.array(ang), "distance_mm": np.array(dist), "time_ms": np.array(ms)}
+    return out, len(clouds)
+
+
+def _stats(e: ErrorSummary) -> dict[str, Any]:
+    return {"max": e.max, "mean": e.mean, "median": e.median, "mad": e.mad, "mean_ci95": list(e.ci95_mean)}
+
+
+def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
+    """Run the benchmark; the JSON-ready report (``benchmark``, ``methods``, ``counts``)."""
+    if b.scenario not in SCENARIOS:
+        raise ValueError(f"--scenario: unknown {b.scenario!r} (available: {', '.join(SCENARIOS)})")
+    if b.masks not in ("gt", "model"):
+        raise ValueError(f"--masks: expected gt or model, got {b.masks!r}")
+    if b.views < 1 or b.scenes < 1:
+        raise ValueError(f"--views and --scenes must be >= 1, got {b.views} and {b.scenes}")
+    pcfg = PipelineConfig()
+    segmenter = None
+    if b.masks == "model":
+        from pipeline.config import ColorSegmenterConfig, YoloSegmenterConfig
+        from pipeline.segment import make_segmenter
+
+        named = {"color": ColorSegmenterConfig(), "yolo": YoloSegmenterConfig()}
+        if b.segmenter != "configured" and b.segmenter not in named:
+            raise ValueError(f"--segmenter: expected configured, color or yolo, got {b.segmenter!r}")
+        segmenter = make_segmenter(named.get(b.segmenter, pcfg.segmenter))
+    t0 = time.perf_counter()
+    fused: list[FusedShoot] = []
+    n_shoots = 0
+    for seed in range(b.seed, b.seed + b.scenes):
+        shoots, n = scene_shoots(b, seed, pcfg, segmenter)
+        fused += shoots
+        n_shoots += n
+        if log:
+            log(f"scene {seed}: {len(shoots)} of {n} shoots tracked ({time.perf_counter() - t0:.1f} s)")
+    results, n_posed = measure(fused, pcfg)
+    methods = {}
+    for name, r in results.items():
+        if len(r["angle_deg"]) == 0:
+            raise ValueError("no shoot was posed: nothing to summarise (try more --scenes)")
+        a, d = summarize(r["angle_deg"]), summarize(r["distance_mm"])
+        methods[name] = {
+            "n": a.n,
+            "recall": n_posed / max(n_shoots, 1),
+            "angle_deg": _stats(a),
+            "distance_mm": _stats(d),
+            "time_ms": {
+                "median": float(np.median(r["time_ms"])),
+                "p95": float(np.percentile(r["time_ms"], 95)),
+            },
+            "n_angle_over_7.5_deg": int(np.count_nonzero(r["angle_deg"] > 7.5)),
+        }
+    return {
+        "benchmark": asdict(b),
+        "methods": methods,
+        "counts": {
+            "shoots": n_shoots,
+            "tracked": len(fused),
+            "posed": n_posed,
+            "mean_views_per_shoot": float(np.mean([s.n_views for s in fused])) if fused else 0.0,
+            "seconds": round(time.perf_counter() - t0, 2),
+        },
+        "_per_shoot": results,
+    }
+
+
+def format_tables(report: dict[str, Any]) -> str:
+    """The seed's Tables 5 and 6, one column per method (and the seed's own figures)."""
+    b, methods, c = report["benchmark"], report["methods"], report["counts"]
+    names = list(methods)
+    masks = f"model masks ({b['segmenter']} segmenter)" if b["masks"] == "model" else "gt masks"
+    head = (
+        f"tea pose: scenes {b['seed']}..{b['seed'] + b['scenes'] - 1}, {b['views']} view(s), "
+        f"{masks}, {b['sensor']}, scenario {b['scenario']}"
+        + (
+            f", pose noise {b['pose_noise_mm']} mm / {b['pose_noise_deg']} deg"
+            if b["pose_noise_mm"] or b["pose_noise_deg"]
+            else ""
+        )
+        + (", ICP" if b["icp"] else "")
+        + f"\n{c['shoots']} shoots, {c['tracked']} tracked, {c['posed']} posed "
+        f"({c['mean_views_per_shoot']:.2f} views per shoot), {c['seconds']:.0f} s"
+    )
+    lines = [head]
+    for key, title, unit in (
+        ("angle_deg", "Table 5: angle error", "deg"),
+        ("distance_mm", "Table 6: line-to-line distance error", "mm"),
+    ):
+        lines.append(f"\n{title} ({unit})")
+        lines.append(
+            f"{'':<14s}" + "".join(f"{n:>12s}" for n in names) + f"{'seed lsq':>12s}{'seed wls':>12s}"
+        )
+        seed = SEED_TABLES[key]
+        for i, stat in enumerate(("max", "mean", "median", "mad")):
+            row = "".join(f"{methods[n][key][stat]:12.2f}" for n in names)
+            lines.append(f"{stat:<14s}{row}{seed['lsq'][i]:12.2f}{seed['pso-wls'][i]:12.2f}")
+        cis = [methods[n][key]["mean_ci95"] for n in names]
+        ci = "".join(f"{f'{lo:.2f}-{hi:.2f}':>12s}" for lo, hi in cis)
+        lines.append(f"{'mean 95% CI':<14s}{ci}")
+    lines.append("")
+    lines.append(f"{'n':<14s}" + "".join(f"{methods[n]['n']:12d}" for n in names))
+    lines.append(f"{'recall':<14s}" + "".join(f"{methods[n]['recall']:12.3f}" for n in names))
+    lines.append(f"{'> 7.5 deg':<14s}" + "".join(f"{methods[n]['n_angle_over_7.5_deg']:12d}" for n in names))
+    lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_parser(evsub: Any) -> None:
+    """``harvestd eval tea`` on the ``eval`` sub-command table."""
+    p = evsub.add_parser(
+        "tea",
+        help="tea pose errors of every method (the seed's Tables 5 and 6)",
+        description="Render a fixed simulated benchmark, fuse each shoot's views, pose it with "
+        f"every tea method ({', '.join(METHODS)}) and print max / mean / median / MAD of the "
+        "angle and line-distance errors with n, a bootstrap 95%% interval of the mean and recall.",
+    )
+    p.add_argument("--views", type=int, default=3, metavar="N", help="views per scene (3)")
+    p.add_argument("--masks", choices=("gt", "model"), default="gt", help="ground-truth or segmenter masks")
+    p.add_argument(
+        "--segmenter",
+        choices=("configured", "color", "yolo"),
+        default="configured",
+        help="segmenter of --masks model: the pipeline's configured one (default), or color / yolo",
+    )
+    p.add_argument("--sensor", default="d405", help="sensor model (d405)")
+    p.add_argument("--seed", type=int, default=EVAL_SEED, metavar="S", help=f"first scene seed ({EVAL_SEED})")
+    p.add_argument("--scenes", type=int, default=EVAL_SCENES, metavar="N", help=f"scenes ({EVAL_SCENES})")
+    p.add_argument("--scenario", choices=SCENARIOS, default="none", help="a failure case of the seed")
+    p.add_argument("--pose-noise-mm", type=float, default=0.0, help="reported-pose error, 1 sigma per axis")
+    p.add_argument("--pose-noise-deg", type=float, default=0.0, help="reported-pose error, 1 sigma per axis")
+    p.add_argument("--icp", action="store_true", help="register each view's local patch to its track")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
+
+
+def cmd_eval_tea(args: argparse.Namespace) -> int:
+    """Run ``harvestd eval tea``; 0, or 2 with a one-line error for a bad argument."""
+    from drivers.errors import ConfigError
+
+    b = Benchmark(
+        seed=args.seed,
+        scenes=args.scenes,
+        views=args.views,
+        masks=args.masks,
+        sensor=args.sensor,
+        scenario=args.scenario,
+        pose_noise_mm=args.pose_noise_mm,
+        pose_noise_deg=args.pose_noise_deg,
+        icp=args.icp,
+        segmenter=args.segmenter,
+    )
+    log = None if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        report = run(b, log)
+    except (ValueError, ConfigError) as e:
+        print(f"harvestd eval tea: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    report.pop("_per_shoot")
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_tables(report))
+    return 0

@@ -1,0 +1,121 @@
+"""``harvestd eval tea``: the JSON shape and sanity of a tiny benchmark, the scenarios,
+instance matching by mask IoU, and the command line."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from pipeline.instances import Instance
+from service.cli import main
+from service.eval_tea import SCENARIOS, Benchmark, apply_scenario, match_instances, run
+
+METHODS = ("lsq", "pso-wls", "harvestd")
+STATS = ("max", "mean", "median", "mad", "mean_ci95")
+
+
+@dataclass
+class FakeTarget:
+    instance_id: int
+    class_name: str | None = "tea_Y"
+
+
+@dataclass
+class FakeTruth:
+    instance_ids: np.ndarray
+    part_ids: np.ndarray
+    targets: tuple
+
+    def labelled(self):
+        return [t for t in self.targets if t.class_name]
+
+
+def two_shoots() -> FakeTruth:
+    ids = np.zeros((40, 60), np.int32)
+    ids[5:15, 5:15] = 1  # 100 px
+    ids[20:30, 30:50] = 2  # 200 px
+    parts = np.zeros_like(ids, dtype=np.uint8)
+    parts[5:8, 5:15] = 1  # stem rows of shoot 1
+    parts[8:15, 5:10] = 2
+    parts[8:15, 10:15] = 3
+    parts[20:30, 30:50] = 3
+    return FakeTruth(ids, parts, (FakeTarget(1), FakeTarget(2)))
+
+
+@pytest.fixture(scope="module")
+def report():
+    return run(Benchmark(seed=31, scenes=1, views=2))
+
+
+def test_report_has_the_documented_shape(report):
+    json.dumps({k: v for k, v in report.items() if k != "_per_shoot"})
+    assert report["benchmark"]["views"] == 2 and report["benchmark"]["masks"] == "gt"
+    assert set(report["methods"]) == set(METHODS)
+    for m in METHODS:
+        r = report["methods"][m]
+        assert {"n", "recall", "angle_deg", "distance_mm"} <= set(r)
+        for key in ("angle_deg", "distance_mm"):
+            assert set(r[key]) >= set(STATS)
+            lo, hi = r[key]["mean_ci95"]
+            assert 0 <= r[key]["median"] <= r[key]["max"] and lo <= r[key]["mean"] <= hi
+
+
+def test_every_method_is_scored_on_the_same_shoots(report):
+    ns = {report["methods"][m]["n"] for m in METHODS}
+    recalls = {report["methods"][m]["recall"] for m in METHODS}
+    assert len(ns) == 1 and len(recalls) == 1
+    n = ns.pop()
+    assert 12 <= n <= report["counts"]["shoots"] <= 18  # one scene of 18 shoots, most seen
+    assert 0.6 <= recalls.pop() <= 1.0
+
+
+def test_values_are_sane(report):
+    m = report["methods"]
+    for name in METHODS:
+        assert 0 <= m[name]["angle_deg"]["mean"] <= 180 and 0 <= m[name]["distance_mm"]["mean"] < 20
+    # ours is the one that finds D->C on gt masks with two views; the line fits do not
+    assert m["harvestd"]["angle_deg"]["median"] < 5.0
+    assert m["harvestd"]["angle_deg"]["mean"] < m["pso-wls"]["angle_deg"]["mean"]
+    assert report["counts"]["mean_views_per_shoot"] > 1.5
+
+
+def test_stem_missing_takes_the_depth_of_every_stem():
+    truth = two_shoots()
+    depth = np.full(truth.instance_ids.shape, 0.3, np.float32)
+    apply_scenario("stem-missing", depth, truth, np.random.default_rng(0))
+    assert np.isnan(depth[truth.part_ids == 1]).all() and np.isfinite(depth[truth.part_ids != 1]).all()
+
+
+def test_partial_takes_about_half_of_each_bud_and_leaf():
+    truth = two_shoots()
+    depth = np.full(truth.instance_ids.shape, 0.3, np.float32)
+    apply_scenario("partial", depth, truth, np.random.default_rng(0))
+    for k, part in ((1, 2), (1, 3), (2, 3)):
+        sel = (truth.instance_ids == k) & (truth.part_ids == part)
+        assert 0.3 <= np.isnan(depth[sel]).mean() <= 0.7
+    assert np.isfinite(depth[truth.part_ids == 1]).all()
+
+
+def test_instances_match_true_shoots_by_mask_iou():
+    truth = two_shoots()
+    good = Instance("tea_Y", 0.9, (5, 5, 15, 13), np.ones((8, 10), bool))  # IoU 0.8 with shoot 1
+    poor = Instance("tea_Y", 0.9, (30, 20, 50, 24), np.ones((4, 20), bool))  # IoU 0.4 with shoot 2
+    twin = Instance("tea_Y", 0.8, (5, 5, 15, 12), np.ones((7, 10), bool))  # IoU 0.7, shoot 1 taken
+    assert match_instances([poor, twin, good], truth) == [None, None, 1]
+
+
+def test_cli_prints_one_json_object(capsys):
+    assert main(["eval", "tea", "--seed", "32", "--scenes", "1", "--views", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) >= {"benchmark", "methods"} and out["benchmark"]["views"] == 1
+    assert set(out["methods"]) == set(METHODS)
+
+
+def test_cli_refuses_bad_arguments_in_one_line(capsys):
+    assert main(["eval", "tea", "--scenes", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("harvestd eval tea:") and "\n" not in err
+    assert set(SCENARIOS) == {"none", "stem-missing", "partial", "far"}
