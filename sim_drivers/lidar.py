@@ -22,7 +22,7 @@ does). By default it is the scene's ``lidar_pose`` (corn: a horizontal plane 0.2
 above the soil on the lane's centre line, x along the row, cutting the stalks of
 both rows), else a horizontal plane 5 cm above the scene's look-at point.
 ``rpy_deg: [90, 0, 90]`` stands the plane up across the row (the world y-z plane,
-beam 540 along +y, beam 1080 straight up): a vertical scan like the seed's trailing
+beam 540 along +y, beam 900 straight up): a vertical scan like the seed's trailing
 LiDAR, whose plane sweeps the row as the robot drives.
 """
 
