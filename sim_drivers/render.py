@@ -233,11 +233,16 @@ class Renderer:
             return view
 
     def _corner_table(self, view: _View, prim: np.ndarray) -> np.ndarray:
-        """The view's ``(M + 1, 3, 3)`` corner colour table (see :class:`_View`), with
-        highlights on the glossy corners of the triangles in ``prim`` (the render's hits)."""
-        corner_rgb = self._diffuse_rgb[self._rows, view.behind]  # (M + 1, 3, 3)
+        """The view's ``(M + 1, 3, 3)`` corner colour table (see :class:`_View`) for the
+        triangles in ``prim`` (the render's hits), with highlights on their glossy corners;
+        the rows of the triangles not hit are 0."""
         hit = np.zeros(len(self._rows), dtype=bool)
         hit[prim] = True
+        # only the rows of the triangles hit are ever read (the same pose hits the same
+        # ones); the others stay 0
+        rows = np.flatnonzero(hit)
+        corner_rgb = np.zeros((len(self._rows), 3, 3), dtype=np.float32)
+        corner_rgb[rows] = self._diffuse_rgb[rows, view.behind[rows]]
         tri = self._glossy_tri
         seen = np.flatnonzero(hit[tri] & (self._glossy_side == view.behind[tri].astype(bool)))
         to_camera = view.eye.astype(np.float32) - self._glossy_points[seen]
@@ -250,7 +255,7 @@ class Renderer:
             self._glossy_shininess[seen],
         )
         corner_rgb.reshape(-1, 3)[self._glossy_slot[seen]] = self._glossy_diffuse[seen] + glint[:, None]
-        corner_rgb[:, 1:] -= corner_rgb[:, :1]
+        corner_rgb[rows, 1:] -= corner_rgb[rows, :1]
         return corner_rgb
 
     def prepare(self, intrinsics: Intrinsics, T_world_camera: np.ndarray) -> None:
