@@ -13,3 +13,19 @@ camera:
   fps: 15.0
   realtime: true          # pace reads to fps (false: as fast as it renders)
   camera_height_m: 0.30   # above the canopy top
+  # camera_height_m: 0.30 # above the scene's look-at point (default: the profile's view)
+  # tilt_deg: 20.0        # from straight down
+  scene: {}               # the profile's scene parameters (docs/simulator.md)
+  path:                   # where the camera is, and the pose it reports
+    type: static          # static | arc | sweep
+    pose_noise_m: 0.0     # error of the *reported* pose (arm kinematics x hand-eye)
+    pose_noise_deg: 0.0
+    # arc:   radius_m, n_views, span_deg, elevation_deg, azimuth_deg, frames_per_view, pingpong
+    # sweep: height_m, tilt_deg, length_m, speed_mps, direction_deg, pingpong
+  faults: {}              # all off; e.g. to rehearse a bad day in the field:
+  #   drop:       {prob: 0.02}                   # frames lost (seq gaps)
+  #   stall:      {prob: 0.01, duration_s: 0.5}  # longer than the read timeout
+  #   disconnect: {at: [120], down_s: 0.5}       # gone, back after down_s
+  #   zero_depth: {prob: 0.05}                   # patches with no measurement
+  #   nan_depth:  {prob: 0.02}                   # corrupt float depth, converted or rejected
+  #   exposure:   {prob: 0.02}                   # auto-exposure jumps
