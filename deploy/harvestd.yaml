@@ -23,7 +23,8 @@ pipeline:
   sor: {neighbors: 20, std_ratio: 2.0}
   min_points: 30
   max_targets: 20
-  estimator: pca
+  estimator: harvestd
+  fuse: {views: 1}
 
 service:
   read_timeout_s: 1.0

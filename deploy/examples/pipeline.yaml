@@ -20,5 +20,5 @@ pipeline:
     std_ratio: 2.0
   min_points: 30           # fewer cleaned points than this: no target
   max_targets: 20          # per frame, best score first
-  estimator: pca           # tea pose line estimator
+  estimator: harvestd      # tea pose line: pca | lsq | pso-wls (the seed) | harvestd
   pick_offset_m: 0.005     # picking point: this far up the stem from its lowest point
