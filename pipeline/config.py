@@ -110,6 +110,16 @@ class SORConfig(_Strict):
     std_ratio: float = Field(2.0, gt=0)
 
 
+class FlyingPixelConfig(_Strict):
+    """Image-space flying-pixel rejection before isolation (``pipeline.isolate.flying_pixels``):
+    a pixel is dropped when fewer than ``min_support`` of its 8 neighbours have a depth
+    within ``max(tol_m, tol_rel * z)`` of its own. ``min_support: 0`` turns it off."""
+
+    min_support: int = Field(2, ge=0, le=8)
+    tol_m: float = Field(0.003, gt=0)
+    tol_rel: float = Field(0.01, ge=0)
+
+
 class IcpConfig(_Strict):
     """Registration of a view's local patch to its track when reported poses are noisy."""
 
@@ -146,6 +156,7 @@ class PipelineConfig(_Strict):
     depth_range_m: tuple[float, float] = (0.07, 0.50)
     voxel_m: float = Field(0.001, ge=0, description="0 disables down-sampling")
     sor: SORConfig = SORConfig()
+    flying_pixels: FlyingPixelConfig = FlyingPixelConfig()
     min_points: int = Field(30, ge=3)
     max_targets: int = Field(20, ge=1)
     #: tea pose method: ``pca`` (principal axis), or a pipeline.tea method (docs/tea-pose.md)

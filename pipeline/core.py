@@ -19,7 +19,7 @@ from drivers.types import RGBDFrame
 from pipeline.clean import clean
 from pipeline.config import PipelineConfig
 from pipeline.fuse import FusionWindow, patch_points, to_camera
-from pipeline.isolate import backproject_instance
+from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.segment import make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
 from pipeline.tea import TeaPose, estimate, estimate_pca, to_tea_pose
@@ -90,6 +90,10 @@ class Pipeline:
         down = down_in_camera(frame)
         clouds = []
         with timer.stage("isolate"):
+            fp = cfg.flying_pixels
+            if fp.min_support > 0:  # after segmentation: the segmenter sees the depth as it came
+                depth_m = depth_m.copy()
+                depth_m[flying_pixels(depth_m, fp.tol_m, fp.tol_rel, fp.min_support)] = np.nan
             for inst in instances:
                 pts, _ = backproject_instance(depth_m, frame.intrinsics, inst, cfg.depth_range_m)
                 if len(pts) >= cfg.min_points:

@@ -51,3 +51,31 @@ def backproject_all(
 ) -> list[np.ndarray]:
     """``backproject_instance`` for every instance; returns the ``(N_i, 3)`` clouds."""
     return [backproject_instance(depth_m, intrinsics, i, depth_range_m)[0] for i in instances]
+
+
+def depth_support(depth_m: np.ndarray, tol_m: float, tol_rel: float) -> np.ndarray:
+    """``(H, W)`` int: how many of each pixel's 8 neighbours have a depth within
+    ``max(tol_m, tol_rel * z)`` of its own (NaN neighbours never count)."""
+    z = np.asarray(depth_m, dtype=np.float32)
+    H, W = z.shape
+    pad = np.pad(z, 1, constant_values=np.nan)
+    tol = np.maximum(np.float32(tol_m), np.float32(tol_rel) * z)
+    count = np.zeros((H, W), dtype=np.int8)
+    with np.errstate(invalid="ignore"):
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                if dy == 1 and dx == 1:
+                    continue
+                count += np.abs(pad[dy : dy + H, dx : dx + W] - z) <= tol
+    return count
+
+
+def flying_pixels(depth_m: np.ndarray, tol_m: float, tol_rel: float, min_support: int) -> np.ndarray:
+    """``(H, W)`` bool: valid pixels with fewer than ``min_support`` neighbours at their
+    depth (see :func:`depth_support`). A stereo camera gives pixels on a depth edge a
+    depth between the two surfaces ("flying pixels"): such a pixel agrees with neither
+    side, while a point on a surface, even a 2-3 px wide stem, agrees with the pixels
+    along it."""
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(depth_m)
+    return valid & (depth_support(depth_m, tol_m, tol_rel) < min_support)

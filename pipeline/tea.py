@@ -436,6 +436,34 @@ def _apices(graph: csr_matrix, s: int) -> tuple[np.ndarray, int, np.ndarray, int
     return g_c, t1, g_1, int(np.argmax(branch)), branch
 
 
+def _grow_stem(
+    pts: np.ndarray,
+    used: np.ndarray,
+    c: np.ndarray,
+    axis: np.ndarray,
+    up: np.ndarray,
+    link_m: float,
+    cone_deg: float,
+) -> np.ndarray | None:
+    """The points the density test dropped that continue the stem below ``c``: those
+    lower than ``c`` within ``cone_deg`` of ``axis`` (C minus the apices' midpoint,
+    down the shoot) and reachable from ``c`` by steps of at most ``link_m``. A thin
+    stem's foot is sparse (a 2 mm rod seen edge-on, thinned by flying-pixel removal),
+    so the graph loses it, while the surface above it is dense. Returns ``(K, 3)``
+    (``c`` included) or None."""
+    dropped = np.setdiff1d(np.arange(len(pts)), used, assume_unique=True)
+    v = pts[dropped] - c
+    n = np.linalg.norm(v, axis=1)
+    a = _unit(axis)
+    ok = (v @ up < 0) & (v @ a >= np.cos(np.radians(cone_deg)) * n)
+    if not np.any(ok):
+        return None
+    nodes = np.vstack([c, pts[dropped[ok]]])
+    graph = cKDTree(nodes).sparse_distance_matrix(cKDTree(nodes), link_m, output_type="coo_matrix")
+    reach = np.isfinite(dijkstra(graph.tocsr(), indices=0))
+    return nodes[reach]
+
+
 def fit_harvestd(
     points: np.ndarray,
     up: np.ndarray,
@@ -453,6 +481,9 @@ def fit_harvestd(
     min_branch_m: float = 0.005,
     c_radius_m: float = 0.003,
     apex_radius_m: float = 0.003,
+    stem_grow_m: float = 0.0,
+    stem_grow_cone_deg: float = 50.0,
+    stem_grow_min: int = 3,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -476,7 +507,15 @@ def fit_harvestd(
        nodes means the stem is hidden and the lowest node is the bud's or leaf's foot;
        C is then put ``hidden_stem_m`` below the bud's base along the bud's axis (the
        stem continues the bud). The labels also tell A from B.
-    6. D = (A + B + C) / 3; the direction is D->C.
+    6. Stem foot (without a hidden-stem rule having fired): the density test drops a
+       thin stem's sparse foot, so C can sit centimetres up the stem. The dropped
+       points below C within ``stem_grow_cone_deg`` of the line (C minus the apices'
+       midpoint) that a chain of steps of at most ``stem_grow_m`` reaches from C
+       continue the stem; with at least ``stem_grow_min`` of them, C moves to the
+       mean of those within ``c_radius_m`` of the lowest. Off by default
+       (``stem_grow_m=0``): a streak of flying pixels below the stem looks the same
+       to it; drop those in the image first (``pipeline.isolate.flying_pixels``).
+    7. D = (A + B + C) / 3; the direction is D->C.
 
     Args:
         points: ``(N, 3)`` cleaned shoot cloud, metres, any frame (N >= 10).
@@ -488,6 +527,7 @@ def fit_harvestd(
         c_radius_m, apex_radius_m: keypoint averaging radii (4), metres; 0 takes the
             extreme nodes themselves.
         hidden_stem_m, min_stem_points, min_bud_points: the rules of the labels (5).
+        stem_grow_m, stem_grow_cone_deg, stem_grow_min: the stem foot's recovery (6).
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -528,6 +568,12 @@ def fit_harvestd(
             base = c_bud + ((bud - c_bud) @ a).min() * a
             stem = base - hidden_stem_m * a
             info["stem_hidden"] = True
+    if stem_grow_m > 0 and not info["stem_hidden"]:
+        grown = _grow_stem(pts, used, q[s], stem - (apex1 + apex2) / 2, u, stem_grow_m, stem_grow_cone_deg)
+        if grown is not None and len(grown) >= stem_grow_min:
+            low = grown[np.argmin(grown @ u)]
+            stem = grown[np.linalg.norm(grown - low, axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
+            info["stem_grown_m"] = float((q[s] - low) @ -u)
     d_point = (apex1 + apex2 + stem) / 3.0
     v = stem - d_point
     if np.linalg.norm(v) < 1e-6:  # all three keypoints together: a blob, no pose

@@ -9,9 +9,10 @@ would report (``--pose-noise-mm`` / ``--pose-noise-deg`` make it wrong). Instanc
 are the ground truth's (``--masks gt``) or the configured segmenter's (``--masks
 model``: ``make_segmenter(PipelineConfig().segmenter)``, each instance matched to a
 true shoot by mask IoU >= 0.5, one to one, best first). The pipeline's own stages do
-the rest: isolation, the :class:`~pipeline.fuse.FusionWindow` (world frame with the
-reported poses, association across views by 3D proximity, ICP of the local patch
-with ``--icp``), cleaning (voxel + SOR as configured). Every method of
+the rest: flying-pixel rejection and isolation, the
+:class:`~pipeline.fuse.FusionWindow` (world frame with the reported poses,
+association across views by 3D proximity, ICP of the local patch with ``--icp``),
+cleaning (voxel + SOR as configured). Every method of
 :data:`pipeline.tea.METHODS` then estimates the pose line of the same fused clouds.
 
 A shoot is in the benchmark when the simulator labels it in at least one view (seen
@@ -46,7 +47,7 @@ from pipeline.clean import clean
 from pipeline.config import FuseConfig, IcpConfig, PipelineConfig
 from pipeline.fuse import FusionWindow, patch_points
 from pipeline.instances import Instance
-from pipeline.isolate import backproject_instance
+from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
 from pipeline.tea import METHODS, estimate
 
@@ -199,6 +200,9 @@ def scene_shoots(
         else:
             found = segmenter.segment(frame.color, depth_m)
             pairs = list(zip(found, match_instances(found, truth), strict=True))
+        fp = pcfg.flying_pixels
+        if fp.min_support > 0:  # as Pipeline.process: after segmentation, before isolation
+            depth_m[flying_pixels(depth_m, fp.tol_m, fp.tol_rel, fp.min_support)] = np.nan
         clouds, keys = [], []
         for inst, key in pairs:
             pts, _ = backproject_instance(depth_m, frame.intrinsics, inst, pcfg.depth_range_m)
