@@ -94,6 +94,7 @@ class FusedShoot:
     D: np.ndarray  # (3,) truth, world
     direction: np.ndarray  # (3,) truth D->C, world
     n_views: int
+    C: np.ndarray  # (3,) truth, world
 
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
@@ -229,7 +230,7 @@ def scene_shoots(
     out = []
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
-        out.append(FusedShoot(seed, k, track.points(), kp.D, kp.direction, track.n_views))
+        out.append(FusedShoot(seed, k, track.points(), kp.D, kp.direction, track.n_views, kp.C))
     return out, len(shoots)
 
 
