@@ -260,6 +260,22 @@ def _stats(e: ErrorSummary) -> dict[str, Any]:
     return {"max": e.max, "mean": e.mean, "median": e.median, "mad": e.mad, "mean_ci95": list(e.ci95_mean)}
 
 
+def _method_report(r: dict[str, np.ndarray], recall: float) -> dict[str, Any]:
+    """One method's entry of the JSON; with no shoot posed (a segmenter that found
+    nothing) the statistics are None and ``n`` is 0, so the report still comes out."""
+    n = len(r["angle_deg"])
+    empty = {"max": None, "mean": None, "median": None, "mad": None, "mean_ci95": None}
+    t = r["time_ms"]
+    return {
+        "n": n,
+        "recall": recall,
+        "angle_deg": _stats(summarize(r["angle_deg"])) if n else empty,
+        "distance_mm": _stats(summarize(r["distance_mm"])) if n else empty,
+        "time_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95))} if n else None,
+        "n_angle_over_7.5_deg": int(np.count_nonzero(r["angle_deg"] > 7.5)),
+    }
+
+
 def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     """Run the benchmark; the JSON-ready report (``benchmark``, ``methods``, ``counts``)."""
     if b.scenario not in SCENARIOS:
@@ -269,7 +285,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     if b.views < 1 or b.scenes < 1:
         raise ValueError(f"--views and --scenes must be >= 1, got {b.views} and {b.scenes}")
     pcfg = PipelineConfig()
-    segmenter = None
+    segmenter, seg_name = None, "ground truth"
     if b.masks == "model":
         from pipeline.config import ColorSegmenterConfig, YoloSegmenterConfig
         from pipeline.segment import make_segmenter
@@ -277,7 +293,9 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         named = {"color": ColorSegmenterConfig(), "yolo": YoloSegmenterConfig()}
         if b.segmenter != "configured" and b.segmenter not in named:
             raise ValueError(f"--segmenter: expected configured, color or yolo, got {b.segmenter!r}")
-        segmenter = make_segmenter(named.get(b.segmenter, pcfg.segmenter))
+        seg_cfg = named.get(b.segmenter, pcfg.segmenter)
+        segmenter = make_segmenter(seg_cfg)
+        seg_name = seg_cfg.type + (f" ({seg_cfg.model})" if hasattr(seg_cfg, "model") else "")
     t0 = time.perf_counter()
     fused: list[FusedShoot] = []
     n_shoots = 0
@@ -290,22 +308,9 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     results, n_posed = measure(fused, pcfg)
     methods = {}
     for name, r in results.items():
-        if len(r["angle_deg"]) == 0:
-            raise ValueError("no shoot was posed: nothing to summarise (try more --scenes)")
-        a, d = summarize(r["angle_deg"]), summarize(r["distance_mm"])
-        methods[name] = {
-            "n": a.n,
-            "recall": n_posed / max(n_shoots, 1),
-            "angle_deg": _stats(a),
-            "distance_mm": _stats(d),
-            "time_ms": {
-                "median": float(np.median(r["time_ms"])),
-                "p95": float(np.percentile(r["time_ms"], 95)),
-            },
-            "n_angle_over_7.5_deg": int(np.count_nonzero(r["angle_deg"] > 7.5)),
-        }
+        methods[name] = _method_report(r, n_posed / max(n_shoots, 1))
     return {
-        "benchmark": asdict(b),
+        "benchmark": {**asdict(b), "segmenter_used": seg_name},
         "methods": methods,
         "counts": {
             "shoots": n_shoots,
@@ -336,6 +341,8 @@ def format_tables(report: dict[str, Any]) -> str:
         f"({c['mean_views_per_shoot']:.2f} views per shoot), {c['seconds']:.0f} s"
     )
     lines = [head]
+    if not all(methods[n]["n"] for n in names):
+        return head + "\nno shoot was posed (recall 0): no tables"
     for key, title, unit in (
         ("angle_deg", "Table 5: angle error", "deg"),
         ("distance_mm", "Table 6: line-to-line distance error", "mm"),
