@@ -88,24 +88,27 @@ def coco_ap(data: Path, split: str, results: list[dict], cat_ids: list[int]) -> 
 
     gt = COCO(str(data / "annotations" / f"instances_{split}.json"))
     gt.print_function = _quiet
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {"class_agnostic": {}}
     per_class: dict[int, dict[str, float]] = {c: {} for c in cat_ids}
     for iou_type, key in (("bbox", "box"), ("segm", "mask")):
-        if results:
+        for use_cats in (1, 0):  # 0: class-agnostic (is the object found, whatever its class)
             dt = gt.loadRes(copy.deepcopy(results))
-        else:
-            dt = gt.loadRes([])
-        ev = COCOeval_faster(gt, dt, iou_type, print_function=_quiet)
-        ev.params.catIds = list(cat_ids)
-        ev.evaluate()
-        ev.accumulate()
-        ev.summarize()
-        out[key] = {"map50": max(float(ev.stats[1]), 0.0), "map50_95": max(float(ev.stats[0]), 0.0)}
-        precision = ev.eval["precision"]  # [T, R, K, A, M]
-        for k, c in enumerate(ev.params.catIds):
-            p = precision[0, :, k, 0, -1]
-            p = p[p > -1]
-            per_class[c][f"{key}_ap50"] = float(p.mean()) if p.size else 0.0
+            ev = COCOeval_faster(gt, dt, iou_type, print_function=_quiet)
+            ev.params.catIds = list(cat_ids)
+            ev.params.useCats = use_cats
+            ev.evaluate()
+            ev.accumulate()
+            ev.summarize()
+            figures = {"map50": max(float(ev.stats[1]), 0.0), "map50_95": max(float(ev.stats[0]), 0.0)}
+            if not use_cats:
+                out["class_agnostic"][key] = figures
+                continue
+            out[key] = figures
+            precision = ev.eval["precision"]  # [T, R, K, A, M]
+            for k, c in enumerate(ev.params.catIds):
+                p = precision[0, :, k, 0, -1]
+                p = p[p > -1]
+                per_class[c][f"{key}_ap50"] = float(p.mean()) if p.size else 0.0
     out["per_class"] = per_class
     return out
 
@@ -164,6 +167,7 @@ def evaluate(
         "box": ap["box"],
         "mask": ap["mask"],
         "per_class": {name: ap["per_class"][cat_of[name]] for name in names},
+        "class_agnostic": ap["class_agnostic"],
         "ms_per_image": stats["ms_per_image"],
     }
 
@@ -186,13 +190,20 @@ def format_table(result: dict[str, Any], title: str = "") -> str:
         f"{100 * result['per_class'][n]['box_ap50']:.1f} / {100 * result['per_class'][n]['mask_ap50']:.1f}"
         for n in names
     ]
-    widths = [max(len(h), len(r)) for h, r in zip(head, row, strict=True)]
+    rows = [row]
+    ag = result.get("class_agnostic")
+    if ag:  # the same detections, classes ignored: what the class errors cost
+        rows.append(
+            ["any class", *(f"{100 * ag[k][m]:.1f}" for k in ("box", "mask") for m in ("map50", "map50_95"))]
+            + [""] * len(names)
+        )
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
     lines = [
         title
         or f"segmentation on {result['n_images']} held-out simulated {result['profile']} images (COCO, %)",
         "  ".join(h.rjust(w) for h, w in zip(head, widths, strict=True)),
-        "  ".join(r.rjust(w) for r, w in zip(row, widths, strict=True)),
     ]
+    lines += ["  ".join(cell.rjust(w) for cell, w in zip(r, widths, strict=True)) for r in rows]
     return "\n".join(lines)
 
 
