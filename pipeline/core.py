@@ -59,20 +59,24 @@ class Pipeline:
         its points from the window's views moved into this frame."""
         cfg = self.config
         T = frame.T_world_camera
-        patches = None
+        patches = colors = None
         if cfg.fuse.icp.enabled:
-            patches = [
+            icp = cfg.fuse.icp
+            rgb = frame.color if icp.method == "colored" else None
+            found = [
                 patch_points(
                     depth_m,
                     frame.intrinsics,
                     inst.box,
                     pts.mean(axis=0),
-                    cfg.fuse.icp.patch_radius_m,
+                    icp.patch_radius_m,
                     cfg.depth_range_m,
+                    rgb,
                 )
                 for inst, pts in clouds
             ]
-        ids = self.window.add_view([pts for _, pts in clouds], T, patches_camera=patches)
+            patches, colors = [p for p, _ in found], [c for _, c in found]
+        ids = self.window.add_view([pts for _, pts in clouds], T, patches_camera=patches, patch_colors=colors)
         out = []
         for (inst, _), tid in zip(clouds, ids, strict=True):
             track = self.window.track(tid)

@@ -50,11 +50,13 @@ def patch_points(
     centre: np.ndarray,
     radius_m: float,
     depth_range_m: tuple[float, float],
-) -> np.ndarray:
+    color: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """The local patch of a shoot: every valid depth point, camera frame, within
     ``radius_m`` of ``centre`` (the shoot's centroid, camera frame), read from the
     instance's ``box`` grown by the radius' size in pixels at the centroid's depth.
-    Returns ``(N, 3)`` metres."""
+    Returns ``(points (N, 3) metres, colours (N, 3) floats 0..1 or None)``, the
+    colours read from ``color`` (``(H, W, 3)`` uint8) when it is given."""
     H, W = depth_m.shape
     z0 = max(float(centre[2]), 1e-3)
     grow = int(np.ceil(radius_m * intrinsics.fx / z0))
@@ -68,7 +70,9 @@ def patch_points(
     x = (us + x0 - intrinsics.cx) * zz / intrinsics.fx
     y = (vs + y0 - intrinsics.cy) * zz / intrinsics.fy
     pts = np.stack([x, y, zz], axis=1)
-    return pts[np.sum((pts - centre) ** 2, axis=1) <= radius_m * radius_m]
+    near = np.sum((pts - centre) ** 2, axis=1) <= radius_m * radius_m
+    rgb = None if color is None else color[vs[near] + y0, us[near] + x0].astype(np.float64) / 255.0
+    return pts[near], rgb
 
 
 def _cloud(points: np.ndarray, colors: np.ndarray | None, voxel_m: float) -> o3d.geometry.PointCloud:

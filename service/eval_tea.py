@@ -214,7 +214,7 @@ def scene_shoots(
         if b.icp:
             radius = icp.patch_radius_m
             patches = [
-                patch_points(depth_m, frame.intrinsics, i.box, p.mean(axis=0), radius, pcfg.depth_range_m)
+                patch_points(depth_m, frame.intrinsics, i.box, p.mean(axis=0), radius, pcfg.depth_range_m)[0]
                 for i, p in clouds
             ]
         window.add_view([p for _, p in clouds], frame.T_world_camera, keys, patches)

@@ -130,3 +130,18 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     assert "fuse" in results[2].timings_ms
     for t in last:  # targets stay in the frame's optical frame, in front of the camera
         assert 0.15 < t.action_point[2] < 0.5 and abs(np.linalg.norm(t.axis) - 1) < 1e-9
+
+
+@pytest.mark.parametrize("method", ["point_to_plane", "colored"])
+def test_pipeline_registers_patches_when_the_reported_poses_are_noisy(method):
+    from sim_drivers.camera import SimCamera
+
+    path = {"type": "arc", "n_views": 2, "span_deg": 40.0, "pose_noise_m": 0.002, "pose_noise_deg": 0.5}
+    cam = SimCamera(seed=32, realtime=False, path=path)
+    icp = IcpConfig(enabled=True, method=method)
+    cfg = PipelineConfig(segmenter=ColorSegmenterConfig(), fuse=FuseConfig(views=2, icp=icp))
+    pipe = Pipeline(cfg)
+    results = [pipe.process(cam.frame_at(seq)) for seq in range(2)]
+    log = pipe.window.icp_log
+    assert len(log) >= 3 and np.mean([e["accepted"] for e in log]) >= 0.5
+    assert any(t.n_views == 2 for t in results[1].targets)
