@@ -376,7 +376,7 @@ def add_parser(evsub: Any) -> None:
         help="tea pose errors of every method (the seed's Tables 5 and 6)",
         description="Render a fixed simulated benchmark, fuse each shoot's views, pose it with "
         f"every tea method ({', '.join(METHODS)}) and print max / mean / median / MAD of the "
-        "angle and line-distance errors with n, a bootstrap 95%% interval of the mean and recall.",
+        "angle and line-distance errors with n, a bootstrap 95 % interval of the mean and recall.",
     )
     p.add_argument("--views", type=int, default=3, metavar="N", help="views per scene (3)")
     p.add_argument("--masks", choices=("gt", "model"), default="gt", help="ground-truth or segmenter masks")
