@@ -80,8 +80,9 @@ class Benchmark:
     #: ``configured``: ``PipelineConfig().segmenter``; or a segmenter type with its defaults
     segmenter: str = "configured"
     view_spacing_deg: float = 40.0
-    width: int = 848
-    height: int = 480
+    #: image size; None: the sensor's mode nearest 848 px wide (the D405's 848x480)
+    width: int | None = None
+    height: int | None = None
 
 
 @dataclass
@@ -106,11 +107,18 @@ def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
         "pose_noise_m": b.pose_noise_mm * 1e-3,
         "pose_noise_deg": b.pose_noise_deg,
     }
+    width, height = b.width, b.height
+    if width is None or height is None:
+        from sim_drivers.sensors import sensor_models
+
+        model = sensor_models().get(b.sensor)
+        modes = sorted(model.modes) if model else [(848, 480)]
+        width, height = min(modes, key=lambda m: abs(m[0] - 848))
     cfg: dict[str, Any] = {
         "seed": seed,
         "sensor": b.sensor,
-        "width": b.width,
-        "height": b.height,
+        "width": width,
+        "height": height,
         "realtime": False,
         "path": path,
     }
@@ -310,7 +318,12 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     for name, r in results.items():
         methods[name] = _method_report(r, n_posed / max(n_shoots, 1))
     return {
-        "benchmark": {**asdict(b), "segmenter_used": seg_name},
+        "benchmark": {
+            **asdict(b),
+            "width": camera_config(b, b.seed)["width"],
+            "height": camera_config(b, b.seed)["height"],
+            "segmenter_used": seg_name,
+        },
         "methods": methods,
         "counts": {
             "shoots": n_shoots,
