@@ -157,6 +157,9 @@ class PipelineConfig(_Strict):
     voxel_m: float = Field(0.001, ge=0, description="0 disables down-sampling")
     sor: SORConfig = SORConfig()
     flying_pixels: FlyingPixelConfig = FlyingPixelConfig()
+    #: harvestd: the depth points within this radius of a shoot that are not its own
+    #: (the canopy under it) let it put C where the stem meets the surface; 0: off
+    surroundings_m: float = Field(0.03, ge=0)
     min_points: int = Field(30, ge=3)
     max_targets: int = Field(20, ge=1)
     #: tea pose method: ``pca`` (principal axis), or a pipeline.tea method (docs/tea-pose.md)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.types import RGBDFrame
-from pipeline.clean import clean
+from pipeline.clean import clean, voxel_down
 from pipeline.config import PipelineConfig
 from pipeline.fuse import FusionWindow, patch_points, to_camera
 from pipeline.isolate import backproject_instance, flying_pixels
@@ -36,13 +36,19 @@ def down_in_camera(frame: RGBDFrame) -> np.ndarray:
 
 
 def estimate_pose(
-    method: str, points_camera: np.ndarray, down_camera: np.ndarray, pick_offset_m: float
+    method: str,
+    points_camera: np.ndarray,
+    down_camera: np.ndarray,
+    pick_offset_m: float,
+    surroundings_camera: np.ndarray | None = None,
 ) -> tuple[TeaPose, dict]:
     """A shoot's :class:`TeaPose` in the camera frame by ``method`` (``pca`` or a
-    :data:`pipeline.tea.METHODS` name), and the method's details."""
+    :data:`pipeline.tea.METHODS` name), and the method's details. ``harvestd`` also
+    reads ``surroundings_camera`` (the depth points round the shoot, not its own)."""
     if method == "pca":
         return estimate_pca(points_camera, down_camera, pick_offset_m), {"method": "pca"}
-    line = estimate(method, points_camera, -np.asarray(down_camera))
+    extra = {"canopy": surroundings_camera} if method == "harvestd" else {}
+    line = estimate(method, points_camera, -np.asarray(down_camera), **extra)
     return to_tea_pose(line, pick_offset_m), {"method": method, **line.info}
 
 
@@ -76,12 +82,40 @@ class Pipeline:
                 for inst, pts in clouds
             ]
             patches, colors = [p for p, _ in found], [c for _, c in found]
-        ids = self.window.add_view([pts for _, pts in clouds], T, patches_camera=patches, patch_colors=colors)
+        ids = self.window.add_view(
+            [pts for _, pts in clouds],
+            T,
+            patches_camera=patches,
+            patch_colors=colors,
+            surroundings_camera=[self._surroundings(depth_m, frame, inst, pts) for inst, pts in clouds],
+        )
         out = []
         for (inst, _), tid in zip(clouds, ids, strict=True):
             track = self.window.track(tid)
-            out.append((inst, to_camera(track.points(), T), track.n_views))
+            around = track.surroundings()
+            around = None if around is None else to_camera(around, T)
+            out.append((inst, to_camera(track.points(), T), track.n_views, around))
         return out
+
+    def _surroundings(
+        self, depth_m: np.ndarray, frame: RGBDFrame, inst, pts: np.ndarray
+    ) -> np.ndarray | None:
+        """The depth points round an instance that are not its own (camera frame, 2 mm
+        voxels), for ``harvestd``; None when it is not the estimator or it is off."""
+        cfg = self.config
+        if cfg.estimator != "harvestd" or cfg.surroundings_m <= 0:
+            return None
+        around, _ = patch_points(
+            depth_m,
+            frame.intrinsics,
+            inst.box,
+            pts.mean(axis=0),
+            cfg.surroundings_m,
+            cfg.depth_range_m,
+            None,
+            inst.mask,
+        )
+        return voxel_down(around, 0.002)
 
     def process(self, frame: RGBDFrame) -> FrameResult:
         cfg = self.config
@@ -106,17 +140,17 @@ class Pipeline:
             with timer.stage("fuse"):
                 fused = self._fused(frame, depth_m, clouds)
         else:
-            fused = [(inst, pts, 1) for inst, pts in clouds]
+            fused = [(inst, pts, 1, self._surroundings(depth_m, frame, inst, pts)) for inst, pts in clouds]
         with timer.stage("clean"):
             fused = [
-                (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), n_views)
-                for inst, pts, n_views in fused
+                (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), n_views, around)
+                for inst, pts, n_views, around in fused
             ]
         with timer.stage("estimate"):
-            for inst, pts, n_views in fused:
+            for inst, pts, n_views, around in fused:
                 if len(pts) < max(cfg.min_points, 10) or len(result.targets) >= cfg.max_targets:
                     continue
-                pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m)
+                pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m, around)
                 result.targets.append(
                     Target(
                         class_name=inst.class_name,

@@ -51,12 +51,15 @@ def patch_points(
     radius_m: float,
     depth_range_m: tuple[float, float],
     color: np.ndarray | None = None,
+    exclude: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """The local patch of a shoot: every valid depth point, camera frame, within
     ``radius_m`` of ``centre`` (the shoot's centroid, camera frame), read from the
     instance's ``box`` grown by the radius' size in pixels at the centroid's depth.
     Returns ``(points (N, 3) metres, colours (N, 3) floats 0..1 or None)``, the
-    colours read from ``color`` (``(H, W, 3)`` uint8) when it is given."""
+    colours read from ``color`` (``(H, W, 3)`` uint8) when it is given. ``exclude``, a
+    bool mask the shape of ``box`` (the instance's own mask), leaves those pixels out:
+    what remains is the shoot's surroundings (canopy, old leaves)."""
     H, W = depth_m.shape
     z0 = max(float(centre[2]), 1e-3)
     grow = int(np.ceil(radius_m * intrinsics.fx / z0))
@@ -65,7 +68,11 @@ def patch_points(
     z = depth_m[y0:y1, x0:x1]
     near, far = depth_range_m
     with np.errstate(invalid="ignore"):
-        vs, us = np.nonzero((z >= near) & (z <= far))
+        ok = (z >= near) & (z <= far)
+    if exclude is not None:
+        bx0, by0, bx1, by1 = box
+        ok[by0 - y0 : by1 - y0, bx0 - x0 : bx1 - x0] &= ~exclude
+    vs, us = np.nonzero(ok)
     zz = z[vs, us].astype(np.float64)
     x = (us + x0 - intrinsics.cx) * zz / intrinsics.fx
     y = (vs + y0 - intrinsics.cy) * zz / intrinsics.fy
@@ -161,6 +168,7 @@ class ViewPiece:
     key: object = None
     patch: np.ndarray | None = None
     patch_colors: np.ndarray | None = None
+    surroundings: np.ndarray | None = None
 
 
 @dataclass
@@ -180,6 +188,12 @@ class Track:
 
     def centroid(self) -> np.ndarray:
         return self.points().mean(axis=0)
+
+    def surroundings(self) -> np.ndarray | None:
+        """``(M, 3)`` world: the depth points round the shoot that are not its own
+        (every piece that has them), or None."""
+        parts = [p.surroundings for p in self.pieces if p.surroundings is not None]
+        return np.concatenate(parts) if parts else None
 
 
 class FusionWindow:
@@ -254,22 +268,28 @@ class FusionWindow:
         keys: list | None = None,
         patches_camera: list[np.ndarray | None] | None = None,
         patch_colors: list[np.ndarray | None] | None = None,
+        surroundings_camera: list[np.ndarray | None] | None = None,
     ) -> list[int]:
         """Add one view: ``clouds_camera`` the ``(N_i, 3)`` instance clouds in its
         optical frame, ``T_world_camera`` its ``(4, 4)`` pose; optional ``keys`` (one
         per cloud, kept on the pieces), local ``patches_camera`` (``(P_i, 3)``, for ICP)
-        and their colours. Returns the track id of every cloud."""
+        and their colours, and ``surroundings_camera`` (``(S_i, 3)``, the depth points
+        round each instance that are not its own, moved by the same registration).
+        Returns the track id of every cloud."""
         self._view += 1
         self._expire()
         n = len(clouds_camera)
         keys = keys if keys is not None else list(range(n))
         patches_camera = patches_camera or [None] * n
         patch_colors = patch_colors or [None] * n
+        surroundings_camera = surroundings_camera or [None] * n
         world = [to_world(c, T_world_camera) for c in clouds_camera]
         owners = self.associate(world) if self.config.views > 1 else [None] * n
         ids = []
         for i, (pts, owner) in enumerate(zip(world, owners, strict=True)):
             patch = None if patches_camera[i] is None else to_world(patches_camera[i], T_world_camera)
+            around = surroundings_camera[i]
+            around = None if around is None else to_world(around, T_world_camera)
             if owner is not None and self.config.icp.enabled and patch is not None:
                 target = [p.patch for p in self.tracks[owner].pieces if p.patch is not None]
                 target_colors = [p.patch_colors for p in self.tracks[owner].pieces if p.patch is not None]
@@ -281,11 +301,15 @@ class FusionWindow:
                     self.icp_log.append(info)
                     pts = pts @ T[:3, :3].T + T[:3, 3]
                     patch = patch @ T[:3, :3].T + T[:3, 3]
+                    if around is not None:
+                        around = around @ T[:3, :3].T + T[:3, 3]
             if owner is None:
                 owner = self._next_track
                 self._next_track += 1
                 self.tracks[owner] = Track(owner)
-            self.tracks[owner].pieces.append(ViewPiece(self._view, pts, keys[i], patch, patch_colors[i]))
+            self.tracks[owner].pieces.append(
+                ViewPiece(self._view, pts, keys[i], patch, patch_colors[i], around)
+            )
             ids.append(owner)
         return ids
 

@@ -484,6 +484,9 @@ def fit_harvestd(
     stem_grow_m: float = 0.0,
     stem_grow_cone_deg: float = 50.0,
     stem_grow_min: int = 3,
+    canopy: np.ndarray | None = None,
+    canopy_radius_m: float = 0.004,
+    canopy_drop_max_m: float = 0.04,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -515,7 +518,13 @@ def fit_harvestd(
        mean of those within ``c_radius_m`` of the lowest. Off by default
        (``stem_grow_m=0``): a streak of flying pixels below the stem looks the same
        to it; drop those in the image first (``pipeline.isolate.flying_pixels``).
-    7. D = (A + B + C) / 3; the direction is D->C.
+    7. With ``canopy`` (``(M, 3)``: the depth points round the shoot that are not its
+       own, in the same frame), and no hidden-stem rule having fired: the stem grows
+       out of the canopy, and a foot hidden behind old leaves ends on the surface
+       under it, so C drops to the highest canopy point within ``canopy_radius_m``
+       (across ``up``) below it, if that is at most ``canopy_drop_max_m`` down. A
+       visible foot already stands on that surface and barely moves.
+    8. D = (A + B + C) / 3; the direction is D->C.
 
     Args:
         points: ``(N, 3)`` cleaned shoot cloud, metres, any frame (N >= 10).
@@ -528,6 +537,7 @@ def fit_harvestd(
             extreme nodes themselves.
         hidden_stem_m, min_stem_points, min_bud_points: the rules of the labels (5).
         stem_grow_m, stem_grow_cone_deg, stem_grow_min: the stem foot's recovery (6).
+        canopy, canopy_radius_m, canopy_drop_max_m: C down to the surface under it (7).
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -574,6 +584,15 @@ def fit_harvestd(
             low = grown[np.argmin(grown @ u)]
             stem = grown[np.linalg.norm(grown - low, axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
             info["stem_grown_m"] = float((q[s] - low) @ -u)
+    if canopy is not None and len(canopy) and not info["stem_hidden"]:
+        rel = np.asarray(canopy, dtype=np.float64) - stem
+        h = rel @ u
+        below = (np.einsum("ij,ij->i", rel, rel) - h * h <= canopy_radius_m**2) & (h < 0)
+        below &= h >= -canopy_drop_max_m
+        if np.any(below):  # the stem reaches down to the surface right under C
+            drop = float(h[below].max())
+            stem = stem + drop * u
+            info["canopy_drop_m"] = -drop
     d_point = (apex1 + apex2 + stem) / 3.0
     v = stem - d_point
     if np.linalg.norm(v) < 1e-6:  # all three keypoints together: a blob, no pose

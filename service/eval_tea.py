@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.clean import clean
+from pipeline.clean import clean, voxel_down
 from pipeline.config import FuseConfig, IcpConfig, PipelineConfig
 from pipeline.fuse import FusionWindow, patch_points
 from pipeline.instances import Instance
@@ -96,6 +96,7 @@ class FusedShoot:
     direction: np.ndarray  # (3,) truth D->C, world
     n_views: int
     C: np.ndarray  # (3,) truth, world
+    surroundings: np.ndarray | None = None  # (M, 3) world: depth points round the shoot, not its own
 
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
@@ -218,6 +219,24 @@ def scene_shoots(
             if len(pts) >= pcfg.min_points:
                 clouds.append((inst, pts))
                 keys.append(key)
+        around = [
+            voxel_down(
+                patch_points(
+                    depth_m,
+                    frame.intrinsics,
+                    i.box,
+                    p.mean(axis=0),
+                    pcfg.surroundings_m,
+                    pcfg.depth_range_m,
+                    None,
+                    i.mask,
+                )[0],
+                0.002,
+            )
+            if pcfg.surroundings_m > 0
+            else None
+            for i, p in clouds
+        ]
         patches = None
         if b.icp:
             radius = icp.patch_radius_m
@@ -225,7 +244,7 @@ def scene_shoots(
                 patch_points(depth_m, frame.intrinsics, i.box, p.mean(axis=0), radius, pcfg.depth_range_m)[0]
                 for i, p in clouds
             ]
-        window.add_view([p for _, p in clouds], frame.T_world_camera, keys, patches)
+        window.add_view([p for _, p in clouds], frame.T_world_camera, keys, patches, None, around)
     best: dict[int, tuple[int, Any]] = {}
     for track in window.tracks.values():
         votes = Counter(p.key for p in track.pieces if p.key is not None)
@@ -238,7 +257,9 @@ def scene_shoots(
     out = []
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
-        out.append(FusedShoot(seed, k, track.points(), kp.D, kp.direction, track.n_views, kp.C))
+        out.append(
+            FusedShoot(seed, k, track.points(), kp.D, kp.direction, track.n_views, kp.C, track.surroundings())
+        )
     return out, len(shoots)
 
 
@@ -256,7 +277,8 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
         ang, dist, ms = [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
-            line = estimate(method, pts, up)
+            extra = {"canopy": s.surroundings} if method == "harvestd" else {}
+            line = estimate(method, pts, up, **extra)
             ms.append(1e3 * (time.perf_counter() - t0))
             ang.append(float(angle_error_deg(line.direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, line.direction, s.D, s.direction)))

@@ -1,0 +1,57 @@
+"""harvestd with the shoot's surroundings: a stem foot hidden behind old leaves ends on
+the canopy surface under it, and C is put there."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.tea import estimate
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def shoot_on_canopy(rng, hidden_to_m: float):
+    """A vertical stem from C = origin up 25 mm, seen only above ``hidden_to_m``; a bud
+    on up to 45 mm and a leaf blade splayed 40 deg; a canopy plane at z = 0 round it
+    (the shoot's own footprint left out)."""
+
+    def rod(z0, z1, r, n, tilt_x=0.0):
+        t = rng.uniform(z0, z1, n)
+        a = rng.uniform(0, 2 * np.pi, n)
+        return np.column_stack([r * np.cos(a) + tilt_x * (t - z0), r * np.sin(a), t])
+
+    stem = rod(hidden_to_m, 0.025, 0.0012, 150)
+    bud = rod(0.025, 0.045, 0.0022, 500)
+    s = rng.uniform(0, 0.035, 900)
+    w = rng.uniform(-0.008, 0.008, 900) * np.sin(np.pi * s / 0.035)
+    leaf = np.column_stack([s * np.sin(np.radians(40)), w, 0.025 + s * np.cos(np.radians(40))])
+    xy = rng.uniform(-0.03, 0.03, (4000, 2))
+    canopy = np.column_stack([xy, rng.normal(0, 3e-4, 4000)])
+    canopy = canopy[np.hypot(canopy[:, 0], canopy[:, 1]) > 0.003]
+    A, B, C = leaf[np.argmax(leaf[:, 2])], np.array([0.0, 0.0, 0.045]), np.zeros(3)
+    return np.vstack([stem, bud, leaf]), canopy, A, B, C
+
+
+def test_a_hidden_stem_foot_is_put_on_the_canopy_under_it():
+    pts, canopy, *_ = shoot_on_canopy(np.random.default_rng(0), hidden_to_m=0.015)
+    blind = estimate("harvestd", pts, UP)
+    told = estimate("harvestd", pts, UP, canopy=canopy)
+    assert blind.stem_point[2] > 0.013  # the lowest visible point
+    assert abs(told.stem_point[2]) < 0.002 and told.info["canopy_drop_m"] > 0.013
+
+
+def test_a_visible_foot_on_the_canopy_barely_moves():
+    pts, canopy, *_ = shoot_on_canopy(np.random.default_rng(1), hidden_to_m=0.0005)
+    blind = estimate("harvestd", pts, UP)
+    told = estimate("harvestd", pts, UP, canopy=canopy)
+    assert np.linalg.norm(told.stem_point - blind.stem_point) < 0.002
+
+
+def test_a_surface_too_far_below_or_beside_is_ignored():
+    pts, canopy, *_ = shoot_on_canopy(np.random.default_rng(2), hidden_to_m=0.015)
+    blind = estimate("harvestd", pts, UP)
+    deep = estimate("harvestd", pts, UP, canopy=canopy - [0, 0, 0.05])
+    beside = estimate("harvestd", pts, UP, canopy=canopy[np.hypot(canopy[:, 0], canopy[:, 1]) > 0.01])
+    for line in (deep, beside):
+        np.testing.assert_allclose(line.stem_point, blind.stem_point)
+        assert "canopy_drop_m" not in line.info
