@@ -160,8 +160,9 @@ def refine_patch(
 @dataclass
 class ViewPiece:
     """One instance seen in one view, world frame: ``points`` ``(N, 3)``, optional
-    ``patch`` ``(P, 3)`` (its local surroundings, for registration) with ``colors``
-    of the patch, and ``key``: whatever the caller wants back (an instance index)."""
+    ``patch`` ``(P, 3)`` (its local patch, for registration) with ``patch_colors``,
+    optional ``surroundings`` ``(S, 3)`` (the patch without the instance's own pixels,
+    for the estimator), and ``key``: whatever the caller wants back."""
 
     view: int
     points: np.ndarray

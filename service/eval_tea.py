@@ -13,7 +13,9 @@ the rest: flying-pixel rejection and isolation, the
 :class:`~pipeline.fuse.FusionWindow` (world frame with the reported poses,
 association across views by 3D proximity, ICP of the local patch with ``--icp``),
 cleaning (voxel + SOR as configured). Every method of
-:data:`pipeline.tea.METHODS` then estimates the pose line of the same fused clouds.
+:data:`pipeline.tea.METHODS` then estimates the pose line of the same fused clouds;
+``harvestd`` also reads the shoot's fused surroundings (the depth points within
+``surroundings_m`` that are not its own), as it does in the pipeline.
 
 A shoot is in the benchmark when the simulator labels it in at least one view (seen
 by >= 30 pixels); it is posed when a track of the fusion is matched to it and its
