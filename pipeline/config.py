@@ -115,7 +115,7 @@ class FlyingPixelConfig(_Strict):
     a pixel is dropped when fewer than ``min_support`` of its 8 neighbours have a depth
     within ``max(tol_m, tol_rel * z)`` of its own. ``min_support: 0`` turns it off."""
 
-    min_support: int = Field(2, ge=0, le=8)
+    min_support: int = Field(1, ge=0, le=8)
     tol_m: float = Field(0.003, gt=0)
     tol_rel: float = Field(0.01, ge=0)
 
