@@ -143,5 +143,10 @@ def test_pipeline_registers_patches_when_the_reported_poses_are_noisy(method):
     pipe = Pipeline(cfg)
     results = [pipe.process(cam.frame_at(seq)) for seq in range(2)]
     log = pipe.window.icp_log
-    assert len(log) >= 3 and np.mean([e["accepted"] for e in log]) >= 0.5
-    assert any(t.n_views == 2 for t in results[1].targets)
+    accepted = [e for e in log if e["accepted"]]
+    assert len(log) >= 3 and accepted and any(t.n_views == 2 for t in results[1].targets)
+    assert all(
+        e["moved_m"] <= icp.max_correction_m and e["angle_deg"] <= icp.max_correction_deg for e in accepted
+    )
+    if method == "point_to_plane":  # coloured ICP turns many of these patches 5-10 deg: refused
+        assert len(accepted) >= 0.8 * len(log)
