@@ -40,7 +40,7 @@ paler midrib ~(150, 180, 110), stalk ~(115, 150, 65), whorl ~(100, 160, 50), soi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from functools import cached_property, lru_cache
 from typing import Any
 
@@ -58,6 +58,7 @@ from sim_drivers.scene import (
     Scene,
     SceneProfile,
     grid_triangles,
+    params_from_dict,
     project,
     transform_points,
 )
@@ -152,37 +153,7 @@ class CornSceneParams:
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None, prefix: str = "camera.scene") -> CornSceneParams:
         """Validated parameters from a config mapping; ``ConfigError("<prefix>.<key>", ...)``."""
-        d = dict(d or {})
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise ConfigError(
-                f"{prefix}.{unknown[0]}", f"unknown corn scene parameter (known: {', '.join(known)})"
-            )
-        defaults = cls()
-        values: dict[str, Any] = {}
-        for key, value in d.items():
-            default = getattr(defaults, key)
-            name = f"{prefix}.{key}"
-            if isinstance(default, int):
-                if not _is_int(value):
-                    raise ConfigError(name, f"expected an integer, got {value!r}")
-                values[key] = int(value)
-            elif isinstance(default, float):
-                if not _is_number(value):
-                    raise ConfigError(name, f"expected a number, got {value!r}")
-                values[key] = float(value)
-            elif isinstance(default[0], int):
-                if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(map(_is_int, value))):
-                    raise ConfigError(name, f"expected a pair of integers [a, b], got {value!r}")
-                values[key] = (int(value[0]), int(value[1]))
-            else:
-                if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(map(_is_number, value))):
-                    raise ConfigError(name, f"expected a pair of numbers [a, b], got {value!r}")
-                values[key] = (float(value[0]), float(value[1]))
-        params = replace(defaults, **values)
-        params._validate(prefix)
-        return params
+        return params_from_dict(cls, d, prefix, "corn scene parameter")
 
     def _validate(self, prefix: str) -> None:
         def bad(key: str, problem: str) -> ConfigError:
@@ -235,14 +206,6 @@ class CornSceneParams:
             )
         if self.min_segment_m > self.leaf_length_m[0]:
             raise bad("min_segment_m", f"longer than the shortest leaf ({self.leaf_length_m[0]} m)")
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and np.isfinite(v)
 
 
 @dataclass(frozen=True)

@@ -75,7 +75,7 @@ terracotta ~(150, 70, 40) or black, soil ~(60, 45, 28), bench galvanised
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -92,6 +92,7 @@ from sim_drivers.scene import (
     Scene,
     SceneProfile,
     grid_triangles,
+    params_from_dict,
     project,
     ring_triangles,
     transform_points,
@@ -236,34 +237,7 @@ class FlowerSceneParams:
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None, prefix: str = "camera.scene") -> FlowerSceneParams:
         """Validated parameters from a config mapping; ``ConfigError("<prefix>.<key>", ...)``."""
-        d = dict(d or {})
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise ConfigError(
-                f"{prefix}.{unknown[0]}", f"unknown flower scene parameter (known: {', '.join(known)})"
-            )
-        defaults = cls()
-        values: dict[str, Any] = {}
-        for key, value in d.items():
-            default, name = getattr(defaults, key), f"{prefix}.{key}"
-            if isinstance(default, int):
-                if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-                    raise ConfigError(name, f"expected an integer, got {value!r}")
-                values[key] = int(value)
-            elif isinstance(default, float):
-                if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-                    raise ConfigError(name, f"expected a number, got {value!r}")
-                values[key] = float(value)
-            else:
-                ok = isinstance(value, (list, tuple)) and len(value) == 2
-                ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-                if not ok or not all(np.isfinite(value)):
-                    raise ConfigError(name, f"expected a pair of numbers [a, b], got {value!r}")
-                values[key] = (float(value[0]), float(value[1]))
-        params = replace(defaults, **values)
-        params._validate(prefix)
-        return params
+        return params_from_dict(cls, d, prefix, "flower scene parameter")
 
     def _validate(self, prefix: str) -> None:
         def bad(key: str, problem: str) -> ConfigError:

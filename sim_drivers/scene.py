@@ -14,12 +14,13 @@ Everything is in the world frame (z up, metres) unless a name says otherwise.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
+from drivers.errors import ConfigError
 from drivers.types import Intrinsics
 
 
@@ -248,3 +249,54 @@ def project(intrinsics: Intrinsics, points_cam: np.ndarray) -> np.ndarray:
         [intrinsics.fx * p[..., 0] / z + intrinsics.cx, intrinsics.fy * p[..., 1] / z + intrinsics.cy],
         axis=-1,
     )
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and np.isfinite(v)
+
+
+def params_from_dict(cls: type, d: dict[str, Any] | None, prefix: str, what: str):
+    """A profile's frozen parameter dataclass from a config mapping.
+
+    Every key must be a field of ``cls``; each value is checked against the type of
+    the field's default (int, float, or a pair of ints / floats) and then the whole
+    is checked by ``cls._validate(prefix)``. Errors are ``ConfigError("<prefix>.<key>",
+    ...)``; ``what`` names the parameters in the unknown-key message.
+    """
+    d = dict(d or {})
+    known = [f.name for f in fields(cls)]
+    unknown = sorted(set(d) - set(known))
+    if unknown:
+        raise ConfigError(f"{prefix}.{unknown[0]}", f"unknown {what} (known: {', '.join(known)})")
+    defaults = cls()
+    values: dict[str, Any] = {}
+    for key, value in d.items():
+        default = getattr(defaults, key)
+        name = f"{prefix}.{key}"
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ConfigError(name, f"expected true or false, got {value!r}")
+            values[key] = value
+        elif isinstance(default, int):
+            if not _is_int(value):
+                raise ConfigError(name, f"expected an integer, got {value!r}")
+            values[key] = int(value)
+        elif isinstance(default, float):
+            if not _is_number(value):
+                raise ConfigError(name, f"expected a number, got {value!r}")
+            values[key] = float(value)
+        elif isinstance(default, tuple) and len(default) == 2 and isinstance(default[0], int):
+            if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(map(_is_int, value))):
+                raise ConfigError(name, f"expected a pair of integers [a, b], got {value!r}")
+            values[key] = (int(value[0]), int(value[1]))
+        else:
+            if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(map(_is_number, value))):
+                raise ConfigError(name, f"expected a pair of numbers [a, b], got {value!r}")
+            values[key] = (float(value[0]), float(value[1]))
+    params = replace(defaults, **values)
+    params._validate(prefix)
+    return params

@@ -26,7 +26,7 @@ bud and leaf overlap in the view, else ``tea_Y``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -45,6 +45,7 @@ from sim_drivers.scene import (
     Scene,
     SceneProfile,
     grid_triangles,
+    params_from_dict,
     project,
     ring_triangles,
     transform_points,
@@ -99,35 +100,7 @@ class TeaSceneParams:
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None, prefix: str = "camera.scene") -> TeaSceneParams:
         """Validated parameters from a config mapping; ``ConfigError("<prefix>.<key>", ...)``."""
-        d = dict(d or {})
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise ConfigError(
-                f"{prefix}.{unknown[0]}", f"unknown tea scene parameter (known: {', '.join(known)})"
-            )
-        defaults = cls()
-        values: dict[str, Any] = {}
-        for key, value in d.items():
-            default = getattr(defaults, key)
-            name = f"{prefix}.{key}"
-            if isinstance(default, int):
-                if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-                    raise ConfigError(name, f"expected an integer, got {value!r}")
-                values[key] = int(value)
-            elif isinstance(default, float):
-                if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-                    raise ConfigError(name, f"expected a number, got {value!r}")
-                values[key] = float(value)
-            else:
-                ok = isinstance(value, (list, tuple)) and len(value) == 2
-                ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-                if not ok or not all(np.isfinite(value)):
-                    raise ConfigError(name, f"expected a pair of numbers [a, b], got {value!r}")
-                values[key] = (float(value[0]), float(value[1]))
-        params = replace(defaults, **values)
-        params._validate(prefix)
-        return params
+        return params_from_dict(cls, d, prefix, "tea scene parameter")
 
     def _validate(self, prefix: str) -> None:
         def bad(key: str, problem: str) -> ConfigError:
