@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     for s in shoots:
         pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
         if len(pts) >= pcfg.min_points:
-            line = estimate("harvestd", pts, up)
+            line = estimate("harvestd", pts, up, canopy=s.surroundings)
             posed[s.shoot] = (s, pts, line, float(angle_error_deg(line.direction, s.direction)))
     if args.shoots:
         wanted = [int(k) for k in args.shoots.split(",")]
