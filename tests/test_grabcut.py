@@ -35,7 +35,9 @@ def test_instances_are_cropped_to_their_own_mask_and_empty_ones_dropped():
     color = np.zeros((60, 60, 3), np.uint8)
     color[20:40, 20:40] = 255
     seg = GrabCutSegmenter()
-    inst = seg.segment_boxes(color, None, np.array([[15.0, 15, 45, 45], [1, 1, 2, 2]]), ["a", "b"], np.ones(2))
+    inst = seg.segment_boxes(
+        color, None, np.array([[15.0, 15, 45, 45], [1, 1, 2, 2]]), ["a", "b"], np.ones(2)
+    )
     assert [i.class_name for i in inst] == ["a"]
     x0, y0, x1, y1 = inst[0].box
     assert abs(x0 - 20) <= 1 and abs(x1 - 40) <= 1 and abs(y0 - 20) <= 1 and abs(y1 - 40) <= 1
