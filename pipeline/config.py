@@ -152,7 +152,8 @@ class FuseConfig(_Strict):
 
 class PipelineConfig(_Strict):
     profile: Literal["tea"] = "tea"
-    segmenter: SegmenterConfig = ColorSegmenterConfig()
+    #: default: the bundled YOLO-seg model (docs/models.md); ``type: color`` needs no model
+    segmenter: SegmenterConfig = YoloSegmenterConfig()
     depth_range_m: tuple[float, float] = (0.07, 0.50)
     voxel_m: float = Field(0.001, ge=0, description="0 disables down-sampling")
     sor: SORConfig = SORConfig()

@@ -126,7 +126,7 @@ def test_pipeline_gives_a_valid_message_with_a_target_per_shoot():
         color, (depth_m / 1e-4).astype(np.uint16), 1e-4, K, 10, 20, 3, "cam_optical",
         T_world_camera=np.diag([1.0, -1.0, -1.0, 1.0]),  # looking straight down
     )
-    result = Pipeline(PipelineConfig()).process(frame)
+    result = Pipeline(PipelineConfig(segmenter=ColorSegmenterConfig())).process(frame)
     assert len(result.targets) == 2
     for t in result.targets:
         # a flat patch seen face-on: the pose line lies in the patch, down = +z cam
