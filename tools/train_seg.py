@@ -225,6 +225,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-keep", type=float, default=0.3, help="least fraction of a mask a tile must hold")
     ap.add_argument("--model", default="yolov8n-seg.yaml", help="Ultralytics architecture (from scratch)")
     ap.add_argument("--hours", type=float, default=0.9, help="training wall-clock budget")
+    ap.add_argument("--init", default=None, help="continue from these weights (.pt) instead of from scratch")
+    ap.add_argument("--lr0", type=float, default=0.002, help="initial learning rate (AdamW)")
+    ap.add_argument("--warmup-epochs", type=float, default=1.0)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument(
         "--imgsz", type=int, default=640, help="ONNX export size (dynamic input, letterbox long side)"
@@ -283,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     from ultralytics import YOLO
 
     t2 = time.monotonic()
-    model = YOLO(args.model)
+    model = YOLO(args.init or args.model)
     model.train(
         data=str(work / "crops" / "data.yaml"),
         imgsz=args.crop,
@@ -293,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         device="cpu",
         workers=0,
         amp=False,
-        pretrained=False,
+        pretrained=bool(args.init),
         cache=True,
         plots=False,
         project=str(work / "runs"),
@@ -302,9 +305,9 @@ def main(argv: list[str] | None = None) -> int:
         seed=0,
         deterministic=False,
         optimizer="AdamW",
-        lr0=0.002,
+        lr0=args.lr0,
         cos_lr=False,
-        warmup_epochs=1,
+        warmup_epochs=args.warmup_epochs,
         close_mosaic=2,
         nbs=args.batch,
         scale=0.3,
