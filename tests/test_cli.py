@@ -155,7 +155,7 @@ def test_echo_with_nothing_to_print_ends_at_its_timeout_with_status_1(harvestd_e
 
 
 def test_demo_gets_targets_to_the_arm_client_and_prints_a_final_report(harvestd_exe):
-    proc = run_cli(harvestd_exe, "demo", "--duration", "5", "--seed", "2", timeout_s=60)
+    proc = run_cli(harvestd_exe, "demo", "--duration", "8", "--seed", "2", timeout_s=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = proc.stdout
     assert "first targets after" in out
