@@ -31,6 +31,7 @@ gives bit-identical matrices, which the renderer's per-pose caches rely on.
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Mapping
 from dataclasses import KW_ONLY, dataclass, replace
@@ -91,7 +92,7 @@ def _triangle(x: float, period: float) -> float:
 
 
 @dataclass(frozen=True)
-class _PathBase:
+class _PathBase(abc.ABC):
     """Pose noise of the reported pose, shared by every path (keyword-only fields):
     ``pose_noise_m`` 1 sigma per world axis, metres; ``pose_noise_deg`` 1 sigma per
     camera axis, degrees."""
@@ -100,8 +101,9 @@ class _PathBase:
     pose_noise_m: float = 0.0
     pose_noise_deg: float = 0.0
 
+    @abc.abstractmethod
     def __call__(self, seq: int) -> np.ndarray:
-        raise NotImplementedError
+        """The true ``(4, 4)`` ``T_world_camera`` of frame ``seq``."""
 
     @property
     def revisits(self) -> bool:
