@@ -84,12 +84,37 @@ def tile_origins(length: int, crop: int) -> list[int]:
     return [int(round(v)) for v in np.linspace(0, length - crop, n)]
 
 
-def make_crops(exports: list[Path], out: Path, scale: float, crop: int, min_keep: float) -> dict:
-    """Write a YOLO-seg dataset of tiles under ``out`` from COCO exports; returns counts."""
+def parse_repeat(items: list[str] | None, names: list[str] | None = None) -> dict[str, int]:
+    """``["tea_V=3", ...]`` as ``{"tea_V": 3}``; a bad item exits with its reason."""
+    out: dict[str, int] = {}
+    for item in items or []:
+        name, sep, k = item.partition("=")
+        if not sep or not k.isdigit() or int(k) < 1:
+            raise SystemExit(f"--repeat {item!r}: expected CLASS=K with K a whole number >= 1")
+        if names is not None and name not in names:
+            raise SystemExit(f"--repeat {item!r}: unknown class {name!r}; classes are {', '.join(names)}")
+        out[name] = int(k)
+    return out
+
+
+def make_crops(
+    exports: list[Path],
+    out: Path,
+    scale: float,
+    crop: int,
+    min_keep: float,
+    repeat: dict[str, int] | None = None,
+) -> dict:
+    """Write a YOLO-seg dataset of tiles under ``out`` from COCO exports; returns counts.
+
+    ``repeat`` oversamples rare classes: a *train* tile holding an instance of class
+    ``name`` is written ``repeat[name]`` times in all (the largest factor of its classes
+    wins), so a class that is scarce in the simulator is seen as often as it needs."""
+    repeat = repeat or {}
     if out.exists():
         shutil.rmtree(out)
     names = None
-    counts = {"train": 0, "val": 0, "instances": 0}
+    counts = {"train": 0, "val": 0, "instances": 0, "repeated": 0}
     for export in exports:
         manifest = json.loads((export / "export.json").read_text())
         names = names or manifest["classes"]
@@ -133,12 +158,16 @@ def make_crops(exports: list[Path], out: Path, scale: float, crop: int, min_keep
                             xy = poly / np.array([tw, th])
                             lines.append(f"{cls} " + " ".join(f"{v:.5f}" for v in xy.clip(0, 1).ravel()))
                         stem = f"{export.name}_{Path(img['file_name']).stem}_{ty}_{tx}"
-                        cv2.imwrite(str(out / "images" / split / f"{stem}.png"), tile)
-                        (out / "labels" / split / f"{stem}.txt").write_text(
-                            "\n".join(lines) + ("\n" if lines else "")
-                        )
-                        counts[split] += 1
-                        counts["instances"] += len(lines)
+                        held = {names[int(line.split(" ", 1)[0])] for line in lines}
+                        copies = max([repeat.get(n, 1) for n in held] + [1]) if split == "train" else 1
+                        label = "\n".join(lines) + ("\n" if lines else "")
+                        for r in range(copies):
+                            name = stem if r == 0 else f"{stem}_r{r}"
+                            cv2.imwrite(str(out / "images" / split / f"{name}.png"), tile)
+                            (out / "labels" / split / f"{name}.txt").write_text(label)
+                        counts[split] += copies
+                        counts["repeated"] += copies - 1
+                        counts["instances"] += len(lines) * copies
     names_yaml = "\n".join(f"  {i}: {n}" for i, n in enumerate(names))
     (out / "data.yaml").write_text(
         f'path: "{out}"\ntrain: images/train\nval: images/val\nnames:\n{names_yaml}\n'
@@ -199,7 +228,10 @@ def export_and_install(best: Path, work: Path, args: argparse.Namespace) -> Path
         "trained_on": [
             {k: e[k] for k in ("profile", "n", "seed", "split_sizes", "class_counts")} for e in log["exports"]
         ],
-        "recipe": {k: log["args"][k] for k in ("scale", "crop", "min_keep", "hours", "batch", "model")},
+        "recipe": {
+            k: log["args"].get(k)
+            for k in ("scale", "crop", "min_keep", "repeat", "hours", "batch", "model", "init", "lr0")
+        },
         "train_tiles": log["crops"]["train"],
         "wall_s": {k: round(log[k], 1) for k in ("export_s", "crops_s", "train_s", "onnx_s")},
         "trained_utc": log["finished_utc"],
@@ -223,6 +255,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", type=float, default=640 / 848, help="image scale before cropping")
     ap.add_argument("--crop", type=int, default=320, help="tile size, also the training imgsz")
     ap.add_argument("--min-keep", type=float, default=0.3, help="least fraction of a mask a tile must hold")
+    ap.add_argument(
+        "--repeat",
+        nargs="*",
+        metavar="CLASS=K",
+        help="write train tiles holding CLASS K times in all (oversample a rare class)",
+    )
     ap.add_argument("--model", default="yolov8n-seg.yaml", help="Ultralytics architecture (from scratch)")
     ap.add_argument("--hours", type=float, default=0.9, help="training wall-clock budget")
     ap.add_argument("--init", default=None, help="continue from these weights (.pt) instead of from scratch")
@@ -277,7 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     log["export_s"] = time.monotonic() - t0
 
     t1 = time.monotonic()
-    crops = make_crops(exports, work / "crops", args.scale, args.crop, args.min_keep)
+    names = json.loads((exports[0] / "export.json").read_text())["classes"]
+    repeat = parse_repeat(args.repeat, names)
+    crops = make_crops(exports, work / "crops", args.scale, args.crop, args.min_keep, repeat)
     log["crops"] = crops
     log["crops_s"] = time.monotonic() - t1
     print("crops:", crops, flush=True)
