@@ -82,6 +82,8 @@ class Benchmark:
     #: ``configured``: ``PipelineConfig().segmenter``; or a segmenter type with its defaults
     segmenter: str = "configured"
     view_spacing_deg: float = 40.0
+    #: the views' tilt from straight down, degrees; None: the profile's (20)
+    tilt_deg: float | None = None
     #: image size; None: the sensor's mode nearest 848 px wide (the D405's 848x480)
     width: int | None = None
     height: int | None = None
@@ -99,6 +101,8 @@ class FusedShoot:
     n_views: int
     C: np.ndarray  # (3,) truth, world
     surroundings: np.ndarray | None = None  # (M, 3) world: depth points round the shoot, not its own
+    #: the simulator saw its stem in at least one view (tea_Y or tea_I there, not tea_V)
+    stem_seen: bool = True
 
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
@@ -125,6 +129,8 @@ def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
         "realtime": False,
         "path": path,
     }
+    if b.tilt_deg is not None:
+        cfg["tilt_deg"] = b.tilt_deg
     if b.scenario == "far":
         cfg["camera_height_m"] = 0.40
         cfg["scene"] = {
@@ -201,12 +207,14 @@ def scene_shoots(
     icp = IcpConfig(enabled=b.icp)
     window = FusionWindow(FuseConfig(**{**pcfg.fuse.model_dump(), "views": b.views, "icp": icp}))
     shoots: set[int] = set()
+    stem_seen: set[int] = set()
     for seq in range(b.views):
         frame = cam.frame_at(seq)
         truth = cam.ground_truth(seq)
         depth_m = frame.depth_m()
         apply_scenario(b.scenario, depth_m, truth, np.random.default_rng([seed, seq, 0x7EA]))
         shoots |= {t.instance_id for t in truth.labelled()}
+        stem_seen |= {t.instance_id for t in truth.labelled() if t.class_name != "tea_V"}
         if b.masks == "gt":
             pairs = truth_instances(truth)
         else:
@@ -260,7 +268,17 @@ def scene_shoots(
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
         out.append(
-            FusedShoot(seed, k, track.points(), kp.D, kp.direction, track.n_views, kp.C, track.surroundings())
+            FusedShoot(
+                seed,
+                k,
+                track.points(),
+                kp.D,
+                kp.direction,
+                track.n_views,
+                kp.C,
+                track.surroundings(),
+                k in stem_seen,
+            )
         )
     return out, len(shoots)
 
@@ -276,15 +294,21 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             clouds.append((s, pts))
     out = {}
     for method in METHODS:
-        ang, dist, ms = [], [], []
+        ang, dist, ms, seen = [], [], [], []
         for s, pts in clouds:
+            seen.append(s.stem_seen)
             t0 = time.perf_counter()
             extra = {"canopy": s.surroundings} if method == "harvestd" else {}
             line = estimate(method, pts, up, **extra)
             ms.append(1e3 * (time.perf_counter() - t0))
             ang.append(float(angle_error_deg(line.direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, line.direction, s.D, s.direction)))
-        out[method] = {"angle_deg": np.array(ang), "distance_mm": np.array(dist), "time_ms": np.array(ms)}
+        out[method] = {
+            "angle_deg": np.array(ang),
+            "distance_mm": np.array(dist),
+            "time_ms": np.array(ms),
+            "stem_seen": np.array(seen, dtype=bool),
+        }
     return out, len(clouds)
 
 
@@ -305,6 +329,20 @@ def _method_report(r: dict[str, np.ndarray], recall: float) -> dict[str, Any]:
         "distance_mm": _stats(summarize(r["distance_mm"])) if n else empty,
         "time_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95))} if n else None,
         "n_angle_over_7.5_deg": int(np.count_nonzero(r["angle_deg"] > 7.5)),
+        "by_stem": {
+            name: _subset(r, sel) for name, sel in (("seen", r["stem_seen"]), ("hidden", ~r["stem_seen"]))
+        },
+    }
+
+
+def _subset(r: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, Any]:
+    """Angle statistics of the shoots ``sel`` picks (those whose stem the simulator saw
+    in some view, or in none)."""
+    a = r["angle_deg"][sel]
+    return {
+        "n": int(len(a)),
+        "angle_deg": _stats(summarize(a)) if len(a) else None,
+        "n_angle_over_7.5_deg": int(np.count_nonzero(a > 7.5)),
     }
 
 
@@ -399,6 +437,17 @@ def format_tables(report: dict[str, Any]) -> str:
     lines.append(f"{'n':<14s}" + "".join(f"{methods[n]['n']:12d}" for n in names))
     lines.append(f"{'recall':<14s}" + "".join(f"{methods[n]['recall']:12.3f}" for n in names))
     lines.append(f"{'> 7.5 deg':<14s}" + "".join(f"{methods[n]['n_angle_over_7.5_deg']:12d}" for n in names))
+    for part in ("seen", "hidden"):
+        subs = [methods[n]["by_stem"][part] for n in names]
+        cells = []
+        for x in subs:
+            a = x["angle_deg"]
+            cells.append(f"{a['mean']:.2f}/{a['max']:.1f}" if a else "-")
+        lines.append(
+            f"{'stem ' + part:<14s}"
+            + "".join(f"{c:>12s}" for c in cells)
+            + f"  (angle mean/max deg, {subs[0]['n']} shoots)"
+        )
     lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
     return "\n".join(lines)
 
@@ -430,6 +479,13 @@ def add_parser(evsub: Any) -> None:
     p.add_argument("--pose-noise-mm", type=float, default=0.0, help="reported-pose error, 1 sigma per axis")
     p.add_argument("--pose-noise-deg", type=float, default=0.0, help="reported-pose error, 1 sigma per axis")
     p.add_argument("--icp", action="store_true", help="register each view's local patch to its track")
+    p.add_argument(
+        "--tilt-deg",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="the views' tilt from straight down (the profile's 20 by default; up to 60: more from the side)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
 
 
@@ -448,6 +504,7 @@ def cmd_eval_tea(args: argparse.Namespace) -> int:
         pose_noise_deg=args.pose_noise_deg,
         icp=args.icp,
         segmenter=args.segmenter,
+        tilt_deg=args.tilt_deg,
     )
     log = None if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
     try:

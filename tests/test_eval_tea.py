@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.instances import Instance
 from service.cli import main
-from service.eval_tea import SCENARIOS, Benchmark, apply_scenario, match_instances, run
+from service.eval_tea import SCENARIOS, Benchmark, apply_scenario, format_tables, match_instances, run
 
 METHODS = ("lsq", "pso-wls", "harvestd")
 STATS = ("max", "mean", "median", "mad", "mean_ci95")
@@ -80,6 +80,28 @@ def test_values_are_sane(report):
     assert m["harvestd"]["angle_deg"]["median"] < 5.0
     assert m["harvestd"]["angle_deg"]["mean"] < m["pso-wls"]["angle_deg"]["mean"]
     assert report["counts"]["mean_views_per_shoot"] > 1.5
+
+
+def test_shoots_are_split_by_whether_the_simulator_saw_their_stem(report):
+    for name in METHODS:
+        r = report["methods"][name]
+        seen, hidden = r["by_stem"]["seen"], r["by_stem"]["hidden"]
+        assert seen["n"] + hidden["n"] == r["n"]
+        assert seen["n"] > 0  # most shoots of a scene show their stem in some view
+        over = seen["n_angle_over_7.5_deg"] + hidden["n_angle_over_7.5_deg"]
+        assert over == r["n_angle_over_7.5_deg"]
+        per = report["_per_shoot"][name]
+        assert seen["angle_deg"]["max"] == pytest.approx(per["angle_deg"][per["stem_seen"]].max())
+    assert "stem seen" in format_tables(report) and "stem hidden" in format_tables(report)
+
+
+def test_tilt_moves_the_views_and_lands_in_the_report():
+    from service.eval_tea import camera_config
+
+    assert "tilt_deg" not in camera_config(Benchmark(), 2000)  # the profile's own
+    assert camera_config(Benchmark(tilt_deg=35.0), 2000)["tilt_deg"] == 35.0
+    r = run(Benchmark(seed=31, scenes=1, views=1, tilt_deg=35.0))
+    assert r["benchmark"]["tilt_deg"] == 35.0 and r["methods"]["harvestd"]["n"] > 0
 
 
 def test_stem_missing_takes_the_depth_of_every_stem():
