@@ -199,6 +199,92 @@ _INTEGRATIONS = (
 )
 
 
+def init_from_onnx(onnx_path: Path, arch: str, names: list[str], images: list[Path], out: Path) -> Path:
+    """An Ultralytics checkpoint ``out`` with the weights of an earlier *exported* model.
+
+    Ultralytics' export folds each BatchNorm into its convolution (``w' = w g / s``,
+    ``b' = beta - mu g / s``), so the ONNX holds one weight and one bias per conv and
+    the original ``g``, ``s`` are gone. A BatchNorm that merely passes the folded conv
+    through (``g = s``, ``mu = 0``) is right at inference but not in training, where
+    it normalises by the batch's own statistics. So the statistics are measured
+    again: the folded network runs (eval mode) on ``images`` (a few training tiles),
+    each conv's output before its bias gives the per-channel mean ``m`` and variance
+    ``v``, and the BatchNorm is set to ``running_mean = m, running_var = v,
+    weight = sqrt(v + eps), bias = b' + m`` — the same function at inference, and close to it on a
+    training batch. The tensors are matched by name (``model.<i>...conv.weight``).
+    """
+    import onnx
+    import torch
+    from onnx import numpy_helper
+    from ultralytics.nn.tasks import SegmentationModel
+
+    inits = {i.name: numpy_helper.to_array(i) for i in onnx.load(str(onnx_path)).graph.initializer}
+    model = SegmentationModel(arch, nc=len(names), verbose=False)
+    model.names = dict(enumerate(names))
+    convs = {}
+    with torch.no_grad():
+        for name, mod in model.named_modules():
+            if isinstance(mod, torch.nn.Conv2d) and f"{name}.weight" in inits:
+                w = torch.from_numpy(inits[f"{name}.weight"].copy())
+                if w.shape != mod.weight.shape:
+                    raise ValueError(
+                        f"{onnx_path}: {name}.weight is {tuple(w.shape)}, expected {tuple(mod.weight.shape)}"
+                    )
+                mod.weight.copy_(w)
+                b = torch.from_numpy(inits[f"{name}.bias"].copy()) if f"{name}.bias" in inits else None
+                if mod.bias is not None:
+                    mod.bias.copy_(b)
+                elif b is not None:
+                    convs[name] = (mod, b)
+        missing = [
+            n
+            for n, m in model.named_modules()
+            if isinstance(m, torch.nn.Conv2d) and f"{n}.weight" not in inits and m.weight.requires_grad
+        ]
+        if missing:
+            raise ValueError(f"{onnx_path}: no weights for {missing[:5]} (a different architecture?)")
+        # the folded network: each BN after a folded conv becomes identity + bias
+        parents = dict(model.named_modules())
+        bns = {}
+        for name, (conv, b) in convs.items():
+            bn = parents[name.rsplit(".", 1)[0]].bn
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0 - bn.eps)
+            bn.weight.fill_(1.0)
+            bn.bias.copy_(b)
+            bns[name] = (conv, bn, b)
+        sums = {n: [0.0, 0.0, 0] for n in bns}
+
+        def hook(name):
+            def f(_m, _i, y):
+                s = sums[name]
+                s[0] = s[0] + y.sum(dim=(0, 2, 3)).double()
+                s[1] = s[1] + (y.double() ** 2).sum(dim=(0, 2, 3))
+                s[2] += y.shape[0] * y.shape[2] * y.shape[3]
+
+            return f
+
+        handles = [conv.register_forward_hook(hook(n)) for n, (conv, _, _) in bns.items()]
+        model.eval()
+        for p in images:
+            img = cv2.imread(str(p))[:, :, ::-1]
+            img = img[: img.shape[0] // 32 * 32, : img.shape[1] // 32 * 32].copy()  # the net's stride
+            x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255.0
+            model(x)
+        for h in handles:
+            h.remove()
+        for name, (_conv, bn, b) in bns.items():
+            s0, s1, n = sums[name]
+            m = s0 / n
+            v = torch.sqrt(torch.clamp(s1 / n - m**2, min=1e-6))
+            bn.running_mean.copy_(m.float())
+            bn.running_var.copy_((v**2).float())
+            bn.weight.copy_(torch.sqrt((v**2).float() + bn.eps))
+            bn.bias.copy_(b + m.float())
+    torch.save({"model": model, "train_args": {}, "epoch": -1, "date": None}, out)
+    return out
+
+
 def export_and_install(best: Path, work: Path, args: argparse.Namespace) -> Path:
     """Export ``best`` (an Ultralytics .pt) to ONNX and, unless ``--no-install``, copy it
     into pipeline/models with its JSON card (from ``work/train_log.json``)."""
@@ -263,7 +349,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--model", default="yolov8n-seg.yaml", help="Ultralytics architecture (from scratch)")
     ap.add_argument("--hours", type=float, default=0.9, help="training wall-clock budget")
-    ap.add_argument("--init", default=None, help="continue from these weights (.pt) instead of from scratch")
+    ap.add_argument(
+        "--init",
+        default=None,
+        help="continue from these weights instead of from scratch: an Ultralytics .pt, or an exported"
+        " .onnx of the same architecture (e.g. the bundled model; its BatchNorms are rebuilt)",
+    )
     ap.add_argument("--lr0", type=float, default=0.002, help="initial learning rate (AdamW)")
     ap.add_argument("--warmup-epochs", type=float, default=1.0)
     ap.add_argument("--batch", type=int, default=16)
@@ -325,8 +416,14 @@ def main(argv: list[str] | None = None) -> int:
     offline_ultralytics(work)
     from ultralytics import YOLO
 
+    init = args.init
+    if init and init.endswith(".onnx"):
+        tiles = sorted((work / "crops" / "images" / "train").glob("*.png"))
+        calib = [tiles[i] for i in np.linspace(0, len(tiles) - 1, min(64, len(tiles))).astype(int)]
+        init = str(init_from_onnx(Path(init), args.model, names, calib, work / "init.pt"))
+        print(f"init: {args.init} -> {init} (BatchNorm statistics from {len(calib)} train tiles)", flush=True)
     t2 = time.monotonic()
-    model = YOLO(args.init or args.model)
+    model = YOLO(init or args.model)
     model.train(
         data=str(work / "crops" / "data.yaml"),
         imgsz=args.crop,
