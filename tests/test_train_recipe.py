@@ -37,7 +37,12 @@ def _export(root: Path, squares: list[tuple[str, int, int, int]], h: int = 200, 
         m[y0 : y0 + side, x0 : x0 + side] = True
         img[m] = (40 * i + 50, 200, 60)
         anns.append(
-            {"id": i + 1, "image_id": 1, "category_id": CLASSES.index(name) + 1, "segmentation": rle_encode(m)}
+            {
+                "id": i + 1,
+                "image_id": 1,
+                "category_id": CLASSES.index(name) + 1,
+                "segmentation": rle_encode(m),
+            }
         )
     cv2.imwrite(str(root / "images" / "train" / "000000.png"), img)
     coco = {"images": [{"id": 1, "file_name": "000000.png", "height": h, "width": w}], "annotations": anns}
@@ -89,9 +94,7 @@ def test_a_mask_mostly_outside_a_tile_is_left_out_of_it(tmp_path):
 def test_repeat_oversamples_only_train_tiles_holding_the_class(tmp_path):
     rec = _recipe()
     exp = _export(tmp_path / "exp", [("tea_V", 20, 30, 40), ("tea_Y", 300, 120, 50)])
-    counts = rec.make_crops(
-        [exp], tmp_path / "crops", scale=0.5, crop=100, min_keep=0.3, repeat={"tea_V": 3}
-    )
+    counts = rec.make_crops([exp], tmp_path / "crops", scale=0.5, crop=100, min_keep=0.3, repeat={"tea_V": 3})
     labels = _labels(tmp_path / "crops")
     assert counts["train"] == 4 and counts["repeated"] == 2
     assert sorted(labels) == ["exp_000000_0_0", "exp_000000_0_0_r1", "exp_000000_0_0_r2", "exp_000000_0_100"]
@@ -106,3 +109,39 @@ def test_repeat_arguments_are_checked():
         rec.parse_repeat(["tea_V"], list(CLASSES))
     with pytest.raises(SystemExit, match="unknown class 'tea_X'"):
         rec.parse_repeat(["tea_X=2"], list(CLASSES))
+
+
+def test_init_from_the_bundled_onnx_rebuilds_the_same_network(tmp_path):
+    """``--init MODEL.onnx``: the BatchNorms rebuilt from the folded convs give back the
+    exported network (eval mode). Needs the training environment (torch + ultralytics);
+    skipped in the runtime one; ``TRAINVENV/bin/python -m pytest --noconftest
+    tests/test_train_recipe.py`` runs it (with scipy and pytest in that venv)."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("ultralytics")
+    import onnxruntime as ort
+
+    rec = _recipe()
+    rec.offline_ultralytics(tmp_path)
+    model_path = REPO / "pipeline" / "models" / "harvestd-seg-n.onnx"
+    names = json.loads(model_path.with_suffix(".json").read_text())["classes"]
+    rng = np.random.default_rng(0)
+    calib = []
+    for i in range(3):
+        p = tmp_path / f"calib{i}.png"
+        cv2.imwrite(str(p), rng.integers(0, 255, (160, 224, 3), dtype=np.uint8))
+        calib.append(p)
+    out = rec.init_from_onnx(model_path, "yolov8n-seg.yaml", names, calib, tmp_path / "init.pt")
+    net = torch.load(out, weights_only=False)["model"].eval()
+    bn = next(m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    assert not torch.allclose(bn.running_var, torch.ones_like(bn.running_var))  # measured, not identity
+    x = rng.random((1, 3, 192, 256), dtype=np.float32)
+    with torch.no_grad():
+        y = net(torch.from_numpy(x))[0]
+    y = (y[0] if isinstance(y, tuple) else y).numpy()
+    sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    ref = sess.run(None, {sess.get_inputs()[0].name: x})[0]
+    assert y.shape == ref.shape
+    assert np.abs(y - ref).max() <= 1e-3 * np.abs(ref).max()
+    bad = tmp_path / "other.onnx"
+    with pytest.raises(ValueError, match="expected"):
+        rec.init_from_onnx(model_path, "yolov8s-seg.yaml", names, calib, bad)
