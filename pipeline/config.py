@@ -69,6 +69,11 @@ class YoloSegmenterConfig(DetectorConfig):
     """Instance segmentation with a YOLO-seg ONNX (default: the bundled model)."""
 
     type: Literal["yolo"] = "yolo"
+    #: with depth: drop mask pixels more than ``trim_behind_m`` behind the nearest
+    #: masked pixel within ``trim_behind_px`` (the coarse mask's spill onto what lies
+    #: behind; ``pipeline.isolate.trim_behind``); 0 px: masks as the model made them
+    trim_behind_px: int = Field(5, ge=0, le=50)
+    trim_behind_m: float = Field(0.02, gt=0)
 
 
 class GrabCutSegmenterConfig(_Strict):

@@ -79,3 +79,36 @@ def flying_pixels(depth_m: np.ndarray, tol_m: float, tol_rel: float, min_support
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(depth_m)
     return valid & (depth_support(depth_m, tol_m, tol_rel) < min_support)
+
+
+def trim_behind(depth_m: np.ndarray, inst: Instance, window_px: int, tol_m: float) -> Instance:
+    """The instance without the mask pixels that see *behind* it.
+
+    A segmenter's mask is coarser than the image (YOLO-seg decodes its masks at a
+    quarter of its input), so its edge spills a pixel or two past the object onto
+    whatever lies behind: the canopy, the ground, a shoot further back. Back-projected,
+    those pixels are a sheet of foreign points centimetres behind the shoot, and they
+    pull any pose fit towards them. A pixel is dropped when its depth is more than
+    ``tol_m`` behind the nearest masked pixel within ``window_px`` (a square window):
+    on the object's own surface neighbouring pixels differ by far less. Pixels with no
+    depth are kept (they back-project to nothing). ``window_px: 0`` returns ``inst``.
+
+    Args:
+        depth_m: ``(H, W)`` float32 metres, NaN where no measurement.
+        inst: the instance (box-cropped mask).
+        window_px: half-width of the window, pixels.
+        tol_m: how far behind the nearest masked surface a pixel may be, metres.
+    """
+    from scipy.ndimage import minimum_filter
+
+    if window_px <= 0 or not inst.mask.any():
+        return inst
+    x0, y0, x1, y1 = inst.box
+    z = np.asarray(depth_m[y0:y1, x0:x1], dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        zm = np.where(inst.mask & np.isfinite(z), z, np.inf)
+        nearest = minimum_filter(zm, size=2 * window_px + 1, mode="constant", cval=np.inf)
+        behind = inst.mask & (z > nearest + np.float32(tol_m))
+    if not behind.any():
+        return inst
+    return Instance(inst.class_name, inst.score, inst.box, inst.mask & ~behind)

@@ -28,6 +28,7 @@ from pipeline.config import (
 )
 from pipeline.grabcut import GrabCutParams, GrabCutSegmenter
 from pipeline.instances import Instance
+from pipeline.isolate import trim_behind
 from pipeline.onnx_runtime import ModelError
 
 #: the model ``model: bundled`` loads (pipeline/models, package data; docs/models.md)
@@ -144,7 +145,11 @@ class YoloSegmenter:
             )
 
     def segment(self, color: np.ndarray, depth_m: np.ndarray | None = None) -> list[Instance]:
-        return self.detector.detect(color).instances()
+        found = self.detector.detect(color).instances()
+        c = self.config
+        if depth_m is None or c.trim_behind_px == 0:
+            return found
+        return [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m) for i in found]
 
 
 class BoxPromptSegmenter:

@@ -239,6 +239,14 @@ def add_parser(sub: Any) -> Any:
     p.add_argument("--iou", type=float, default=0.7, help="NMS IoU (0.7)")
     p.add_argument("--providers", default="cpu", metavar="P,P", help="execution providers (cpu)")
     p.add_argument("--workers", type=int, default=1, metavar="K", help="render processes (1)")
+    p.add_argument(
+        "--trim-behind",
+        type=int,
+        default=0,
+        metavar="PX",
+        help="yolo: trim mask pixels behind the object within PX (0: the model's own masks, the default;"
+        " the pipeline runs with 5)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     return evsub
 
@@ -265,7 +273,7 @@ def cmd_eval(args: Any) -> int:
     }
     try:
         if args.segmenter == "yolo":
-            cfg: Any = YoloSegmenterConfig(**det)
+            cfg: Any = YoloSegmenterConfig(**det, trim_behind_px=args.trim_behind)
         else:
             cfg = GrabCutSegmenterConfig(detector=DetectorConfig(**det))
         segmenter = make_segmenter(cfg)
