@@ -1,5 +1,6 @@
-# harvestd embedded default: a simulated D405 over a tea row, the weight-free
-# tea pipeline, an in-process Zenoh peer on loopback and a mock UR arm.
+# harvestd embedded default: a simulated D405 over a tea row, the tea pipeline on
+# the bundled YOLO-seg model (pipeline/models, docs/models.md), an in-process
+# Zenoh peer on loopback and a mock UR arm.
 # `harvestd demo`, and `harvestd run` / `harvestd arm` without --config, use exactly
 # this file. deploy/harvestd.yaml is the same file; deploy/examples/ explains each part.
 robot: robot1
@@ -17,7 +18,8 @@ camera:
 pipeline:
   profile: tea
   segmenter:
-    type: color
+    type: yolo            # color: the weight-free fallback (no model)
+    model: bundled
   depth_range_m: [0.07, 0.50]
   voxel_m: 0.001
   sor: {neighbors: 20, std_ratio: 2.0}
