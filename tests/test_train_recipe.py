@@ -131,17 +131,20 @@ def test_init_from_the_bundled_onnx_rebuilds_the_same_network(tmp_path):
         cv2.imwrite(str(p), rng.integers(0, 255, (160, 224, 3), dtype=np.uint8))
         calib.append(p)
     out = rec.init_from_onnx(model_path, "yolov8n-seg.yaml", names, calib, tmp_path / "init.pt")
+    from ultralytics import YOLO
+
+    assert YOLO(str(out)).task == "segment"  # else Ultralytics validates it as a detector
     net = torch.load(out, weights_only=False)["model"].eval()
     bn = next(m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d))
     assert not torch.allclose(bn.running_var, torch.ones_like(bn.running_var))  # measured, not identity
     x = rng.random((1, 3, 192, 256), dtype=np.float32)
     with torch.no_grad():
-        y = net(torch.from_numpy(x))[0]
-    y = (y[0] if isinstance(y, tuple) else y).numpy()
+        (y, proto), _ = net(torch.from_numpy(x))  # ((boxes, scores, coefficients), prototypes)
     sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
-    ref = sess.run(None, {sess.get_inputs()[0].name: x})[0]
-    assert y.shape == ref.shape
-    assert np.abs(y - ref).max() <= 1e-3 * np.abs(ref).max()
+    ref, ref_proto = sess.run(None, {sess.get_inputs()[0].name: x})
+    for got, want in ((y.numpy(), ref), (proto.numpy(), ref_proto)):
+        assert got.shape == want.shape
+        assert np.abs(got - want).max() <= 1e-3 * np.abs(want).max()
     bad = tmp_path / "other.onnx"
     with pytest.raises(ValueError, match="expected"):
         rec.init_from_onnx(model_path, "yolov8s-seg.yaml", names, calib, bad)

@@ -224,7 +224,7 @@ def init_from_onnx(onnx_path: Path, arch: str, names: list[str], images: list[Pa
     convs = {}
     with torch.no_grad():
         for name, mod in model.named_modules():
-            if isinstance(mod, torch.nn.Conv2d) and f"{name}.weight" in inits:
+            if isinstance(mod, (torch.nn.Conv2d, torch.nn.ConvTranspose2d)) and f"{name}.weight" in inits:
                 w = torch.from_numpy(inits[f"{name}.weight"].copy())
                 if w.shape != mod.weight.shape:
                     raise ValueError(
@@ -239,7 +239,9 @@ def init_from_onnx(onnx_path: Path, arch: str, names: list[str], images: list[Pa
         missing = [
             n
             for n, m in model.named_modules()
-            if isinstance(m, torch.nn.Conv2d) and f"{n}.weight" not in inits and m.weight.requires_grad
+            if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d))
+            and f"{n}.weight" not in inits
+            and m.weight.requires_grad
         ]
         if missing:
             raise ValueError(f"{onnx_path}: no weights for {missing[:5]} (a different architecture?)")
@@ -281,7 +283,8 @@ def init_from_onnx(onnx_path: Path, arch: str, names: list[str], images: list[Pa
             bn.running_var.copy_((v**2).float())
             bn.weight.copy_(torch.sqrt((v**2).float() + bn.eps))
             bn.bias.copy_(b + m.float())
-    torch.save({"model": model, "train_args": {}, "epoch": -1, "date": None}, out)
+    # train_args.task: Ultralytics reads a checkpoint's task from it (else "detect")
+    torch.save({"model": model, "train_args": {"task": "segment"}, "epoch": -1, "date": None}, out)
     return out
 
 
