@@ -358,13 +358,20 @@ def shoot_graph(
     edge_factor: float = 2.5,
     min_fragment: int = 6,
     link_max_m: float = 0.04,
+    line_ratio: float = 0.0,
+    line_radius_factor: float = 4.0,
 ) -> tuple[np.ndarray, csr_matrix, float, np.ndarray]:
     """The neighbourhood graph of a shoot cloud, cleaned of sparse points and connected.
 
     One k-d tree query gives every point's ``neighbors`` nearest. The cloud's spacing
     ``s`` is the median distance to the ``density_k``-th neighbour; points farther than
     ``density_factor * s`` from theirs are sparse (flying pixels and stray depth are;
-    a surface or a 2 mm stem sampled at the spacing is not) and dropped. Kept points
+    a surface or a 2 mm stem sampled at the spacing is not) and dropped — unless, with
+    ``line_ratio > 0``, the point lies on a line of points: its 2nd neighbour within
+    ``density_factor * s``, and its neighbours within ``line_radius_factor * s``
+    (at least 2) spread along one direction (second principal variance at most
+    ``line_ratio`` times the first). A thin stem down-sampled on a voxel grid is
+    such a line, and a line's 4th neighbour is twice as far as a surface's. Kept points
     are joined to kept neighbours within ``edge_factor * s``. A shoot seen past an
     occluder falls apart into pieces: the largest is kept, and every other piece of at
     least ``min_fragment`` points is joined to it by its shortest gap if that gap is at
@@ -387,6 +394,21 @@ def shoot_graph(
     dense = dist[:, dk - 1] <= density_factor * spacing
     if dense.sum() < max(10, n // 4):  # too sparse to judge: keep everything
         dense[:] = True
+    elif line_ratio > 0:  # a thin stem is a line of points, sparse by a surface's measure
+        within = dist <= line_radius_factor * spacing
+        cnt = within.sum(axis=1)
+        cand = ~dense & (cnt >= 2) & (dist[:, 1] <= density_factor * spacing)
+        if np.any(cand):
+            ci = np.flatnonzero(cand)
+            nbp = points[nb[ci]] - points[ci][:, None, :]  # (C, k, 3) offsets to neighbours
+            w = within[ci][:, :, None]
+            nn = cnt[ci] + 1.0
+            mean = (nbp * w).sum(axis=1) / nn[:, None]  # the point itself is the origin
+            cov = np.einsum("ckj,ckl->cjl", nbp * w, nbp) / nn[:, None, None]
+            cov -= np.einsum("cj,cl->cjl", mean, mean)
+            ev = np.linalg.eigvalsh(cov)  # ascending
+            lin = ev[:, 1] <= line_ratio * ev[:, 2]
+            dense[ci[lin]] = True
     node = np.full(n, -1)
     kept = np.flatnonzero(dense)
     node[kept] = np.arange(len(kept))
@@ -472,7 +494,7 @@ def fit_harvestd(
     neighbors: int = 8,
     density_k: int = 4,
     density_factor: float = 2.0,
-    edge_factor: float = 2.5,
+    edge_factor: float = 3.0,
     min_fragment: int = 6,
     link_max_m: float = 0.04,
     hidden_stem_m: float = 0.022,
@@ -487,10 +509,13 @@ def fit_harvestd(
     canopy: np.ndarray | None = None,
     canopy_radius_m: float = 0.004,
     canopy_drop_max_m: float = 0.04,
+    line_ratio: float = 0.1,
+    line_radius_factor: float = 4.0,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
-    1. :func:`shoot_graph`: drop sparse points, join the rest to their neighbours.
+    1. :func:`shoot_graph`: drop sparse points (but keep lines of points: thin stems),
+       join the rest to their neighbours.
     2. C is the lowest node along ``up`` (the stem leaves the canopy at the shoot's
        bottom; the density test has removed the flying pixels that hang below it).
     3. The geodesic (along-the-graph) distance ``g_C`` from C: its farthest node is one
@@ -530,7 +555,8 @@ def fit_harvestd(
         points: ``(N, 3)`` cleaned shoot cloud, metres, any frame (N >= 10).
         up: ``(3,)`` the direction opposite gravity in that frame.
         parts: optional ``(N,)`` int part labels.
-        neighbors, density_k, density_factor, edge_factor, min_fragment, link_max_m:
+        neighbors, density_k, density_factor, edge_factor, min_fragment, link_max_m,
+            line_ratio, line_radius_factor:
             see :func:`shoot_graph`.
         min_branch_m: shortest second branch (3).
         c_radius_m, apex_radius_m: keypoint averaging radii (4), metres; 0 takes the
@@ -541,7 +567,15 @@ def fit_harvestd(
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
-        pts, neighbors, density_k, density_factor, edge_factor, min_fragment, link_max_m
+        pts,
+        neighbors,
+        density_k,
+        density_factor,
+        edge_factor,
+        min_fragment,
+        link_max_m,
+        line_ratio,
+        line_radius_factor,
     )
     q = pts[used]
     h = q @ u

@@ -28,6 +28,7 @@ from pipeline.tea import (
     STEM,
     PoseLine,
     carry_labels,
+    shoot_graph,
     estimate,
     fit_pso_wls,
     layer_centroids,
@@ -269,6 +270,34 @@ def test_with_parts_a_leaf_hanging_below_the_stems_foot_is_not_taken_for_c():
     told = estimate("harvestd", pts, UP, parts)
     assert np.linalg.norm(told.stem_point - C) < 3e-3
     assert angle_error_deg(told.direction, pose_line_truth(A, B, C)[1]) < 3.0
+
+
+def test_the_graph_keeps_a_thin_stem_as_a_line_of_points_and_drops_strays():
+    """A leaf (a dense 1 mm grid) with a stem under it seen as one line of points
+    1.3 mm apart (a 2 mm stem on a 1 mm voxel grid): the 4th-neighbour test calls the
+    line sparse; the line test keeps it. Scattered stray points stay dropped."""
+    rng = np.random.default_rng(3)
+    gx, gy = np.meshgrid(np.arange(0, 0.02, 0.001), np.arange(0, 0.02, 0.001))
+    leaf = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+    t = np.arange(1, 20) * 0.0013
+    stem = np.stack([0.01 + 0.2 * t, 0.01 + 0.0 * t, -t], axis=1) + rng.normal(0, 1e-4, (19, 3))
+    strays = np.array([0.01, 0.01, 0.01]) + rng.uniform(-0.01, 0.01, (8, 3)) + [0, 0, 0.02]
+    pts = np.concatenate([leaf, stem, strays])
+    is_stem = np.zeros(len(pts), bool)
+    is_stem[len(leaf) : len(leaf) + len(stem)] = True
+    is_stray = np.zeros(len(pts), bool)
+    is_stray[-len(strays) :] = True
+    for ratio, stem_kept in ((0.0, False), (0.1, True)):
+        used, graph, spacing, _ = shoot_graph(pts, line_ratio=ratio, edge_factor=3.0)
+        kept = np.zeros(len(pts), bool)
+        kept[used] = True
+        assert spacing == pytest.approx(0.001, rel=0.05)
+        assert kept[: len(leaf)].all() and not kept[is_stray].any()
+        assert (kept[is_stem].mean() > 0.8) == stem_kept, kept[is_stem].mean()
+    # kept, the stem is part of the graph: its lowest node is within one step of the
+    # foot (the line's last point has neighbours on one side only, and goes)
+    used, _, _, _ = shoot_graph(pts, line_ratio=0.1, edge_factor=3.0)
+    assert np.linalg.norm(pts[used][np.argmin(pts[used][:, 2])] - stem[-1]) < 0.0015
 
 
 def test_harvestd_ignores_flying_pixels_below_the_stem():
