@@ -7,6 +7,7 @@ pixels or points), so isolating 20 targets on 848x480 stays within a few ms.
 from __future__ import annotations
 
 import numpy as np
+from scipy.ndimage import minimum_filter
 
 from drivers.types import Intrinsics
 from pipeline.instances import Instance
@@ -99,8 +100,6 @@ def trim_behind(depth_m: np.ndarray, inst: Instance, window_px: int, tol_m: floa
         window_px: half-width of the window, pixels.
         tol_m: how far behind the nearest masked surface a pixel may be, metres.
     """
-    from scipy.ndimage import minimum_filter
-
     if window_px <= 0 or not inst.mask.any():
         return inst
     x0, y0, x1, y1 = inst.box

@@ -146,9 +146,9 @@ class YoloSegmenter:
 
     def segment(self, color: np.ndarray, depth_m: np.ndarray | None = None) -> list[Instance]:
         found = self.detector.detect(color).instances()
-        c = self.config
-        if depth_m is None or c.trim_behind_px == 0:
+        if depth_m is None:
             return found
+        c = self.config
         return [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m) for i in found]
 
 

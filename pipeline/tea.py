@@ -401,10 +401,10 @@ def shoot_graph(
         if np.any(cand):
             ci = np.flatnonzero(cand)
             nbp = points[nb[ci]] - points[ci][:, None, :]  # (C, k, 3) offsets to neighbours
-            w = within[ci][:, :, None]
+            nbw = nbp * within[ci][:, :, None]  # only the neighbours within the radius
             nn = cnt[ci] + 1.0
-            mean = (nbp * w).sum(axis=1) / nn[:, None]  # the point itself is the origin
-            cov = np.einsum("ckj,ckl->cjl", nbp * w, nbp) / nn[:, None, None]
+            mean = nbw.sum(axis=1) / nn[:, None]  # the point itself is the origin
+            cov = np.einsum("ckj,ckl->cjl", nbw, nbp) / nn[:, None, None]
             cov -= np.einsum("cj,cl->cjl", mean, mean)
             ev = np.linalg.eigvalsh(cov)  # ascending
             lin = ev[:, 1] <= line_ratio * ev[:, 2]

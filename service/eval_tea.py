@@ -292,11 +292,11 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
         pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
         if len(pts) >= max(pcfg.min_points, 10):
             clouds.append((s, pts))
+    seen = np.array([s.stem_seen for s, _ in clouds], dtype=bool)
     out = {}
     for method in METHODS:
-        ang, dist, ms, seen = [], [], [], []
+        ang, dist, ms = [], [], []
         for s, pts in clouds:
-            seen.append(s.stem_seen)
             t0 = time.perf_counter()
             extra = {"canopy": s.surroundings} if method == "harvestd" else {}
             line = estimate(method, pts, up, **extra)
@@ -307,7 +307,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             "angle_deg": np.array(ang),
             "distance_mm": np.array(dist),
             "time_ms": np.array(ms),
-            "stem_seen": np.array(seen, dtype=bool),
+            "stem_seen": seen,
         }
     return out, len(clouds)
 

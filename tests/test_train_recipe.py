@@ -94,7 +94,9 @@ def test_a_mask_mostly_outside_a_tile_is_left_out_of_it(tmp_path):
 def test_repeat_oversamples_only_train_tiles_holding_the_class(tmp_path):
     rec = _recipe()
     exp = _export(tmp_path / "exp", [("tea_V", 20, 30, 40), ("tea_Y", 300, 120, 50)])
-    counts = rec.make_crops([exp], tmp_path / "crops", scale=0.5, crop=100, min_keep=0.3, repeat={"tea_V": 3})
+    counts = rec.make_crops(
+        [exp], tmp_path / "crops", scale=0.5, crop=100, min_keep=0.3, repeat={"tea_V": 3}
+    )
     labels = _labels(tmp_path / "crops")
     assert counts["train"] == 4 and counts["repeated"] == 2
     assert sorted(labels) == ["exp_000000_0_0", "exp_000000_0_0_r1", "exp_000000_0_0_r2", "exp_000000_0_100"]

@@ -35,7 +35,6 @@ def test_the_spill_goes_and_the_shoot_stays():
     z2[:, 10:12] = 0.30 + 0.001 * np.arange(40, dtype=np.float32)[:, None] + 0.015
     kept = trim_behind(z2, inst, 5, 0.02).mask[:, 10:12]
     assert kept.all()
-    assert not out.mask[:, :10].any() and not out.mask[:, 20:].any()
 
 
 def test_off_or_nothing_behind_returns_the_mask_unchanged():

@@ -278,10 +278,10 @@ def init_from_onnx(onnx_path: Path, arch: str, names: list[str], images: list[Pa
         for name, (_conv, bn, b) in bns.items():
             s0, s1, n = sums[name]
             m = s0 / n
-            v = torch.sqrt(torch.clamp(s1 / n - m**2, min=1e-6))
+            v = torch.clamp(s1 / n - m**2, min=1e-12).float()
             bn.running_mean.copy_(m.float())
-            bn.running_var.copy_((v**2).float())
-            bn.weight.copy_(torch.sqrt((v**2).float() + bn.eps))
+            bn.running_var.copy_(v)
+            bn.weight.copy_(torch.sqrt(v + bn.eps))
             bn.bias.copy_(b + m.float())
     # train_args.task: Ultralytics reads a checkpoint's task from it (else "detect")
     torch.save({"model": model, "train_args": {"task": "segment"}, "epoch": -1, "date": None}, out)
