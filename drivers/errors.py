@@ -1,7 +1,8 @@
 """The one error hierarchy every driver raises.
 
-The service turns these into a published status and a reconnect with back-off; it
-never crashes on them and never hands on a stale frame in their place. Messages
+The service turns these into a published status and a reconnect with back-off (a
+rejected frame only into a count); it never crashes on them and never hands on a
+stale frame in their place. Messages
 say what was wrong, where, and what to do, e.g.
 ``camera.serial: no RealSense with serial 123 (found: 218622270012)``.
 """
@@ -21,6 +22,12 @@ class DeviceDisconnected(DriverError):
 
 class FrameTimeout(DriverError):
     """No complete frame (or scan, or state) arrived within the read timeout."""
+
+
+class FrameRejected(DriverError):
+    """The device delivered a frame that cannot be used (corrupt depth, a truncated
+    transfer): the frame is taken, the device stays open and the next read goes on.
+    The service counts it (``frames_rejected``); it is not a disconnect."""
 
 
 class ConfigError(ValueError):

@@ -79,7 +79,8 @@ class RGBDCamera(Device):
         """Block until the next frame, at most ``timeout_s`` seconds.
 
         Raises ``FrameTimeout`` when none arrives in time, ``DeviceDisconnected`` when
-        the device went away. Never returns a frame it has returned before.
+        the device went away, ``FrameRejected`` for a frame that arrived unusable (the
+        device stays open). Never returns a frame it has returned before.
         """
         self._require_open()
         return self._read(timeout_s)

@@ -533,7 +533,8 @@ def _demo_report(
         f"harvestd demo finished after {elapsed:.1f} s",
         f"  camera:   {c['frames_captured']} frames captured, {c['frames_dropped_stale']} "
         f"dropped (newer frame waiting), {c['frames_dropped_old']} too old, "
-        f"{c['read_timeouts']} timeouts, {c['disconnects']} disconnects",
+        f"{c['read_timeouts']} timeouts, {c['frames_rejected']} rejected, "
+        f"{c['disconnects']} disconnects",
         f"  pipeline: {c['frames_processed']} frames processed, {c['pipeline_errors']} errors, "
         f"{c['targets_published']} targets published (first {first})",
         f"  latency:  capture -> publish p50 {_fmt(lat['capture_to_publish_p50'], ' ms')}, "

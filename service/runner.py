@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from drivers.errors import DriverError, FrameTimeout
+from drivers.errors import DriverError, FrameRejected, FrameTimeout
 from drivers.interfaces import RGBDCamera
 from drivers.types import RGBDFrame
 from service.bus import Bus, status_key, targets_key
@@ -56,6 +56,7 @@ COUNTERS = (
     "frames_dropped_old",
     "frames_repeated",
     "read_timeouts",
+    "frames_rejected",
     "disconnects",
     "open_failures",
     "reconnects",
@@ -356,6 +357,11 @@ class PerceptionService:
                 except FrameTimeout as e:
                     self._count("read_timeouts")
                     self._set_error(f"camera {self.camera_name}: {_describe(e)}")
+                    continue
+                except FrameRejected as e:  # one bad frame, not a bad device
+                    self._count("frames_rejected")
+                    self._set_error(f"camera {self.camera_name}: {_describe(e)}")
+                    log.info("%s: %s", self.node, e)
                     continue
                 except Exception as e:
                     self._count("disconnects")

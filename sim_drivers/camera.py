@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.errors import ConfigError, DeviceDisconnected, DeviceNotFound, DriverError, FrameTimeout
+from drivers.errors import ConfigError, DeviceDisconnected, DeviceNotFound, FrameRejected, FrameTimeout
 from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
 from sim_drivers import corn, flower, tea
@@ -379,7 +379,7 @@ class SimCamera(RGBDCamera):
             if rendered.faults.rejected:
                 self._next_seq = seq + 1
                 faults.count("rejected", seq)
-                raise DriverError(
+                raise FrameRejected(
                     f"{self.name}: frame {seq} rejected: depth corrupt "
                     f"({rendered.faults.nan_fraction:.0%} NaN from the device)"
                 )

@@ -25,8 +25,8 @@ the ``seq`` gap shows it, like a real device's frame counter.
   real one must (:func:`depth_units_from_float`: NaN, inf and non-positive values
   become 0, "no measurement"): small NaN patches arrive as zero patches. A frame
   whose NaN share reaches ``reject_fraction`` is corrupt: the driver rejects it and
-  the read raises ``DriverError`` (the frame is taken; the service treats it like any
-  other device error: it closes and reopens the camera).
+  the read raises ``FrameRejected`` (the frame is taken, the camera stays open; the
+  service counts it in ``frames_rejected`` and reads on).
 - ``exposure``: auto-exposure jumps: the colour gain changes suddenly to a factor
   drawn log-uniformly from ``gain`` and holds for ``hold_frames`` frames.
 

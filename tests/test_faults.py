@@ -17,7 +17,7 @@ import pytest
 from helpers_sim import drain
 
 import drivers
-from drivers.errors import DeviceDisconnected, DeviceNotFound, DriverError
+from drivers.errors import DeviceDisconnected, DeviceNotFound, FrameRejected
 from service.bus import Bus, targets_key
 from service.config import Config, parse
 from service.runner import PerceptionService, node_name
@@ -162,8 +162,9 @@ def test_nan_patches_arrive_as_zeros_and_a_truncated_transfer_is_rejected():
 
     truncated = small_camera(faults={"nan_depth": {"prob": 1.0, "truncated_prob": 1.0}})
     truncated.open()
-    with pytest.raises(DriverError, match="rejected: depth corrupt"):
+    with pytest.raises(FrameRejected, match="rejected: depth corrupt"):
         truncated.read()
+    assert truncated.is_open  # one bad frame; the device is still there
     assert truncated.fault_counts["rejected"] == 1
     assert truncated.fault_log == [(0, "rejected")]
     view = truncated.frame_at(0)  # what the driver made of it: the tail rows hold nothing
@@ -295,7 +296,8 @@ def test_500_frames_with_every_fault_lose_only_what_the_faults_took(zenoh_pair, 
         assert faults[counter] > 0, f"no {counter} in 500 frames: {faults}"
     assert c["read_timeouts"] == faults["stall_timeouts"] > 0
     assert c["open_failures"] == faults["reopen_refused"] > 0
-    assert c["disconnects"] == faults["disconnected"] + faults["rejected"] + stream["ended"]
+    assert c["frames_rejected"] == faults["rejected"]  # counted, the camera kept open
+    assert c["disconnects"] == faults["disconnected"] + stream["ended"]
     assert c["disconnects"] - 1 <= c["reconnects"] <= c["disconnects"]  # stopped mid-reopen, perhaps
     # after every device error the service came back to running (each change of state
     # is published; the end of the sequence adds a few more round trips)
@@ -304,7 +306,7 @@ def test_500_frames_with_every_fault_lose_only_what_the_faults_took(zenoh_pair, 
     recoveries = sum(
         1 for a, b in zip(changes, changes[1:], strict=False) if (a, b) == ("reconnecting", "running")
     )
-    assert recoveries >= faults["disconnected"] + faults["rejected"], changes
+    assert recoveries >= faults["disconnected"], changes
     # the real pipeline ran on the survivors (how many it gets depends on its speed on
     # this machine; what it finds is the pipeline's own tests' business)
     assert len(published) >= 10
