@@ -173,6 +173,10 @@ class PipelineConfig(_Strict):
     fuse: FuseConfig = FuseConfig()
     #: picking point: this far up the stem from its lowest point, metres
     pick_offset_m: float = Field(0.005, ge=0)
+    #: harvestd: a target whose stem (along the shoot, from C up to where bud and leaf
+    #: part) is shorter than this is published with ``quality.stem_seen: false`` -- its
+    #: foot was hidden and its C is likely the bottom of the bud or leaf; 0: never
+    min_stem_length_m: float = Field(0.010, ge=0)
 
     @model_validator(mode="after")
     def _check_range(self) -> PipelineConfig:

@@ -151,6 +151,7 @@ class Pipeline:
                 if len(pts) < max(cfg.min_points, 10) or len(result.targets) >= cfg.max_targets:
                     continue
                 pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m, around)
+                stem_m = info.get("stem_length_m")
                 result.targets.append(
                     Target(
                         class_name=inst.class_name,
@@ -165,6 +166,8 @@ class Pipeline:
                         n_points=len(pts),
                         n_views=n_views,
                         residual_mm=pose.residual_m * 1e3,
+                        stem_length_mm=None if stem_m is None else stem_m * 1e3,
+                        stem_seen=None if stem_m is None else stem_m >= cfg.min_stem_length_m,
                         extras={"stem_point": pose.stem_point, **info},
                     )
                 )

@@ -54,6 +54,10 @@ class Target:
     n_points: int
     n_views: int = 1
     residual_mm: float = 0.0
+    #: tea ``harvestd`` only: the stem's length along the shoot, and whether it is long
+    #: enough (``min_stem_length_m``) for C to be the stem's foot
+    stem_length_mm: float | None = None
+    stem_seen: bool | None = None
     extras: dict = field(default_factory=dict)
 
     def to_dict(self, index: int) -> dict:
@@ -77,6 +81,8 @@ class Target:
                 "n_points": int(self.n_points),
                 "n_views": int(self.n_views),
                 "residual_mm": float(max(self.residual_mm, 0.0)),
+                **({} if self.stem_length_mm is None else {"stem_length_mm": float(self.stem_length_mm)}),
+                **({} if self.stem_seen is None else {"stem_seen": bool(self.stem_seen)}),
             },
         }
 

@@ -550,6 +550,10 @@ def fit_harvestd(
        (across ``up``) below it, if that is at most ``canopy_drop_max_m`` down. A
        visible foot already stands on that surface and barely moves.
     8. D = (A + B + C) / 3; the direction is D->C.
+    9. ``info["stem_length_m"]``: the stem's length along the graph, from C to where
+       the paths to the two apices part. A shoot whose foot no view saw has next to
+       none (C is then the bottom of the bud or the leaf, and the line is off by
+       10-20 degrees); the pipeline flags such targets (``min_stem_length_m``).
 
     Args:
         points: ``(N, 3)`` cleaned shoot cloud, metres, any frame (N >= 10).
@@ -591,6 +595,8 @@ def fit_harvestd(
         "one_apex": False,
     }
     g_c, t1, g_1, t2, branch = _apices(graph, s)
+    # where the paths C->T1 and C->T2 part: the top of the stem, the bottom of bud and leaf
+    info["stem_length_m"] = float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
     if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
         t2 = t1
         info["one_apex"] = True

@@ -62,6 +62,7 @@ MESSAGE_OUTCOMES = (
     planning.LIMITS,  # configured speed / acceleration beyond their limits
     planning.NO_TRANSFORM,  # no way to put the message's frame in base
     planning.OUT_OF_WORKSPACE,  # every target's plan leaves the workspace
+    planning.STEM_UNSEEN,  # every other target is a tea shoot whose stem was not seen
     planning.INVALID_TARGET,  # every target has broken geometry (zero approach, NaN)
     planning.ARM_OUTSIDE_WORKSPACE,  # the arm itself is outside the box: no move is safe
     "arm_error",  # the arm's state could not be read
@@ -361,7 +362,13 @@ class ArmClient:
             self._reject(e.reason, ref)
             return
         plan, refused = planning.plan_message(
-            msg, T_base_frame, state.tcp_pose.position, self.box, s.pre_approach_m, s.retreat_m
+            msg,
+            T_base_frame,
+            state.tcp_pose.position,
+            self.box,
+            s.pre_approach_m,
+            s.retreat_m,
+            s.require_stem_seen,
         )
         if plan is None:
             reason = planning.summarise_refusals(refused)

@@ -101,6 +101,9 @@ class ArmClientSection(_Strict):
     max_accel_mps2: float = Field(1.5, gt=0)
     pre_approach_m: float = Field(0.06, ge=0)
     retreat_m: float = Field(0.08, ge=0)
+    #: refuse tea targets marked ``quality.stem_seen: false`` (the stem's foot was hidden,
+    #: the cut would land on the bud or leaf): they are picked from a later view instead
+    require_stem_seen: bool = True
     #: static pose of the camera in base (fixed mount); used when a message has none
     T_base_camera: list[float] | None = None
     #: hand-eye extrinsic (eye-in-hand): camera pose in the tool frame

@@ -295,7 +295,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     seen = np.array([s.stem_seen for s, _ in clouds], dtype=bool)
     out = {}
     for method in METHODS:
-        ang, dist, ms = [], [], []
+        ang, dist, ms, stem = [], [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
             extra = {"canopy": s.surroundings} if method == "harvestd" else {}
@@ -303,11 +303,14 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             ms.append(1e3 * (time.perf_counter() - t0))
             ang.append(float(angle_error_deg(line.direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, line.direction, s.D, s.direction)))
+            stem.append(line.info.get("stem_length_m", np.nan))
         out[method] = {
             "angle_deg": np.array(ang),
             "distance_mm": np.array(dist),
             "time_ms": np.array(ms),
             "stem_seen": seen,
+            # the method's own verdict (harvestd): the pipeline's quality.stem_seen
+            "stem_length_m": np.array(stem, dtype=np.float64),
         }
     return out, len(clouds)
 
@@ -316,12 +319,24 @@ def _stats(e: ErrorSummary) -> dict[str, Any]:
     return {"max": e.max, "mean": e.mean, "median": e.median, "mad": e.mad, "mean_ci95": list(e.ci95_mean)}
 
 
-def _method_report(r: dict[str, np.ndarray], recall: float) -> dict[str, Any]:
+def _method_report(r: dict[str, np.ndarray], recall: float, min_stem_m: float) -> dict[str, Any]:
     """One method's entry of the JSON; with no shoot posed (a segmenter that found
-    nothing) the statistics are None and ``n`` is 0, so the report still comes out."""
+    nothing) the statistics are None and ``n`` is 0, so the report still comes out.
+    A method that measures the stem (harvestd) also gets ``flagged``: its shoots split
+    by its own verdict, as the pipeline publishes it (``quality.stem_seen``)."""
     n = len(r["angle_deg"])
     empty = {"max": None, "mean": None, "median": None, "mad": None, "mean_ci95": None}
     t = r["time_ms"]
+    flagged = {}
+    if n and np.isfinite(r["stem_length_m"]).all():
+        trusted = r["stem_length_m"] >= min_stem_m
+        flagged = {
+            "flagged": {
+                "min_stem_length_mm": 1e3 * min_stem_m,
+                "stem_seen": _subset(r, trusted),
+                "stem_unseen": _subset(r, ~trusted),
+            }
+        }
     return {
         "n": n,
         "recall": recall,
@@ -332,6 +347,7 @@ def _method_report(r: dict[str, np.ndarray], recall: float) -> dict[str, Any]:
         "by_stem": {
             name: _subset(r, sel) for name, sel in (("seen", r["stem_seen"]), ("hidden", ~r["stem_seen"]))
         },
+        **flagged,
     }
 
 
@@ -378,7 +394,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     results, n_posed = measure(fused, pcfg)
     methods = {}
     for name, r in results.items():
-        methods[name] = _method_report(r, n_posed / max(n_shoots, 1))
+        methods[name] = _method_report(r, n_posed / max(n_shoots, 1), pcfg.min_stem_length_m)
     return {
         "benchmark": {
             **asdict(b),
@@ -448,6 +464,19 @@ def format_tables(report: dict[str, Any]) -> str:
             + "".join(f"{c:>12s}" for c in cells)
             + f"  (angle mean/max deg, {subs[0]['n']} shoots)"
         )
+    for n in names:
+        f = methods[n].get("flagged")
+        if not f:
+            continue
+        for verdict in ("stem_seen", "stem_unseen"):
+            x = f[verdict]
+            a = x["angle_deg"]
+            stats = f"mean {a['mean']:.2f}, max {a['max']:.1f} deg" if a else "-"
+            lines.append(
+                f"{n} says {verdict.replace('_', ' ')} (stem {'>=' if verdict == 'stem_seen' else '<'} "
+                f"{f['min_stem_length_mm']:g} mm): {x['n']} shoots, {stats}, "
+                f"{x['n_angle_over_7.5_deg']} over 7.5 deg"
+            )
     lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
     return "\n".join(lines)
 

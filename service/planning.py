@@ -30,6 +30,8 @@ OUT_OF_WORKSPACE = "out_of_workspace"
 INVALID_TARGET = "invalid_target"
 ARM_OUTSIDE_WORKSPACE = "arm_outside_workspace"
 LIMITS = "limits"
+#: a tea target whose stem the perception did not see (``quality.stem_seen: false``)
+STEM_UNSEEN = "stem_unseen"
 
 #: names of the planned poses, in execution order
 POSE_NAMES = ("pre_approach", "approach", "retreat")
@@ -255,15 +257,21 @@ def plan_message(
     box: Box,
     pre_approach_m: float,
     retreat_m: float,
+    require_stem_seen: bool = False,
 ) -> tuple[Plan | None, dict[int, str]]:
     """Plan every target of ``msg`` and choose one.
 
+    With ``require_stem_seen``, a target marked ``quality.stem_seen: false`` is refused
+    (``stem_unseen``); a target without the mark (not a tea ``harvestd`` pose) is not.
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.
     """
     feasible: list[Plan] = []
     refused: dict[int, str] = {}
     for target in msg["targets"]:
+        if require_stem_seen and target.get("quality", {}).get("stem_seen") is False:
+            refused[int(target["id"])] = STEM_UNSEEN
+            continue
         try:
             plan = plan_target(target, T_base_frame, pre_approach_m, retreat_m)
         except PlanningError as e:
@@ -282,10 +290,10 @@ def summarise_refusals(refused: dict[int, str]) -> str:
 
     The arm being outside its workspace outranks everything (no target can be
     reached from there); then the workspace (a real target in the wrong place), then
-    broken target geometry.
+    a pose the perception does not trust, then broken target geometry.
     """
     reasons = set(refused.values())
-    priority = (ARM_OUTSIDE_WORKSPACE, OUT_OF_WORKSPACE, INVALID_TARGET)
+    priority = (ARM_OUTSIDE_WORKSPACE, OUT_OF_WORKSPACE, STEM_UNSEEN, INVALID_TARGET)
     return next((r for r in priority if r in reasons), INVALID_TARGET)
 
 

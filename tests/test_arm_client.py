@@ -185,6 +185,36 @@ def test_the_best_feasible_target_is_chosen(rig):
     np.testing.assert_allclose(r.movels()[1].pose.position, [0.1, 0.45, 0.15], atol=1e-9)
 
 
+def _unseen(t: dict) -> dict:
+    t["quality"].update(stem_length_mm=3.0, stem_seen=False)
+    return t
+
+
+def test_a_tea_target_whose_stem_was_not_seen_is_refused_unless_configured(rig):
+    r = rig()
+    # the best score has no stem: the other one is taken
+    seen = target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5)
+    r.send(targets=[_unseen(target(id=0, score=0.99)), seen])
+    assert wait_until(lambda: r.events_of("executed"))
+    (accepted,) = r.events_of("accepted")
+    assert accepted["target"]["id"] == 1
+    # only unseen stems: rejected with that reason, no motion
+    moves = len(r.arm.commands)
+    r.send(seq=1, targets=[_unseen(target(id=0)), _unseen(target(id=1, action_point=(0.1, 0.0, 0.25)))])
+    assert wait_until(lambda: r.events_of("rejected", "stem_unseen")), r.events
+    (rejected,) = r.events_of("rejected", "stem_unseen")
+    assert rejected["target"]["refused"] == {"0": "stem_unseen", "1": "stem_unseen"}
+    assert len(r.arm.commands) == moves and r.client.counters["stem_unseen"] == 1
+    assert_every_message_counted(r.client.counters)
+
+
+def test_require_stem_seen_off_takes_the_unseen_stem(rig):
+    r = rig({"require_stem_seen": False})
+    r.send(targets=[_unseen(target(id=0))])
+    assert wait_until(lambda: r.events_of("executed")), r.events
+    assert r.client.counters["stem_unseen"] == 0
+
+
 def test_arm_state_is_published_with_the_tcp_pose(rig):
     r = rig()
     state = validate(r.states[-1], "harvestd.arm_state/1")

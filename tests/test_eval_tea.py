@@ -95,6 +95,17 @@ def test_shoots_are_split_by_whether_the_simulator_saw_their_stem(report):
     assert "stem seen" in format_tables(report) and "stem hidden" in format_tables(report)
 
 
+def test_harvestd_s_own_verdict_on_the_stem_splits_its_shoots(report):
+    f = report["methods"]["harvestd"]["flagged"]
+    per = report["_per_shoot"]["harvestd"]
+    trusted = per["stem_length_m"] >= f["min_stem_length_mm"] / 1e3
+    assert f["stem_seen"]["n"] == trusted.sum() > 0
+    assert f["stem_seen"]["n"] + f["stem_unseen"]["n"] == report["methods"]["harvestd"]["n"]
+    assert f["stem_seen"]["angle_deg"]["max"] == pytest.approx(per["angle_deg"][trusted].max())
+    assert "flagged" not in report["methods"]["lsq"]  # only harvestd measures the stem
+    assert "harvestd says stem seen" in format_tables(report)
+
+
 def test_tilt_moves_the_views_and_lands_in_the_report():
     from service.eval_tea import camera_config
 

@@ -135,6 +135,12 @@ def test_pipeline_gives_a_valid_message_with_a_target_per_shoot():
     msg = validate(result.to_message("robot1", "d405", 30))
     assert msg["seq"] == 3 and len(msg["targets"]) == 2
     assert set(msg["timings_ms"]) >= {"segment", "isolate", "clean", "estimate", "total"}
+    # harvestd says how long a stem it saw, and whether that is enough to trust C
+    for q in (t["quality"] for t in msg["targets"]):
+        assert q["stem_seen"] == (q["stem_length_mm"] >= 1e3 * PipelineConfig().min_stem_length_m)
+    pca = Pipeline(PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="pca")).process(frame)
+    quality = [t["quality"] for t in pca.to_message("robot1", "d405", 30)["targets"]]
+    assert len(quality) == 2 and not any("stem_seen" in q or "stem_length_mm" in q for q in quality)
 
 
 def test_down_in_camera_follows_the_camera_pose():

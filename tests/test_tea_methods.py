@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline import pso
 from pipeline.clean import clean
+from pipeline.config import PipelineConfig
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance
 from pipeline.metrics import angle_error_deg, line_distance
@@ -262,6 +263,21 @@ def test_a_hidden_stem_is_placed_below_the_bud_when_parts_say_it_is_hidden():
     assert told.info["stem_hidden"] and not blind.info["stem_hidden"]
     assert np.linalg.norm(told.stem_point - C) < 4e-3
     assert angle_error_deg(told.direction, d) < 0.5 * angle_error_deg(blind.direction, d)
+
+
+def test_the_stem_length_tells_a_seen_foot_from_a_hidden_one():
+    rng = np.random.default_rng(21)
+    threshold = PipelineConfig().min_stem_length_m
+    for k in range(6):
+        length = rng.uniform(0.018, 0.035)
+        tilt, az, splay = rng.uniform(0, 30), rng.uniform(0, 360), rng.uniform(30, 60)
+        pts, parts, A, B, C = shoot(rng, tilt, az, splay, stem_m=length)
+        seen = estimate("harvestd", pts, UP).info["stem_length_m"]
+        # along the graph, from C to where the bud's and the leaf's paths part (the
+        # leaf leaves 88 % up; a path over a tube's surface zigzags a little)
+        assert 0.8 * length < seen < 1.5 * length, (k, seen, length)
+        hidden = estimate("harvestd", pts[parts != STEM], UP).info["stem_length_m"]
+        assert hidden < 0.8 * threshold < seen, (k, hidden)
 
 
 def test_with_parts_a_leaf_hanging_below_the_stems_foot_is_not_taken_for_c():

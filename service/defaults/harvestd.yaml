@@ -26,6 +26,7 @@ pipeline:
   min_points: 30
   max_targets: 20
   estimator: harvestd
+  min_stem_length_m: 0.010  # shorter stem (C up to where bud and leaf part): quality.stem_seen false
   fuse: {views: 1}
 
 service:
@@ -53,4 +54,5 @@ arm_client:
   max_accel_mps2: 1.5
   pre_approach_m: 0.06
   retreat_m: 0.08
+  require_stem_seen: true   # refuse tea targets whose stem's foot was not seen
   input_timeout_s: 2.0
