@@ -62,6 +62,15 @@ class ServiceSection(_Strict):
     #: a frame older than this (host clock) when processing would start is dropped
     max_frame_age_s: float = Field(0.5, gt=0)
     reconnect: BackoffSection = BackoffSection()
+    #: where a frame's pose (``T_world_camera``, world = the arm's ``base``) comes from:
+    #: ``driver`` as the driver gives it (the simulator: its reported pose; a real
+    #: camera: none); ``fixed``: ``arm_client.T_base_camera`` (a fixed mount); ``arm``:
+    #: the arm's tool pose at capture (``harvestd/<robot>/arm/state``) times the
+    #: hand-eye ``arm_client.T_tool_camera`` (eye-in-hand: what multi-view fusion needs)
+    camera_pose: Literal["driver", "fixed", "arm"] = "driver"
+    #: ``camera_pose: arm``: a frame waits at most this long for the arm state after
+    #: it; with no arm state this close around it, it goes unposed (``frames_unposed``)
+    camera_pose_max_gap_s: float = Field(0.3, gt=0)
 
 
 def _matrix(v: Any, field: str) -> list[float] | None:
@@ -134,6 +143,13 @@ class Config(_Strict):
     zenoh: ZenohSection = ZenohSection()
     arm: DeviceSection = DeviceSection(name="arm", type="mock")
     arm_client: ArmClientSection = ArmClientSection()
+
+    @model_validator(mode="after")
+    def _pose_source(self) -> Config:
+        need = {"fixed": "T_base_camera", "arm": "T_tool_camera"}.get(self.service.camera_pose)
+        if need and getattr(self.arm_client, need) is None:
+            raise ValueError(f"service.camera_pose: {self.service.camera_pose} needs arm_client.{need}")
+        return self
 
     @field_validator("camera", "arm")
     @classmethod

@@ -106,6 +106,16 @@ def frame_in_base(
     )
 
 
+def rotation_from_quaternion(q_xyzw: Any, what: str = "quaternion") -> np.ndarray:
+    """The 3x3 rotation of a quaternion ``(x, y, z, w)`` of any non-zero length;
+    :class:`PlanningError` ``invalid_target`` for a zero or non-finite one."""
+    q = np.asarray(q_xyzw, dtype=np.float64).reshape(4)
+    qn = float(np.linalg.norm(q))
+    if not np.isfinite(qn) or qn < 1e-9:
+        raise PlanningError(INVALID_TARGET, f"{what} is zero or not finite")
+    return Rotation.from_quat(q / qn).as_matrix()
+
+
 def interpolate_pose(samples: Sequence[tuple[int, Pose]], t_ns: int, max_gap_ns: int) -> Pose | None:
     """The pose at ``t_ns`` from time-ordered ``(stamp_ns, pose)`` samples.
 
@@ -201,11 +211,7 @@ def plan_target(
         raise PlanningError(INVALID_TARGET, "action_point is not finite")
     point = R_bf @ point_f + T_base_frame[:3, 3]
     approach = R_bf @ _unit(target["approach"], "approach")
-    q = np.asarray(target["tool_pose"]["quaternion_xyzw"], dtype=np.float64).reshape(4)
-    qn = float(np.linalg.norm(q))
-    if not np.isfinite(qn) or qn < 1e-9:
-        raise PlanningError(INVALID_TARGET, "tool_pose quaternion is zero or not finite")
-    R_tool = R_bf @ Rotation.from_quat(q / qn).as_matrix()
+    R_tool = R_bf @ rotation_from_quaternion(target["tool_pose"]["quaternion_xyzw"], "tool_pose quaternion")
     if not np.all(np.isfinite(point)):  # finite input can still overflow in the product
         raise PlanningError(INVALID_TARGET, "action_point in base is not finite")
     poses = (

@@ -9,6 +9,13 @@ host clock (``frames_dropped_old``), runs the pipeline and publishes one
 ``harvestd/<robot>/<camera>/targets``. A third thread publishes ``harvestd.status/1``
 on ``.../status`` every ``service.status_period_s`` and on every change of state.
 
+With ``service.camera_pose: arm`` the service also subscribes to the arm's state
+(``harvestd/<robot>/arm/state``) and gives each frame its pose before the pipeline
+sees it: the tool pose interpolated at the frame's host stamp times the hand-eye
+``arm_client.T_tool_camera`` (``fixed``: ``arm_client.T_base_camera``; ``driver``:
+the frame as the driver made it). A frame with no arm state close enough around it
+is processed unposed and counted ``frames_unposed``.
+
 Device errors never end the service: a ``FrameTimeout`` is counted and reading goes
 on; any other driver error closes the camera and reopens it with exponential
 back-off (``service.reconnect``) while the status says ``reconnecting``. A pipeline
@@ -26,6 +33,7 @@ Once the service is stopped its counters add up::
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -37,8 +45,9 @@ import numpy as np
 
 from drivers.errors import DriverError, FrameRejected, FrameTimeout
 from drivers.interfaces import RGBDCamera
-from drivers.types import RGBDFrame
-from service.bus import Bus, status_key, targets_key
+from drivers.types import Pose, RGBDFrame
+from service import planning
+from service.bus import Bus, arm_state_key, status_key, targets_key
 from service.config import Config
 
 if TYPE_CHECKING:
@@ -55,6 +64,8 @@ COUNTERS = (
     "frames_dropped_stale",
     "frames_dropped_old",
     "frames_repeated",
+    "frames_unposed",
+    "arm_states_invalid",
     "read_timeouts",
     "frames_rejected",
     "disconnects",
@@ -169,6 +180,12 @@ class PerceptionService:
         self._started_at = 0.0
         self._targets_pub = None
         self._status_pub = None
+        # camera_pose: arm -- the arm's tool poses, (host_stamp_ns, T_base_tool), in order
+        self._arm_poses: deque[tuple[int, Pose, bool]] = deque()  # (host_stamp_ns, T_base_tool, moving)
+        self._arm_cond = threading.Condition()
+        ac = cfg.arm_client
+        self._T_base_camera = None if ac.T_base_camera is None else np.reshape(ac.T_base_camera, (4, 4))
+        self._T_tool_camera = None if ac.T_tool_camera is None else np.reshape(ac.T_tool_camera, (4, 4))
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -179,6 +196,10 @@ class PerceptionService:
         robot = self.cfg.robot
         self._targets_pub = self.bus.publisher(targets_key(robot, self.camera_name))
         self._status_pub = self.bus.publisher(status_key(robot, self.camera_name))
+        if self.cfg.service.camera_pose == "arm":
+            self.bus.subscribe(
+                arm_state_key(robot), self._on_arm_state, self._on_bad_arm_state, "harvestd.arm_state/1"
+            )
         self._stop.clear()
         self._started_at = time.monotonic()
         self._set_state("starting")
@@ -420,6 +441,61 @@ class PerceptionService:
             kept[str(k)] = v
         return kept
 
+    # -- camera poses ----------------------------------------------------------------
+
+    def _on_arm_state(self, msg: dict[str, Any], _sample: Any) -> None:
+        if msg["robot"] != self.cfg.robot:
+            return
+        try:
+            rotation = planning.rotation_from_quaternion(msg["tcp_pose"]["quaternion_xyzw"], "tcp_pose")
+            pose = Pose(msg["tcp_pose"]["position"], rotation)
+        except (ValueError, planning.PlanningError) as e:
+            self._on_bad_arm_state(e, _sample)
+            return
+        t = int(msg["host_stamp_ns"])
+        sv = self.cfg.service
+        horizon_ns = int((sv.max_frame_age_s + 2.0 * sv.camera_pose_max_gap_s) * 1e9)
+        with self._arm_cond:
+            if not self._arm_poses or t > self._arm_poses[-1][0]:
+                self._arm_poses.append((t, pose, bool(msg["moving"])))
+            while self._arm_poses and self._arm_poses[0][0] < t - horizon_ns:
+                self._arm_poses.popleft()
+            self._arm_cond.notify_all()
+
+    def _on_bad_arm_state(self, e: BaseException, _sample: Any) -> None:
+        self._count("arm_states_invalid")
+        self._set_error(f"arm state: {_describe(e)}")
+
+    def _posed(self, frame: RGBDFrame) -> RGBDFrame:
+        """``frame`` with its pose from ``service.camera_pose`` (see the config)."""
+        source = self.cfg.service.camera_pose
+        if source == "driver":
+            return frame
+        if source == "fixed":
+            return dataclasses.replace(frame, T_world_camera=self._T_base_camera)
+        gap_ns = int(self.cfg.service.camera_pose_max_gap_s * 1e9)
+        t = frame.host_stamp_ns
+        with self._arm_cond:  # wait for the arm state after the frame, to interpolate
+            self._arm_cond.wait_for(
+                lambda: self._stop.is_set() or (self._arm_poses and self._arm_poses[-1][0] >= t),
+                gap_ns / 1e9,
+            )
+            samples = list(self._arm_poses)
+        tool = None
+        if samples and samples[0][0] <= t <= samples[-1][0]:  # between two states: interpolate
+            tool = planning.interpolate_pose([(ts, pose) for ts, pose, _ in samples], t, gap_ns)
+        elif samples:  # before the first or after the last: only an arm standing still holds
+            ts, pose, moving = samples[0] if t < samples[0][0] else samples[-1]
+            tool = pose if abs(t - ts) <= gap_ns and not moving else None
+        if tool is None:
+            self._count("frames_unposed")
+            self._set_error(
+                f"camera {self.camera_name}: frame seq {frame.seq} unposed: no arm state within "
+                f"{self.cfg.service.camera_pose_max_gap_s} s of it on {arm_state_key(self.cfg.robot)}"
+            )
+            return dataclasses.replace(frame, T_world_camera=None)
+        return dataclasses.replace(frame, T_world_camera=tool.matrix @ self._T_tool_camera)
+
     def _process_loop(self) -> None:
         max_age_ns = int(self.cfg.service.max_frame_age_s * 1e9)
         robot = self.cfg.robot
@@ -432,6 +508,7 @@ class PerceptionService:
                 continue
             t0 = time.perf_counter()
             try:
+                frame = self._posed(frame)
                 result = self.pipeline.process(frame)
                 msg = result.to_message(robot, self.camera_name, 0)
             except Exception as e:

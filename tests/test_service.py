@@ -9,6 +9,7 @@ speed the test controls.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -34,9 +35,15 @@ ROBOT = "testbot"
 CAM = "cam0"
 
 
-def make_cfg(listener: ZenohSection, camera: dict[str, Any] | None = None, **service: Any) -> Config:
+def make_cfg(
+    listener: ZenohSection,
+    camera: dict[str, Any] | None = None,
+    arm_client: dict[str, Any] | None = None,
+    **service: Any,
+) -> Config:
     base = {
         "robot": ROBOT,
+        "arm_client": arm_client or {},
         "camera": camera or {"name": CAM, "type": "tick"},
         "service": {
             "read_timeout_s": 0.2,
@@ -493,3 +500,163 @@ def test_status_messages_follow_their_schema_and_carry_rates_and_latency(
 def _tick_model():
     """The clocked camera, as a registered model like any other."""
     drivers.register("camera", "tick", TickCamera)
+
+
+# -- where a frame's pose comes from (service.camera_pose) -------------------------------------
+
+
+class RecordingPipeline(StandInPipeline):
+    """The stand-in that keeps the frames it was handed (their poses are the point)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.frames: list[RGBDFrame] = []
+
+    def process(self, frame: RGBDFrame) -> FrameResult:
+        self.frames.append(frame)
+        return super().process(frame)
+
+
+def _hand_eye() -> tuple[list[float], np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [180.0, 0.0, 30.0], degrees=True).as_matrix()
+    T[:3, 3] = [0.01, -0.02, 0.10]
+    return [float(v) for v in T.reshape(16)], T
+
+
+def _tool_pose_at(t_ns: int, t0_ns: int) -> np.ndarray:
+    """The moving arm of the test: 0.2 m/s along base x, turning 20 deg/s about z."""
+    from scipy.spatial.transform import Rotation
+
+    s = (t_ns - t0_ns) * 1e-9
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", 20.0 * s, degrees=True).as_matrix()
+    T[:3, 3] = [0.2 * s, 0.45, 0.30]
+    return T
+
+
+def _state_msg(t_ns: int, T: np.ndarray, moving: bool = True) -> dict[str, Any]:
+    """A ``harvestd.arm_state/1`` as the arm client publishes it (validated)."""
+    from scipy.spatial.transform import Rotation
+
+    from service.messages import validate
+
+    msg = {
+        "schema": "harvestd.arm_state/1",
+        "robot": ROBOT,
+        "stamp_ns": t_ns,
+        "host_stamp_ns": t_ns,
+        "tcp_pose": {
+            "position": [float(v) for v in T[:3, 3]],
+            "quaternion_xyzw": [float(v) for v in Rotation.from_matrix(T[:3, :3]).as_quat()],
+        },
+        "joints_rad": [0.0] * 6,
+        "moving": moving,
+    }
+    return validate(msg, "harvestd.arm_state/1")
+
+
+def test_eye_in_hand_frames_are_posed_from_the_arm_state_around_their_capture(zenoh_pair, plain_session):
+
+    listener, _ = zenoh_pair
+    hand_eye, T_tool_camera = _hand_eye()
+    cfg = make_cfg(listener, None, {"T_tool_camera": hand_eye}, camera_pose="arm", camera_pose_max_gap_s=0.2)
+    pub = plain_session(connect=listener.listen).declare_publisher(f"harvestd/{ROBOT}/arm/state")
+    t0, stop = time.time_ns(), threading.Event()
+
+    def publish_states() -> None:  # what the arm client publishes, every 20 ms, for at most 5 s
+        for _ in range(250):
+            if stop.is_set():
+                return
+            t = time.time_ns()
+            pub.put(json.dumps(_state_msg(t, _tool_pose_at(t, t0))))
+            time.sleep(0.02)
+
+    feeder = threading.Thread(target=publish_states, daemon=True)
+    feeder.start()
+    pipeline = RecordingPipeline()
+    try:
+        with running(cfg, TickCamera(fps=20), pipeline) as service:
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                if sum(f.T_world_camera is not None for f in pipeline.frames) >= 10:
+                    break
+                time.sleep(0.05)
+        c = service.summary()["counters"]
+    finally:
+        stop.set()
+        feeder.join(2.0)
+    posed = [f for f in pipeline.frames if f.T_world_camera is not None]
+    assert len(posed) >= 10, c
+    for f in posed:  # T_base_tool at the capture time (interpolated) x the hand-eye
+        expected = _tool_pose_at(f.host_stamp_ns, t0) @ T_tool_camera
+        np.testing.assert_allclose(f.T_world_camera[:3, 3], expected[:3, 3], atol=2e-4)  # 0.2 m/s: 1 ms
+        np.testing.assert_allclose(f.T_world_camera[:3, :3], expected[:3, :3], atol=1e-3)
+    # the frames before the first arm state went unposed, counted; none was lost
+    assert c["frames_unposed"] == len(pipeline.frames) - len(posed)
+    assert c["arm_states_invalid"] == 0
+    assert_counters_add_up(c)
+
+
+def test_a_frame_outside_the_arm_states_is_posed_only_while_the_arm_stands_still():
+    hand_eye, T_tool_camera = _hand_eye()
+    cfg = parse(
+        {
+            "robot": ROBOT,
+            "arm_client": {"T_tool_camera": hand_eye},
+            "service": {"camera_pose": "arm", "camera_pose_max_gap_s": 0.05},
+        }
+    )
+    service = PerceptionService(cfg, None, TickCamera(), RecordingPipeline())  # not started: no bus
+    cam = TickCamera(fps=1000)
+    cam.open()
+    frame = cam.read()
+    at = lambda dt_s: dataclasses.replace(frame, host_stamp_ns=t + int(dt_s * 1e9))  # noqa: E731
+    t, still = time.time_ns(), _tool_pose_at(0, 0)
+    service._on_arm_state(_state_msg(t, still, moving=False), None)
+    np.testing.assert_allclose(service._posed(at(0.01)).T_world_camera, still @ T_tool_camera)
+    assert service._posed(at(0.2)).T_world_camera is None  # the last state is too old
+    service._on_arm_state(_state_msg(t + 300_000_000, still, moving=True), None)
+    assert service._posed(at(0.31)).T_world_camera is None  # moving: holding its last pose would lie
+    assert service.counters["frames_unposed"] == 2
+    service._on_arm_state({**_state_msg(t + 400_000_000, still), "robot": "other"}, None)
+    assert service._arm_poses[-1][0] == t + 300_000_000  # another robot's arm is not ours
+    zero_rotation = {"position": [0, 0, 0], "quaternion_xyzw": [0] * 4}
+    broken = {**_state_msg(t + 500_000_000, still), "tcp_pose": zero_rotation}
+    service._on_arm_state(broken, None)
+    assert service.counters["arm_states_invalid"] == 1 and service._arm_poses[-1][0] == t + 300_000_000
+
+
+def test_without_arm_states_frames_go_unposed_counted_and_said(zenoh_pair, plain_subscriber):
+    listener, _ = zenoh_pair
+    hand_eye, _ = _hand_eye()
+    cfg = make_cfg(listener, None, {"T_tool_camera": hand_eye}, camera_pose="arm", camera_pose_max_gap_s=0.05)
+    sub = plain_subscriber(listener.listen, f"harvestd/{ROBOT}/**")
+    pipeline = RecordingPipeline()
+    with running(cfg, TickCamera(fps=20), pipeline):
+        status = status_with(sub, lambda m: m["counters"]["frames_unposed"] >= 3)
+        assert sub.wait_for(lambda ms: len(ms) >= 3, 5.0, "/targets")
+    assert "unposed" in (status["error"] or "")
+    assert all(f.T_world_camera is None for f in pipeline.frames)
+    assert all(m["T_base_frame"] is None for m in sub.messages("/targets"))
+
+
+def test_a_fixed_mount_poses_every_frame_with_t_base_camera(zenoh_pair, plain_subscriber):
+    listener, _ = zenoh_pair
+    mount, T = _hand_eye()
+    cfg = make_cfg(listener, None, {"T_base_camera": mount}, camera_pose="fixed")
+    sub = plain_subscriber(listener.listen, f"harvestd/{ROBOT}/**")
+    with running(cfg, TickCamera(fps=20), RecordingPipeline()):
+        assert sub.wait_for(lambda ms: len(ms) >= 3, 5.0, "/targets")
+    for m in sub.messages("/targets"):
+        np.testing.assert_allclose(np.reshape(m["T_base_frame"], (4, 4)), T, atol=1e-9)
+
+
+@pytest.mark.parametrize("source, field", [("arm", "T_tool_camera"), ("fixed", "T_base_camera")])
+def test_a_camera_pose_source_without_its_transform_is_a_config_error(source, field):
+    from drivers.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=f"arm_client.{field}"):
+        parse({"service": {"camera_pose": source}})

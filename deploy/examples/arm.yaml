@@ -16,8 +16,11 @@ arm_client:
   max_accel_mps2: 1.5
   pre_approach_m: 0.06       # stop this far before the action point, along the approach
   retreat_m: 0.08            # back out this far after acting
+  require_stem_seen: true    # refuse tea targets marked quality.stem_seen: false (stem foot
+                             #   hidden: the cut would land on the bud); picked from a later view
   # T_base_camera: fixed camera pose in base (16 numbers, row-major), used when a
   #   targets message carries no T_base_frame.
-  # T_tool_camera: hand-eye extrinsic for an eye-in-hand camera.
+  # T_tool_camera: hand-eye extrinsic for an eye-in-hand camera (also what perception
+  #   poses its frames with under service.camera_pose: arm; see camera.yaml).
   input_timeout_s: 2.0       # no bus input this long while moving: stop the arm
   state_period_s: 0.1        # arm state publish period

@@ -29,3 +29,9 @@ camera:
   #   zero_depth: {prob: 0.05}                   # patches with no measurement
   #   nan_depth:  {prob: 0.02}                   # corrupt float depth, converted or rejected
   #   exposure:   {prob: 0.02}                   # auto-exposure jumps
+# Where a frame's pose comes from (multi-view fusion needs one; pipeline.fuse.views > 1).
+# The simulator reports its own; a real camera on the arm gets it from the arm state.
+service:
+  camera_pose: driver       # driver | fixed (arm_client.T_base_camera) | arm (eye-in-hand:
+                            #   the arm state at capture x arm_client.T_tool_camera)
+  camera_pose_max_gap_s: 0.3

@@ -22,3 +22,4 @@ pipeline:
   max_targets: 20          # per frame, best score first
   estimator: harvestd      # tea pose line: pca | lsq | pso-wls (the seed) | harvestd
   pick_offset_m: 0.005     # picking point: this far up the stem from its lowest point
+  min_stem_length_m: 0.010 # harvestd: less stem seen than this -> quality.stem_seen false

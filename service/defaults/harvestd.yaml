@@ -33,6 +33,9 @@ service:
   read_timeout_s: 1.0
   status_period_s: 1.0
   max_frame_age_s: 0.5
+  camera_pose: driver         # a frame's pose: driver | fixed (arm_client.T_base_camera) |
+                              # arm (arm state at capture x arm_client.T_tool_camera; eye-in-hand)
+  camera_pose_max_gap_s: 0.3  # camera_pose arm: no arm state this close around a frame -> unposed
 
 zenoh:
   mode: peer
