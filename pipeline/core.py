@@ -140,7 +140,10 @@ class Pipeline:
             with timer.stage("fuse"):
                 fused = self._fused(frame, depth_m, clouds)
         else:
-            fused = [(inst, pts, 1, self._surroundings(depth_m, frame, inst, pts)) for inst, pts in clouds]
+            with timer.stage("isolate"):  # the surroundings are isolated too
+                fused = [
+                    (inst, pts, 1, self._surroundings(depth_m, frame, inst, pts)) for inst, pts in clouds
+                ]
         with timer.stage("clean"):
             fused = [
                 (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), n_views, around)
