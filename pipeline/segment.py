@@ -33,6 +33,12 @@ from pipeline.onnx_runtime import ModelError
 
 #: the model ``model: bundled`` loads (pipeline/models, package data; docs/models.md)
 BUNDLED_MODEL_PATH = Path(__file__).resolve().parent / "models" / "harvestd-seg-n.onnx"
+#: every bundled model by its config name: ``bundled-int8`` is the same model quantized
+#: for CPUs by ``tools/quantize_model.py``
+BUNDLED_MODELS = {
+    BUNDLED_MODEL: BUNDLED_MODEL_PATH,
+    f"{BUNDLED_MODEL}-int8": BUNDLED_MODEL_PATH.with_name("harvestd-seg-n-int8.onnx"),
+}
 
 
 class ColorSegmenter:
@@ -94,8 +100,9 @@ class ColorSegmenter:
 
 
 def model_path(model: str) -> Path:
-    """The ONNX file a config's ``model`` names (``bundled``: the shipped model)."""
-    return BUNDLED_MODEL_PATH if model == BUNDLED_MODEL else Path(model).expanduser()
+    """The ONNX file a config's ``model`` names (``bundled``, ``bundled-int8``: the
+    shipped models; anything else is a path)."""
+    return BUNDLED_MODELS.get(model) or Path(model).expanduser()
 
 
 class YoloDetector:

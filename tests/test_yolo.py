@@ -21,7 +21,7 @@ import pytest
 
 from pipeline.config import PipelineConfig, YoloSegmenterConfig
 from pipeline.onnx_runtime import ModelError, resolve_providers
-from pipeline.segment import BUNDLED_MODEL_PATH, YoloSegmenter, make_segmenter
+from pipeline.segment import BUNDLED_MODEL_PATH, BUNDLED_MODELS, YoloSegmenter, make_segmenter
 from pipeline.yolo import YoloModel, letterbox_geometry, nms
 
 GOLDEN = Path(__file__).parent / "data" / "golden"
@@ -232,3 +232,25 @@ def test_the_bundled_model_is_the_default_segmenter_and_finds_shoots_in_a_simula
     assert {i.class_name for i in instances} <= {"tea_Y", "tea_I", "tea_V"}
     result = pipeline.process(frame)
     assert result.targets and all(t.class_name.startswith("tea_") for t in result.targets)
+
+
+def test_the_int8_model_is_made_from_the_bundled_one_and_finds_what_it_finds(golden):
+    int8 = BUNDLED_MODELS["bundled-int8"]
+    card = json.loads(int8.with_suffix(".json").read_text())
+    assert card["source_sha256"] == hashlib.sha256(BUNDLED_MODEL_PATH.read_bytes()).hexdigest(), (
+        "the bundled model changed: rerun tools/quantize_model.py"
+    )
+    f32, i8 = YoloModel(BUNDLED_MODEL_PATH), YoloModel(int8)
+    assert i8.names == f32.names and i8.nm == f32.nm
+    matched = total = 0
+    for name in golden["images"]:
+        rgb = cv2.imread(str(GOLDEN / name))[..., ::-1].copy()
+        a, b = f32(rgb, conf=0.25), i8(rgb, conf=0.25)
+        for box, cls in zip(a.boxes, a.class_ids, strict=True):
+            ious = [box_iou(box, other) for other, c in zip(b.boxes, b.class_ids, strict=True) if c == cls]
+            matched += max(ious, default=0.0) >= 0.5
+        total += len(a)
+    # quantization moves scores near the threshold: most, not all, detections survive it
+    assert total > 30 and matched >= 0.85 * total, (matched, total)
+    seg = make_segmenter(YoloSegmenterConfig(model="bundled-int8"))
+    assert seg.detector.model.path == int8
