@@ -180,8 +180,8 @@ class PerceptionService:
         self._started_at = 0.0
         self._targets_pub = None
         self._status_pub = None
-        # camera_pose: arm -- the arm's tool poses, (host_stamp_ns, T_base_tool), in order
-        self._arm_poses: deque[tuple[int, Pose, bool]] = deque()  # (host_stamp_ns, T_base_tool, moving)
+        # camera_pose: arm -- the arm's states in stamp order: (host_stamp_ns, T_base_tool, moving)
+        self._arm_poses: deque[tuple[int, Pose, bool]] = deque()
         self._arm_cond = threading.Condition()
         ac = cfg.arm_client
         self._T_base_camera = None if ac.T_base_camera is None else np.reshape(ac.T_base_camera, (4, 4))
