@@ -22,7 +22,7 @@ from pipeline.fuse import FusionWindow, patch_points, to_camera
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.segment import make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
-from pipeline.tea import TeaPose, estimate, estimate_pca, to_tea_pose
+from pipeline.tea import TeaPose, estimate, estimate_pca, stem_seen, to_tea_pose
 from pipeline.timing import StageTimer
 
 
@@ -170,7 +170,7 @@ class Pipeline:
                         n_views=n_views,
                         residual_mm=pose.residual_m * 1e3,
                         stem_length_mm=None if stem_m is None else stem_m * 1e3,
-                        stem_seen=None if stem_m is None else stem_m >= cfg.min_stem_length_m,
+                        stem_seen=None if stem_m is None else bool(stem_seen(stem_m, cfg.min_stem_length_m)),
                         extras={"stem_point": pose.stem_point, **info},
                     )
                 )

@@ -646,6 +646,12 @@ def fit_harvestd(
     )
 
 
+def stem_seen(stem_length_m, min_stem_length_m: float):
+    """The pipeline's verdict on a harvestd pose (``quality.stem_seen``): enough stem
+    seen (``info["stem_length_m"]``, a float or an array) for C to be the stem's foot."""
+    return stem_length_m >= min_stem_length_m
+
+
 # --------------------------------------------------------------------------- registry
 
 #: every tea pose method by name; each is ``f(points, up, parts=None, **params) -> PoseLine``

@@ -51,7 +51,7 @@ from pipeline.fuse import FusionWindow, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
-from pipeline.tea import METHODS, estimate
+from pipeline.tea import METHODS, estimate, stem_seen
 
 #: first scene seed of the benchmark
 EVAL_SEED = 2000
@@ -329,7 +329,7 @@ def _method_report(r: dict[str, np.ndarray], recall: float, min_stem_m: float) -
     t = r["time_ms"]
     flagged = {}
     if n and np.isfinite(r["stem_length_m"]).all():
-        trusted = r["stem_length_m"] >= min_stem_m
+        trusted = stem_seen(r["stem_length_m"], min_stem_m)
         flagged = {
             "flagged": {
                 "min_stem_length_mm": 1e3 * min_stem_m,

@@ -443,14 +443,14 @@ class PerceptionService:
 
     # -- camera poses ----------------------------------------------------------------
 
-    def _on_arm_state(self, msg: dict[str, Any], _sample: Any) -> None:
+    def _on_arm_state(self, msg: dict[str, Any], sample: Any) -> None:
         if msg["robot"] != self.cfg.robot:
             return
         try:
             rotation = planning.rotation_from_quaternion(msg["tcp_pose"]["quaternion_xyzw"], "tcp_pose")
             pose = Pose(msg["tcp_pose"]["position"], rotation)
         except (ValueError, planning.PlanningError) as e:
-            self._on_bad_arm_state(e, _sample)
+            self._on_bad_arm_state(e, sample)
             return
         t = int(msg["host_stamp_ns"])
         sv = self.cfg.service

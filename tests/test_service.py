@@ -629,13 +629,21 @@ def test_a_frame_outside_the_arm_states_is_posed_only_while_the_arm_stands_still
     assert service.counters["arm_states_invalid"] == 1 and service._arm_poses[-1][0] == t + 300_000_000
 
 
+class DriverPosedTickCamera(TickCamera):
+    """A tick camera whose driver gives every frame a pose of its own (the identity)."""
+
+    def _read(self, timeout_s: float) -> RGBDFrame:
+        return dataclasses.replace(super()._read(timeout_s), T_world_camera=np.eye(4))
+
+
 def test_without_arm_states_frames_go_unposed_counted_and_said(zenoh_pair, plain_subscriber):
     listener, _ = zenoh_pair
     hand_eye, _ = _hand_eye()
     cfg = make_cfg(listener, None, {"T_tool_camera": hand_eye}, camera_pose="arm", camera_pose_max_gap_s=0.05)
     sub = plain_subscriber(listener.listen, f"harvestd/{ROBOT}/**")
     pipeline = RecordingPipeline()
-    with running(cfg, TickCamera(fps=20), pipeline):
+    # the driver's own pose is not used under camera_pose: arm -- no arm state, no pose
+    with running(cfg, DriverPosedTickCamera(fps=20), pipeline):
         status = status_with(sub, lambda m: m["counters"]["frames_unposed"] >= 3)
         assert sub.wait_for(lambda ms: len(ms) >= 3, 5.0, "/targets")
     assert "unposed" in (status["error"] or "")
