@@ -64,6 +64,10 @@ class DetectorConfig(_Strict):
     classes: tuple[str, ...] | None = None
     #: force the output layout instead of detecting it
     layout: Literal["v8", "v5", "end2end"] | None = None
+    #: keep every class above ``conf`` for a box, not only its best (Ultralytics'
+    #: validator's protocol, used by ``harvestd eval seg``; a picking pipeline keeps false:
+    #: one object, one instance)
+    multi_label: bool = False
 
 
 class YoloSegmenterConfig(DetectorConfig):

@@ -136,7 +136,9 @@ class YoloDetector:
     def detect(self, color: np.ndarray):
         """:class:`pipeline.yolo.Detections` for an RGB image."""
         c = self.config
-        return self.model(color, conf=c.conf, iou=c.iou, max_det=c.max_det, classes=self.keep)
+        return self.model(
+            color, conf=c.conf, iou=c.iou, max_det=c.max_det, classes=self.keep, multi_label=c.multi_label
+        )
 
 
 class YoloSegmenter:

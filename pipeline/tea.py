@@ -486,6 +486,40 @@ def _grow_stem(
     return nodes[reach]
 
 
+def _stem_is_surface(g_c: np.ndarray, stem_length_m: float, spacing: float, max_width_m: float) -> bool:
+    """Whether what lies between C and the parting of the paths to the apices is a
+    surface, not a stem.
+
+    Each node of a voxelised cloud stands for about ``spacing**2`` of surface, so the
+    nodes within the stem's length of C (less 2 mm at the parting) cover
+    ``n * spacing**2`` over that length: an equivalent width. Wider than ``max_width_m``
+    means C is the apex of a leaf hanging below the stem's foot, the foot itself unseen
+    (on the simulated tuning scenes the widest stem measured 17.8 mm, the one hanging
+    leaf 28.8 mm). ``max_width_m <= 0`` turns the test off; a stem shorter than 5 mm is
+    not judged."""
+    length = stem_length_m - 0.002
+    if max_width_m <= 0 or length < 0.005:
+        return False
+    n = int(np.count_nonzero((g_c >= 0) & (g_c <= length)))
+    return n * spacing * spacing / length > max_width_m
+
+
+def _neck(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float, bin_m: float = 0.002) -> int:
+    """The node of the path from C to ``T1`` where the cloud is narrowest, between 30 %
+    and 90 % of the way: with C on a hanging leaf's apex and ``T1`` the bud's, the
+    blade's base meeting the bud's (the geodesic distance from C is cut in ``bin_m``
+    slices; the slice with the fewest nodes; the path node nearest its middle)."""
+    total = float(g_c[t1])
+    edges = np.arange(0.3 * total, 0.9 * total + bin_m, bin_m)
+    if len(edges) < 2:
+        return t1
+    counts = np.histogram(g_c[g_c >= 0], edges)[0]
+    k = int(np.argmin(counts))
+    mid = 0.5 * (edges[k] + edges[k + 1])
+    on_path = np.flatnonzero((g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - total <= 3.0 * spacing))
+    return int(on_path[np.argmin(np.abs(g_c[on_path] - mid))])
+
+
 def fit_harvestd(
     points: np.ndarray,
     up: np.ndarray,
@@ -511,6 +545,7 @@ def fit_harvestd(
     canopy_drop_max_m: float = 0.04,
     line_ratio: float = 0.1,
     line_radius_factor: float = 4.0,
+    max_stem_width_m: float = 0.025,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -554,6 +589,15 @@ def fit_harvestd(
        the paths to the two apices part. A shoot whose foot no view saw has next to
        none (C is then the bottom of the bud or the leaf, and the line is off by
        10-20 degrees); the pipeline flags such targets (``min_stem_length_m``).
+    10. Without labels: when what lies between C and that parting is as wide as a blade
+       (:func:`_stem_is_surface`, ``max_stem_width_m``), C was the apex of a leaf
+       hanging below the stem's foot (``info["stem_surface"]``): that node becomes A
+       and the farthest apex B. If the second branch is at least 10 mm long and a rod
+       (its nodes' second principal variance at most ``line_ratio`` times the first)
+       it is the stem, and its end is C; else the stem went unseen: C is put
+       ``hidden_stem_m`` straight below the narrowest place of the path from A to B
+       (:func:`_neck`: where the blade meets the bud), and the stem length is 0 (the
+       pipeline flags the target).
 
     Args:
         points: ``(N, 3)`` cleaned shoot cloud, metres, any frame (N >= 10).
@@ -568,6 +612,7 @@ def fit_harvestd(
         hidden_stem_m, min_stem_points, min_bud_points: the rules of the labels (5).
         stem_grow_m, stem_grow_cone_deg, stem_grow_min: the stem foot's recovery (6).
         canopy, canopy_radius_m, canopy_drop_max_m: C down to the surface under it (7).
+        max_stem_width_m: widest "stem" (equivalent width) before it is a leaf (10).
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -607,6 +652,28 @@ def fit_harvestd(
     if apex_radius_m > 0:
         apex1 = q[(g_1 >= 0) & (g_1 <= apex_radius_m)].mean(axis=0)
         apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= apex_radius_m].mean(axis=0)
+    if lab is None and _stem_is_surface(g_c, info["stem_length_m"], spacing, max_stem_width_m):
+        # the "stem" is as wide as a blade: the lowest node is a drooping leaf's apex.
+        # Seen from there the bud's apex is the farthest node and the second branch, if
+        # it is thin, is the stem: its end is C. Else the stem went unseen, and C is put
+        # hidden_stem_m below the neck of the path from the leaf's apex to the bud's.
+        a_leaf = stem
+        neck = _neck(g_c, g_1, t1, spacing)
+        g_2 = dijkstra(graph, indices=t2)
+        arm = branch[t2] / 2.0  # the second branch's length
+        stem_like = t2 != t1 and arm >= 2.0 * min_branch_m  # 10 mm or more: the pipeline's "seen"
+        if stem_like:  # a stem is a rod: its nodes spread along one direction
+            ev = np.linalg.eigvalsh(np.cov(q[g_2 <= arm - 0.002].T))
+            stem_like = bool(ev[1] <= line_ratio * ev[2])
+        if stem_like:
+            stem = apex2 if c_radius_m <= 0 else q[(g_2 >= 0) & (g_2 <= c_radius_m)].mean(axis=0)
+            info["stem_length_m"] = float(arm)
+        else:
+            stem = q[neck] - hidden_stem_m * u
+            info["stem_length_m"] = 0.0
+            info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
+        apex1, apex2 = a_leaf, apex1
+        info["stem_surface"] = True
     if lab is not None:
         lq = lab[used]
         if lq[t1] == BUD or (lq[t1] != LEAF and lq[t2] == LEAF):  # rows A (leaf), B (bud)

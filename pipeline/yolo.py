@@ -382,10 +382,11 @@ class YoloModel:
         max_det: int = 300,
         classes: Sequence[int] | None = None,
         agnostic: bool = False,
+        multi_label: bool = False,
     ) -> Detections:
         """Detect (and segment) in an ``(H, W, 3)`` uint8 RGB image."""
         pred, protos, geom = self.infer(image)
-        return self.postprocess(pred, protos, geom, conf, iou, max_det, classes, agnostic)
+        return self.postprocess(pred, protos, geom, conf, iou, max_det, classes, agnostic, multi_label)
 
     def postprocess(
         self,
@@ -397,8 +398,13 @@ class YoloModel:
         max_det: int = 300,
         classes: Sequence[int] | None = None,
         agnostic: bool = False,
+        multi_label: bool = False,
     ) -> Detections:
-        """Decode raw outputs: threshold, NMS, boxes to the image, masks (see module doc)."""
+        """Decode raw outputs: threshold, NMS, boxes to the image, masks (see module doc).
+
+        ``multi_label`` keeps every class above ``conf`` for a box, not only its best (one
+        detection per box and class, each NMS-ed within its class): Ultralytics' validator
+        scores mAP that way; its predict, and the pipeline, keep the best class only."""
         p = pred[0].astype(np.float32)
         nm = self.nm
         if self.layout == "end2end":
@@ -419,8 +425,13 @@ class YoloModel:
                 cand = obj > conf
                 cls_scores = p[:, 5 : 5 + self.nc] * obj[:, None]
             p, cls_scores = p[cand], cls_scores[cand]
-            cls = cls_scores.argmax(1)
-            scores = cls_scores[np.arange(len(cls)), cls]
+            if multi_label:
+                # every (box, class) pair above conf, as Ultralytics' validator does
+                rows_i, cls = np.nonzero(cls_scores > conf)
+                p, scores = p[rows_i], cls_scores[rows_i, cls]
+            else:
+                cls = cls_scores.argmax(1)
+                scores = cls_scores[np.arange(len(cls)), cls]
             ok = scores > conf
             if classes is not None:
                 ok &= np.isin(cls, classes)

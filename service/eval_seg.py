@@ -238,6 +238,18 @@ def add_parser(sub: Any) -> Any:
     p.add_argument("--conf", type=float, default=0.001, help="score threshold (0.001, as Ultralytics val)")
     p.add_argument("--iou", type=float, default=0.7, help="NMS IoU (0.7)")
     p.add_argument("--providers", default="cpu", metavar="P,P", help="execution providers (cpu)")
+    p.add_argument(
+        "--imgsz",
+        default=None,
+        metavar="S|HxW",
+        help="letterbox size for a dynamic-input model (default: the model's, 640 for the bundled one)",
+    )
+    p.add_argument(
+        "--single-label",
+        action="store_true",
+        help="keep only the best class of each box, as the pipeline does (default: every class above"
+        " --conf, as Ultralytics' validator, whose protocol the seed's mAP figures use)",
+    )
     p.add_argument("--workers", type=int, default=1, metavar="K", help="render processes (1)")
     p.add_argument(
         "--trim-behind",
@@ -270,7 +282,16 @@ def cmd_eval(args: Any) -> int:
         "conf": args.conf,
         "iou": args.iou,
         "providers": tuple(args.providers.split(",")),
+        "multi_label": not args.single_label,
     }
+    if args.imgsz is not None:
+        try:
+            parts = [int(v) for v in args.imgsz.lower().split("x")]
+        except ValueError:
+            parts = []
+        if len(parts) not in (1, 2) or min(parts) < 32:
+            return err(f"--imgsz: expected S or HxW (pixels >= 32), got {args.imgsz!r}")
+        det["imgsz"] = parts[0] if len(parts) == 1 else (parts[0], parts[1])
     try:
         if args.segmenter == "yolo":
             cfg: Any = YoloSegmenterConfig(**det, trim_behind_px=args.trim_behind)

@@ -276,6 +276,7 @@ def test_the_stem_length_tells_a_seen_foot_from_a_hidden_one():
         # along the graph, from C to where the bud's and the leaf's paths part (the
         # leaf leaves 88 % up; a path over a tube's surface zigzags a little)
         assert 0.8 * length < seen < 1.5 * length, (k, seen, length)
+        assert not estimate("harvestd", pts, UP).info.get("stem_surface")
         hidden = estimate("harvestd", pts[parts != STEM], UP).info["stem_length_m"]
         assert hidden < 0.8 * threshold < seen, (k, hidden)
 
@@ -286,6 +287,33 @@ def test_with_parts_a_leaf_hanging_below_the_stems_foot_is_not_taken_for_c():
     told = estimate("harvestd", pts, UP, parts)
     assert np.linalg.norm(told.stem_point - C) < 3e-3
     assert angle_error_deg(told.direction, pose_line_truth(A, B, C)[1]) < 3.0
+
+
+@pytest.mark.parametrize("seed", [10, 14, 17])
+def test_without_parts_a_leaf_hanging_below_the_stems_foot_is_told_from_a_stem(seed):
+    """A broad leaf (45 x 50 mm) hanging lower than the stem's foot: its apex is the
+    lowest point, and without the surface test the blade passes for a long stem."""
+    pts, parts, A, B, C = shoot(np.random.default_rng(seed), 0.0, splay_deg=140.0, leaf_w=0.045, leaf_m=0.05)
+    assert A[2] < C[2] - 0.003
+    _, d = pose_line_truth(A, B, C)
+    seen_length = PipelineConfig().min_stem_length_m
+    # the foot is hidden: only the blade and the bud are in view
+    hidden = parts != STEM
+    off = estimate("harvestd", pts[hidden], UP, max_stem_width_m=0.0)
+    on = estimate("harvestd", pts[hidden], UP)
+    assert off.info["stem_length_m"] > seen_length and not off.info.get("stem_surface")
+    assert angle_error_deg(off.direction, d) > 60.0  # the line runs up the blade
+    assert on.info["stem_surface"] and on.info["stem_hidden"]
+    assert on.info["stem_length_m"] == 0.0  # the pipeline flags it: stem unseen
+    np.testing.assert_allclose(on.keypoints[0], A, atol=3e-3)  # the low apex is the leaf's
+    np.testing.assert_allclose(on.keypoints[1], B, atol=3e-3)
+    assert angle_error_deg(on.direction, d) < 15.0  # C from the hidden-stem prior
+    # the stem in view: the second branch is a rod, and its end is C
+    full = estimate("harvestd", pts, UP)
+    assert full.info["stem_surface"] and not full.info["stem_hidden"]
+    assert 0.8 * 0.028 < full.info["stem_length_m"] < 1.2 * 0.028
+    assert np.linalg.norm(full.stem_point - C) < 3e-3
+    assert angle_error_deg(full.direction, d) < 4.0
 
 
 def test_the_graph_keeps_a_thin_stem_as_a_line_of_points_and_drops_strays():
