@@ -486,22 +486,33 @@ def _grow_stem(
     return nodes[reach]
 
 
-def _stem_is_surface(g_c: np.ndarray, stem_length_m: float, spacing: float, max_width_m: float) -> bool:
+def _stem_is_surface(
+    q: np.ndarray, g_c: np.ndarray, stem_length_m: float, spacing: float, max_width_m: float
+) -> bool:
     """Whether what lies between C and the parting of the paths to the apices is a
-    surface, not a stem.
+    surface, not a stem: wide, and spread across as a blade is.
 
     Each node of a voxelised cloud stands for about ``spacing**2`` of surface, so the
-    nodes within the stem's length of C (less 2 mm at the parting) cover
-    ``n * spacing**2`` over that length: an equivalent width. Wider than ``max_width_m``
-    means C is the apex of a leaf hanging below the stem's foot, the foot itself unseen
-    (on the simulated tuning scenes the widest stem measured 17.8 mm, the one hanging
-    leaf 28.8 mm). ``max_width_m <= 0`` turns the test off; a stem shorter than 5 mm is
-    not judged."""
-    length = stem_length_m - 0.002
+    nodes within 60 % of the stem's length of C (short of the parting, where bud and
+    leaf begin) cover ``n * spacing**2`` over that length: an equivalent width. A stem
+    2-3 mm thick is 3-5 mm wide by that measure from one side, up to 10 mm from every
+    side; a blade is wider. The measure swells where the cloud's spacing is coarser than
+    the stem's sampling, so the nodes must also spread across their main direction by
+    at least 2.5 mm (standard deviation; a stem's is about its radius plus its bend, a
+    blade 9 mm wide has 2.6 mm). Both passed means C is the apex of a leaf hanging below
+    the stem's foot. On the simulated tuning scenes (0-17, 200-211) the widest stem of a
+    well-posed shoot measured 10.8 mm (one view) and 11.7 mm (three), the hanging leaves
+    13.7-16.3 mm and 2.6-3.1 mm across (one view). ``max_width_m <= 0`` turns the test
+    off; a stem shorter than 8.3 mm (5 mm judged) is not judged."""
+    length = 0.6 * stem_length_m
     if max_width_m <= 0 or length < 0.005:
         return False
-    n = int(np.count_nonzero((g_c >= 0) & (g_c <= length)))
-    return n * spacing * spacing / length > max_width_m
+    region = (g_c >= 0) & (g_c <= length)
+    n = int(np.count_nonzero(region))
+    if n < 4 or n * spacing * spacing / length <= max_width_m:
+        return False
+    across = np.linalg.eigvalsh(np.cov(q[region].T))[1]
+    return bool(across >= 0.0025**2)
 
 
 def _neck(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float, bin_m: float = 0.002) -> int:
@@ -545,7 +556,7 @@ def fit_harvestd(
     canopy_drop_max_m: float = 0.04,
     line_ratio: float = 0.1,
     line_radius_factor: float = 4.0,
-    max_stem_width_m: float = 0.025,
+    max_stem_width_m: float = 0.013,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -652,7 +663,7 @@ def fit_harvestd(
     if apex_radius_m > 0:
         apex1 = q[(g_1 >= 0) & (g_1 <= apex_radius_m)].mean(axis=0)
         apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= apex_radius_m].mean(axis=0)
-    if lab is None and _stem_is_surface(g_c, info["stem_length_m"], spacing, max_stem_width_m):
+    if lab is None and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m):
         # the "stem" is as wide as a blade: the lowest node is a drooping leaf's apex.
         # Seen from there the bud's apex is the farthest node and the second branch, if
         # it is thin, is the stem: its end is C. Else the stem went unseen, and C is put
@@ -663,7 +674,7 @@ def fit_harvestd(
         arm = branch[t2] / 2.0  # the second branch's length
         stem_like = t2 != t1 and arm >= 2.0 * min_branch_m  # 10 mm or more: the pipeline's "seen"
         if stem_like:  # a stem is a rod: its nodes spread along one direction
-            ev = np.linalg.eigvalsh(np.cov(q[g_2 <= arm - 0.002].T))
+            ev = np.linalg.eigvalsh(np.cov(q[(g_2 >= 0) & (g_2 <= arm - 0.002)].T))
             stem_like = bool(ev[1] <= line_ratio * ev[2])
         if stem_like:
             stem = apex2 if c_radius_m <= 0 else q[(g_2 >= 0) & (g_2 <= c_radius_m)].mean(axis=0)

@@ -83,3 +83,12 @@ def test_cli_refuses_a_missing_model_in_one_line(test_set, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "no ONNX file at /nonexistent.onnx" in err
+
+
+def test_cli_takes_an_input_size_and_the_pipelines_single_label_scoring(test_set, capsys):
+    args = ["eval", "seg", "--profile", "tea", "--data", str(test_set), "--split", "train", "--json"]
+    assert main([*args, "--imgsz", "320", "--single-label"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n_images"] == 2 and 0.0 <= out["mask"]["map50"] <= 1.0
+    assert main([*args, "--imgsz", "480x16"]) == 2
+    assert "--imgsz: expected S or HxW" in capsys.readouterr().err

@@ -165,6 +165,33 @@ def test_v8_detection_layout_with_names_from_metadata(tmp_path):
         YoloSegmenter(YoloSegmenterConfig(model=str(path)))
 
 
+def test_multi_label_keeps_every_class_above_conf_each_suppressed_within_its_class(tmp_path):
+    rows = np.array(
+        [
+            [20, 20, 10, 10, 0.6, 0.5],  # unsure between the classes
+            [21, 20, 10, 10, 0.1, 0.4],  # the same object, worse: suppressed within class 1
+            [50, 50, 4, 4, 0.2, 0.3],
+        ]
+    )
+    path = constant_model(tmp_path / "v8.onnx", {"output0": rows.T[None]}, {0: "bud", 1: "leaf"})
+    m = YoloModel(path)
+    img = np.zeros((64, 64, 3), np.uint8)
+    one = m(img, conf=0.25, iou=0.7)  # predict: the best class of each box
+    np.testing.assert_allclose(one.scores, [0.6, 0.4, 0.3], atol=1e-6)
+    np.testing.assert_array_equal(one.class_ids, [0, 1, 1])
+    many = m(img, conf=0.25, iou=0.7, multi_label=True)  # Ultralytics' validator
+    np.testing.assert_allclose(many.scores, [0.6, 0.5, 0.3], atol=1e-6)
+    np.testing.assert_array_equal(many.class_ids, [0, 1, 1])
+    np.testing.assert_allclose(many.boxes[0], many.boxes[1])  # one box, two labels
+    rows5 = np.zeros((50, 7))
+    rows5[0] = [32, 32, 8, 8, 0.8, 0.5, 0.75]
+    m5 = YoloModel(constant_model(tmp_path / "v5.onnx", {"output0": rows5[None]}))
+    np.testing.assert_allclose(m5(img, conf=0.25).scores, [0.6], atol=1e-6)
+    d5 = m5(img, conf=0.25, multi_label=True)
+    np.testing.assert_allclose(d5.scores, [0.6, 0.4], atol=1e-6)
+    np.testing.assert_array_equal(d5.class_ids, [1, 0])
+
+
 def test_v5_layout_multiplies_objectness_and_class_scores(tmp_path):
     rows = np.zeros((50, 7))  # anchors on the long axis, as in a real export
     rows[:3] = [[32, 32, 8, 8, 0.9, 0.5, 0.9], [32, 32, 8, 8, 0.2, 0.1, 0.9], [10, 10, 4, 4, 0.5, 0.6, 0.1]]
