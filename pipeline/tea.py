@@ -601,8 +601,9 @@ def fit_harvestd(
        none (C is then the bottom of the bud or the leaf, and the line is off by
        10-20 degrees); the pipeline flags such targets (``min_stem_length_m``).
     10. Without labels: when what lies between C and that parting is as wide as a blade
-       (:func:`_stem_is_surface`, ``max_stem_width_m``), C was the apex of a leaf
-       hanging below the stem's foot (``info["stem_surface"]``): that node becomes A
+       (:func:`_stem_is_surface`, ``max_stem_width_m``) and the farthest apex stands
+       10 mm or more above C, C was the apex of a leaf hanging below the stem's foot
+       (``info["stem_surface"]``): that node becomes A
        and the farthest apex B. If the second branch is at least 10 mm long and a rod
        (its nodes' second principal variance at most ``line_ratio`` times the first)
        it is the stem, and its end is C; else the stem went unseen: C is put
@@ -663,7 +664,8 @@ def fit_harvestd(
     if apex_radius_m > 0:
         apex1 = q[(g_1 >= 0) & (g_1 <= apex_radius_m)].mean(axis=0)
         apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= apex_radius_m].mean(axis=0)
-    if lab is None and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m):
+    stands = h[t1] - h[s] >= 2.0 * min_branch_m  # the far apex 10 mm above C: not a flat blob
+    if lab is None and stands and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m):
         # the "stem" is as wide as a blade: the lowest node is a drooping leaf's apex.
         # Seen from there the bud's apex is the farthest node and the second branch, if
         # it is thin, is the stem: its end is C. Else the stem went unseen, and C is put

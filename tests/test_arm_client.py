@@ -400,6 +400,8 @@ def test_summary_reports_state_and_counters(rig):
     r = rig()
     r.send()
     assert wait_until(lambda: r.events_of("executed"))
+    # the worker leaves "executing" just after it publishes the event
+    assert wait_until(lambda: r.client.summary()["state"] == "running")
     s = r.client.summary()
-    assert s["state"] == "running" and s["counters"]["executed"] == 1
+    assert s["counters"]["executed"] == 1
     assert s["last_event"]["event"] == "executed" and s["arm"]["type"] == "mock"
