@@ -675,9 +675,12 @@ def fit_harvestd(
         g_2 = dijkstra(graph, indices=t2)
         arm = branch[t2] / 2.0  # the second branch's length
         stem_like = t2 != t1 and arm >= 2.0 * min_branch_m  # 10 mm or more: the pipeline's "seen"
-        if stem_like:  # a stem is a rod: its nodes spread along one direction
-            ev = np.linalg.eigvalsh(np.cov(q[(g_2 >= 0) & (g_2 <= arm - 0.002)].T))
+        rod = q[(g_2 >= 0) & (g_2 <= arm - 0.002)]
+        if stem_like and len(rod) >= 4:  # a stem is a rod: its nodes spread along one direction
+            ev = np.linalg.eigvalsh(np.cov(rod.T))
             stem_like = bool(ev[1] <= line_ratio * ev[2])
+        else:
+            stem_like = False
         if stem_like:
             stem = apex2 if c_radius_m <= 0 else q[(g_2 >= 0) & (g_2 <= c_radius_m)].mean(axis=0)
             info["stem_length_m"] = float(arm)
