@@ -25,6 +25,9 @@ Example (about an hour on 2 CPU cores)::
 
     /work/trainvenv/bin/python tools/train_seg.py --harvestd /work/venv/bin/harvestd \\
         --profiles tea --n 560 --hours 0.9 --work /tmp/harvestd-train
+
+On a GPU machine add ``--device 0 --workers 8 --batch 64`` (and a budget in hours for
+many more epochs): the recipe is the same, only faster.
 """
 
 from __future__ import annotations
@@ -362,6 +365,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup-epochs", type=float, default=1.0)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument(
+        "--device",
+        default="cpu",
+        help="torch device: cpu (default), or a CUDA index such as 0 (the GPU machine)",
+    )
+    ap.add_argument("--workers", type=int, default=0, help="data-loading processes (0: in the trainer)")
+    ap.add_argument(
         "--imgsz", type=int, default=640, help="ONNX export size (dynamic input, letterbox long side)"
     )
     ap.add_argument("--export-only", action="store_true", help="only export + install --work's best.pt")
@@ -433,9 +442,9 @@ def main(argv: list[str] | None = None) -> int:
         batch=args.batch,
         time=args.hours,
         epochs=1000,
-        device="cpu",
-        workers=0,
-        amp=False,
+        device=args.device,
+        workers=args.workers,
+        amp=False,  # its check downloads weights; offline it can fail, and fp32 is fast enough on a GPU
         pretrained=bool(args.init),
         cache=True,
         plots=False,
