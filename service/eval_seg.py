@@ -3,11 +3,13 @@
 The test set is a ``harvestd sim export`` of fresh scenes (scene seeds from
 :data:`TEST_SEED` up, which no training recipe uses: ``tools/train_seg.py`` exports
 from seed 0), or an existing export's split given with ``--data``. The segmenter
-(by default the bundled YOLO-seg model at ``conf`` 0.001, as Ultralytics' validator
-runs it) segments every image; box and mask AP are computed by faster-coco-eval
-(COCO rules: AP@50, AP@50:95 over 10 IoU thresholds, 101-point interpolation,
-at most 100 detections per image), restricted to the profile's classes. These are the
-columns of the seed's Table 4: box and mask mAP@50 and mAP@50-95, and AP@50 per class.
+(by default the bundled YOLO-seg model at ``conf`` 0.001 with every class above it
+kept for a box — multi-label NMS — as Ultralytics' validator runs it; ``--single-label``
+keeps each box's best class, as the pipeline does) segments every image; box and
+mask AP are computed by faster-coco-eval (COCO rules: AP@50, AP@50:95 over 10 IoU
+thresholds, 101-point interpolation, at most 100 detections per image), restricted
+to the profile's classes. These are the columns of the seed's Table 4: box and mask
+mAP@50 and mAP@50-95, and AP@50 per class.
 """
 
 from __future__ import annotations
@@ -311,5 +313,7 @@ def cmd_eval(args: Any) -> int:
         print(json.dumps({k: result[k] for k in ("profile", "n_images", "box", "mask", "per_class")}))
     else:
         print(format_table(result))
-        print(f"({result['ms_per_image']:.1f} ms per image, model {args.model})")
+        size = "" if args.imgsz is None else f", imgsz {args.imgsz}"
+        labels = "single-label" if args.single_label else "multi-label (as Ultralytics val)"
+        print(f"({result['ms_per_image']:.1f} ms per image, model {args.model}{size}, {labels} NMS)")
     return 0
