@@ -49,9 +49,14 @@ def main(argv: list[str] | None = None) -> int:
 
     os.environ["YOLO_OFFLINE"] = "1"
     os.environ.setdefault("YOLO_CONFIG_DIR", str(args.work / "ultralytics-config"))
+    import ast
+
+    import onnxruntime
     import ultralytics
     from ultralytics import YOLO
 
+    meta = onnxruntime.InferenceSession(str(args.model)).get_modelmeta().custom_metadata_map
+    imgsz = ast.literal_eval(meta.get("imgsz", "640"))  # the size harvestd's runner letterboxes to
     model = YOLO(str(args.model), task="segment")
     out = {
         "generator": f"ultralytics {ultralytics.__version__} predict(retina_masks=True)",
@@ -59,13 +64,14 @@ def main(argv: list[str] | None = None) -> int:
         "model_sha256": hashlib.sha256(args.model.read_bytes()).hexdigest(),
         "conf": args.conf,
         "iou": args.iou,
+        "imgsz": imgsz,
         "images": {},
     }
     for path in args.images:
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        r = model.predict(bgr, conf=args.conf, iou=args.iou, retina_masks=True, device="cpu", verbose=False)[
-            0
-        ]
+        r = model.predict(
+            bgr, imgsz=imgsz, conf=args.conf, iou=args.iou, retina_masks=True, device="cpu", verbose=False
+        )[0]
         boxes = r.boxes.xyxy.cpu().numpy().astype(float)
         masks = (
             r.masks.data.cpu().numpy() > 0.5 if r.masks is not None else np.zeros((0, *bgr.shape[:2]), bool)
