@@ -45,7 +45,7 @@ BUNDLED_MODEL = "bundled"
 class DetectorConfig(_Strict):
     """An Ultralytics YOLO ONNX export (detection or segmentation; layout, classes and
     input size read from the model). ``model`` is a path, ``bundled`` or ``bundled-int8``
-    (the bundled model quantized for CPUs: 1.4-1.7x faster, docs/models.md)."""
+    (the bundled model quantized for CPUs: 1.1-1.4x faster here, docs/models.md)."""
 
     model: str = BUNDLED_MODEL
     #: score threshold and NMS IoU, as Ultralytics' predict (conf 0.25, iou 0.7)
