@@ -504,7 +504,7 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
         final = service.summary()
         arm_summary = client.summary()
     elapsed = time.monotonic() - started
-    for line in _demo_report(elapsed, final, monitor, arm_summary):
+    for line in _demo_report(elapsed, final, monitor, arm_summary, cfg.arm_client.max_age_s):
         out(line)
     if shutdown.signal is None and monitor.first_target_s is None:
         out("harvestd demo: no targets reached the arm client (see the log above)")
@@ -524,11 +524,21 @@ def _demo_line(t: float, s: dict[str, Any], m: _DemoMonitor) -> str:
 
 
 def _demo_report(
-    elapsed: float, s: dict[str, Any], m: _DemoMonitor, arm: dict[str, Any]
+    elapsed: float, s: dict[str, Any], m: _DemoMonitor, arm: dict[str, Any], max_age_s: float = 0.5
 ) -> list[str]:
     c, lat = s["counters"], s["latency_ms"]
     nonzero = {k: v for k, v in arm.get("counters", {}).items() if v}
     first = "never" if m.first_target_s is None else f"after {m.first_target_s:.2f} s"
+    stale, received = nonzero.get("stale", 0), nonzero.get("received", 0)
+    hint = []
+    if received and stale >= received / 2:
+        hint = [
+            f"  note:     {stale} of {received} target messages were older than arm_client.max_age_s "
+            f"({max_age_s:g} s) when they reached the arm client, which does not move to a stale "
+            f"target: this machine runs the pipeline at {_fmt(lat['pipeline_p50'], ' ms')} p50. A GPU "
+            "(pipeline.segmenter.providers: [tensorrt, cuda, cpu]), model: bundled-int8 or imgsz: 640 "
+            "make it faster; arm_client.max_age_s sets the limit."
+        ]
     return [
         f"harvestd demo finished after {elapsed:.1f} s",
         f"  camera:   {c['frames_captured']} frames captured, {c['frames_dropped_stale']} "
@@ -542,6 +552,7 @@ def _demo_report(
         f"{_fmt(lat['pipeline_p50'], ' ms')}",
         f"  arm:      events on the bus {json.dumps(m.events, sort_keys=True)}",
         f"  arm client: {arm.get('state')}, counters {json.dumps(nonzero, sort_keys=True)}",
+        *hint,
     ]
 
 

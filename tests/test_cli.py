@@ -198,3 +198,20 @@ def test_sigterm_stops_the_arm_client_with_a_stopped_event_and_exit_0(
     while not any(m.get("event") == "stopped" for m in seen) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert any(m.get("event") == "stopped" for m in seen), seen[-3:]
+
+
+def test_the_demo_report_says_why_the_arm_did_not_move_when_targets_arrive_stale():
+    from service.cli import _demo_report, _DemoMonitor
+
+    counters = dict.fromkeys(
+        ("frames_captured", "frames_dropped_stale", "frames_dropped_old", "read_timeouts", "frames_rejected",
+         "disconnects", "frames_processed", "pipeline_errors", "targets_published"), 1
+    )
+    latency = {"capture_to_publish_p50": 540.0, "capture_to_publish_p95": 640.0, "pipeline_p50": 518.0}
+    monitor = _DemoMonitor(0.0, lambda line: None)
+    summary = {"counters": counters, "latency_ms": latency}
+    slow = _demo_report(20.0, summary, monitor, {"counters": {"received": 36, "stale": 30}}, 0.5)
+    (note,) = [line for line in slow if "note:" in line]
+    assert "30 of 36" in note and "max_age_s (0.5 s)" in note and "518" in note
+    fast = _demo_report(20.0, summary, monitor, {"counters": {"received": 36, "stale": 3}}, 0.5)
+    assert not any("note:" in line for line in fast)
