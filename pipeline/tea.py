@@ -671,21 +671,19 @@ def fit_harvestd(
         # it is thin, is the stem: its end is C. Else the stem went unseen, and C is put
         # hidden_stem_m below the neck of the path from the leaf's apex to the bud's.
         a_leaf = stem
-        neck = _neck(g_c, g_1, t1, spacing)
-        g_2 = dijkstra(graph, indices=t2)
         arm = branch[t2] / 2.0  # the second branch's length
-        stem_like = t2 != t1 and arm >= 2.0 * min_branch_m  # 10 mm or more: the pipeline's "seen"
-        rod = q[(g_2 >= 0) & (g_2 <= arm - 0.002)]
-        if stem_like and len(rod) >= 4:  # a stem is a rod: its nodes spread along one direction
-            ev = np.linalg.eigvalsh(np.cov(rod.T))
-            stem_like = bool(ev[1] <= line_ratio * ev[2])
-        else:
-            stem_like = False
+        stem_like = False
+        if t2 != t1 and arm >= 2.0 * min_branch_m:  # 10 mm or more: the pipeline's "seen"
+            g_2 = dijkstra(graph, indices=t2)
+            rod = q[g_2 <= arm - 0.002]  # unreachable nodes are at inf
+            if len(rod) >= 4:  # a stem is a rod: its nodes spread along one direction
+                ev = np.linalg.eigvalsh(np.cov(rod.T))
+                stem_like = bool(ev[1] <= line_ratio * ev[2])
         if stem_like:
-            stem = apex2 if c_radius_m <= 0 else q[(g_2 >= 0) & (g_2 <= c_radius_m)].mean(axis=0)
+            stem = apex2 if c_radius_m <= 0 else q[g_2 <= c_radius_m].mean(axis=0)
             info["stem_length_m"] = float(arm)
         else:
-            stem = q[neck] - hidden_stem_m * u
+            stem = q[_neck(g_c, g_1, t1, spacing)] - hidden_stem_m * u
             info["stem_length_m"] = 0.0
             info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
         apex1, apex2 = a_leaf, apex1

@@ -244,7 +244,7 @@ def add_parser(sub: Any) -> Any:
         "--imgsz",
         default=None,
         metavar="S|HxW",
-        help="letterbox size for a dynamic-input model (default: the model's, 640 for the bundled one)",
+        help="letterbox size for a dynamic-input model (default: the model's, 768 for the bundled one)",
     )
     p.add_argument(
         "--single-label",

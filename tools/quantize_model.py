@@ -10,11 +10,12 @@ their ranges the 99.999th percentile seen in calibration), calibrated on ``--fra
 simulated frames of each profile (tea, flower, corn; scene seeds from ``--seed``, the
 training range, not the evaluation's 1,000,000 and up),
 preprocessed exactly as the runtime does (``YoloModel.preprocess``: the 848x480 frame
-letterboxed to 640x384). The segmentation head's decoding (the DFL, the sigmoids, the
-concatenation of boxes in pixels with scores in 0..1) and its last 1x1 convolutions
-stay float: quantized with one scale, the concatenated output loses every score.
-Only onnxruntime is needed (no torch, no Ultralytics). On a GPU use TensorRT on the
-float model instead (``providers: [tensorrt, ...]``).
+letterboxed to the model's size, 768x448 for the bundled one). The segmentation
+head's decoding (the DFL, the sigmoids, the concatenation of boxes in pixels with
+scores in 0..1) and its last 1x1 convolutions stay float: quantized with one scale,
+the concatenated output loses every score. Only onnxruntime is needed (no torch, no
+Ultralytics). On a GPU use TensorRT on the float model instead (``providers:
+[tensorrt, ...]``).
 """
 
 from __future__ import annotations
