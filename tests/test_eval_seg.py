@@ -87,8 +87,11 @@ def test_cli_refuses_a_missing_model_in_one_line(test_set, capsys):
 
 def test_cli_takes_an_input_size_and_the_pipelines_single_label_scoring(test_set, capsys):
     args = ["eval", "seg", "--profile", "tea", "--data", str(test_set), "--split", "train", "--json"]
+    assert main(args) == 0
+    default = json.loads(capsys.readouterr().out)
     assert main([*args, "--imgsz", "320", "--single-label"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["n_images"] == 2 and 0.0 <= out["mask"]["map50"] <= 1.0
+    # shoots at 0.4x the size the model wants, one class per box: clearly worse (0.34 against 0.91)
+    assert out["n_images"] == 2 and 0.0 <= out["mask"]["map50"] < default["mask"]["map50"] - 0.2
     assert main([*args, "--imgsz", "480x16"]) == 2
     assert "--imgsz: expected S or HxW" in capsys.readouterr().err
