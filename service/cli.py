@@ -524,7 +524,7 @@ def _demo_line(t: float, s: dict[str, Any], m: _DemoMonitor) -> str:
 
 
 def _demo_report(
-    elapsed: float, s: dict[str, Any], m: _DemoMonitor, arm: dict[str, Any], max_age_s: float = 0.5
+    elapsed: float, s: dict[str, Any], m: _DemoMonitor, arm: dict[str, Any], max_age_s: float
 ) -> list[str]:
     c, lat = s["counters"], s["latency_ms"]
     nonzero = {k: v for k, v in arm.get("counters", {}).items() if v}
