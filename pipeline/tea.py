@@ -413,11 +413,21 @@ def shoot_graph(
     kept = np.flatnonzero(dense)
     node[kept] = np.arange(len(kept))
     ok = dense[:, None] & dense[nb] & (dist <= edge_factor * spacing)
-    rows = node[np.broadcast_to(np.arange(n)[:, None], nb.shape)[ok]]
-    cols = node[nb[ok]]
-    vals = dist[ok]
+    src = np.broadcast_to(np.arange(n)[:, None], nb.shape)[ok]
+    dst = nb[ok]
+    # the graph is symmetric: an edge i->j whose reverse is not among j's neighbours
+    # is added the other way too (a mutual pair is in the list both ways already). i is
+    # among j's neighbours if it is nearer than j's farthest; a tie is looked up.
+    w = dist[ok]
+    mutual = w < dist[dst, k - 1]
+    tie = np.flatnonzero(w == dist[dst, k - 1])
+    if len(tie):
+        mutual[tie] = np.any(nb[dst[tie]] == src[tie, None], axis=1)
+    rows = node[np.concatenate([src, dst[~mutual]])]
+    cols = node[np.concatenate([dst, src[~mutual]])]
+    vals = np.concatenate([w, w[~mutual]])
     m = len(kept)
-    graph = csr_matrix((vals, (rows, cols)), shape=(m, m))
+    graph = _csr(rows, cols, vals, m)
     n_comp, comp = connected_components(graph, directed=False)
     keep = np.ones(m, dtype=bool)
     sizes = np.bincount(comp)
@@ -433,16 +443,26 @@ def shoot_graph(
             _, first = np.unique(comp[frag][order], return_index=True)
             best = order[first]
             link = best[gap[best] <= link_max_m]
-            keep |= np.isin(comp, comp[frag[link]])
-            rows = np.concatenate([rows, frag[link]])
-            cols = np.concatenate([cols, main_idx[j[link]]])
-            vals = np.concatenate([vals, gap[link]])
-        graph = csr_matrix((vals, (rows, cols)), shape=(m, m))
-    graph = graph.maximum(graph.T)
+            if len(link):
+                keep |= np.isin(comp, comp[frag[link]])
+                a, b = frag[link], main_idx[j[link]]
+                rows = np.concatenate([rows, a, b])
+                cols = np.concatenate([cols, b, a])
+                vals = np.concatenate([vals, gap[link], gap[link]])
+                graph = _csr(rows, cols, vals, m)
     sel = np.flatnonzero(keep)
     if len(sel) < m:
         graph = graph[sel][:, sel]
-    return kept[sel], graph.tocsr(), spacing, sizes[comp[sel]]
+    return kept[sel], graph, spacing, sizes[comp[sel]]
+
+
+def _csr(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, m: int) -> csr_matrix:
+    """An ``(m, m)`` CSR matrix from edge lists without duplicates (built directly:
+    scipy's COO route sums duplicates and costs more than the search for them)."""
+    order = np.argsort(rows, kind="stable")
+    indptr = np.zeros(m + 1, dtype=np.int32)
+    np.cumsum(np.bincount(rows, minlength=m), out=indptr[1:])
+    return csr_matrix((vals[order], cols[order].astype(np.int32), indptr), shape=(m, m))
 
 
 def _apices(graph: csr_matrix, s: int) -> tuple[np.ndarray, int, np.ndarray, int, np.ndarray]:
