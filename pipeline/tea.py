@@ -486,24 +486,41 @@ def _grow_stem(
     up: np.ndarray,
     link_m: float,
     cone_deg: float,
+    cluster_m: float = 0.0,
+    min_cluster: int = 1,
 ) -> np.ndarray | None:
     """The points the density test dropped that continue the stem below ``c``: those
     lower than ``c`` within ``cone_deg`` of ``axis`` (C minus the apices' midpoint,
-    down the shoot) and reachable from ``c`` by steps of at most ``link_m``. A thin
-    stem's foot is sparse (a 2 mm rod seen edge-on, thinned by flying-pixel removal),
-    so the graph loses it, while the surface above it is dense. Returns ``(K, 3)``
-    (``c`` included) or None."""
-    dropped = np.setdiff1d(np.arange(len(pts)), used, assume_unique=True)
-    v = pts[dropped] - c
+    down the shoot) and reachable from ``c`` by steps of at most ``link_m``. With
+    ``cluster_m > 0`` only those in groups of at least ``min_cluster`` chained by steps
+    of at most ``cluster_m`` count (a trail, not strays). A thin stem's foot is sparse
+    (a 2 mm rod seen edge-on, thinned by flying-pixel removal), so the graph loses it,
+    while the surface above it is dense. Returns ``(K, 3)`` (``c`` included) or None."""
+    dropped = np.ones(len(pts), dtype=bool)
+    dropped[used] = False
+    cand = pts[dropped]
+    v = cand - c
     n = np.linalg.norm(v, axis=1)
     a = _unit(axis)
-    ok = (v @ up < 0) & (v @ a >= np.cos(np.radians(cone_deg)) * n)
-    if not np.any(ok):
+    cand = cand[(v @ up < 0) & (v @ a >= np.cos(np.radians(cone_deg)) * n)]
+    if len(cand) < max(min_cluster, 1):
         return None
-    nodes = np.vstack([c, pts[dropped[ok]]])
-    graph = cKDTree(nodes).sparse_distance_matrix(cKDTree(nodes), link_m, output_type="coo_matrix")
-    reach = np.isfinite(dijkstra(graph.tocsr(), indices=0))
-    return nodes[reach]
+    nodes = np.vstack([c, cand])
+    pairs = cKDTree(nodes).query_pairs(link_m, output_type="ndarray")  # (P, 2), i < j
+    if not len(pairs):
+        return None
+    m = len(nodes)
+    if cluster_m > 0 and min_cluster > 1:  # groups of candidates chained within cluster_m
+        d = np.linalg.norm(nodes[pairs[:, 0]] - nodes[pairs[:, 1]], axis=1)
+        close = pairs[(d <= cluster_m) & (pairs[:, 0] > 0)]
+        near = csr_matrix((np.ones(len(close)), (close[:, 0], close[:, 1])), shape=(m, m))
+        _, comp = connected_components(near, directed=False)
+        kept = np.bincount(comp)[comp] >= min_cluster
+        kept[0] = True
+        pairs = pairs[kept[pairs[:, 0]] & kept[pairs[:, 1]]]
+    graph = csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
+    _, comp = connected_components(graph, directed=False)
+    return nodes[comp == comp[0]]
 
 
 def _stem_is_surface(
@@ -568,9 +585,11 @@ def fit_harvestd(
     min_branch_m: float = 0.005,
     c_radius_m: float = 0.003,
     apex_radius_m: float = 0.003,
-    stem_grow_m: float = 0.0,
+    stem_grow_m: float = 0.02,
     stem_grow_cone_deg: float = 50.0,
     stem_grow_min: int = 3,
+    stem_grow_cluster_m: float = 0.003,
+    stem_grow_min_cluster: int = 5,
     canopy: np.ndarray | None = None,
     canopy_radius_m: float = 0.004,
     canopy_drop_max_m: float = 0.04,
@@ -601,14 +620,19 @@ def fit_harvestd(
        nodes means the stem is hidden and the lowest node is the bud's or leaf's foot;
        C is then put ``hidden_stem_m`` below the bud's base along the bud's axis (the
        stem continues the bud). The labels also tell A from B.
-    6. Stem foot (without a hidden-stem rule having fired): the density test drops a
-       thin stem's sparse foot, so C can sit centimetres up the stem. The dropped
+    6. Stem foot (without a hidden-stem rule or the hanging-leaf test of 10 having
+       fired): the density test drops a thin stem's sparse foot, and a hidden stretch
+       above it cuts the graph, so C can sit centimetres up the stem. The dropped
        points below C within ``stem_grow_cone_deg`` of the line (C minus the apices'
-       midpoint) that a chain of steps of at most ``stem_grow_m`` reaches from C
-       continue the stem; with at least ``stem_grow_min`` of them, C moves to the
-       mean of those within ``c_radius_m`` of the lowest. Off by default
-       (``stem_grow_m=0``): a streak of flying pixels below the stem looks the same
-       to it; drop those in the image first (``pipeline.isolate.flying_pixels``).
+       midpoint) are grouped by chains of steps of at most ``stem_grow_cluster_m``;
+       groups of at least ``stem_grow_min_cluster`` are a trail (a stray point is
+       not). The trail points that a chain of steps of at most ``stem_grow_m``
+       reaches from C continue the stem; with at least ``stem_grow_min`` of them, C
+       moves to the mean of those within ``c_radius_m`` of the lowest, and the
+       distance moved counts as seen stem (``info["stem_grown_m"]``, added to
+       ``stem_length_m``). A dense streak of flying pixels below the stem looks the
+       same to it: with a sensor whose flying pixels survive the image-space filter
+       (``pipeline.isolate.flying_pixels``) set ``stem_grow_m=0``.
     7. With ``canopy`` (``(M, 3)``: the depth points round the shoot that are not its
        own, in the same frame), and no hidden-stem rule having fired: the stem grows
        out of the canopy, and a foot hidden behind old leaves ends on the surface
@@ -642,7 +666,9 @@ def fit_harvestd(
         c_radius_m, apex_radius_m: keypoint averaging radii (4), metres; 0 takes the
             extreme nodes themselves.
         hidden_stem_m, min_stem_points, min_bud_points: the rules of the labels (5).
-        stem_grow_m, stem_grow_cone_deg, stem_grow_min: the stem foot's recovery (6).
+        stem_grow_m, stem_grow_cone_deg, stem_grow_min, stem_grow_cluster_m,
+            stem_grow_min_cluster: the stem foot's recovery (6); ``stem_grow_m=0``
+            turns it off.
         canopy, canopy_radius_m, canopy_drop_max_m: C down to the surface under it (7).
         max_stem_width_m: widest "stem" (equivalent width) before it is a leaf (10).
     """
@@ -719,12 +745,23 @@ def fit_harvestd(
             base = c_bud + ((bud - c_bud) @ a).min() * a
             stem = base - hidden_stem_m * a
             info["stem_hidden"] = True
-    if stem_grow_m > 0 and not info["stem_hidden"]:
-        grown = _grow_stem(pts, used, q[s], stem - (apex1 + apex2) / 2, u, stem_grow_m, stem_grow_cone_deg)
+    if stem_grow_m > 0 and not info["stem_hidden"] and not info.get("stem_surface"):
+        grown = _grow_stem(
+            pts,
+            used,
+            q[s],
+            stem - (apex1 + apex2) / 2,
+            u,
+            stem_grow_m,
+            stem_grow_cone_deg,
+            stem_grow_cluster_m,
+            stem_grow_min_cluster,
+        )
         if grown is not None and len(grown) >= stem_grow_min:
             low = grown[np.argmin(grown @ u)]
             stem = grown[np.linalg.norm(grown - low, axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
-            info["stem_grown_m"] = float((q[s] - low) @ -u)
+            info["stem_grown_m"] = float(np.linalg.norm(q[s] - low))
+            info["stem_length_m"] += info["stem_grown_m"]  # seen stem, though sparse
     if canopy is not None and len(canopy) and not info["stem_hidden"]:
         rel = np.asarray(canopy, dtype=np.float64) - stem
         h = rel @ u

@@ -33,6 +33,7 @@ from pipeline.tea import (
     fit_pso_wls,
     layer_centroids,
     shoot_graph,
+    stem_seen,
     to_tea_pose,
     up_frame,
     wls_lines,
@@ -344,15 +345,59 @@ def test_the_graph_keeps_a_thin_stem_as_a_line_of_points_and_drops_strays():
     assert np.linalg.norm(pts[used][np.argmin(pts[used][:, 2])] - stem[-1]) < 0.0015
 
 
-def test_harvestd_ignores_flying_pixels_below_the_stem():
-    """A streak of sparse points under the shoot (depth mixed between the stem's edge
-    and the canopy behind it) must not become C."""
+def sparse_foot_shoot(rng, gap=(0.010, 0.022), keep_every=8):
+    """:func:`shoot` (10 deg tilt) with its stem hidden between ``gap`` (metres up the
+    stem) and seen below it as a sparse trail: every ``keep_every``-th point (a 2 mm
+    rod that got few depth samples)."""
+    pts, parts, A, B, C = shoot(rng, tilt_deg=10.0)
+    up_stem = (pts - C) @ tilted(10.0, 30.0)
+    stem = parts == STEM
+    hidden = stem & (up_stem > gap[0]) & (up_stem < gap[1])
+    foot = np.flatnonzero(stem & (up_stem <= gap[0]))
+    thinned = np.zeros(len(pts), dtype=bool)
+    thinned[foot[np.arange(len(foot)) % keep_every != 0]] = True
+    keep = ~hidden & ~thinned
+    return pts[keep], parts[keep], A, B, C
+
+
+def test_harvestd_follows_a_sparse_stem_foot_across_a_gap():
+    """The density test drops a sparse trail at the stem's foot, and the graph ends at
+    the hidden stretch above it; the foot recovery finds the trail (a cluster of 5 or
+    more points chained within 3 mm, in the cone below C) and puts C at its bottom. The
+    trail counts as seen stem (the pose is trusted)."""
+    for seed in range(6):
+        pts, _, A, B, C = sparse_foot_shoot(np.random.default_rng(40 + seed))
+        off = estimate("harvestd", pts, UP, stem_grow_m=0.0)
+        on = estimate("harvestd", pts, UP)
+        assert np.linalg.norm(off.stem_point - C) > 0.015  # C at the top of the hidden stretch
+        assert np.linalg.norm(on.stem_point - C) < 0.004, seed  # the trail's lowest point
+        assert on.info["stem_grown_m"] > 0.012 and stem_seen(on.info["stem_length_m"], 0.010)
+        assert angle_error_deg(on.direction, pose_line_truth(A, B, C)[1]) < 3.0
+
+
+def test_harvestd_ignores_scattered_points_below_the_stem():
+    """Stray depth under the shoot (isolated points, no cluster of 5 within 3 mm) is not a
+    stem's foot: C stays on the stem."""
+    rng = np.random.default_rng(5)
+    pts, parts, A, B, C = shoot(rng, tilt_deg=10.0)
+    strays = C + rng.uniform([-0.015, -0.015, -0.03], [0.015, 0.015, -0.004], (8, 3))
+    line = estimate("harvestd", np.concatenate([pts, strays]), UP)
+    assert np.linalg.norm(line.stem_point - C) < 3e-3
+    assert "stem_grown_m" not in line.info or line.info["stem_grown_m"] < 0.003
+
+
+def test_harvestd_without_foot_recovery_ignores_a_flying_pixel_streak():
+    """A dense streak of flying pixels under the stem (depth mixed between the stem's edge
+    and the canopy) is, to the foot recovery, a sparse stem foot: it follows it. With
+    ``stem_grow_m=0`` (for a sensor whose flying pixels survive the image-space filter)
+    the density test alone decides, and the streak does not become C."""
     rng = np.random.default_rng(5)
     pts, parts, A, B, C = shoot(rng, tilt_deg=10.0)
     streak = C + np.outer(rng.uniform(0.004, 0.03, 25), unit([0.3, -0.2, -1.0]))
     streak += rng.normal(0, 1e-3, streak.shape)
-    line = estimate("harvestd", np.concatenate([pts, streak]), UP)
-    assert np.linalg.norm(line.stem_point - C) < 3e-3
+    both = np.concatenate([pts, streak])
+    assert np.linalg.norm(estimate("harvestd", both, UP, stem_grow_m=0.0).stem_point - C) < 3e-3
+    assert np.linalg.norm(estimate("harvestd", both, UP).stem_point - C) > 0.01
 
 
 # --------------------------------------------------------------------------- pso-wls pieces
