@@ -17,7 +17,9 @@ of the cloud and the "up" direction, selectable by name through :data:`METHODS` 
   cloud is treated as a graph: sparse points (flying pixels, stray depth) are dropped
   by a density test, the rest joined to their neighbours; C is the lowest point, and
   the two apices are the two ends of the geodesic branches that grow from it (the
-  farthest point, then the point that branches off farthest from the path to it). An
+  farthest point, then the point that branches off farthest from the path to it). A
+  stem foot seen only as a sparse trail below a hidden stretch (the density test
+  drops it) is found again among the dropped points, and C moved to its bottom. An
   optional per-point part label (1 stem, 2 bud, 3 leaf) puts C on the stem, and lets
   it see that the stem is hidden and place C below the bud by a prior stem length
   instead of at the bud's foot.
