@@ -467,17 +467,34 @@ def _csr(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, m: int) -> csr_ma
     return csr_matrix((vals[order], cols[order].astype(np.int32), indptr), shape=(m, m))
 
 
-def _apices(graph: csr_matrix, s: int) -> tuple[np.ndarray, int, np.ndarray, int, np.ndarray]:
+def _apices(
+    graph: csr_matrix, s: int, q: np.ndarray, straightness: float = 0.5
+) -> tuple[np.ndarray, int, np.ndarray, int, np.ndarray]:
     """From node ``s`` (C): ``(g_C, T1, g_1, T2, branch)``, the geodesic distances
     ``(M,)`` from C and from the first apex ``T1``, the second apex ``T2``, and the
-    branch excess ``g_C + g_1 - g_C(T1)`` ``(M,)`` that ``T2`` maximises (see
-    :func:`fit_harvestd`); unreachable nodes get -1."""
+    branch excess ``g_C + g_1 - g_C(T1)`` ``(M,)`` (see :func:`fit_harvestd`);
+    unreachable nodes get -1.
+
+    The apices are picked by reach, ``g**(1 - straightness) * e**straightness`` with
+    ``e`` the straight-line distance (``q``: the nodes' positions): ``T1`` is the node
+    of C's greatest reach, ``T2`` the node of the greatest reach excess
+    ``r_C + r_1 - r_C(T1)``. A leaf seen past a gap (a piece joined by its shortest
+    link) or with a hole makes its far edge geodesically farther than its tip; the
+    tip stays the farthest in reach. ``straightness=0`` picks by ``g`` alone."""
     g_c = dijkstra(graph, indices=s)
     g_c[~np.isfinite(g_c)] = -1.0  # the graph is connected; this only guards argmax
-    t1 = int(np.argmax(g_c))
+    b = float(straightness)
+    r_c = np.maximum(g_c, 0.0) ** (1.0 - b) * np.linalg.norm(q - q[s], axis=1) ** b
+    t1 = int(np.argmax(r_c))
     g_1 = dijkstra(graph, indices=t1)
-    branch = np.where(np.isfinite(g_1) & (g_c >= 0), g_c + g_1 - g_c[t1], -1.0)
-    return g_c, t1, g_1, int(np.argmax(branch)), branch
+    ok = np.isfinite(g_1) & (g_c >= 0)
+    branch = np.where(ok, g_c + g_1 - g_c[t1], -1.0)
+    if b > 0:
+        r_1 = np.where(ok, g_1, 0.0) ** (1.0 - b) * np.linalg.norm(q - q[t1], axis=1) ** b
+        score = np.where(ok, r_c + r_1 - r_c[t1], -1.0)
+    else:
+        score = branch
+    return g_c, t1, g_1, int(np.argmax(score)), branch
 
 
 def _grow_stem(
@@ -598,6 +615,7 @@ def fit_harvestd(
     line_ratio: float = 0.1,
     line_radius_factor: float = 4.0,
     max_stem_width_m: float = 0.013,
+    apex_straightness: float = 0.5,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -610,20 +628,25 @@ def fit_harvestd(
        maximises ``g_C + g_1 - g_C(T1)``, twice the length of the branch that leaves
        the path C->T1 to reach it; the leaf and the bud are the two branches of a
        shoot, so ``T1`` and ``T2`` are A and B. (Euclidean extremes do not work: a
-       point on a splayed leaf's edge is often farther from C than the bud apex.) A
-       branch shorter than ``min_branch_m`` is no branch: the cloud is one rod (or
-       bud and leaf seen as one), and both apices are ``T1``.
+       point on a splayed leaf's edge is often farther from C than the bud apex.)
+       "Farthest" is by reach, ``g**(1 - b) * e**b`` with ``e`` the straight-line
+       distance and ``b = apex_straightness`` (0.5; 0: geodesic alone): a blade seen
+       past a gap or with a hole has detours in its graph that make an edge farther
+       than the tip (:func:`_apices`). A branch shorter than ``min_branch_m`` is no
+       branch: the cloud is one rod (or bud and leaf seen as one), and both apices
+       are ``T1``.
     4. Each keypoint is the mean of the nodes near its extreme node (C: within
        ``c_radius_m`` along the graph; an apex: within ``apex_radius_m``), which
        takes out the surface noise and the radius of the stem at its foot.
     5. With ``parts`` (``(N,)``, 1 stem, 2 bud, 3 leaf): C is the lowest *stem* node
        when there are at least ``min_stem_points`` (a drooping leaf apex can be lower
        than the stem's foot). Fewer stem nodes but at least ``min_bud_points`` bud
-       nodes means the stem is hidden and the lowest node is the bud's or leaf's foot;
-       C is then put ``hidden_stem_m`` below the bud's base along the bud's axis (the
-       stem continues the bud). The labels also tell A from B.
-    6. Stem foot (without a hidden-stem rule or the hanging-leaf test of 10 having
-       fired): the density test drops a thin stem's sparse foot, and a hidden stretch
+       nodes, and no sparse foot found (6), means the stem is hidden and the lowest
+       node is the bud's or leaf's foot; C is then put ``hidden_stem_m`` below the
+       bud's base along the bud's axis (the stem continues the bud). The labels also
+       tell A from B.
+    6. Stem foot (run before the labels' hidden-stem rule, not after the hanging-leaf
+       test of 10 has fired): the density test drops a thin stem's sparse foot, and a hidden stretch
        above it cuts the graph, so C can sit centimetres up the stem. The dropped
        points below C within ``stem_grow_cone_deg`` of the line (C minus the apices'
        midpoint) are grouped by chains of steps of at most ``stem_grow_cluster_m``;
@@ -673,6 +696,7 @@ def fit_harvestd(
             turns it off.
         canopy, canopy_radius_m, canopy_drop_max_m: C down to the surface under it (7).
         max_stem_width_m: widest "stem" (equivalent width) before it is a leaf (10).
+        apex_straightness: weight of the straight-line distance in the apices' reach (3).
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -699,7 +723,7 @@ def fit_harvestd(
         "stem_hidden": False,
         "one_apex": False,
     }
-    g_c, t1, g_1, t2, branch = _apices(graph, s)
+    g_c, t1, g_1, t2, branch = _apices(graph, s, q, apex_straightness)
     # where the paths C->T1 and C->T2 part: the top of the stem, the bottom of bud and leaf
     info["stem_length_m"] = float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
     if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
@@ -736,17 +760,6 @@ def fit_harvestd(
             info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
         apex1, apex2 = a_leaf, apex1
         info["stem_surface"] = True
-    if lab is not None:
-        lq = lab[used]
-        if lq[t1] == BUD or (lq[t1] != LEAF and lq[t2] == LEAF):  # rows A (leaf), B (bud)
-            apex1, apex2 = apex2, apex1
-        bud = q[lq == BUD]
-        if np.count_nonzero(lq == STEM) < min_stem_points and len(bud) >= min_bud_points:
-            c_bud, axes, _ = principal_axis(bud)
-            a = axes[:, 0] if axes[:, 0] @ u >= 0 else -axes[:, 0]
-            base = c_bud + ((bud - c_bud) @ a).min() * a
-            stem = base - hidden_stem_m * a
-            info["stem_hidden"] = True
     if stem_grow_m > 0 and not info["stem_hidden"] and not info.get("stem_surface"):
         grown = _grow_stem(
             pts,
@@ -764,6 +777,18 @@ def fit_harvestd(
             stem = grown[np.linalg.norm(grown - low, axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
             info["stem_grown_m"] = float(np.linalg.norm(q[s] - low))
             info["stem_length_m"] += info["stem_grown_m"]  # seen stem, though sparse
+    if lab is not None:
+        lq = lab[used]
+        if lq[t1] == BUD or (lq[t1] != LEAF and lq[t2] == LEAF):  # rows A (leaf), B (bud)
+            apex1, apex2 = apex2, apex1
+        bud = q[lq == BUD]
+        few_stem = np.count_nonzero(lq == STEM) < min_stem_points
+        if few_stem and len(bud) >= min_bud_points and "stem_grown_m" not in info:
+            c_bud, axes, _ = principal_axis(bud)
+            a = axes[:, 0] if axes[:, 0] @ u >= 0 else -axes[:, 0]
+            base = c_bud + ((bud - c_bud) @ a).min() * a
+            stem = base - hidden_stem_m * a
+            info["stem_hidden"] = True
     if canopy is not None and len(canopy) and not info["stem_hidden"]:
         rel = np.asarray(canopy, dtype=np.float64) - stem
         h = rel @ u

@@ -345,6 +345,28 @@ def test_the_graph_keeps_a_thin_stem_as_a_line_of_points_and_drops_strays():
     assert np.linalg.norm(pts[used][np.argmin(pts[used][:, 2])] - stem[-1]) < 0.0015
 
 
+def test_harvestd_finds_the_leaf_apex_past_a_gap_in_the_blade():
+    """A wide blade seen in two pieces (a band across it at 60-70 % of its length
+    hidden, as by an occluding stalk): the tip piece joins the graph by its shortest
+    link, which makes its near edge's far corner geodesically farther from C than the
+    tip. Picked by reach (sqrt of geodesic x straight-line distance) the apex is the
+    tip; picked by geodesic distance alone it is that corner on some shoots."""
+    off_by_geodesic = []
+    for seed in range(8):
+        rng = np.random.default_rng(60 + seed)
+        pts, parts, A, B, C = shoot(rng, splay_deg=60.0, leaf_w=0.024, leaf_m=0.045)
+        attach = C + 0.88 * 0.028 * unit(B - C)
+        x = (pts - attach) @ unit(A - attach) / np.linalg.norm(A - attach)
+        seen = ~((parts == LEAF) & (x > 0.6) & (x < 0.7))
+        reach = estimate("harvestd", pts[seen], UP)
+        geodesic = estimate("harvestd", pts[seen], UP, apex_straightness=0.0)
+        err = [min(np.linalg.norm(line.keypoints[:2] - A, axis=1)) for line in (reach, geodesic)]
+        assert err[0] < 0.003, (seed, err)
+        assert angle_error_deg(reach.direction, pose_line_truth(A, B, C)[1]) < 2.0
+        off_by_geodesic.append(err[1] > 0.010)
+    assert 1 <= sum(off_by_geodesic) < 8, off_by_geodesic  # the case arises, and not always
+
+
 def sparse_foot_shoot(rng, gap=(0.010, 0.022), keep_every=8):
     """:func:`shoot` (10 deg tilt) with its stem hidden between ``gap`` (metres up the
     stem) and seen below it as a sparse trail: every ``keep_every``-th point (a 2 mm
