@@ -542,6 +542,46 @@ def _grow_stem(
     return nodes[comp == comp[0]]
 
 
+def _trace_stem(
+    points: np.ndarray,
+    up: np.ndarray,
+    c: np.ndarray,
+    axis: np.ndarray,
+    step_m: float,
+    tube_m: float,
+    wide_r_m: float,
+    wide_n: int,
+    max_steps: int,
+) -> tuple[np.ndarray, float, int]:
+    """Follow a stem down from ``c`` through ``points`` (the shoot's own and its
+    surroundings): each step takes the mean of the points ahead (along the current
+    direction, at most ``step_m``) within ``tube_m`` of the line, then turns half-way
+    to the step just made. It stops where nothing lies ahead or where the new tip has
+    ``wide_n`` or more points within ``wide_r_m`` outside the tube and not above it
+    (along ``up``; the shoot's own blade is): a surface (the canopy the stem grows
+    from) rather than a rod. Returns ``(tip, length, steps)``."""
+    tip, d, prev = c.copy(), _unit(axis), c.copy()
+    length, n = 0.0, 0
+    for _ in range(max_steps):
+        v = points - tip
+        t = v @ d
+        perp2 = np.einsum("ij,ij->i", v, v) - t * t
+        ahead = (t > 0.0005) & (t <= step_m) & (perp2 <= tube_m**2)
+        if not np.any(ahead):
+            break
+        new = points[ahead].mean(axis=0)
+        length += float(np.linalg.norm(new - tip))
+        prev, tip, n = tip, new, n + 1
+        w = points - tip
+        tw = w @ d
+        ww = np.einsum("ij,ij->i", w, w)
+        beside = (ww <= wide_r_m**2) & (ww - tw * tw > tube_m**2) & (w @ up <= tube_m)
+        if length > wide_r_m and np.count_nonzero(beside) >= wide_n:
+            break  # on a surface: the stem's foot
+        d = _unit(d + _unit(tip - prev))
+    return tip, length, n
+
+
 def _stem_is_surface(
     q: np.ndarray, g_c: np.ndarray, stem_length_m: float, spacing: float, max_width_m: float
 ) -> bool:
@@ -616,6 +656,13 @@ def fit_harvestd(
     line_radius_factor: float = 4.0,
     max_stem_width_m: float = 0.013,
     apex_straightness: float = 0.5,
+    trace_max_stem_m: float = 0.010,
+    trace_step_m: float = 0.004,
+    trace_tube_m: float = 0.0025,
+    trace_wide_r_m: float = 0.005,
+    trace_wide_n: int = 10,
+    trace_min_m: float = 0.008,
+    trace_max_steps: int = 15,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -658,6 +705,14 @@ def fit_harvestd(
        ``stem_length_m``). A dense streak of flying pixels below the stem looks the
        same to it: with a sensor whose flying pixels survive the image-space filter
        (``pipeline.isolate.flying_pixels``) set ``stem_grow_m=0``.
+    6b. Stem through the surroundings (with ``canopy``; when the cloud holds less than
+       ``trace_max_stem_m`` of stem and 6 found nothing): a mask that missed a thin
+       stem leaves its depth among the surroundings. :func:`_trace_stem` follows a rod
+       of points down from C (steps of ``trace_step_m`` within ``trace_tube_m`` of the
+       line, turning with it) until it reaches a surface; a trace of at least
+       ``trace_min_m`` in 3 steps or more moves C to its end (``info["stem_traced_m"]``).
+       It is not counted as seen stem: the target stays flagged. ``trace_max_stem_m=0``
+       turns it off.
     7. With ``canopy`` (``(M, 3)``: the depth points round the shoot that are not its
        own, in the same frame), and no hidden-stem rule having fired: the stem grows
        out of the canopy, and a foot hidden behind old leaves ends on the surface
@@ -697,6 +752,10 @@ def fit_harvestd(
         canopy, canopy_radius_m, canopy_drop_max_m: C down to the surface under it (7).
         max_stem_width_m: widest "stem" (equivalent width) before it is a leaf (10).
         apex_straightness: weight of the straight-line distance in the apices' reach (3).
+        trace_max_stem_m, trace_step_m, trace_tube_m, trace_wide_r_m, trace_wide_n,
+            trace_min_m, trace_max_steps: the stem traced through the surroundings (6b;
+            ``trace_wide_n`` points within ``trace_wide_r_m`` beside the tip, not above
+            it, are the surface it stops on).
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -777,13 +836,36 @@ def fit_harvestd(
             stem = grown[np.linalg.norm(grown - low, axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
             info["stem_grown_m"] = float(np.linalg.norm(q[s] - low))
             info["stem_length_m"] += info["stem_grown_m"]  # seen stem, though sparse
+    if (
+        trace_max_stem_m > 0
+        and canopy is not None
+        and len(canopy)
+        and info["stem_length_m"] < trace_max_stem_m
+        and not info.get("stem_surface")
+        and "stem_grown_m" not in info
+    ):  # too little stem in the cloud (a mask that missed it): look for it round the shoot
+        tip, length, n_steps = _trace_stem(
+            np.vstack([np.asarray(canopy, dtype=np.float64), pts]),
+            u,
+            stem,
+            stem - (apex1 + apex2) / 2,
+            trace_step_m,
+            trace_tube_m,
+            trace_wide_r_m,
+            trace_wide_n,
+            trace_max_steps,
+        )
+        if length >= trace_min_m and n_steps >= 3:
+            stem = tip
+            info["stem_traced_m"] = length  # not counted as seen: the mask did not hold it
     if lab is not None:
         lq = lab[used]
         if lq[t1] == BUD or (lq[t1] != LEAF and lq[t2] == LEAF):  # rows A (leaf), B (bud)
             apex1, apex2 = apex2, apex1
         bud = q[lq == BUD]
         few_stem = np.count_nonzero(lq == STEM) < min_stem_points
-        if few_stem and len(bud) >= min_bud_points and "stem_grown_m" not in info:
+        found = "stem_grown_m" in info or "stem_traced_m" in info
+        if few_stem and len(bud) >= min_bud_points and not found:
             c_bud, axes, _ = principal_axis(bud)
             a = axes[:, 0] if axes[:, 0] @ u >= 0 else -axes[:, 0]
             base = c_bud + ((bud - c_bud) @ a).min() * a

@@ -55,3 +55,33 @@ def test_a_surface_too_far_below_or_beside_is_ignored():
     for line in (deep, beside):
         np.testing.assert_allclose(line.stem_point, blind.stem_point)
         assert "canopy_drop_m" not in line.info
+
+
+def test_a_stem_the_mask_missed_is_traced_through_the_surroundings():
+    """A mask that holds bud and leaf but not the stem (the bundled model misses thin
+    stems): the stem's depth is among the surroundings, above the canopy. Traced from
+    the cloud's bottom through the surroundings, C ends at the stem's foot on the
+    canopy; the traced stem is not counted as seen (the target stays flagged)."""
+    for seed in range(3, 7):
+        rng = np.random.default_rng(seed)
+        pts, canopy, A, B, C = shoot_on_canopy(rng, hidden_to_m=0.0005)
+        own = pts[pts[:, 2] >= 0.025]  # bud and leaf only
+        stem = pts[(pts[:, 2] < 0.025) & (np.hypot(pts[:, 0], pts[:, 1]) < 0.002)]
+        around = np.vstack([canopy, stem[::3]])  # the surroundings are sampled coarser
+        traced = estimate("harvestd", own, UP, canopy=around)
+        off = estimate("harvestd", own, UP, canopy=around, trace_max_stem_m=0.0)
+        assert traced.info["stem_traced_m"] > 0.015, seed
+        # it stops where the canopy is within reach, a few mm above the surface
+        assert np.linalg.norm(traced.stem_point - C) < 0.004, seed
+        assert off.stem_point[2] > 0.02 and "stem_traced_m" not in off.info  # the bud's foot
+        assert traced.info["stem_length_m"] < 0.010  # flagged: the stem was not in its mask
+
+
+def test_no_stem_round_the_shoot_no_trace():
+    """Bud and leaf over a canopy with nothing between: no trace (the canopy rule puts
+    C on the surface under the cloud instead)."""
+    rng = np.random.default_rng(4)
+    pts, canopy, *_ = shoot_on_canopy(rng, hidden_to_m=0.0005)
+    own = pts[pts[:, 2] >= 0.025]
+    line = estimate("harvestd", own, UP, canopy=canopy)
+    assert "stem_traced_m" not in line.info
