@@ -560,7 +560,7 @@ def _trace_stem(
     ``wide_n`` or more points within ``wide_r_m`` outside the tube and not above it
     (along ``up``; the shoot's own blade is): a surface (the canopy the stem grows
     from) rather than a rod. Returns ``(tip, length, steps)``."""
-    tip, d, prev = c.copy(), _unit(axis), c.copy()
+    tip, d = c.copy(), _unit(axis)
     length, n = 0.0, 0
     for _ in range(max_steps):
         v = points - tip
@@ -819,7 +819,9 @@ def fit_harvestd(
             info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
         apex1, apex2 = a_leaf, apex1
         info["stem_surface"] = True
-    if stem_grow_m > 0 and not info["stem_hidden"] and not info.get("stem_surface"):
+    # before the labels' rule, stem_hidden can only come from the hanging-leaf branch
+    around = None if canopy is None or not len(canopy) else np.asarray(canopy, dtype=np.float64)
+    if stem_grow_m > 0 and not info.get("stem_surface"):
         grown = _grow_stem(
             pts,
             used,
@@ -838,14 +840,13 @@ def fit_harvestd(
             info["stem_length_m"] += info["stem_grown_m"]  # seen stem, though sparse
     if (
         trace_max_stem_m > 0
-        and canopy is not None
-        and len(canopy)
+        and around is not None
         and info["stem_length_m"] < trace_max_stem_m
         and not info.get("stem_surface")
         and "stem_grown_m" not in info
     ):  # too little stem in the cloud (a mask that missed it): look for it round the shoot
         tip, length, n_steps = _trace_stem(
-            np.vstack([np.asarray(canopy, dtype=np.float64), pts]),
+            np.vstack([around, pts]),
             u,
             stem,
             stem - (apex1 + apex2) / 2,
@@ -871,8 +872,8 @@ def fit_harvestd(
             base = c_bud + ((bud - c_bud) @ a).min() * a
             stem = base - hidden_stem_m * a
             info["stem_hidden"] = True
-    if canopy is not None and len(canopy) and not info["stem_hidden"]:
-        rel = np.asarray(canopy, dtype=np.float64) - stem
+    if around is not None and not info["stem_hidden"]:
+        rel = around - stem
         h = rel @ u
         below = (np.einsum("ij,ij->i", rel, rel) - h * h <= canopy_radius_m**2) & (h < 0)
         below &= h >= -canopy_drop_max_m
