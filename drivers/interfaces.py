@@ -75,6 +75,17 @@ class Device(abc.ABC):
 class RGBDCamera(Device):
     """An RGB-D camera: every read returns colour and depth of the same instant."""
 
+    @property
+    def made_on_read(self) -> bool:
+        """True when this camera makes its frames on the host as they are read, and a
+        read returns the frame due at that moment (the simulator in real time: it
+        renders and adds the sensor's noise in :meth:`read`, and counts the frames it
+        skipped as overruns). Reading such a camera ahead of its consumer costs the
+        consumer CPU and gains no fresher frame, so the service reads it on demand
+        (``service.capture: auto``). A real device streams whether it is read or not:
+        False."""
+        return False
+
     def read(self, timeout_s: float = 1.0) -> RGBDFrame:
         """Block until the next frame, at most ``timeout_s`` seconds.
 

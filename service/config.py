@@ -71,6 +71,14 @@ class ServiceSection(_Strict):
     #: ``camera_pose: arm``: a frame waits at most this long for the arm state after
     #: it; with no arm state this close around it, it goes unposed (``frames_unposed``)
     camera_pose_max_gap_s: float = Field(0.3, gt=0)
+    #: how the capture thread reads the camera: ``continuous`` reads every frame into
+    #: the newest-frame mailbox (a real device streams anyway: the freshest frame is
+    #: ready when the pipeline is); ``on_demand`` reads one frame each time the
+    #: pipeline is ready for one; ``auto`` is ``on_demand`` for a camera that makes its
+    #: frames on the host as they are read (the simulator in real time, whose frames
+    #: the pipeline would mostly drop after paying for their noise) and ``continuous``
+    #: otherwise
+    capture: Literal["auto", "continuous", "on_demand"] = "auto"
 
 
 def _matrix(v: Any, field: str) -> list[float] | None:

@@ -2,7 +2,11 @@
 
 Two threads do the work. The *capture* thread reads the camera continuously into a
 one-slot mailbox that always holds the newest frame; a frame overwritten before it
-was processed is counted ``frames_dropped_stale``. The *process* thread takes the
+was processed is counted ``frames_dropped_stale``. (With ``service.capture:
+on_demand``, and by default for a camera whose frames are made on the host as they
+are read — the simulator in real time — it reads one frame each time the process
+thread is ready for one instead: reading ahead would only take CPU from the
+pipeline.) The *process* thread takes the
 newest frame, drops it if it is already older than ``service.max_frame_age_s`` by the
 host clock (``frames_dropped_old``), runs the pipeline and publishes one
 ``harvestd.targets/1`` message per processed frame, even when it found nothing, on
@@ -169,6 +173,8 @@ class PerceptionService:
         self._stop = threading.Event()
         self._state_changed = threading.Event()
         self._mailbox = NewestFrame()
+        self._want = threading.Event()  # on demand: the process thread is ready for a frame
+        self._on_demand = False
         self._state = "stopped"
         self._error: str | None = None
         self._error_reported = True
@@ -201,6 +207,9 @@ class PerceptionService:
                 arm_state_key(robot), self._on_arm_state, self._on_bad_arm_state, "harvestd.arm_state/1"
             )
         self._stop.clear()
+        self._want.clear()
+        mode = self.cfg.service.capture
+        self._on_demand = mode == "on_demand" or (mode == "auto" and bool(self.camera.made_on_read))
         self._started_at = time.monotonic()
         self._set_state("starting")
         for name, target in (
@@ -357,6 +366,7 @@ class PerceptionService:
                         continue
                     attempt = 0
                     self._device = self._device_info()
+                    self._device["capture"] = "on_demand" if self._on_demand else "continuous"
                     if opened_before:
                         self._count("reconnects")
                         log.info("%s: camera %s reopened", self.node, self.camera_name)
@@ -373,6 +383,8 @@ class PerceptionService:
                     # A new session may restart the device clock: only an exact repeat
                     # of the last frame is refused across a reopen.
                     session_stamp = -1
+                if self._on_demand and not self._want.wait(0.05):
+                    continue  # the pipeline is busy: nothing to read for yet
                 try:
                     frame = self.camera.read(timeout)
                 except FrameTimeout as e:
@@ -402,6 +414,7 @@ class PerceptionService:
                 with self._lock:
                     self.counters["frames_captured"] += 1
                     self._rates["capture"].tick(time.monotonic())
+                self._want.clear()
                 if self._mailbox.put(frame):
                     self._count("frames_dropped_stale")
         finally:
@@ -500,6 +513,7 @@ class PerceptionService:
         max_age_ns = int(self.cfg.service.max_frame_age_s * 1e9)
         robot = self.cfg.robot
         while not self._stop.is_set():
+            self._want.set()  # on demand: read me one (set again each time round: no lost wake-up)
             frame = self._mailbox.take(0.05)
             if frame is None:
                 continue

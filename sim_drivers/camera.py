@@ -298,6 +298,13 @@ class SimCamera(RGBDCamera):
     def _do_close(self) -> None:
         pass
 
+    @property
+    def made_on_read(self) -> bool:
+        """In real time a read renders the frame due now (the ones nobody read are
+        skipped): a consumer that reads on demand loses nothing. Not in free-running
+        mode, where every ``seq`` comes in turn."""
+        return self.realtime
+
     def _serial(self) -> str:
         return f"SIM-{self.profile.name}-{self.seed:06d}"
 

@@ -347,6 +347,63 @@ def test_a_slow_pipeline_gets_the_newest_frame_and_stale_ones_are_counted(
     assert_counters_add_up(counters)
 
 
+def test_a_camera_that_makes_its_frames_on_read_is_read_on_demand(zenoh_pair):
+    """The simulator in real time renders and adds its noise in ``read()``: read
+    continuously, most of that work is for frames the pipeline drops, on the CPU the
+    pipeline needs. With ``capture: auto`` it is read once per frame the pipeline
+    takes; the frame is still the one due at that moment (the camera skips, and
+    counts, the ones nobody read). ``continuous`` keeps the newest-frame policy."""
+    listener, _ = zenoh_pair
+    section = sim_camera_section(fps=100.0, scene={"n_shoots": 3, "n_old_leaves": 20, "n_branches": 2})
+    for mode in ("auto", "continuous", "on_demand"):
+        cfg = make_cfg(listener, camera=section, capture=mode)
+        camera = drivers.create("camera", cfg.camera.params(), name=cfg.camera.name)
+        assert camera.made_on_read
+        _ = camera.scene  # built before the clock starts
+        pipeline = StandInPipeline(delay_s=0.05)  # 20 Hz against a 100 Hz camera
+        with running(cfg, camera, pipeline) as service:
+            deadline = time.monotonic() + 15.0
+            while len(pipeline.seen) < 12 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            device = service.summary()["device"]
+        c, stream = service.summary()["counters"], camera.stream_counts
+        assert len(pipeline.seen) >= 12, (mode, c)
+        assert pipeline.seen == sorted(set(pipeline.seen)), mode
+        assert_counters_add_up(c)
+        assert stream["delivered"] == c["frames_captured"], (mode, stream, c)
+        # either way the pipeline gets recent frames, not every frame in turn
+        assert np.median(np.diff(pipeline.seen)) >= 3, (mode, pipeline.seen)
+        if mode == "continuous":
+            assert device["capture"] == "continuous"
+            assert c["frames_dropped_stale"] >= c["frames_captured"] // 2, c
+        else:
+            assert device["capture"] == "on_demand"
+            # one read per frame processed: at most the one in the mailbox at stop is left
+            assert c["frames_dropped_stale"] <= 1, c
+            assert c["frames_captured"] <= c["frames_processed"] + 1, c
+            assert stream["overrun"] >= c["frames_processed"], stream  # the skipped ones
+
+
+def test_a_streaming_camera_is_read_continuously_unless_on_demand_is_asked_for(zenoh_pair):
+    listener, _ = zenoh_pair
+    for mode, expected in (("auto", "continuous"), ("on_demand", "on_demand")):
+        cfg = make_cfg(listener, capture=mode)
+        camera = TickCamera(fps=200)
+        assert not camera.made_on_read
+        pipeline = StandInPipeline(delay_s=0.03)
+        with running(cfg, camera, pipeline) as service:
+            deadline = time.monotonic() + 10.0
+            while len(pipeline.seen) < 10 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert service.summary()["device"]["capture"] == expected
+        c = service.summary()["counters"]
+        assert len(pipeline.seen) >= 10 and camera.reads == c["frames_captured"], (mode, c)
+        if expected == "continuous":
+            assert c["frames_dropped_stale"] > c["frames_processed"], c
+        else:
+            assert c["frames_dropped_stale"] <= 1 and c["frames_captured"] <= c["frames_processed"] + 1, c
+
+
 def test_frames_older_than_max_age_are_dropped_never_published(zenoh_pair, plain_subscriber):
     listener, _ = zenoh_pair
     cfg = make_cfg(listener, max_frame_age_s=0.5)

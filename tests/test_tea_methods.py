@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from pipeline import pso
 from pipeline.clean import clean
 from pipeline.config import PipelineConfig
+from pipeline.geometry import line_residual_rms
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance
 from pipeline.metrics import angle_error_deg, line_distance
@@ -140,7 +141,9 @@ def test_every_method_is_registered_and_returns_a_down_pointing_unit_line():
         assert np.linalg.norm(line.direction) == pytest.approx(1.0)
         assert line.direction @ UP < 0, name  # D->C runs down the shoot
         assert line.point.shape == line.stem_point.shape == (3,)
-        assert line.residual_m >= 0
+        # the residual is the cloud's RMS distance to the line it reports
+        assert line.residual_m == pytest.approx(line_residual_rms(pts, line.point, line.direction), rel=1e-9)
+        assert 0 < line.residual_m < 0.02, name
 
 
 def test_unknown_method_and_bad_inputs_are_refused_with_a_reason():

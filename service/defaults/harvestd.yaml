@@ -36,6 +36,8 @@ service:
   camera_pose: driver         # a frame's pose: driver | fixed (arm_client.T_base_camera) |
                               # arm (arm state at capture x arm_client.T_tool_camera; eye-in-hand)
   camera_pose_max_gap_s: 0.3  # camera_pose arm: no arm state this close around a frame -> unposed
+  capture: auto               # continuous | on_demand (one read per frame the pipeline takes) |
+                              # auto (on_demand for the simulator in real time, else continuous)
 
 zenoh:
   mode: peer
