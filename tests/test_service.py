@@ -285,14 +285,15 @@ class FlakyCamera(RGBDCamera):
         return self.inner.read(timeout_s)
 
 
+@pytest.mark.parametrize("capture", ["continuous", "on_demand"])
 def test_a_camera_that_disconnects_is_reopened_with_backoff_and_frames_resume(
-    zenoh_pair, plain_subscriber
+    zenoh_pair, plain_subscriber, capture
 ):
     drivers.register("camera", "flaky", FlakyCamera)
     listener, _ = zenoh_pair
     section = {"name": CAM, "type": "flaky", "good_reads": 5, "refusals": 3, "seed": 1}
     section.update({"width": 424, "height": 240, "fps": 30.0})
-    cfg = make_cfg(listener, camera=section)
+    cfg = make_cfg(listener, camera=section, capture=capture)
     sub = plain_subscriber(listener.listen, f"harvestd/{ROBOT}/**")
     camera = drivers.create("camera", cfg.camera.params(), name=cfg.camera.name)
     pipeline = StandInPipeline()
