@@ -160,6 +160,8 @@ def test_demo_gets_targets_to_the_arm_client_and_prints_a_final_report(harvestd_
     out = proc.stdout
     assert "first targets after" in out
     assert "harvestd demo finished" in out
+    # the simulated camera is read once per frame the pipeline takes
+    assert "frames captured (on_demand)" in out
     live = [line for line in out.splitlines() if line.startswith("[")]
     assert len(live) >= 2 and "fps" in live[-1] and "arm accepted" in live[-1]
 
