@@ -462,7 +462,7 @@ def shoot_graph(
     sel = np.flatnonzero(keep)
     new = np.full(m, -1)
     new[sel] = np.arange(len(sel))
-    on = keep[rows] & keep[cols]  # an edge never joins two pieces, so one end would do
+    on = keep[rows]  # an edge never joins two pieces (a link joins two kept ones): one end tells
     graph = _csr(new[rows[on]], new[cols[on]], vals[on], len(sel))
     return kept[sel], graph, spacing, sizes[comp[sel]]
 

@@ -542,8 +542,7 @@ def _demo_report(
     return [
         f"harvestd demo finished after {elapsed:.1f} s",
         f"  camera:   {c['frames_captured']} frames captured ({s.get('device', {}).get('capture', '?')}), "
-        f"{c['frames_dropped_stale']} "
-        f"dropped (newer frame waiting), {c['frames_dropped_old']} too old, "
+        f"{c['frames_dropped_stale']} dropped (newer frame waiting), {c['frames_dropped_old']} too old, "
         f"{c['read_timeouts']} timeouts, {c['frames_rejected']} rejected, "
         f"{c['disconnects']} disconnects",
         f"  pipeline: {c['frames_processed']} frames processed, {c['pipeline_errors']} errors, "
