@@ -43,7 +43,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from pipeline import pso
-from pipeline.geometry import line_residual_rms, perpendicular_part, principal_axis
+from pipeline.geometry import knn, line_residual_rms, perpendicular_part, principal_axis
 
 #: part labels of a shoot's points (the simulator's ``Part`` values for the shoot)
 STEM, BUD, LEAF = 1, 2, 3
@@ -387,8 +387,7 @@ def shoot_graph(
     n = len(points)
     k = min(neighbors, n - 1)
     dk = min(density_k, k)
-    tree = cKDTree(points)
-    dist, nb = tree.query(points, k + 1)
+    dist, nb = knn(points, k + 1)
     dist, nb = dist[:, 1:], nb[:, 1:]
     spacing = _median(dist[:, dk - 1])
     if not spacing > 0:  # duplicated points: any positive scale will do
@@ -446,7 +445,8 @@ def shoot_graph(
     keep = in_main.copy()
     if len(frag):
         main_idx = np.flatnonzero(in_main)
-        gap, j = cKDTree(points[kept[main_idx]]).query(points[kept[frag]])
+        gap, j = knn(points[kept[main_idx]], 1, points[kept[frag]])
+        gap, j = gap[:, 0], j[:, 0]
         # the shortest gap of each fragment: sort by (fragment, gap), take each first
         order = np.lexsort((gap, comp[frag]))
         _, first = np.unique(comp[frag][order], return_index=True)

@@ -7,7 +7,7 @@ from drivers.types import Intrinsics, RGBDFrame
 from pipeline.clean import clean, statistical_outliers, voxel_down
 from pipeline.config import ColorSegmenterConfig, PipelineConfig
 from pipeline.core import Pipeline, down_in_camera
-from pipeline.geometry import line_residual_rms, principal_axis
+from pipeline.geometry import knn, line_residual_rms, principal_axis
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance
 from pipeline.segment import ColorSegmenter
@@ -90,6 +90,26 @@ def test_principal_axis_of_a_noisy_cylinder_is_its_axis():
     assert abs(abs(axes[:, 0] @ axis) - 1) < 1e-4
     assert var[0] > 10 * var[1]
     assert line_residual_rms(pts, c, axes[:, 0]) == pytest.approx(0.002, rel=0.1)
+
+
+def test_knn_finds_the_exact_nearest_neighbours_a_brute_force_search_finds():
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(-0.02, 0.02, (600, 3))
+    d_all = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+    truth = np.argsort(d_all, axis=1, kind="stable")[:, :9]  # random points: no ties
+    dist, idx = knn(pts, 9)
+    np.testing.assert_array_equal(idx, truth)
+    np.testing.assert_allclose(dist, np.take_along_axis(d_all, truth, axis=1), rtol=0, atol=1e-15)
+    assert np.all(idx[:, 0] == np.arange(600)) and np.all(dist[:, 0] == 0.0)  # each its own first
+    q = rng.uniform(-0.02, 0.02, (5, 3))
+    dq, iq = knn(pts, 1, q)
+    brute = np.linalg.norm(q[:, None, :] - pts[None, :, :], axis=2)
+    np.testing.assert_array_equal(iq[:, 0], brute.argmin(axis=1))
+    np.testing.assert_allclose(dq[:, 0], brute.min(axis=1), rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="knn"):
+        knn(pts[:3], 4)
+    with pytest.raises(ValueError, match="knn"):
+        knn(pts[:, :2], 1)
 
 
 def test_tool_rotation_points_z_along_approach_and_x_along_the_organ():
