@@ -480,10 +480,12 @@ def _median(x: np.ndarray) -> float:
 
 def _csr(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, m: int) -> csr_matrix:
     """An ``(m, m)`` CSR matrix from edge lists without duplicates (built directly:
-    scipy's COO route sums duplicates and costs more than the search for them)."""
-    # a stable sort of 16-bit keys is a radix sort in numpy: 5-7x faster than of int64
-    key = rows.astype(np.int16) if m <= np.iinfo(np.int16).max else rows
-    order = np.argsort(key, kind="stable")
+    scipy's COO route sums duplicates and costs more than the search for them), the
+    edges of a row in their order in the lists."""
+    # the graph's edge list is a sorted k-NN list and a short tail of reverse edges:
+    # numpy's stable sort of int64 (a timsort) is fastest on it (a radix sort of 16-bit
+    # keys, or sorting the tail alone and merging, cost 1.3-1.8x more)
+    order = np.argsort(rows, kind="stable")
     indptr = np.zeros(m + 1, dtype=np.int32)
     np.cumsum(np.bincount(rows, minlength=m), out=indptr[1:])
     return csr_matrix((vals[order], cols[order].astype(np.int32), indptr), shape=(m, m))
@@ -554,14 +556,22 @@ def _grow_stem(
     if cluster_m > 0 and min_cluster > 1:  # groups of candidates chained within cluster_m
         d = np.linalg.norm(nodes[pairs[:, 0]] - nodes[pairs[:, 1]], axis=1)
         close = pairs[(d <= cluster_m) & (pairs[:, 0] > 0)]
-        near = csr_matrix((np.ones(len(close)), (close[:, 0], close[:, 1])), shape=(m, m))
-        _, comp = connected_components(near, directed=False)
+        comp = _pieces(close, m)
         kept = np.bincount(comp)[comp] >= min_cluster
         kept[0] = True
         pairs = pairs[kept[pairs[:, 0]] & kept[pairs[:, 1]]]
-    graph = csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
-    _, comp = connected_components(graph, directed=False)
+    comp = _pieces(pairs, m)
     return nodes[comp == comp[0]]
+
+
+def _pieces(pairs: np.ndarray, m: int) -> np.ndarray:
+    """``(m,)`` labels of the connected pieces of ``m`` nodes joined by ``pairs``
+    ``(P, 2)``: the strong components of the symmetric graph, built directly (scipy's
+    COO route with ``directed=False`` costs 3-4x more on these small graphs)."""
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    graph = _csr(rows, cols, np.ones(len(rows)), m)
+    return connected_components(graph, directed=True, connection="strong")[1]
 
 
 def _trace_stem(

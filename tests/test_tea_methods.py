@@ -348,6 +348,35 @@ def test_the_graph_keeps_a_thin_stem_as_a_line_of_points_and_drops_strays():
     assert np.linalg.norm(pts[used][np.argmin(pts[used][:, 2])] - stem[-1]) < 0.0015
 
 
+def test_the_shoot_graph_is_the_symmetric_neighbour_graph_a_plain_construction_gives():
+    """On a dense connected cloud every point is a node, and the graph is the k-NN
+    graph made symmetric, edges no longer than ``edge_factor`` spacings, weighted by
+    length: built here with scipy's k-d tree and its COO route, independently of the
+    mutual-pair test and the direct CSR of :func:`shoot_graph`."""
+    from scipy.sparse import coo_matrix
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(21)
+    gx, gy = np.meshgrid(np.arange(0, 0.03, 0.001), np.arange(0, 0.02, 0.001))
+    pts = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1) + rng.normal(0, 2e-4, (gx.size, 3))
+    used, graph, spacing, piece = shoot_graph(pts, neighbors=8, edge_factor=3.0)
+    assert len(used) == len(pts) and np.array_equal(np.sort(used), np.arange(len(pts)))
+    assert np.all(piece == len(pts))
+    dist, nb = cKDTree(pts).query(pts, 9)
+    assert spacing == pytest.approx(np.median(dist[:, 4]), rel=1e-12)
+    keep = dist[:, 1:] <= 3.0 * spacing
+    i = np.repeat(np.arange(len(pts)), 8)[keep.ravel()]
+    j = nb[:, 1:][keep]
+    w = dist[:, 1:][keep]
+    ref = coo_matrix((w, (i, j)), shape=(len(pts),) * 2).tocsr()
+    ref = ref.maximum(ref.T)  # an edge either way, its length once
+    order = np.argsort(used)  # graph nodes back to point order
+    got = graph[order][:, order]
+    assert got.nnz == ref.nnz
+    assert abs(got - ref).max() < 1e-15
+    assert abs(graph - graph.T).max() == 0.0  # symmetric to the bit
+
+
 def test_harvestd_finds_the_leaf_apex_past_a_gap_in_the_blade():
     """A wide blade seen in two pieces (a band across it at 60-70 % of its length
     hidden, as by an occluding stalk): the tip piece joins the graph by its shortest
