@@ -659,6 +659,59 @@ def _neck(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float, bin_m: floa
     return int(on_path[np.argmin(np.abs(g_c[on_path] - mid))])
 
 
+def _rod_end(
+    q: np.ndarray,
+    h: np.ndarray,
+    g_c: np.ndarray,
+    g_1: np.ndarray,
+    t1: int,
+    s: int,
+    c: np.ndarray,
+    stem_length_m: float,
+    spacing: float,
+    off_m: float,
+    tube_m: float,
+    rise_m: float,
+    fit: tuple[float, float] = (0.4, 0.8),
+) -> int | None:
+    """The node where the stem's rod ends, when C (``c``, from the lowest node ``s``)
+    lies beside it: the lowest node is then not the stem's foot but a patch level with
+    it (on the simulated D405, flying pixels along the lower stem's silhouette that took
+    the canopy's depth: they land on the canopy round the foot, under the leaning stem).
+
+    The stem's line is the principal axis of the nodes along the path C->``T1`` (within
+    3 spacings of it) between ``fit[0]`` and ``fit[1]`` of the stem's length from C. If
+    C is more than ``off_m`` from that line, the rod's end is the lowest node along the
+    path below ``fit[0]`` within ``tube_m`` of it — if it is at most ``rise_m`` above
+    the lowest node (a stem bent away from the line ends higher up the path, and is
+    left as it is). Returns that node, or None."""
+    band = (g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - g_c[t1] <= 3.0 * spacing)
+    on_line = band & (g_c >= fit[0] * stem_length_m) & (g_c <= fit[1] * stem_length_m)
+    if np.count_nonzero(on_line) < 4:
+        return None
+    pts = q[on_line]
+    c0 = pts.mean(axis=0)
+    v = pts - c0
+    m = v.T @ v
+    d = pts[np.argmin(g_c[on_line])] - pts[np.argmax(g_c[on_line])]  # the chord, then
+    for _ in range(4):  # power iteration: the principal axis of an elongated rod
+        d = m @ d
+        d = d / max(float(np.sqrt(d @ d)), 1e-300)
+
+    def off(p: np.ndarray) -> np.ndarray:
+        v = p - c0
+        return np.sqrt(np.maximum(np.einsum("...j,...j->...", v, v) - (v @ d) ** 2, 0.0))
+
+    if off(c) <= off_m:
+        return None
+    below = np.flatnonzero(band & (g_c < fit[0] * stem_length_m))
+    below = below[off(q[below]) <= tube_m]
+    if not len(below):
+        return None
+    e = int(below[np.argmin(h[below])])
+    return e if h[e] - h[s] <= rise_m else None
+
+
 def fit_harvestd(
     points: np.ndarray,
     up: np.ndarray,
@@ -695,6 +748,9 @@ def fit_harvestd(
     trace_wide_n: int = 10,
     trace_min_m: float = 0.008,
     trace_max_steps: int = 15,
+    rod_off_m: float = 0.004,
+    rod_tube_m: float = 0.002,
+    rod_rise_m: float = 0.003,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -717,6 +773,16 @@ def fit_harvestd(
     4. Each keypoint is the mean of the nodes near its extreme node (C: within
        ``c_radius_m`` along the graph; an apex: within ``apex_radius_m``), which
        takes out the surface noise and the radius of the stem at its foot.
+    4b. Rod's end (not after the hanging-leaf test of 10 has fired; with at least 8 mm
+       of stem): when C lies more than ``rod_off_m`` from the stem's line (the nodes
+       along the path to ``T1`` between 40 and 80 % of the stem's length from C), the
+       lowest node was a patch beside the foot, level with it — on the simulated D405,
+       flying pixels along the leaning stem's silhouette that took the canopy's depth
+       behind it. C moves to the lowest path node below that within ``rod_tube_m`` of
+       the line, if it is at most ``rod_rise_m`` above the lowest node (a stem bent
+       off the line ends higher up the path and is left alone); the stem's length loses
+       the geodesic distance moved (``info["rod_end_moved_m"]``: the distance moved).
+       ``rod_off_m=0`` turns it off.
     5. With ``parts`` (``(N,)``, 1 stem, 2 bud, 3 leaf): C is the lowest *stem* node
        when there are at least ``min_stem_points`` (a drooping leaf apex can be lower
        than the stem's foot). Fewer stem nodes but at least ``min_bud_points`` bud
@@ -788,6 +854,8 @@ def fit_harvestd(
             trace_min_m, trace_max_steps: the stem traced through the surroundings (6b;
             ``trace_wide_n`` points within ``trace_wide_r_m`` beside the tip, not above
             it, are the surface it stops on).
+        rod_off_m, rod_tube_m, rod_rise_m: the rod's end (4b); ``rod_off_m=0`` turns it
+            off.
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -851,13 +919,23 @@ def fit_harvestd(
             info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
         apex1, apex2 = a_leaf, apex1
         info["stem_surface"] = True
+    c_node = s
+    if rod_off_m > 0 and not info.get("stem_surface") and info["stem_length_m"] >= 0.008:
+        e = _rod_end(
+            q, h, g_c, g_1, t1, s, stem, info["stem_length_m"], spacing, rod_off_m, rod_tube_m, rod_rise_m
+        )
+        if e is not None:  # C was a patch beside the stem's foot: the rod's end is C
+            c_node = e
+            stem = q[np.linalg.norm(q - q[e], axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
+            info["rod_end_moved_m"] = float(np.linalg.norm(q[e] - q[s]))
+            info["stem_length_m"] = float(max(info["stem_length_m"] - g_c[e], 0.0))
     # before the labels' rule, stem_hidden can only come from the hanging-leaf branch
     around = None if canopy is None or not len(canopy) else np.asarray(canopy, dtype=np.float64)
     if stem_grow_m > 0 and not info.get("stem_surface"):
         grown = _grow_stem(
             pts,
             used,
-            q[s],
+            q[c_node],
             stem - (apex1 + apex2) / 2,
             u,
             stem_grow_m,
@@ -868,7 +946,7 @@ def fit_harvestd(
         if grown is not None and len(grown) >= stem_grow_min:
             low = grown[np.argmin(grown @ u)]
             stem = grown[np.linalg.norm(grown - low, axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
-            info["stem_grown_m"] = float(np.linalg.norm(q[s] - low))
+            info["stem_grown_m"] = float(np.linalg.norm(q[c_node] - low))
             info["stem_length_m"] += info["stem_grown_m"]  # seen stem, though sparse
     if (
         trace_max_stem_m > 0

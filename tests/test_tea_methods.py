@@ -377,6 +377,46 @@ def test_the_shoot_graph_is_the_symmetric_neighbour_graph_a_plain_construction_g
     assert abs(graph - graph.T).max() == 0.0  # symmetric to the bit
 
 
+def test_harvestd_takes_the_rods_end_not_a_patch_beside_the_foot():
+    """Flying pixels along a leaning stem's silhouette that took the canopy's depth land
+    on the canopy just under it: a small patch level with the foot and 6 mm beside it,
+    lower than the foot by a millimetre. The lowest node is then in the patch; harvestd
+    sees that it lies off the stem's line and takes the rod's end. Without the patch, or
+    with the stem's foot itself bent off the line (it ends higher up the path than the
+    rise allowed), C stays the lowest node."""
+    rng = np.random.default_rng(8)
+    tilt, azimuth = 20.0, 30.0
+    pts, _, A, B, C = shoot(rng, tilt_deg=tilt, azimuth_deg=azimuth, splay_deg=50.0)
+    lean = tilted(90.0, azimuth)  # horizontal, the way the stem leans
+    side = np.cross(UP, lean)
+    r = 0.002 * np.sqrt(rng.uniform(0, 1, 14))
+    a = rng.uniform(0, 2 * np.pi, 14)
+    patch = C + 0.006 * lean + np.outer(r * np.cos(a), lean) + np.outer(r * np.sin(a), side)
+    patch[:, 2] = C[2] - rng.uniform(0.001, 0.0015, 14)
+    cloud = np.concatenate([pts, patch])
+    D, d = pose_line_truth(A, B, C)
+    plain = estimate("harvestd", cloud, UP, rod_off_m=0.0)
+    line = estimate("harvestd", cloud, UP)
+    assert np.linalg.norm(plain.stem_point - C) > 0.004  # C in the patch
+    assert np.linalg.norm(line.stem_point - C) < 0.0025, line.stem_point - C  # as on the plain shoot
+    assert line.info["rod_end_moved_m"] > 0.004
+    assert angle_error_deg(line.direction, d) < angle_error_deg(plain.direction, d) - 2.0
+    # no patch: C is the foot already and is left alone
+    alone, off = estimate("harvestd", pts, UP), estimate("harvestd", pts, UP, rod_off_m=0.0)
+    assert "rod_end_moved_m" not in alone.info
+    np.testing.assert_array_equal(alone.stem_point, off.stem_point)
+    # the foot bent 8 mm off the line over its lowest 12 mm: the rod within the tube
+    # ends 6 mm up the path, more than the 3 mm rise allowed, so the bent foot stays C
+    # (a gentler bend, back within the tube 3 mm or less above the foot, is taken in)
+    h = (pts - C) @ UP
+    low = h < 0.012
+    bent = pts.copy()
+    bent[low] += np.outer(0.008 * ((0.012 - h[low]) / 0.012) ** 2, side)
+    kept, off = estimate("harvestd", bent, UP), estimate("harvestd", bent, UP, rod_off_m=0.0)
+    assert "rod_end_moved_m" not in kept.info
+    np.testing.assert_array_equal(kept.stem_point, off.stem_point)
+
+
 def test_harvestd_finds_the_leaf_apex_past_a_gap_in_the_blade():
     """A wide blade seen in two pieces (a band across it at 60-70 % of its length
     hidden, as by an occluding stalk): the tip piece joins the graph by its shortest
