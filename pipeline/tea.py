@@ -493,7 +493,7 @@ def _csr(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, m: int) -> csr_ma
 
 def _apices(
     graph: csr_matrix, s: int, q: np.ndarray, straightness: float = 0.5
-) -> tuple[np.ndarray, int, np.ndarray, int, np.ndarray]:
+) -> tuple[np.ndarray, int, np.ndarray, int, np.ndarray, np.ndarray]:
     """From node ``s`` (C): ``(g_C, T1, g_1, T2, branch)``, the geodesic distances
     ``(M,)`` from C and from the first apex ``T1``, the second apex ``T2``, and the
     branch excess ``g_C + g_1 - g_C(T1)`` ``(M,)`` (see :func:`fit_harvestd`);
@@ -518,7 +518,7 @@ def _apices(
         score = np.where(ok, r_c + r_1 - r_c[t1], -1.0)
     else:
         score = branch
-    return g_c, t1, g_1, int(np.argmax(score)), branch
+    return g_c, t1, g_1, int(np.argmax(score)), branch, score
 
 
 def _grow_stem(
@@ -659,6 +659,42 @@ def _neck(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float, bin_m: floa
     return int(on_path[np.argmin(np.abs(g_c[on_path] - mid))])
 
 
+def _second_apex(
+    q: np.ndarray,
+    h: np.ndarray,
+    g_c: np.ndarray,
+    g_1: np.ndarray,
+    t1: int,
+    t2: int,
+    branch: np.ndarray,
+    score: np.ndarray,
+    spacing: float,
+    sink_m: float,
+    short_m: float,
+    min_branch_m: float,
+) -> int:
+    """``T2``, or a better second apex when ``T2`` hangs: a branch shorter than
+    ``short_m`` whose end lies more than ``sink_m`` below the point where it leaves the
+    path C->``T1`` is a blob beside the stem (a patch of flying pixels, a bit of leaf
+    seen past an occluder), not the bud's or the leaf's apex, which stand up from where
+    they part (or, a leaf splayed flat or drooping, is longer). The second apex is then
+    the best-scoring node that neither hangs so nor makes a branch shorter than
+    ``2 * min_branch_m``; if there is none, ``T2``."""
+    if branch[t2] >= 2.0 * short_m:
+        return t2
+    band = np.flatnonzero((g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - g_c[t1] <= 3.0 * spacing))
+    if len(band) < 2:
+        return t2
+    o = np.argsort(g_c[band])
+    # each node's path leaves C->T1 at this geodesic distance from C (clipped to the path)
+    part = np.clip((g_c + g_c[t1] - g_1) / 2.0, 0.0, g_c[t1])
+    rise = h - np.interp(part, g_c[band][o], h[band][o])
+    ok = (rise >= -sink_m) & (branch >= 2.0 * min_branch_m)
+    if rise[t2] >= -sink_m or not ok.any():
+        return t2
+    return int(np.argmax(np.where(ok, score, -np.inf)))
+
+
 def _rod_end(
     q: np.ndarray,
     h: np.ndarray,
@@ -751,6 +787,8 @@ def fit_harvestd(
     rod_off_m: float = 0.004,
     rod_tube_m: float = 0.002,
     rod_rise_m: float = 0.003,
+    apex_short_m: float = 0.015,
+    apex_sink_m: float = 0.001,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -773,6 +811,12 @@ def fit_harvestd(
     4. Each keypoint is the mean of the nodes near its extreme node (C: within
        ``c_radius_m`` along the graph; an apex: within ``apex_radius_m``), which
        takes out the surface noise and the radius of the stem at its foot.
+    3b. A second apex that hangs (not after the hanging-leaf test of 10 has fired):
+       when ``T2`` ends a branch shorter than ``apex_short_m`` and lies more than
+       ``apex_sink_m`` below the point where its branch leaves the path C->``T1``, it
+       is a blob beside the stem, not an apex (:func:`_second_apex`); ``T2`` becomes
+       the best-scoring node that does not hang (``info["second_apex_moved_m"]``).
+       ``apex_short_m=0`` turns it off.
     4b. Rod's end (not after the hanging-leaf test of 10 has fired; with at least 8 mm
        of stem): when C lies more than ``rod_off_m`` from the stem's line (the nodes
        along the path to ``T1`` between 40 and 80 % of the stem's length from C), the
@@ -856,6 +900,8 @@ def fit_harvestd(
             it, are the surface it stops on).
         rod_off_m, rod_tube_m, rod_rise_m: the rod's end (4b); ``rod_off_m=0`` turns it
             off.
+        apex_short_m, apex_sink_m: a second apex that hangs (3b); ``apex_short_m=0``
+            turns it off.
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -882,7 +928,7 @@ def fit_harvestd(
         "stem_hidden": False,
         "one_apex": False,
     }
-    g_c, t1, g_1, t2, branch = _apices(graph, s, q, apex_straightness)
+    g_c, t1, g_1, t2, branch, score = _apices(graph, s, q, apex_straightness)
     # where the paths C->T1 and C->T2 part: the top of the stem, the bottom of bud and leaf
     info["stem_length_m"] = float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
     if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
@@ -919,6 +965,15 @@ def fit_harvestd(
             info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
         apex1, apex2 = a_leaf, apex1
         info["stem_surface"] = True
+    if apex_short_m > 0 and not info.get("stem_surface"):
+        t2n = _second_apex(
+            q, h, g_c, g_1, t1, t2, branch, score, spacing, apex_sink_m, apex_short_m, min_branch_m
+        )
+        if t2n != t2:  # T2 was a short branch hanging below where it leaves the path: not an apex
+            info["second_apex_moved_m"] = float(np.linalg.norm(q[t2n] - q[t2]))
+            t2 = t2n
+            info["stem_length_m"] = float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
+            apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= max(apex_radius_m, 1e-9)].mean(axis=0)
     c_node = s
     if rod_off_m > 0 and not info.get("stem_surface") and info["stem_length_m"] >= 0.008:
         e = _rod_end(

@@ -417,6 +417,40 @@ def test_harvestd_takes_the_rods_end_not_a_patch_beside_the_foot():
     np.testing.assert_array_equal(kept.stem_point, off.stem_point)
 
 
+def test_harvestd_does_not_take_a_blob_hanging_beside_the_stem_for_the_bud():
+    """A short bud (12 mm), a leaf close to it (25 deg), and a blob of 16 points joined
+    to the stem half-way up by a thin bridge, 9 mm out and 4 mm below where it joins:
+    by reach the blob's end beats the bud's apex as the second branch. It hangs below
+    where it leaves the path to the leaf's apex, on a branch shorter than 15 mm, so
+    harvestd takes the next best node that does not hang: the bud's apex. Shoots
+    without a blob, and a leaf drooping below its base (a long branch), keep theirs."""
+    lateral = tilted(90.0, 120.0)
+    side = np.cross(UP, lateral)
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        pts, _, A, B, C = shoot(rng, tilt_deg=10.0, azimuth_deg=30.0, splay_deg=25.0, bud_m=0.012)
+        joint = C + 0.012 * tilted(10.0, 30.0)
+        centre = joint + 0.009 * lateral - np.array([0.0, 0.0, 0.004])
+        r, a = 0.0015 * np.sqrt(rng.uniform(0, 1, 16)), rng.uniform(0, 2 * np.pi, 16)
+        blob = centre + np.outer(r * np.cos(a), side) + np.outer(r * np.sin(a), np.cross(side, UP))
+        bridge = joint + np.outer(np.linspace(0, 1, 8)[1:-1], centre - joint)
+        cloud = np.concatenate([pts, bridge, blob + rng.normal(0, 1e-4, blob.shape)])
+        _, d = pose_line_truth(A, B, C)
+        plain = estimate("harvestd", cloud, UP, apex_short_m=0.0)
+        line = estimate("harvestd", cloud, UP)
+        assert min(np.linalg.norm(plain.keypoints[:2] - B, axis=1)) > 0.015  # the blob, not the bud
+        assert min(np.linalg.norm(line.keypoints[:2] - B, axis=1)) < 0.004, seed
+        assert line.info["second_apex_moved_m"] > 0.015
+        assert angle_error_deg(line.direction, d) < 1.5 < angle_error_deg(plain.direction, d)
+        alone = estimate("harvestd", pts, UP)
+        assert "second_apex_moved_m" not in alone.info
+    for seed in range(3):  # a leaf drooping 10 deg below the horizontal: its apex stays
+        pts, _, A, B, C = shoot(np.random.default_rng(seed), tilt_deg=10.0, splay_deg=100.0)
+        line = estimate("harvestd", pts, UP)
+        assert "second_apex_moved_m" not in line.info
+        assert min(np.linalg.norm(line.keypoints[:2] - A, axis=1)) < 0.004
+
+
 def test_harvestd_finds_the_leaf_apex_past_a_gap_in_the_blade():
     """A wide blade seen in two pieces (a band across it at 60-70 % of its length
     hidden, as by an occluding stalk): the tip piece joins the graph by its shortest
