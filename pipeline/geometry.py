@@ -28,8 +28,9 @@ def line_residual_rms(points: np.ndarray, point: np.ndarray, direction: np.ndarr
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
     r = np.asarray(points, dtype=np.float64) - point
-    perp = r - np.outer(r @ d, d)
-    return float(np.sqrt(np.mean(np.sum(perp * perp, axis=1))))
+    t = r @ d
+    perp2 = np.einsum("ij,ij->i", r, r) - t * t  # Pythagoras: no (N, 3) perpendicular array
+    return float(np.sqrt(np.maximum(perp2, 0.0).mean()))
 
 
 def perpendicular_part(v: np.ndarray, axis: np.ndarray) -> np.ndarray:
