@@ -717,10 +717,11 @@ def _rod_end(
 
     The stem's line is the principal axis of the nodes along the path C->``T1`` (within
     3 spacings of it) between ``fit[0]`` and ``fit[1]`` of the stem's length from C. If
-    C is more than ``off_m`` from that line, the rod's end is the lowest node along the
-    path below ``fit[0]`` within ``tube_m`` of it — if it is at most ``rise_m`` above
-    the lowest node (a stem bent away from the line ends higher up the path, and is
-    left as it is). Returns that node, or None."""
+    C is more than ``off_m`` from that line, the rod's end is the lowest node below
+    that stretch within ``tube_m`` of the line (on the path or not: the path from a
+    patch beside the foot may join the stem above the foot) — if it is at most
+    ``rise_m`` above the lowest node (a stem bent away from the line leaves the tube
+    higher up, and is left as it is). Returns that node, or None."""
     band = (g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - g_c[t1] <= 3.0 * spacing)
     on_line = band & (g_c >= fit[0] * stem_length_m) & (g_c <= fit[1] * stem_length_m)
     if np.count_nonzero(on_line) < 4:
@@ -740,7 +741,7 @@ def _rod_end(
 
     if off(c) <= off_m:
         return None
-    below = np.flatnonzero(band & (g_c < fit[0] * stem_length_m))
+    below = np.flatnonzero((g_c >= 0) & (h < h[on_line].min()))  # any node, on the path or not
     below = below[off(q[below]) <= tube_m]
     if not len(below):
         return None
@@ -787,6 +788,7 @@ def fit_harvestd(
     rod_off_m: float = 0.004,
     rod_tube_m: float = 0.002,
     rod_rise_m: float = 0.003,
+    rod_min_stem_m: float = 0.012,
     apex_short_m: float = 0.015,
     apex_sink_m: float = 0.001,
 ) -> PoseLine:
@@ -817,16 +819,16 @@ def fit_harvestd(
        is a blob beside the stem, not an apex (:func:`_second_apex`); ``T2`` becomes
        the best-scoring node that does not hang (``info["second_apex_moved_m"]``).
        ``apex_short_m=0`` turns it off.
-    4b. Rod's end (not after the hanging-leaf test of 10 has fired; with at least 8 mm
-       of stem): when C lies more than ``rod_off_m`` from the stem's line (the nodes
-       along the path to ``T1`` between 40 and 80 % of the stem's length from C), the
-       lowest node was a patch beside the foot, level with it — on the simulated D405,
-       flying pixels along the leaning stem's silhouette that took the canopy's depth
-       behind it. C moves to the lowest path node below that within ``rod_tube_m`` of
-       the line, if it is at most ``rod_rise_m`` above the lowest node (a stem bent
-       off the line ends higher up the path and is left alone); the stem's length loses
-       the geodesic distance moved (``info["rod_end_moved_m"]``: the distance moved).
-       ``rod_off_m=0`` turns it off.
+    4b. Rod's end (not after the hanging-leaf test of 10 has fired; with at least
+       ``rod_min_stem_m`` of stem): when C lies more than ``rod_off_m`` from the stem's
+       line (the nodes along the path to ``T1`` between 40 and 80 % of the stem's
+       length from C), the lowest node was a patch beside the foot, level with it — on
+       the simulated D405, flying pixels along the leaning stem's silhouette that took
+       the canopy's depth behind it. C moves to the lowest node below that stretch
+       within ``rod_tube_m`` of the line, if it is at most ``rod_rise_m`` above the
+       lowest node (a stem bent off the line leaves the tube higher up and is left
+       alone); the stem's length is then measured from there (``info["rod_end_moved_m"]``:
+       the distance moved). ``rod_off_m=0`` turns it off.
     5. With ``parts`` (``(N,)``, 1 stem, 2 bud, 3 leaf): C is the lowest *stem* node
        when there are at least ``min_stem_points`` (a drooping leaf apex can be lower
        than the stem's foot). Fewer stem nodes but at least ``min_bud_points`` bud
@@ -898,8 +900,8 @@ def fit_harvestd(
             trace_min_m, trace_max_steps: the stem traced through the surroundings (6b;
             ``trace_wide_n`` points within ``trace_wide_r_m`` beside the tip, not above
             it, are the surface it stops on).
-        rod_off_m, rod_tube_m, rod_rise_m: the rod's end (4b); ``rod_off_m=0`` turns it
-            off.
+        rod_off_m, rod_tube_m, rod_rise_m, rod_min_stem_m: the rod's end (4b);
+            ``rod_off_m=0`` turns it off.
         apex_short_m, apex_sink_m: a second apex that hangs (3b); ``apex_short_m=0``
             turns it off.
     """
@@ -975,7 +977,7 @@ def fit_harvestd(
             info["stem_length_m"] = float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
             apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= max(apex_radius_m, 1e-9)].mean(axis=0)
     c_node = s
-    if rod_off_m > 0 and not info.get("stem_surface") and info["stem_length_m"] >= 0.008:
+    if rod_off_m > 0 and not info.get("stem_surface") and info["stem_length_m"] >= rod_min_stem_m:
         e = _rod_end(
             q, h, g_c, g_1, t1, s, stem, info["stem_length_m"], spacing, rod_off_m, rod_tube_m, rod_rise_m
         )
@@ -983,7 +985,13 @@ def fit_harvestd(
             c_node = e
             stem = q[np.linalg.norm(q - q[e], axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
             info["rod_end_moved_m"] = float(np.linalg.norm(q[e] - q[s]))
-            info["stem_length_m"] = float(max(info["stem_length_m"] - g_c[e], 0.0))
+            # the stem from the rod's end to where bud and leaf part: along the path, or
+            # straight (a lower bound) when the end is off the path from the old C
+            on_path = np.flatnonzero((g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - g_c[t1] <= 3.0 * spacing))
+            p = on_path[np.argmin(np.abs(g_c[on_path] - info["stem_length_m"]))]
+            info["stem_length_m"] = float(
+                max(info["stem_length_m"] - g_c[e], np.linalg.norm(q[p] - q[e]), 0.0)
+            )
     # before the labels' rule, stem_hidden can only come from the hanging-leaf branch
     around = None if canopy is None or not len(canopy) else np.asarray(canopy, dtype=np.float64)
     if stem_grow_m > 0 and not info.get("stem_surface"):
