@@ -20,7 +20,10 @@ the line-to-line distance (Eq. 19), as max / mean / median / MAD with a bootstra
 interval of the mean ("undir" is the mean undirected angle, which forgives a line
 pointing up the shoot); a shoot's time is the fastest of ``--repeat`` runs (the CPU is
 shared: the minimum drops the time slices lost to other processes), then the median
-and 95th percentile over shoots. The last block checks the 3-view targets.
+and 95th percentile over shoots. A fixed reference workload is timed before and after
+(:func:`reference_ms`): the VM's speed drifts by 1.5-2x within a day, and times in
+references compare across runs. The last block checks the 3-view targets, accuracy
+and per-shoot time.
 Scenes 0-17 were used to choose harvestd's defaults and 31-32 are in the tests; the
 default seeds are neither.
 """
@@ -58,7 +61,38 @@ READINGS = (
 )
 AZIMUTHS_DEG = (0.0, 40.0, -40.0, 80.0, -80.0)
 #: the 3-view targets of the tea pose issue
-TARGETS = {"mean_deg": 3.0, "max_deg": 7.5, "mean_mm": 2.5, "vs_pso_wls": 0.8}
+TARGETS = {
+    "mean_deg": 3.0,
+    "max_deg": 7.5,
+    "mean_mm": 2.5,
+    "vs_pso_wls": 0.8,
+    "pso_wls_ms": 20.0,
+    "harvestd_ms": 5.0,
+}
+
+
+def reference_ms(repeat: int = 20) -> float:
+    """This machine's speed at the moment, in ms: the fastest of ``repeat`` runs of a
+    fixed workload of the same kind as harvestd's (scipy's k-d tree, 9 neighbours of
+    each of 1,000 points on a curved sheet, then a Dijkstra run on their graph). The
+    VMs this project runs on change speed by 1.5-2x within a day; per-shoot times
+    divided by this compare across runs, where the milliseconds alone do not."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(7)
+    uv = rng.uniform(0.0, 0.03, (1000, 2))
+    pts = np.column_stack([uv, 5.0 * (uv[:, 0] - 0.015) ** 2]) + rng.normal(0, 1e-4, (1000, 3))
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        dist, nb = cKDTree(pts).query(pts, 9)
+        rows = np.repeat(np.arange(len(pts)), 8)
+        graph = csr_matrix((dist[:, 1:].ravel(), (rows, nb[:, 1:].ravel())), shape=(len(pts), len(pts)))
+        dijkstra(graph, directed=False, indices=0)
+        best = min(best, time.perf_counter() - t0)
+    return 1e3 * best
 
 
 @dataclass
@@ -222,6 +256,12 @@ def check_targets(report: dict) -> dict[str, bool]:
         f"harvestd mean angle <= {TARGETS['vs_pso_wls']} x pso-wls's": h["angle_deg"]["mean"]
         <= TARGETS["vs_pso_wls"] * p["angle_deg"]["mean"],
     }
+    checks[f"pso-wls per shoot <= {TARGETS['pso_wls_ms']:g} ms (median)"] = (
+        p["time_ms"]["median"] <= TARGETS["pso_wls_ms"]
+    )
+    checks[f"harvestd per shoot <= {TARGETS['harvestd_ms']:g} ms (median)"] = (
+        h["time_ms"]["median"] <= TARGETS["harvestd_ms"]
+    )
     for name, ok in checks.items():
         print(f"  {'PASS' if ok else 'FAIL'}  {name}")
     for label in ("harvestd", "harvestd +parts"):
@@ -260,6 +300,7 @@ def main(argv: list[str] | None = None) -> None:
         f"clouds built in {time.perf_counter() - t0:.1f} s; cpus {os.cpu_count()}, "
         f"load {os.getloadavg()[0]:.2f}"
     )
+    ref0 = reference_ms()
     report = {"seeds": seeds, "views": args.views}
     for key, title, clouds in (
         ("single_view", "single view (view 0, camera frame)", single),
@@ -269,6 +310,15 @@ def main(argv: list[str] | None = None) -> None:
         report[key] = table(title, results, np.array([len(s.points) for s in clouds]))
         if args.worst:
             worst(title, clouds, results, args.worst)
+    ref1 = reference_ms()
+    h_ms = report["multi_view"]["harvestd"]["time_ms"]["median"]
+    p_ms = report["multi_view"]["pso-wls"]["time_ms"]["median"]
+    report["reference_ms"] = [ref0, ref1]
+    print(
+        f"\nmachine reference (a fixed k-NN + Dijkstra on 1,000 points): {ref0:.2f} ms before, "
+        f"{ref1:.2f} ms after; {args.views} views per shoot in references: harvestd "
+        f"{h_ms / ref0:.2f}-{h_ms / ref1:.2f}, pso-wls {p_ms / ref0:.2f}-{p_ms / ref1:.2f}"
+    )
     print(f"\ntargets ({args.views} views):")
     report["targets"] = check_targets(report["multi_view"])
     if args.json:
