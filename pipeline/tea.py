@@ -388,7 +388,7 @@ def shoot_graph(
     k = min(neighbors, n - 1)
     dk = min(density_k, k)
     dist, nb = knn(points, k + 1)
-    dist, nb = dist[:, 1:], nb[:, 1:]
+    dist, nb = np.ascontiguousarray(dist[:, 1:]), np.ascontiguousarray(nb[:, 1:])
     spacing = _median(dist[:, dk - 1])
     if not spacing > 0:  # duplicated points: any positive scale will do
         spacing = float(dist[dist > 0].min()) if np.any(dist > 0) else 1e-3
@@ -414,19 +414,22 @@ def shoot_graph(
     kept = np.flatnonzero(dense)
     node[kept] = np.arange(len(kept))
     ok = dense[:, None] & dense[nb] & (dist <= edge_factor * spacing)
-    src = np.broadcast_to(np.arange(n)[:, None], nb.shape)[ok]
-    dst = nb[ok]
+    flat = np.flatnonzero(ok)
+    src = flat // k
+    dst = nb.ravel()[flat]
     # the graph is symmetric: an edge i->j whose reverse is not among j's neighbours
     # is added the other way too (a mutual pair is in the list both ways already). i is
     # among j's neighbours if it is nearer than j's farthest; a tie is looked up.
-    w = dist[ok]
-    mutual = w < dist[dst, k - 1]
-    tie = np.flatnonzero(w == dist[dst, k - 1])
+    w = dist.ravel()[flat]
+    far = dist[dst, k - 1]
+    mutual = w < far
+    tie = np.flatnonzero(w == far)
     if len(tie):
         mutual[tie] = np.any(nb[dst[tie]] == src[tie, None], axis=1)
-    rows = node[np.concatenate([src, dst[~mutual]])]
-    cols = node[np.concatenate([dst, src[~mutual]])]
-    vals = np.concatenate([w, w[~mutual]])
+    back = np.flatnonzero(~mutual)
+    rows = node[np.concatenate([src, dst[back]])]
+    cols = node[np.concatenate([dst, src[back]])]
+    vals = np.concatenate([w, w[back]])
     m = len(kept)
     graph = _csr(rows, cols, vals, m)
     # the graph is symmetric, so its strong components are its pieces; scipy finds
