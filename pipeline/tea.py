@@ -397,7 +397,7 @@ def shoot_graph(
         dense[:] = True
     elif line_ratio > 0:  # a thin stem is a line of points, sparse by a surface's measure
         within = dist <= line_radius_factor * spacing
-        cnt = within.sum(axis=1)
+        cnt = np.count_nonzero(within, axis=1)
         cand = ~dense & (cnt >= 2) & (dist[:, 1] <= density_factor * spacing)
         if np.any(cand):
             ci = np.flatnonzero(cand)
@@ -448,8 +448,7 @@ def shoot_graph(
     keep = in_main.copy()
     if len(frag):
         main_idx = np.flatnonzero(in_main)
-        gap, j = knn(points[kept[main_idx]], 1, points[kept[frag]])
-        gap, j = gap[:, 0], j[:, 0]
+        gap, j = _nearest(points[kept[main_idx]], points[kept[frag]])
         # the shortest gap of each fragment: sort by (fragment, gap), take each first
         order = np.lexsort((gap, comp[frag]))
         _, first = np.unique(comp[frag][order], return_index=True)
@@ -468,6 +467,22 @@ def shoot_graph(
     on = keep[rows]  # an edge never joins two pieces (a link joins two kept ones): one end tells
     graph = _csr(new[rows[on]], new[cols[on]], vals[on], len(sel))
     return kept[sel], graph, spacing, sizes[comp[sel]]
+
+
+def _nearest(ref: np.ndarray, queries: np.ndarray, max_pairs: int = 200_000) -> tuple[np.ndarray, np.ndarray]:
+    """For each of ``queries`` ``(Q, 3)`` its nearest of ``ref`` ``(R, 3)``: ``(distance
+    (Q,), index (Q,))``. A few fragment points against a shoot's main piece: one matrix
+    product beats building a k-d tree (0.6 ms) when ``Q * R`` is small; the distances
+    of the pairs found are then computed directly."""
+    if len(queries) * len(ref) > max_pairs:
+        d, j = knn(ref, 1, queries)
+        return d[:, 0], j[:, 0]
+    o = queries.mean(axis=0)  # centred: the expansion below loses nothing to large coordinates
+    a, b = queries - o, ref - o
+    d2 = np.einsum("ij,ij->i", b, b)[None, :] - 2.0 * (a @ b.T)  # + |a|^2, the same along a row
+    j = np.argmin(d2, axis=1)
+    diff = queries - ref[j]
+    return np.sqrt((diff * diff).sum(axis=1)), j
 
 
 def _median(x: np.ndarray) -> float:
