@@ -809,6 +809,8 @@ def fit_harvestd(
     rod_min_stem_m: float = 0.012,
     apex_short_m: float = 0.015,
     apex_sink_m: float = 0.001,
+    apex_far_m: float = 0.010,
+    apex_far_up: float = 0.5,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -827,7 +829,11 @@ def fit_harvestd(
        past a gap or with a hole has detours in its graph that make an edge farther
        than the tip (:func:`_apices`). A branch shorter than ``min_branch_m`` is no
        branch: the cloud is one rod (or bud and leaf seen as one), and both apices
-       are ``T1``.
+       are ``T1`` — unless a node in the upper part of the shoot (at least
+       ``apex_far_up`` of the way from C's height to ``T1``'s) lies ``apex_far_m`` or
+       more from the line C->``T1``: then the path to ``T1`` ran through the other apex
+       (a leaf whose base is hidden, reached where it touches the bud's tip), and that
+       farthest node is ``T2`` (``info["apex_far"]``). ``apex_far_m=0`` turns it off.
     4. Each keypoint is the mean of the nodes near its extreme node (C: within
        ``c_radius_m`` along the graph; an apex: within ``apex_radius_m``), which
        takes out the surface noise and the radius of the stem at its foot.
@@ -922,6 +928,7 @@ def fit_harvestd(
             ``rod_off_m=0`` turns it off.
         apex_short_m, apex_sink_m: a second apex that hangs (3b); ``apex_short_m=0``
             turns it off.
+        apex_far_m, apex_far_up: a second apex off the line when the graph saw one (3).
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -954,6 +961,20 @@ def fit_harvestd(
     if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
         t2 = t1
         info["one_apex"] = True
+        if apex_far_m > 0 and h[t1] > h[s]:
+            axis = q[t1] - q[s]
+            axis = axis / np.linalg.norm(axis)
+            v = q - q[s]
+            tt = v @ axis
+            perp = np.sqrt(np.maximum(np.einsum("ij,ij->i", v, v) - tt * tt, 0.0))
+            upper = (h >= h[s] + apex_far_up * (h[t1] - h[s])) & (g_c >= 0)
+            if upper.any():
+                cand = np.flatnonzero(upper)
+                x = int(cand[np.argmax(perp[cand])])
+                if perp[x] >= apex_far_m:
+                    t2 = x
+                    info["one_apex"] = False
+                    info["apex_far"] = True
     apex1, apex2, stem = q[t1], q[t2], q[s]
     near_c = (g_c >= 0) & (g_c <= c_radius_m)
     if c_radius_m > 0:

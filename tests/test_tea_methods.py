@@ -451,6 +451,38 @@ def test_harvestd_does_not_take_a_blob_hanging_beside_the_stem_for_the_bud():
         assert min(np.linalg.norm(line.keypoints[:2] - A, axis=1)) < 0.004
 
 
+def test_harvestd_finds_a_second_apex_the_path_to_the_first_runs_through():
+    """The leaf's base hidden and its blade reached only where it touches the bud's tip
+    (a 16 mm bridge of points): the path from C to the leaf's apex runs through the bud's
+    apex, so no branch leaves it and the geodesic rule sees one apex (both apices the
+    leaf's: 10 deg off). The bud's apex is 10 mm or more from the line C->T1 in the
+    upper half of the shoot; harvestd takes it as the second apex. A shoot whose leaf is
+    hidden altogether is one rod, and keeps one apex."""
+    g = tilted(10.0, 30.0)
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        pts, parts, A, B, C = shoot(
+            rng, tilt_deg=10.0, azimuth_deg=30.0, splay_deg=35.0, bud_m=0.025, leaf_m=0.045
+        )
+        attach = C + 0.88 * 0.028 * g
+        seen = ~((parts == LEAF) & (np.linalg.norm(pts - attach, axis=1) < 0.0225))
+        pts, parts = pts[seen], parts[seen]
+        leaf = pts[parts == LEAF]
+        touch = leaf[np.argmin(np.linalg.norm(leaf - B, axis=1))]
+        bridge = B + np.linspace(0, 1, 20)[:, None] * (touch - B)
+        cloud = np.concatenate([pts, bridge])
+        _, d = pose_line_truth(A, B, C)
+        plain = estimate("harvestd", cloud, UP, apex_far_m=0.0)
+        line = estimate("harvestd", cloud, UP)
+        assert plain.info["one_apex"] and min(np.linalg.norm(plain.keypoints[:2] - B, axis=1)) > 0.02
+        assert not line.info["one_apex"] and line.info["apex_far"]
+        assert min(np.linalg.norm(line.keypoints[:2] - B, axis=1)) < 0.003
+        assert angle_error_deg(line.direction, d) < 1.5 < 8.0 < angle_error_deg(plain.direction, d)
+    pts, parts, *_ = shoot(np.random.default_rng(0), tilt_deg=10.0, splay_deg=35.0)
+    rod = estimate("harvestd", pts[parts != LEAF], UP)
+    assert rod.info["one_apex"] and "apex_far" not in rod.info
+
+
 def test_harvestd_finds_the_leaf_apex_past_a_gap_in_the_blade():
     """A wide blade seen in two pieces (a band across it at 60-70 % of its length
     hidden, as by an occluding stalk): the tip piece joins the graph by its shortest
