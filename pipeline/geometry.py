@@ -26,11 +26,16 @@ def principal_axis(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
 def line_residual_rms(points: np.ndarray, point: np.ndarray, direction: np.ndarray) -> float:
     """RMS perpendicular distance (metres) of ``points`` to the line ``point + t*direction``."""
     d = np.asarray(direction, dtype=np.float64)
-    d = d / np.linalg.norm(d)
-    r = np.asarray(points, dtype=np.float64) - point
-    t = r @ d
-    perp2 = np.einsum("ij,ij->i", r, r) - t * t  # Pythagoras: no (N, 3) perpendicular array
-    return float(np.sqrt(np.maximum(perp2, 0.0).mean()))
+    return float(np.sqrt(line_distances2(points, point, d / np.linalg.norm(d)).mean()))
+
+
+def line_distances2(points: np.ndarray, point: np.ndarray, unit_direction: np.ndarray) -> np.ndarray:
+    """``(N,)`` squared perpendicular distances of ``points`` ``(N, 3)`` (or one ``(3,)``
+    point: ``(1,)``) to the line ``point + t * unit_direction`` (``unit_direction`` of
+    length 1). By Pythagoras, with no ``(N, 3)`` perpendicular array."""
+    r = np.asarray(points, dtype=np.float64).reshape(-1, 3) - point
+    t = r @ unit_direction
+    return np.maximum(np.einsum("ij,ij->i", r, r) - t * t, 0.0)
 
 
 def perpendicular_part(v: np.ndarray, axis: np.ndarray) -> np.ndarray:

@@ -43,7 +43,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from pipeline import pso
-from pipeline.geometry import knn, line_residual_rms, perpendicular_part, principal_axis
+from pipeline.geometry import knn, line_distances2, line_residual_rms, perpendicular_part, principal_axis
 
 #: part labels of a shoot's points (the simulator's ``Part`` values for the shoot)
 STEM, BUD, LEAF = 1, 2, 3
@@ -512,10 +512,10 @@ def _csr(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, m: int) -> csr_ma
 def _apices(
     graph: csr_matrix, s: int, q: np.ndarray, straightness: float = 0.5
 ) -> tuple[np.ndarray, int, np.ndarray, int, np.ndarray, np.ndarray]:
-    """From node ``s`` (C): ``(g_C, T1, g_1, T2, branch)``, the geodesic distances
-    ``(M,)`` from C and from the first apex ``T1``, the second apex ``T2``, and the
-    branch excess ``g_C + g_1 - g_C(T1)`` ``(M,)`` (see :func:`fit_harvestd`);
-    unreachable nodes get -1.
+    """From node ``s`` (C): ``(g_C, T1, g_1, T2, branch, score)``, the geodesic
+    distances ``(M,)`` from C and from the first apex ``T1``, the second apex ``T2``,
+    the branch excess ``g_C + g_1 - g_C(T1)`` ``(M,)`` (see :func:`fit_harvestd`) and
+    the score ``T2`` maximises ``(M,)``; unreachable nodes get -1.
 
     The apices are picked by reach, ``g**(1 - straightness) * e**straightness`` with
     ``e`` the straight-line distance (``q``: the nodes' positions): ``T1`` is the node
@@ -661,6 +661,12 @@ def _stem_is_surface(
     return bool(across >= 0.0025**2)
 
 
+def _on_path(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float) -> np.ndarray:
+    """``(M,)`` bool: the nodes along the shortest path C->``T1`` (their detour through
+    the path, ``g_C + g_1 - g_C(T1)``, within 3 spacings)."""
+    return (g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - g_c[t1] <= 3.0 * spacing)
+
+
 def _neck(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float, bin_m: float = 0.002) -> int:
     """The node of the path from C to ``T1`` where the cloud is narrowest, between 30 %
     and 90 % of the way: with C on a hanging leaf's apex and ``T1`` the bud's, the
@@ -673,8 +679,27 @@ def _neck(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float, bin_m: floa
     counts = np.histogram(g_c[g_c >= 0], edges)[0]
     k = int(np.argmin(counts))
     mid = 0.5 * (edges[k] + edges[k + 1])
-    on_path = np.flatnonzero((g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - total <= 3.0 * spacing))
+    on_path = np.flatnonzero(_on_path(g_c, g_1, t1, spacing))
     return int(on_path[np.argmin(np.abs(g_c[on_path] - mid))])
+
+
+def _far_apex(
+    q: np.ndarray, h: np.ndarray, g_c: np.ndarray, s: int, t1: int, far_m: float, up_frac: float
+) -> int | None:
+    """With one apex found (``T1``): the node of the shoot's upper part (at least
+    ``up_frac`` of the way from C's height to ``T1``'s) farthest from the line C->``T1``,
+    if it is ``far_m`` or more from it — the path to ``T1`` then ran through the other
+    apex (a leaf whose base is hidden, reached where it touches the bud's tip); else
+    None."""
+    if h[t1] <= h[s]:
+        return None
+    cand = np.flatnonzero((h >= h[s] + up_frac * (h[t1] - h[s])) & (g_c >= 0))
+    if not len(cand):
+        return None
+    axis = q[t1] - q[s]
+    perp2 = line_distances2(q[cand], q[s], axis / np.linalg.norm(axis))
+    x = int(np.argmax(perp2))
+    return int(cand[x]) if perp2[x] >= far_m**2 else None
 
 
 def _second_apex(
@@ -686,7 +711,7 @@ def _second_apex(
     t2: int,
     branch: np.ndarray,
     score: np.ndarray,
-    spacing: float,
+    on_path: np.ndarray,
     sink_m: float,
     short_m: float,
     min_branch_m: float,
@@ -697,10 +722,10 @@ def _second_apex(
     seen past an occluder), not the bud's or the leaf's apex, which stand up from where
     they part (or, a leaf splayed flat or drooping, is longer). The second apex is then
     the best-scoring node that neither hangs so nor makes a branch shorter than
-    ``2 * min_branch_m``; if there is none, ``T2``."""
+    ``2 * min_branch_m``; if there is none, ``T2``. ``on_path``: :func:`_on_path`."""
     if branch[t2] >= 2.0 * short_m:
         return t2
-    band = np.flatnonzero((g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - g_c[t1] <= 3.0 * spacing))
+    band = np.flatnonzero(on_path)
     if len(band) < 2:
         return t2
     o = np.argsort(g_c[band])
@@ -717,12 +742,10 @@ def _rod_end(
     q: np.ndarray,
     h: np.ndarray,
     g_c: np.ndarray,
-    g_1: np.ndarray,
-    t1: int,
+    on_path: np.ndarray,
     s: int,
     c: np.ndarray,
     stem_length_m: float,
-    spacing: float,
     off_m: float,
     tube_m: float,
     rise_m: float,
@@ -733,15 +756,15 @@ def _rod_end(
     it (on the simulated D405, flying pixels along the lower stem's silhouette that took
     the canopy's depth: they land on the canopy round the foot, under the leaning stem).
 
-    The stem's line is the principal axis of the nodes along the path C->``T1`` (within
-    3 spacings of it) between ``fit[0]`` and ``fit[1]`` of the stem's length from C. If
+    The stem's line is the principal axis of the nodes along the path C->``T1``
+    (``on_path``, :func:`_on_path`) between ``fit[0]`` and ``fit[1]`` of the stem's
+    length from C. If
     C is more than ``off_m`` from that line, the rod's end is the lowest node below
     that stretch within ``tube_m`` of the line (on the path or not: the path from a
     patch beside the foot may join the stem above the foot) — if it is at most
     ``rise_m`` above the lowest node (a stem bent away from the line leaves the tube
     higher up, and is left as it is). Returns that node, or None."""
-    band = (g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - g_c[t1] <= 3.0 * spacing)
-    on_line = band & (g_c >= fit[0] * stem_length_m) & (g_c <= fit[1] * stem_length_m)
+    on_line = on_path & (g_c >= fit[0] * stem_length_m) & (g_c <= fit[1] * stem_length_m)
     if np.count_nonzero(on_line) < 4:
         return None
     pts = q[on_line]
@@ -752,15 +775,10 @@ def _rod_end(
     for _ in range(4):  # power iteration: the principal axis of an elongated rod
         d = m @ d
         d = d / max(float(np.sqrt(d @ d)), 1e-300)
-
-    def off(p: np.ndarray) -> np.ndarray:
-        v = p - c0
-        return np.sqrt(np.maximum(np.einsum("...j,...j->...", v, v) - (v @ d) ** 2, 0.0))
-
-    if off(c) <= off_m:
+    if line_distances2(c, c0, d)[0] <= off_m**2:
         return None
     below = np.flatnonzero((g_c >= 0) & (h < h[on_line].min()))  # any node, on the path or not
-    below = below[off(q[below]) <= tube_m]
+    below = below[line_distances2(q[below], c0, d) <= tube_m**2]
     if not len(below):
         return None
     e = int(below[np.argmin(h[below])])
@@ -961,20 +979,11 @@ def fit_harvestd(
     if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
         t2 = t1
         info["one_apex"] = True
-        if apex_far_m > 0 and h[t1] > h[s]:
-            axis = q[t1] - q[s]
-            axis = axis / np.linalg.norm(axis)
-            v = q - q[s]
-            tt = v @ axis
-            perp = np.sqrt(np.maximum(np.einsum("ij,ij->i", v, v) - tt * tt, 0.0))
-            upper = (h >= h[s] + apex_far_up * (h[t1] - h[s])) & (g_c >= 0)
-            if upper.any():
-                cand = np.flatnonzero(upper)
-                x = int(cand[np.argmax(perp[cand])])
-                if perp[x] >= apex_far_m:
-                    t2 = x
-                    info["one_apex"] = False
-                    info["apex_far"] = True
+        far = _far_apex(q, h, g_c, s, t1, apex_far_m, apex_far_up) if apex_far_m > 0 else None
+        if far is not None:  # the path to T1 ran through the other apex
+            t2 = far
+            info["one_apex"] = False
+            info["apex_far"] = True
     apex1, apex2, stem = q[t1], q[t2], q[s]
     near_c = (g_c >= 0) & (g_c <= c_radius_m)
     if c_radius_m > 0:
@@ -1006,9 +1015,10 @@ def fit_harvestd(
             info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
         apex1, apex2 = a_leaf, apex1
         info["stem_surface"] = True
+    on_path = _on_path(g_c, g_1, t1, spacing)  # T1 stays T1 from here on
     if apex_short_m > 0 and not info.get("stem_surface"):
         t2n = _second_apex(
-            q, h, g_c, g_1, t1, t2, branch, score, spacing, apex_sink_m, apex_short_m, min_branch_m
+            q, h, g_c, g_1, t1, t2, branch, score, on_path, apex_sink_m, apex_short_m, min_branch_m
         )
         if t2n != t2:  # T2 was a short branch hanging below where it leaves the path: not an apex
             info["second_apex_moved_m"] = float(np.linalg.norm(q[t2n] - q[t2]))
@@ -1017,17 +1027,15 @@ def fit_harvestd(
             apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= max(apex_radius_m, 1e-9)].mean(axis=0)
     c_node = s
     if rod_off_m > 0 and not info.get("stem_surface") and info["stem_length_m"] >= rod_min_stem_m:
-        e = _rod_end(
-            q, h, g_c, g_1, t1, s, stem, info["stem_length_m"], spacing, rod_off_m, rod_tube_m, rod_rise_m
-        )
+        e = _rod_end(q, h, g_c, on_path, s, stem, info["stem_length_m"], rod_off_m, rod_tube_m, rod_rise_m)
         if e is not None:  # C was a patch beside the stem's foot: the rod's end is C
             c_node = e
             stem = q[np.linalg.norm(q - q[e], axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
             info["rod_end_moved_m"] = float(np.linalg.norm(q[e] - q[s]))
             # the stem from the rod's end to where bud and leaf part: along the path, or
             # straight (a lower bound) when the end is off the path from the old C
-            on_path = np.flatnonzero((g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - g_c[t1] <= 3.0 * spacing))
-            p = on_path[np.argmin(np.abs(g_c[on_path] - info["stem_length_m"]))]
+            band = np.flatnonzero(on_path)
+            p = band[np.argmin(np.abs(g_c[band] - info["stem_length_m"]))]
             info["stem_length_m"] = float(
                 max(info["stem_length_m"] - g_c[e], np.linalg.norm(q[p] - q[e]), 0.0)
             )

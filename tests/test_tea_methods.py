@@ -402,9 +402,9 @@ def test_harvestd_takes_the_rods_end_not_a_patch_beside_the_foot():
     assert line.info["rod_end_moved_m"] > 0.004
     assert angle_error_deg(line.direction, d) < angle_error_deg(plain.direction, d) - 2.0
     # no patch: C is the foot already and is left alone
-    alone, off = estimate("harvestd", pts, UP), estimate("harvestd", pts, UP, rod_off_m=0.0)
+    alone = estimate("harvestd", pts, UP)
     assert "rod_end_moved_m" not in alone.info
-    np.testing.assert_array_equal(alone.stem_point, off.stem_point)
+    assert np.linalg.norm(alone.stem_point - C) < 0.0025  # at the foot
     # the foot bent 8 mm off the line over its lowest 12 mm: the rod within the tube
     # ends 6 mm up the path, more than the 3 mm rise allowed, so the bent foot stays C
     # (a gentler bend, back within the tube 3 mm or less above the foot, is taken in)
@@ -412,9 +412,9 @@ def test_harvestd_takes_the_rods_end_not_a_patch_beside_the_foot():
     low = h < 0.012
     bent = pts.copy()
     bent[low] += np.outer(0.008 * ((0.012 - h[low]) / 0.012) ** 2, side)
-    kept, off = estimate("harvestd", bent, UP), estimate("harvestd", bent, UP, rod_off_m=0.0)
+    kept = estimate("harvestd", bent, UP)
     assert "rod_end_moved_m" not in kept.info
-    np.testing.assert_array_equal(kept.stem_point, off.stem_point)
+    assert np.linalg.norm(kept.stem_point - (C + 0.008 * side)) < 0.0025  # at the bent foot
 
 
 def test_harvestd_does_not_take_a_blob_hanging_beside_the_stem_for_the_bud():
@@ -477,7 +477,8 @@ def test_harvestd_finds_a_second_apex_the_path_to_the_first_runs_through():
         assert plain.info["one_apex"] and min(np.linalg.norm(plain.keypoints[:2] - B, axis=1)) > 0.02
         assert not line.info["one_apex"] and line.info["apex_far"]
         assert min(np.linalg.norm(line.keypoints[:2] - B, axis=1)) < 0.003
-        assert angle_error_deg(line.direction, d) < 1.5 < 8.0 < angle_error_deg(plain.direction, d)
+        assert angle_error_deg(line.direction, d) < 1.5
+        assert angle_error_deg(plain.direction, d) > 8.0
     pts, parts, *_ = shoot(np.random.default_rng(0), tilt_deg=10.0, splay_deg=35.0)
     rod = estimate("harvestd", pts[parts != LEAF], UP)
     assert rod.info["one_apex"] and "apex_far" not in rod.info
