@@ -144,13 +144,20 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def _dists(points: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """``(N,)`` distances of ``points`` ``(N, 3)`` from ``p`` ``(3,)`` (as
+    ``np.linalg.norm(points - p, axis=1)``, with less overhead)."""
+    v = points - p
+    return np.sqrt(np.einsum("ij,ij->i", v, v))
+
+
 def _check(points: np.ndarray, up: np.ndarray, parts: np.ndarray | None, min_points: int):
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"tea pose: points must be (N, 3), got shape {pts.shape}")
     if len(pts) < min_points:
         raise ValueError(f"tea pose: need at least {min_points} points, got {len(pts)}")
-    if not np.all(np.isfinite(pts)):
+    if not np.isfinite(pts).all():
         raise ValueError("tea pose: points contain NaN or inf (drop invalid depth before estimating)")
     u = np.asarray(up, dtype=np.float64).reshape(-1)
     n = np.linalg.norm(u) if u.shape == (3,) else 0.0
@@ -396,14 +403,14 @@ def shoot_graph(
     if dense.sum() < max(10, n // 4):  # too sparse to judge: keep everything
         dense[:] = True
     elif line_ratio > 0:  # a thin stem is a line of points, sparse by a surface's measure
-        within = dist <= line_radius_factor * spacing
-        cnt = np.count_nonzero(within, axis=1)
-        cand = ~dense & (cnt >= 2) & (dist[:, 1] <= density_factor * spacing)
-        if np.any(cand):
-            ci = np.flatnonzero(cand)
+        # candidates: sparse, 2nd neighbour near, at least 2 neighbours within the line
+        # radius (the distances are sorted: the 2nd within it, or the radius is smaller)
+        ci = np.flatnonzero(~dense & (dist[:, 1] <= min(density_factor, line_radius_factor) * spacing))
+        if len(ci):
+            within = dist[ci] <= line_radius_factor * spacing
             nbp = points[nb[ci]] - points[ci][:, None, :]  # (C, k, 3) offsets to neighbours
-            nbw = nbp * within[ci][:, :, None]  # only the neighbours within the radius
-            nn = cnt[ci] + 1.0
+            nbw = nbp * within[:, :, None]  # only the neighbours within the radius
+            nn = np.count_nonzero(within, axis=1) + 1.0
             mean = nbw.sum(axis=1) / nn[:, None]  # the point itself is the origin
             cov = np.einsum("ckj,ckl->cjl", nbw, nbp) / nn[:, None, None]
             cov -= np.einsum("cj,cl->cjl", mean, mean)
@@ -446,6 +453,7 @@ def shoot_graph(
     in_main = comp == int(np.argmax(sizes))
     frag = np.flatnonzero(~in_main & (sizes[comp] >= min_fragment))
     keep = in_main.copy()
+    linked = False
     if len(frag):
         main_idx = np.flatnonzero(in_main)
         gap, j = _nearest(points[kept[main_idx]], points[kept[frag]])
@@ -455,17 +463,26 @@ def shoot_graph(
         best = order[first]
         link = best[gap[best] <= link_max_m]
         if len(link):
+            linked = True
             keep |= np.isin(comp, comp[frag[link]])
             a, b = frag[link], main_idx[j[link]]
             rows = np.concatenate([rows, a, b])
             cols = np.concatenate([cols, b, a])
             vals = np.concatenate([vals, gap[link], gap[link]])
-    # the kept pieces' graph, renumbered, built once (cheaper than slicing a sparse matrix)
+    # the kept pieces' graph, renumbered
     sel = np.flatnonzero(keep)
     new = np.full(m, -1)
     new[sel] = np.arange(len(sel))
-    on = keep[rows]  # an edge never joins two pieces (a link joins two kept ones): one end tells
-    graph = _csr(new[rows[on]], new[cols[on]], vals[on], len(sel))
+    if linked:  # built again with the links (cheaper than slicing a sparse matrix)
+        on = keep[rows]  # an edge never joins two pieces (a link joins two kept ones): one end tells
+        graph = _csr(new[rows[on]], new[cols[on]], vals[on], len(sel))
+    else:  # the kept rows of the graph as they are: an edge's far end tells its piece
+        on = keep[graph.indices]
+        indptr = np.zeros(len(sel) + 1, dtype=np.int32)
+        np.cumsum(np.diff(graph.indptr)[sel], out=indptr[1:])
+        graph = csr_matrix(
+            (graph.data[on], new[graph.indices[on]].astype(np.int32), indptr), shape=(len(sel), len(sel))
+        )
     return kept[sel], graph, spacing, sizes[comp[sel]]
 
 
@@ -523,16 +540,16 @@ def _apices(
     ``r_C + r_1 - r_C(T1)``. A leaf seen past a gap (a piece joined by its shortest
     link) or with a hole makes its far edge geodesically farther than its tip; the
     tip stays the farthest in reach. ``straightness=0`` picks by ``g`` alone."""
-    g_c = dijkstra(graph, indices=s)
+    g_c = dijkstra(graph, indices=s, min_only=True)  # one source: min_only is the same, less overhead
     g_c[~np.isfinite(g_c)] = -1.0  # the graph is connected; this only guards argmax
     b = float(straightness)
-    r_c = np.maximum(g_c, 0.0) ** (1.0 - b) * np.linalg.norm(q - q[s], axis=1) ** b
+    r_c = np.maximum(g_c, 0.0) ** (1.0 - b) * _dists(q, q[s]) ** b
     t1 = int(np.argmax(r_c))
-    g_1 = dijkstra(graph, indices=t1)
+    g_1 = dijkstra(graph, indices=t1, min_only=True)
     ok = np.isfinite(g_1) & (g_c >= 0)
     branch = np.where(ok, g_c + g_1 - g_c[t1], -1.0)
     if b > 0:
-        r_1 = np.where(ok, g_1, 0.0) ** (1.0 - b) * np.linalg.norm(q - q[t1], axis=1) ** b
+        r_1 = np.where(ok, g_1, 0.0) ** (1.0 - b) * _dists(q, q[t1]) ** b
         score = np.where(ok, r_c + r_1 - r_c[t1], -1.0)
     else:
         score = branch
@@ -561,7 +578,7 @@ def _grow_stem(
     dropped[used] = False
     cand = pts[dropped]
     v = cand - c
-    n = np.linalg.norm(v, axis=1)
+    n = np.sqrt(np.einsum("ij,ij->i", v, v))
     a = _unit(axis)
     cand = cand[(v @ up < 0) & (v @ a >= np.cos(np.radians(cone_deg)) * n)]
     if len(cand) < max(min_cluster, 1):
@@ -990,7 +1007,7 @@ def fit_harvestd(
         stem = q[near_c].mean(axis=0)
     if apex_radius_m > 0:
         apex1 = q[(g_1 >= 0) & (g_1 <= apex_radius_m)].mean(axis=0)
-        apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= apex_radius_m].mean(axis=0)
+        apex2 = q[_dists(q, q[t2]) <= apex_radius_m].mean(axis=0)
     stands = h[t1] - h[s] >= 2.0 * min_branch_m  # the far apex 10 mm above C: not a flat blob
     if lab is None and stands and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m):
         # the "stem" is as wide as a blade: the lowest node is a drooping leaf's apex.
@@ -1001,7 +1018,7 @@ def fit_harvestd(
         arm = branch[t2] / 2.0  # the second branch's length
         stem_like = False
         if t2 != t1 and arm >= 2.0 * min_branch_m:  # 10 mm or more: the pipeline's "seen"
-            g_2 = dijkstra(graph, indices=t2)
+            g_2 = dijkstra(graph, indices=t2, min_only=True)
             rod = q[g_2 <= arm - 0.002]  # unreachable nodes are at inf
             if len(rod) >= 4:  # a stem is a rod: its nodes spread along one direction
                 ev = np.linalg.eigvalsh(np.cov(rod.T))
@@ -1024,13 +1041,13 @@ def fit_harvestd(
             info["second_apex_moved_m"] = float(np.linalg.norm(q[t2n] - q[t2]))
             t2 = t2n
             info["stem_length_m"] = float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
-            apex2 = q[np.linalg.norm(q - q[t2], axis=1) <= max(apex_radius_m, 1e-9)].mean(axis=0)
+            apex2 = q[_dists(q, q[t2]) <= max(apex_radius_m, 1e-9)].mean(axis=0)
     c_node = s
     if rod_off_m > 0 and not info.get("stem_surface") and info["stem_length_m"] >= rod_min_stem_m:
         e = _rod_end(q, h, g_c, on_path, s, stem, info["stem_length_m"], rod_off_m, rod_tube_m, rod_rise_m)
         if e is not None:  # C was a patch beside the stem's foot: the rod's end is C
             c_node = e
-            stem = q[np.linalg.norm(q - q[e], axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
+            stem = q[_dists(q, q[e]) <= max(c_radius_m, 1e-9)].mean(axis=0)
             info["rod_end_moved_m"] = float(np.linalg.norm(q[e] - q[s]))
             # the stem from the rod's end to where bud and leaf part: along the path, or
             # straight (a lower bound) when the end is off the path from the old C
@@ -1055,7 +1072,7 @@ def fit_harvestd(
         )
         if grown is not None and len(grown) >= stem_grow_min:
             low = grown[np.argmin(grown @ u)]
-            stem = grown[np.linalg.norm(grown - low, axis=1) <= max(c_radius_m, 1e-9)].mean(axis=0)
+            stem = grown[_dists(grown, low) <= max(c_radius_m, 1e-9)].mean(axis=0)
             info["stem_grown_m"] = float(np.linalg.norm(q[c_node] - low))
             info["stem_length_m"] += info["stem_grown_m"]  # seen stem, though sparse
     if (
