@@ -377,6 +377,56 @@ def test_the_shoot_graph_is_the_symmetric_neighbour_graph_a_plain_construction_g
     assert abs(graph - graph.T).max() == 0.0  # symmetric to the bit
 
 
+def _plain_graph(pts: np.ndarray, spacing: float):
+    """The symmetric 8-NN graph of ``pts``, edges up to 3 spacings, by scipy's k-d
+    tree and COO route (what :func:`shoot_graph` builds another way)."""
+    from scipy.sparse import coo_matrix
+    from scipy.spatial import cKDTree
+
+    dist, nb = cKDTree(pts).query(pts, 9)
+    keep = dist[:, 1:] <= 3.0 * spacing
+    i = np.repeat(np.arange(len(pts)), 8)[keep.ravel()]
+    ref = coo_matrix((dist[:, 1:][keep], (i, nb[:, 1:][keep])), shape=(len(pts),) * 2).tocsr()
+    return ref.maximum(ref.T)
+
+
+def test_the_shoot_graph_keeps_the_main_piece_and_links_a_fragment_by_its_shortest_gap():
+    """A sheet, a 3 x 3 patch of the same shoot seen past a gap, and a 5-point clump
+    (dense, but smaller than ``min_fragment``): the clump goes; the patch 10 mm away is
+    joined to the sheet by one edge, its shortest gap; 60 mm away (beyond
+    ``link_max_m``) it goes too. Either way the graph is the plain construction's on
+    the nodes kept, to the bit."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(5)
+    gx, gy = np.meshgrid(np.arange(0, 0.03, 0.001), np.arange(0, 0.02, 0.001))
+    sheet = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1) + rng.normal(0, 1e-4, (gx.size, 3))
+    px, py = np.meshgrid(np.arange(3) * 0.001, np.arange(3) * 0.001)
+    patch = np.stack([px.ravel(), py.ravel(), np.zeros(9)], axis=1)
+    clump = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]) * 0.001 + [0.015, -0.03, 0.0]
+    for gap, linked in ((0.010, True), (0.060, False)):
+        frag = patch + [0.029 + gap, 0.008, 0.0]
+        pts = np.concatenate([clump, sheet, frag])  # the clump first: the nodes after it renumbered
+        used, graph, spacing, piece = shoot_graph(pts, neighbors=8, edge_factor=3.0)
+        n_clump, n_sheet, n_frag = len(clump), len(sheet), len(frag)
+        want = n_clump + np.arange(n_sheet + (n_frag if linked else 0))
+        assert np.array_equal(np.sort(used), want)
+        assert np.all(piece[used < n_clump + n_sheet] == n_sheet)
+        assert np.all(piece[used >= n_clump + n_sheet] == n_frag)
+        ref = _plain_graph(pts, spacing)[want][:, want].tolil()
+        if linked:  # one edge each way: the patch's nearest point to the sheet's
+            d, j = cKDTree(sheet).query(frag)
+            f = int(np.argmin(d))
+            ref[n_sheet + f, j[f]] = ref[j[f], n_sheet + f] = d[f]
+            assert d[f] == pytest.approx(gap, abs=3e-4)
+        ref = ref.tocsr()
+        order = np.argsort(used)
+        got = graph[order][:, order]
+        assert got.nnz == ref.nnz
+        assert abs(got - ref).max() < 1e-15
+        assert abs(graph - graph.T).max() == 0.0
+
+
 def test_harvestd_takes_the_rods_end_not_a_patch_beside_the_foot():
     """Flying pixels along a leaning stem's silhouette that took the canopy's depth land
     on the canopy just under it: a small patch level with the foot and 6 mm beside it,
