@@ -34,6 +34,7 @@ accuracy are in docs/tea-pose.md. The principal-axis :func:`estimate_pca` and
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -141,7 +142,13 @@ def to_tea_pose(line: PoseLine, pick_offset_m: float) -> TeaPose:
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
+    return v / math.sqrt(v.dot(v))  # np.linalg.norm(v) of a 1-D vector, to the bit
+
+
+def _mean0(x: np.ndarray) -> np.ndarray:
+    """``x.mean(axis=0)`` of a non-empty ``(N, 3)`` array, to the bit, without the
+    wrapper's overhead (it costs as much as the sum on a few points)."""
+    return x.sum(axis=0) / len(x)
 
 
 def _dists(points: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -398,14 +405,14 @@ def shoot_graph(
     dist, nb = np.ascontiguousarray(dist[:, 1:]), np.ascontiguousarray(nb[:, 1:])
     spacing = _median(dist[:, dk - 1])
     if not spacing > 0:  # duplicated points: any positive scale will do
-        spacing = float(dist[dist > 0].min()) if np.any(dist > 0) else 1e-3
+        spacing = float(dist[dist > 0].min()) if (dist > 0).any() else 1e-3
     dense = dist[:, dk - 1] <= density_factor * spacing
     if dense.sum() < max(10, n // 4):  # too sparse to judge: keep everything
         dense[:] = True
     elif line_ratio > 0:  # a thin stem is a line of points, sparse by a surface's measure
         # candidates: sparse, 2nd neighbour near, at least 2 neighbours within the line
         # radius (the distances are sorted: the 2nd within it, or the radius is smaller)
-        ci = np.flatnonzero(~dense & (dist[:, 1] <= min(density_factor, line_radius_factor) * spacing))
+        ci = (~dense & (dist[:, 1] <= min(density_factor, line_radius_factor) * spacing)).nonzero()[0]
         if len(ci):
             within = dist[ci] <= line_radius_factor * spacing
             nbp = points[nb[ci]] - points[ci][:, None, :]  # (C, k, 3) offsets to neighbours
@@ -418,10 +425,10 @@ def shoot_graph(
             lin = ev[:, 1] <= line_ratio * ev[:, 2]
             dense[ci[lin]] = True
     node = np.full(n, -1)
-    kept = np.flatnonzero(dense)
+    kept = dense.nonzero()[0]
     node[kept] = np.arange(len(kept))
     ok = dense[:, None] & dense[nb] & (dist <= edge_factor * spacing)
-    flat = np.flatnonzero(ok)
+    flat = ok.ravel().nonzero()[0]
     src = flat // k
     dst = nb.ravel()[flat]
     # the graph is symmetric: an edge i->j whose reverse is not among j's neighbours
@@ -430,10 +437,10 @@ def shoot_graph(
     w = dist.ravel()[flat]
     far = dist[dst, k - 1]
     mutual = w < far
-    tie = np.flatnonzero(w == far)
+    tie = (w == far).nonzero()[0]
     if len(tie):
         mutual[tie] = np.any(nb[dst[tie]] == src[tie, None], axis=1)
-    back = np.flatnonzero(~mutual)
+    back = (~mutual).nonzero()[0]
     rows = node[np.concatenate([src, dst[back]])]
     cols = node[np.concatenate([dst, src[back]])]
     vals = np.concatenate([w, w[back]])
@@ -450,12 +457,12 @@ def shoot_graph(
     label[np.argsort(first)] = np.arange(n_comp)
     comp = label[comp]
     sizes = np.bincount(comp)
-    in_main = comp == int(np.argmax(sizes))
-    frag = np.flatnonzero(~in_main & (sizes[comp] >= min_fragment))
+    in_main = comp == int(sizes.argmax())
+    frag = (~in_main & (sizes[comp] >= min_fragment)).nonzero()[0]
     keep = in_main.copy()
     linked = False
     if len(frag):
-        main_idx = np.flatnonzero(in_main)
+        main_idx = in_main.nonzero()[0]
         gap, j = _nearest(points[kept[main_idx]], points[kept[frag]])
         # the shortest gap of each fragment: sort by (fragment, gap), take each first
         order = np.lexsort((gap, comp[frag]))
@@ -470,7 +477,7 @@ def shoot_graph(
             cols = np.concatenate([cols, b, a])
             vals = np.concatenate([vals, gap[link], gap[link]])
     # the kept pieces' graph, renumbered
-    sel = np.flatnonzero(keep)
+    sel = keep.nonzero()[0]
     new = np.full(m, -1)
     new[sel] = np.arange(len(sel))
     if linked:  # built again with the links (cheaper than slicing a sparse matrix)
@@ -544,7 +551,7 @@ def _apices(
     g_c[~np.isfinite(g_c)] = -1.0  # the graph is connected; this only guards argmax
     b = float(straightness)
     r_c = np.maximum(g_c, 0.0) ** (1.0 - b) * _dists(q, q[s]) ** b
-    t1 = int(np.argmax(r_c))
+    t1 = int(r_c.argmax())
     g_1 = dijkstra(graph, indices=t1, min_only=True)
     ok = np.isfinite(g_1) & (g_c >= 0)
     branch = np.where(ok, g_c + g_1 - g_c[t1], -1.0)
@@ -553,7 +560,7 @@ def _apices(
         score = np.where(ok, r_c + r_1 - r_c[t1], -1.0)
     else:
         score = branch
-    return g_c, t1, g_1, int(np.argmax(score)), branch, score
+    return g_c, t1, g_1, int(score.argmax()), branch, score
 
 
 def _grow_stem(
@@ -634,7 +641,7 @@ def _trace_stem(
         t = v @ d
         perp2 = np.einsum("ij,ij->i", v, v) - t * t
         ahead = (t > 0.0005) & (t <= step_m) & (perp2 <= tube_m**2)
-        if not np.any(ahead):
+        if not ahead.any():
             break
         new = points[ahead].mean(axis=0)
         length += float(np.linalg.norm(new - tip))
@@ -694,10 +701,10 @@ def _neck(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float, bin_m: floa
     if len(edges) < 2:
         return t1
     counts = np.histogram(g_c[g_c >= 0], edges)[0]
-    k = int(np.argmin(counts))
+    k = int(counts.argmin())
     mid = 0.5 * (edges[k] + edges[k + 1])
-    on_path = np.flatnonzero(_on_path(g_c, g_1, t1, spacing))
-    return int(on_path[np.argmin(np.abs(g_c[on_path] - mid))])
+    on_path = _on_path(g_c, g_1, t1, spacing).nonzero()[0]
+    return int(on_path[np.abs(g_c[on_path] - mid).argmin()])
 
 
 def _far_apex(
@@ -710,12 +717,12 @@ def _far_apex(
     None."""
     if h[t1] <= h[s]:
         return None
-    cand = np.flatnonzero((h >= h[s] + up_frac * (h[t1] - h[s])) & (g_c >= 0))
+    cand = ((h >= h[s] + up_frac * (h[t1] - h[s])) & (g_c >= 0)).nonzero()[0]
     if not len(cand):
         return None
     axis = q[t1] - q[s]
     perp2 = line_distances2(q[cand], q[s], axis / np.linalg.norm(axis))
-    x = int(np.argmax(perp2))
+    x = int(perp2.argmax())
     return int(cand[x]) if perp2[x] >= far_m**2 else None
 
 
@@ -742,7 +749,7 @@ def _second_apex(
     ``2 * min_branch_m``; if there is none, ``T2``. ``on_path``: :func:`_on_path`."""
     if branch[t2] >= 2.0 * short_m:
         return t2
-    band = np.flatnonzero(on_path)
+    band = on_path.nonzero()[0]
     if len(band) < 2:
         return t2
     o = np.argsort(g_c[band])
@@ -752,7 +759,7 @@ def _second_apex(
     ok = (rise >= -sink_m) & (branch >= 2.0 * min_branch_m)
     if rise[t2] >= -sink_m or not ok.any():
         return t2
-    return int(np.argmax(np.where(ok, score, -np.inf)))
+    return int(np.where(ok, score, -np.inf).argmax())
 
 
 def _rod_end(
@@ -785,20 +792,20 @@ def _rod_end(
     if np.count_nonzero(on_line) < 4:
         return None
     pts = q[on_line]
-    c0 = pts.mean(axis=0)
+    c0 = _mean0(pts)
     v = pts - c0
     m = v.T @ v
-    d = pts[np.argmin(g_c[on_line])] - pts[np.argmax(g_c[on_line])]  # the chord, then
+    d = pts[g_c[on_line].argmin()] - pts[g_c[on_line].argmax()]  # the chord, then
     for _ in range(4):  # power iteration: the principal axis of an elongated rod
         d = m @ d
         d = d / max(float(np.sqrt(d @ d)), 1e-300)
     if line_distances2(c, c0, d)[0] <= off_m**2:
         return None
-    below = np.flatnonzero((g_c >= 0) & (h < h[on_line].min()))  # any node, on the path or not
+    below = ((g_c >= 0) & (h < h[on_line].min())).nonzero()[0]  # any node, on the path or not
     below = below[line_distances2(q[below], c0, d) <= tube_m**2]
     if not len(below):
         return None
-    e = int(below[np.argmin(h[below])])
+    e = int(below[h[below].argmin()])
     return e if h[e] - h[s] <= rise_m else None
 
 
@@ -979,11 +986,11 @@ def fit_harvestd(
     )
     q = pts[used]
     h = q @ u
-    s = int(np.argmin(h))
+    s = int(h.argmin())
     if lab is not None:  # labels say where the stem is: C is its lowest node, not a drooping leaf's
-        stem_nodes = np.flatnonzero(lab[used] == STEM)
+        stem_nodes = (lab[used] == STEM).nonzero()[0]
         if len(stem_nodes) >= min_stem_points:
-            s = int(stem_nodes[np.argmin(h[stem_nodes])])
+            s = int(stem_nodes[h[stem_nodes].argmin()])
     info: dict = {
         "n_used": int(len(used)),
         "spacing_m": spacing,
@@ -1004,10 +1011,10 @@ def fit_harvestd(
     apex1, apex2, stem = q[t1], q[t2], q[s]
     near_c = (g_c >= 0) & (g_c <= c_radius_m)
     if c_radius_m > 0:
-        stem = q[near_c].mean(axis=0)
+        stem = _mean0(q[near_c])
     if apex_radius_m > 0:
-        apex1 = q[(g_1 >= 0) & (g_1 <= apex_radius_m)].mean(axis=0)
-        apex2 = q[_dists(q, q[t2]) <= apex_radius_m].mean(axis=0)
+        apex1 = _mean0(q[(g_1 >= 0) & (g_1 <= apex_radius_m)])
+        apex2 = _mean0(q[_dists(q, q[t2]) <= apex_radius_m])
     stands = h[t1] - h[s] >= 2.0 * min_branch_m  # the far apex 10 mm above C: not a flat blob
     if lab is None and stands and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m):
         # the "stem" is as wide as a blade: the lowest node is a drooping leaf's apex.
@@ -1041,18 +1048,18 @@ def fit_harvestd(
             info["second_apex_moved_m"] = float(np.linalg.norm(q[t2n] - q[t2]))
             t2 = t2n
             info["stem_length_m"] = float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
-            apex2 = q[_dists(q, q[t2]) <= max(apex_radius_m, 1e-9)].mean(axis=0)
+            apex2 = _mean0(q[_dists(q, q[t2]) <= max(apex_radius_m, 1e-9)])
     c_node = s
     if rod_off_m > 0 and not info.get("stem_surface") and info["stem_length_m"] >= rod_min_stem_m:
         e = _rod_end(q, h, g_c, on_path, s, stem, info["stem_length_m"], rod_off_m, rod_tube_m, rod_rise_m)
         if e is not None:  # C was a patch beside the stem's foot: the rod's end is C
             c_node = e
-            stem = q[_dists(q, q[e]) <= max(c_radius_m, 1e-9)].mean(axis=0)
+            stem = _mean0(q[_dists(q, q[e]) <= max(c_radius_m, 1e-9)])
             info["rod_end_moved_m"] = float(np.linalg.norm(q[e] - q[s]))
             # the stem from the rod's end to where bud and leaf part: along the path, or
             # straight (a lower bound) when the end is off the path from the old C
-            band = np.flatnonzero(on_path)
-            p = band[np.argmin(np.abs(g_c[band] - info["stem_length_m"]))]
+            band = on_path.nonzero()[0]
+            p = band[np.abs(g_c[band] - info["stem_length_m"]).argmin()]
             info["stem_length_m"] = float(
                 max(info["stem_length_m"] - g_c[e], np.linalg.norm(q[p] - q[e]), 0.0)
             )
@@ -1071,8 +1078,8 @@ def fit_harvestd(
             stem_grow_min_cluster,
         )
         if grown is not None and len(grown) >= stem_grow_min:
-            low = grown[np.argmin(grown @ u)]
-            stem = grown[_dists(grown, low) <= max(c_radius_m, 1e-9)].mean(axis=0)
+            low = grown[(grown @ u).argmin()]
+            stem = _mean0(grown[_dists(grown, low) <= max(c_radius_m, 1e-9)])
             info["stem_grown_m"] = float(np.linalg.norm(q[c_node] - low))
             info["stem_length_m"] += info["stem_grown_m"]  # seen stem, though sparse
     if (
@@ -1114,13 +1121,13 @@ def fit_harvestd(
         h = rel @ u
         below = (np.einsum("ij,ij->i", rel, rel) - h * h <= canopy_radius_m**2) & (h < 0)
         below &= h >= -canopy_drop_max_m
-        if np.any(below):  # the stem reaches down to the surface right under C
+        if below.any():  # the stem reaches down to the surface right under C
             drop = float(h[below].max())
             stem = stem + drop * u
             info["canopy_drop_m"] = -drop
     d_point = (apex1 + apex2 + stem) / 3.0
     v = stem - d_point
-    if np.linalg.norm(v) < 1e-6:  # all three keypoints together: a blob, no pose
+    if math.sqrt(v.dot(v)) < 1e-6:  # all three keypoints together: a blob, no pose
         line = fit_lsq(pts, u)
         info["fallback"] = "lsq"
         return PoseLine("harvestd", line.point, line.direction, line.stem_point, None, line.residual_m, info)
