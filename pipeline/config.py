@@ -79,6 +79,11 @@ class YoloSegmenterConfig(DetectorConfig):
     #: behind; ``pipeline.isolate.trim_behind``); 0 px: masks as the model made them
     trim_behind_px: int = Field(5, ge=0, le=50)
     trim_behind_m: float = Field(0.02, gt=0)
+    #: ... but only where the surface it sees goes on outside the mask: an unmasked
+    #: pixel in the window within ``trim_shared_m`` of its depth. A pixel behind that
+    #: nothing outside shares is the shoot's own part behind a nearer one (a stem under
+    #: the bud) and stays; 0 drops every pixel behind
+    trim_shared_m: float = Field(0.002, ge=0)
 
 
 class GrabCutSegmenterConfig(_Strict):

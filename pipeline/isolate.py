@@ -7,6 +7,7 @@ pixels or points), so isolating 20 targets on 848x480 stays within a few ms.
 from __future__ import annotations
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from scipy.ndimage import minimum_filter
 
 from drivers.types import Intrinsics
@@ -82,23 +83,35 @@ def flying_pixels(depth_m: np.ndarray, tol_m: float, tol_rel: float, min_support
     return valid & (depth_support(depth_m, tol_m, tol_rel) < min_support)
 
 
-def trim_behind(depth_m: np.ndarray, inst: Instance, window_px: int, tol_m: float) -> Instance:
+def trim_behind(
+    depth_m: np.ndarray, inst: Instance, window_px: int, tol_m: float, shared_m: float = 0.0
+) -> Instance:
     """The instance without the mask pixels that see *behind* it.
 
     A segmenter's mask is coarser than the image (YOLO-seg decodes its masks at a
     quarter of its input), so its edge spills a pixel or two past the object onto
     whatever lies behind: the canopy, the ground, a shoot further back. Back-projected,
     those pixels are a sheet of foreign points centimetres behind the shoot, and they
-    pull any pose fit towards them. A pixel is dropped when its depth is more than
+    pull any pose fit towards them. A pixel is *behind* when its depth is more than
     ``tol_m`` behind the nearest masked pixel within ``window_px`` (a square window):
-    on the object's own surface neighbouring pixels differ by far less. Pixels with no
-    depth are kept (they back-project to nothing). ``window_px: 0`` returns ``inst``.
+    on the object's own surface neighbouring pixels differ by far less.
+
+    With ``shared_m > 0`` a pixel behind is dropped only when the surface it sees goes
+    on outside the mask: some pixel within the same window that is not the mask's
+    lies within ``shared_m`` of its depth (the canopy seen past the mask's edge is
+    also seen beside it). A pixel behind that nothing outside the mask shares is the
+    object's own part behind a nearer one — a stem under its bud, a bud seen past
+    the leaf's edge — and stays. ``shared_m = 0`` drops every pixel behind. Pixels
+    with no depth are kept (they back-project to nothing). ``window_px: 0`` returns
+    ``inst``.
 
     Args:
         depth_m: ``(H, W)`` float32 metres, NaN where no measurement.
         inst: the instance (box-cropped mask).
         window_px: half-width of the window, pixels.
         tol_m: how far behind the nearest masked surface a pixel may be, metres.
+        shared_m: depth agreement with an unmasked pixel that marks a pixel behind as
+            the background's, metres (0: off).
     """
     if window_px <= 0 or not inst.mask.any():
         return inst
@@ -108,6 +121,35 @@ def trim_behind(depth_m: np.ndarray, inst: Instance, window_px: int, tol_m: floa
         zm = np.where(inst.mask & np.isfinite(z), z, np.inf)
         nearest = minimum_filter(zm, size=2 * window_px + 1, mode="constant", cval=np.inf)
         behind = inst.mask & (z > nearest + np.float32(tol_m))
+    if shared_m > 0 and behind.any():
+        behind &= shared_outside(depth_m, inst, behind, window_px, shared_m)
     if not behind.any():
         return inst
     return Instance(inst.class_name, inst.score, inst.box, inst.mask & ~behind)
+
+
+def shared_outside(
+    depth_m: np.ndarray, inst: Instance, pixels: np.ndarray, window_px: int, tol_m: float
+) -> np.ndarray:
+    """Box-cropped ``(h, w)`` bool: those of ``pixels`` (box-cropped, a subset of the
+    mask) that have a pixel outside the mask within ``window_px`` (a square window,
+    anywhere in the frame) whose depth is within ``tol_m`` of theirs. Vectorised over
+    the pixels asked about: one gather of their windows, no loop over offsets."""
+    H, W = depth_m.shape
+    x0, y0, x1, y1 = inst.box
+    w = int(window_px)
+    h_box, w_box = y1 - y0, x1 - x0
+    # the box with a margin of w, padded with no-depth where it leaves the frame; the
+    # mask's own pixels get no depth, so only pixels outside the mask can agree
+    zo = np.full((h_box + 2 * w, w_box + 2 * w), np.nan, dtype=np.float32)
+    X0, Y0, X1, Y1 = max(0, x0 - w), max(0, y0 - w), min(W, x1 + w), min(H, y1 + w)
+    zo[Y0 - y0 + w : Y1 - y0 + w, X0 - x0 + w : X1 - x0 + w] = depth_m[Y0:Y1, X0:X1]
+    zp = zo[w : w + h_box, w : w + w_box][pixels]  # the pixels' own depths, before masking
+    zo[w : w + h_box, w : w + w_box][inst.mask] = np.nan
+    ys, xs = np.nonzero(pixels)
+    windows = sliding_window_view(zo, (2 * w + 1, 2 * w + 1))[ys, xs]  # (P, 2w+1, 2w+1), the window of each
+    with np.errstate(invalid="ignore"):
+        near = np.abs(windows - zp[:, None, None]) <= np.float32(tol_m)
+    out = np.zeros(pixels.shape, dtype=bool)
+    out[ys, xs] = near.any(axis=(1, 2))
+    return out

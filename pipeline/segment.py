@@ -158,7 +158,7 @@ class YoloSegmenter:
         if depth_m is None:
             return found
         c = self.config
-        return [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m) for i in found]
+        return [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m, c.trim_shared_m) for i in found]
 
 
 class BoxPromptSegmenter:

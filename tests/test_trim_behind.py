@@ -60,3 +60,52 @@ def test_the_yolo_config_bounds_the_window():
         YoloSegmenterConfig(trim_behind_px=-1)
     with pytest.raises(ValueError):
         YoloSegmenterConfig(trim_behind_m=0)
+
+
+def shoot_with_its_stem_behind():
+    """The shoot of :func:`shoot_with_spill` over a canopy at 0.40 m, with a stem at
+    0.36 m in the middle of its lowest 10 rows: 21-35 mm behind the shoot's pixels
+    round it (seen below the bud, further back), 40 mm in front of the canopy. The
+    mask's spill columns see the canopy; the stem's pixels see the stem."""
+    z, inst = shoot_with_spill()
+    z[z == np.float32(0.36)] = 0.40
+    z[30:, 13:17] = 0.36
+    return z, inst
+
+
+def test_a_pixel_behind_that_nothing_outside_the_mask_shares_is_the_shoots_own_and_stays():
+    z, inst = shoot_with_its_stem_behind()
+    old = trim_behind(z, inst, 5, 0.02)  # every pixel behind goes: the stem too
+    assert not old.mask[30:, 13:17].any()
+    new = trim_behind(z, inst, 5, 0.02, shared_m=0.002)
+    assert new.mask[30:, 13:17].all()  # the canopy outside is 30 mm further: not the stem's depth
+    assert not new.mask[:, [10, 11, 18, 19]].any()  # the spill sees the canopy, as outside does
+    assert new.mask[:, 12:18].sum() == inst.mask[:, 12:18].sum()
+    # the same stem with the canopy raised to its depth beside it: now the surface goes on
+    # outside the mask, and the stem's pixels are taken for background
+    z2 = z.copy()
+    z2[30:, :10] = z2[30:, 20:] = 0.36
+    assert not trim_behind(z2, inst, 5, 0.02, shared_m=0.002).mask[30:, 13:17].any()
+
+
+def test_the_shared_test_reads_outside_the_box_and_stops_at_the_frame_edge():
+    z, inst = shoot_with_spill()
+    # the mask fills its box: the only pixels outside it are beyond the box
+    full = Instance("tea_Y", 0.9, (10, 0, 20, 40), inst.mask[:, 10:20])
+    big = np.full((40, 40), 0.36, np.float32)
+    big[:, :30] = z
+    out = trim_behind(big, full, 5, 0.02, shared_m=0.002)
+    assert not out.mask[:, [0, 1, 8, 9]].any() and out.mask[:, 2:8].all()
+    # at the frame's edge (no pixels beyond it): no agreement there, nothing breaks
+    edge = Instance("tea_Y", 0.9, (0, 0, 10, 40), inst.mask[:, 10:20])
+    zz = z[:, 10:20].copy()
+    out = trim_behind(zz, edge, 5, 0.02, shared_m=0.002)
+    assert out.mask[:, 2:8].all()  # the shoot
+    assert out.mask[:, [0, 1, 8, 9]].all()  # the spill has no outside to agree with: kept
+
+
+def test_the_yolo_config_turns_the_shared_test_on_by_default():
+    assert YoloSegmenterConfig().trim_shared_m == 0.002
+    assert YoloSegmenterConfig(trim_shared_m=0).trim_shared_m == 0
+    with pytest.raises(ValueError):
+        YoloSegmenterConfig(trim_shared_m=-0.001)
