@@ -55,8 +55,12 @@ def knn(points: np.ndarray, k: int, queries: np.ndarray | None = None) -> tuple[
     pts = np.ascontiguousarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or not 1 <= k <= len(pts):
         raise ValueError(f"knn: need an (N>=k, 3) array and k >= 1, got {pts.shape} and k={k}")
-    nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(pts))
+    ref = o3c.Tensor(pts)
+    nns = o3c.nns.NearestNeighborSearch(ref)
     nns.knn_index()
-    qs = pts if queries is None else np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
-    idx, d2 = nns.knn_search(o3c.Tensor(qs), k)
+    if queries is None:
+        qs = ref
+    else:
+        qs = o3c.Tensor(np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3))
+    idx, d2 = nns.knn_search(qs, k)
     return np.sqrt(d2.numpy()), idx.numpy()

@@ -144,9 +144,9 @@ def shared_outside(
     zo = np.full((h_box + 2 * w, w_box + 2 * w), np.nan, dtype=np.float32)
     X0, Y0, X1, Y1 = max(0, x0 - w), max(0, y0 - w), min(W, x1 + w), min(H, y1 + w)
     zo[Y0 - y0 + w : Y1 - y0 + w, X0 - x0 + w : X1 - x0 + w] = depth_m[Y0:Y1, X0:X1]
-    zp = zo[w : w + h_box, w : w + w_box][pixels]  # the pixels' own depths, before masking
-    zo[w : w + h_box, w : w + w_box][inst.mask] = np.nan
     ys, xs = np.nonzero(pixels)
+    zp = zo[ys + w, xs + w]  # the pixels' own depths, before the mask's are blanked
+    zo[w : w + h_box, w : w + w_box][inst.mask] = np.nan
     windows = sliding_window_view(zo, (2 * w + 1, 2 * w + 1))[ys, xs]  # (P, 2w+1, 2w+1), the window of each
     with np.errstate(invalid="ignore"):
         near = np.abs(windows - zp[:, None, None]) <= np.float32(tol_m)

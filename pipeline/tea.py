@@ -158,6 +158,18 @@ def _dists(points: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", v, v))
 
 
+def _mean_near(points: np.ndarray, p: np.ndarray, radius_m: float) -> np.ndarray:
+    """The mean of ``points`` ``(N, 3)`` within ``radius_m`` of ``p`` (one of them: never
+    empty; ``radius_m <= 0`` gives the points at ``p`` itself)."""
+    return _mean0(points[_dists(points, p) <= max(radius_m, 1e-9)])
+
+
+def _stem_length(g_c: np.ndarray, g_1: np.ndarray, t1: int, t2: int) -> float:
+    """The stem's length along the graph: from C to where the paths to ``T1`` and ``T2``
+    part, ``(g_C(T1) + g_C(T2) - g_1(T2)) / 2`` (at least 0)."""
+    return float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
+
+
 def _check(points: np.ndarray, up: np.ndarray, parts: np.ndarray | None, min_points: int):
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -999,7 +1011,7 @@ def fit_harvestd(
     }
     g_c, t1, g_1, t2, branch, score = _apices(graph, s, q, apex_straightness)
     # where the paths C->T1 and C->T2 part: the top of the stem, the bottom of bud and leaf
-    info["stem_length_m"] = float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
+    info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
     if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
         t2 = t1
         info["one_apex"] = True
@@ -1014,7 +1026,7 @@ def fit_harvestd(
         stem = _mean0(q[near_c])
     if apex_radius_m > 0:
         apex1 = _mean0(q[(g_1 >= 0) & (g_1 <= apex_radius_m)])
-        apex2 = _mean0(q[_dists(q, q[t2]) <= apex_radius_m])
+        apex2 = _mean_near(q, q[t2], apex_radius_m)
     stands = h[t1] - h[s] >= 2.0 * min_branch_m  # the far apex 10 mm above C: not a flat blob
     if lab is None and stands and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m):
         # the "stem" is as wide as a blade: the lowest node is a drooping leaf's apex.
@@ -1047,14 +1059,14 @@ def fit_harvestd(
         if t2n != t2:  # T2 was a short branch hanging below where it leaves the path: not an apex
             info["second_apex_moved_m"] = float(np.linalg.norm(q[t2n] - q[t2]))
             t2 = t2n
-            info["stem_length_m"] = float(max(g_c[t1] + g_c[t2] - g_1[t2], 0.0) / 2.0)
-            apex2 = _mean0(q[_dists(q, q[t2]) <= max(apex_radius_m, 1e-9)])
+            info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
+            apex2 = _mean_near(q, q[t2], apex_radius_m)
     c_node = s
     if rod_off_m > 0 and not info.get("stem_surface") and info["stem_length_m"] >= rod_min_stem_m:
         e = _rod_end(q, h, g_c, on_path, s, stem, info["stem_length_m"], rod_off_m, rod_tube_m, rod_rise_m)
         if e is not None:  # C was a patch beside the stem's foot: the rod's end is C
             c_node = e
-            stem = _mean0(q[_dists(q, q[e]) <= max(c_radius_m, 1e-9)])
+            stem = _mean_near(q, q[e], c_radius_m)
             info["rod_end_moved_m"] = float(np.linalg.norm(q[e] - q[s]))
             # the stem from the rod's end to where bud and leaf part: along the path, or
             # straight (a lower bound) when the end is off the path from the old C
@@ -1079,7 +1091,7 @@ def fit_harvestd(
         )
         if grown is not None and len(grown) >= stem_grow_min:
             low = grown[(grown @ u).argmin()]
-            stem = _mean0(grown[_dists(grown, low) <= max(c_radius_m, 1e-9)])
+            stem = _mean_near(grown, low, c_radius_m)
             info["stem_grown_m"] = float(np.linalg.norm(q[c_node] - low))
             info["stem_length_m"] += info["stem_grown_m"]  # seen stem, though sparse
     if (

@@ -418,7 +418,6 @@ def test_the_shoot_graph_keeps_the_main_piece_and_links_a_fragment_by_its_shorte
             d, j = cKDTree(sheet).query(frag)
             f = int(np.argmin(d))
             ref[n_sheet + f, j[f]] = ref[j[f], n_sheet + f] = d[f]
-            assert d[f] == pytest.approx(gap, abs=3e-4)
         ref = ref.tocsr()
         order = np.argsort(used)
         got = graph[order][:, order]

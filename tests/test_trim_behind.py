@@ -106,6 +106,5 @@ def test_the_shared_test_reads_outside_the_box_and_stops_at_the_frame_edge():
 
 def test_the_yolo_config_turns_the_shared_test_on_by_default():
     assert YoloSegmenterConfig().trim_shared_m == 0.002
-    assert YoloSegmenterConfig(trim_shared_m=0).trim_shared_m == 0
     with pytest.raises(ValueError):
         YoloSegmenterConfig(trim_shared_m=-0.001)

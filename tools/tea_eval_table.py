@@ -17,6 +17,7 @@ anything. Progress goes to stderr. All of it takes 10-15 minutes on 2 cores.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -126,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append((label, json.loads(path.read_text())))
             continue
         if args.scenes:
-            b = Benchmark(**{**b.__dict__, "scenes": args.scenes})
+            b = dataclasses.replace(b, scenes=args.scenes)
         t0 = time.perf_counter()
         print(f"[{len(rows) + 1}/{len(only)}] {name}: {label} ...", file=sys.stderr, flush=True)
         report = run(b)
