@@ -136,19 +136,30 @@ class FlyingPixelConfig(_Strict):
 
 
 class IcpConfig(_Strict):
-    """Registration of a view's local patch to its track when reported poses are noisy."""
+    """Registration of a view to the window when reported poses are noisy."""
 
     enabled: bool = False
+    #: ``view``: one correction per view, the union of its instances' local patches
+    #: registered to the union of the window's, coarse to fine (``view_correspondences_m``),
+    #: before association; ``patch``: each instance's patch to its own track's, after it
+    scope: Literal["view", "patch"] = "view"
     #: point_to_plane ICP, or Open3D's coloured ICP (uses the frame's colours)
     method: Literal["point_to_plane", "colored"] = "point_to_plane"
     #: the patch: every depth point within this radius of the shoot's centroid
     patch_radius_m: float = Field(0.04, gt=0)
     voxel_m: float = Field(0.002, gt=0)
+    #: ``patch``: the correspondence distance; ``view``: the distances of its coarse-to-fine
+    #: runs, each starting where the last ended (a 1 deg error is 5 mm at 0.3 m)
     max_correspondence_m: float = Field(0.01, gt=0)
+    view_correspondences_m: tuple[Annotated[float, Field(gt=0)], ...] = Field(
+        (0.03, 0.015, 0.006), min_length=1
+    )
     max_iterations: int = Field(30, ge=1)
-    #: accept a correction only with this share of matched points, and this small
+    #: accept a correction only with this share of matched points, and this small (moved
+    #: at the registered points' centre): a reported pose off by 2 mm / 1 deg per axis
+    #: (1 sigma) moves a patch 0.3 m ahead by about 8 mm (RMS), two views apart 12 mm
     min_fitness: float = Field(0.5, ge=0, le=1)
-    max_correction_m: float = Field(0.02, gt=0)
+    max_correction_m: float = Field(0.03, gt=0)
     max_correction_deg: float = Field(5.0, gt=0)
 
 

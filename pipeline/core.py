@@ -92,9 +92,13 @@ class Pipeline:
         out = []
         for (inst, _), tid in zip(clouds, ids, strict=True):
             track = self.window.track(tid)
+            # back into this frame with the pose its own points went out with (registration
+            # may have corrected the reported one): this view's points come back where the
+            # camera saw them, the other views' beside them
+            here = track.pieces[-1].T_world_camera
             around = track.surroundings()
-            around = None if around is None else to_camera(around, T)
-            out.append((inst, to_camera(track.points(), T), track.n_views, around))
+            around = None if around is None else to_camera(around, here)
+            out.append((inst, to_camera(track.points(), here), track.n_views, around))
         return out
 
     def _surroundings(

@@ -9,12 +9,19 @@ track's centroid must be within ``max_centroid_m`` and the share of the new poin
 that lie within ``overlap_radius_m`` of the track's points decides, greedily, best
 first (one instance per track per view). A new instance nobody claims starts a track.
 
-When the reported poses are noisy, a view's instance can be registered to its track
-before it joins (:func:`refine_patch`): point-to-plane ICP (or Open3D's coloured ICP)
-of the *local patch* — every depth point around the shoot, canopy included, which has
-far more structure than a 3 mm stem — against the patches the track has gathered.
-The correction is accepted only when the fit is good and small (a wrong ICP minimum
-would move a shoot by centimetres).
+When the reported poses are noisy (``icp.enabled``), the views are registered on
+their *local patches*: every depth point around a shoot, canopy included, which has far
+more structure than a 3 mm stem. With ``icp.scope == "view"`` (the default) the whole
+view is registered once, before association (:func:`register_view`): the union of its
+patches against the union of the window's earlier views', point-to-plane ICP (or
+Open3D's coloured ICP) coarse to fine. A reported pose's error is one rigid motion of
+the whole view, and the union pins it far better than any one patch; corrected first,
+the view's shoots also find their tracks. With ``icp.scope == "patch"`` each instance's
+patch is registered to the patches its track has gathered, after association
+(:func:`refine_patch`). Either correction is accepted only when the fit is good and
+small (a wrong ICP minimum would move a shoot by centimetres). Every piece keeps the
+pose its points went into the world with, so the fused cloud can be taken back into
+the frame it came from.
 
 Pure numpy + Open3D; the window is the only state.
 """
@@ -93,56 +100,42 @@ def _cloud(points: np.ndarray, colors: np.ndarray | None, voxel_m: float) -> o3d
     return pc
 
 
-def refine_patch(
-    source: np.ndarray,
-    target: np.ndarray,
+def _icp(
+    src: o3d.geometry.PointCloud,
+    tgt: o3d.geometry.PointCloud,
     config: IcpConfig,
-    source_colors: np.ndarray | None = None,
-    target_colors: np.ndarray | None = None,
+    distances_m: tuple[float, ...],
+    colored: bool,
 ) -> tuple[np.ndarray, dict]:
-    """Register a view's local patch ``source`` ``(N, 3)`` (world frame, with the
-    reported pose) to a track's patch ``target`` ``(M, 3)`` (world frame).
-
-    Point-to-plane ICP from the identity (the reported pose is the initial guess), or
-    Open3D's coloured ICP when ``config.method == "colored"`` and both colour arrays
-    (``(N, 3)`` / ``(M, 3)`` floats 0..1) are given. The correction is kept only if
-    the fitness (share of source points with a correspondence) reaches
-    ``min_fitness`` and it moves the patch by at most ``max_correction_m`` /
-    ``max_correction_deg``; otherwise the identity comes back.
-
-    Returns ``(T (4, 4) correction to apply to the source's world points, info)``.
-    """
+    """ICP of the cloud ``src`` to ``tgt`` (both world, with normals; colours when
+    ``colored``) from the identity, one run per correspondence distance, each from where
+    the last ended; a run with a distance over 5 voxels works on both clouds voxelled
+    at a fifth of it (a coarse run needs no fine points). The correction comes back only
+    when the last run's fitness reaches ``min_fitness`` and it moves the source by at
+    most ``max_correction_m`` / ``max_correction_deg``."""
     info: dict = {"accepted": False, "fitness": 0.0, "rmse_m": 0.0}
-    if len(source) < 30 or len(target) < 30:
+    if len(src.points) < 30 or len(tgt.points) < 30:
         return np.eye(4), info
     reg = o3d.pipelines.registration
-    colored = config.method == "colored" and source_colors is not None and target_colors is not None
-    src = _cloud(source, source_colors if colored else None, config.voxel_m)
-    tgt = _cloud(target, target_colors if colored else None, config.voxel_m)
     criteria = reg.ICPConvergenceCriteria(max_iteration=config.max_iterations)
+    T = np.eye(4)
     try:
-        if colored:
-            result = reg.registration_colored_icp(
-                src,
-                tgt,
-                config.max_correspondence_m,
-                np.eye(4),
-                reg.TransformationEstimationForColoredICP(),
-                criteria,
-            )
-        else:
-            result = reg.registration_icp(
-                src,
-                tgt,
-                config.max_correspondence_m,
-                np.eye(4),
-                reg.TransformationEstimationPointToPlane(),
-                criteria,
-            )
+        for d in distances_m:
+            s, t = src, tgt
+            if d / 5 > config.voxel_m:
+                s, t = src.voxel_down_sample(d / 5), tgt.voxel_down_sample(d / 5)
+                s.normalize_normals()
+                t.normalize_normals()
+            if colored:
+                est = reg.TransformationEstimationForColoredICP()
+                result = reg.registration_colored_icp(s, t, d, T, est, criteria)
+            else:
+                est = reg.TransformationEstimationPointToPlane()
+                result = reg.registration_icp(s, t, d, T, est, criteria)
+            T = np.asarray(result.transformation, dtype=np.float64)
     except RuntimeError as e:  # Open3D raises when no point has a correspondence
         info["error"] = str(e).strip()
         return np.eye(4), info
-    T = np.asarray(result.transformation, dtype=np.float64)
     centre = np.asarray(src.get_center())
     moved = float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - centre))
     angle = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1.0, 1.0))))
@@ -157,12 +150,77 @@ def refine_patch(
     return T, info
 
 
+def _clouds(
+    source: np.ndarray,
+    target: np.ndarray,
+    config: IcpConfig,
+    source_colors: np.ndarray | None,
+    target_colors: np.ndarray | None,
+) -> tuple[o3d.geometry.PointCloud, o3d.geometry.PointCloud, bool]:
+    """Both clouds voxelled with normals (and colours when coloured ICP can use them)."""
+    colored = config.method == "colored" and source_colors is not None and target_colors is not None
+    src = _cloud(source, source_colors if colored else None, config.voxel_m)
+    tgt = _cloud(target, target_colors if colored else None, config.voxel_m)
+    return src, tgt, colored
+
+
+def refine_patch(
+    source: np.ndarray,
+    target: np.ndarray,
+    config: IcpConfig,
+    source_colors: np.ndarray | None = None,
+    target_colors: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Register a view's local patch ``source`` ``(N, 3)`` (world frame, with the
+    reported pose) to a track's patch ``target`` ``(M, 3)`` (world frame).
+
+    Point-to-plane ICP from the identity (the reported pose is the initial guess), or
+    Open3D's coloured ICP when ``config.method == "colored"`` and both colour arrays
+    (``(N, 3)`` / ``(M, 3)`` floats 0..1) are given, with ``max_correspondence_m``. The
+    correction is kept only if the fitness (share of source points with a
+    correspondence) reaches ``min_fitness`` and it moves the patch by at most
+    ``max_correction_m`` / ``max_correction_deg``; otherwise the identity comes back.
+
+    Returns ``(T (4, 4) correction to apply to the source's world points, info)``.
+    """
+    if len(source) < 30 or len(target) < 30:
+        return np.eye(4), {"accepted": False, "fitness": 0.0, "rmse_m": 0.0}
+    src, tgt, colored = _clouds(source, target, config, source_colors, target_colors)
+    return _icp(src, tgt, config, (config.max_correspondence_m,), colored)
+
+
+def register_view(
+    source: np.ndarray,
+    target: np.ndarray,
+    config: IcpConfig,
+    source_colors: np.ndarray | None = None,
+    target_colors: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Register a whole view to the window: ``source`` ``(N, 3)`` the union of the
+    view's local patches (world frame, reported pose), ``target`` ``(M, 3)`` the union of
+    the window's. A reported pose's error is one rigid motion for the whole view, and
+    the union of the patches (the canopy round every shoot) has far more structure than
+    any one of them, so one registration per view is both better and cheaper than one
+    per patch. Coarse to fine over ``config.view_correspondences_m`` (an error of 1 deg
+    is 5 mm at 0.3 m: too far for a fine run to start from), point-to-plane or coloured
+    as ``config.method``, accepted as :func:`refine_patch`'s.
+
+    Returns ``(T (4, 4) correction to apply to the view's world points, info)``.
+    """
+    if len(source) < 30 or len(target) < 30:
+        return np.eye(4), {"accepted": False, "fitness": 0.0, "rmse_m": 0.0}
+    src, tgt, colored = _clouds(source, target, config, source_colors, target_colors)
+    return _icp(src, tgt, config, config.view_correspondences_m, colored)
+
+
 @dataclass
 class ViewPiece:
     """One instance seen in one view, world frame: ``points`` ``(N, 3)``, optional
     ``patch`` ``(P, 3)`` (its local patch, for registration) with ``patch_colors``,
     optional ``surroundings`` ``(S, 3)`` (the patch without the instance's own pixels,
-    for the estimator), and ``key``: whatever the caller wants back."""
+    for the estimator), ``key``: whatever the caller wants back, and
+    ``T_world_camera``: the pose its points were moved into the world with (the reported
+    one, or as registration corrected it)."""
 
     view: int
     points: np.ndarray
@@ -170,6 +228,7 @@ class ViewPiece:
     patch: np.ndarray | None = None
     patch_colors: np.ndarray | None = None
     surroundings: np.ndarray | None = None
+    T_world_camera: np.ndarray | None = None
 
 
 @dataclass
@@ -212,13 +271,18 @@ class FusionWindow:
         self._next_track = 0
         self._view = -1
         self.icp_log: list[dict] = []
+        #: view -> its registration cloud (``icp.scope == "view"``), the window's views only
+        self._view_clouds: dict[int, o3d.geometry.PointCloud] = {}
 
     def reset(self) -> None:
         self.tracks.clear()
+        self._view_clouds.clear()
         self._view = -1
 
     def _expire(self) -> None:
         oldest = self._view - self.config.views + 1
+        for v in [v for v in self._view_clouds if v < oldest]:
+            del self._view_clouds[v]
         for t in list(self.tracks.values()):
             t.pieces = [p for p in t.pieces if p.view >= oldest]
             if not t.pieces:
@@ -276,7 +340,9 @@ class FusionWindow:
         per cloud, kept on the pieces), local ``patches_camera`` (``(P_i, 3)``, for ICP)
         and their colours, and ``surroundings_camera`` (``(S_i, 3)``, the depth points
         round each instance that are not its own, moved by the same registration).
-        Returns the track id of every cloud."""
+        With ``icp.scope == "view"`` the view is registered to the window first and
+        ``T_world_camera`` corrected; each piece keeps the pose its points were moved
+        with (``ViewPiece.T_world_camera``). Returns the track id of every cloud."""
         self._view += 1
         self._expire()
         n = len(clouds_camera)
@@ -284,14 +350,18 @@ class FusionWindow:
         patches_camera = patches_camera or [None] * n
         patch_colors = patch_colors or [None] * n
         surroundings_camera = surroundings_camera or [None] * n
+        icp = self.config.icp
+        if icp.enabled and icp.scope == "view" and self.config.views > 1:
+            T_world_camera = self._register_view(patches_camera, patch_colors, T_world_camera)
         world = [to_world(c, T_world_camera) for c in clouds_camera]
         owners = self.associate(world) if self.config.views > 1 else [None] * n
         ids = []
         for i, (pts, owner) in enumerate(zip(world, owners, strict=True)):
+            T_piece = np.asarray(T_world_camera, dtype=np.float64)
             patch = None if patches_camera[i] is None else to_world(patches_camera[i], T_world_camera)
             around = surroundings_camera[i]
             around = None if around is None else to_world(around, T_world_camera)
-            if owner is not None and self.config.icp.enabled and patch is not None:
+            if owner is not None and icp.enabled and icp.scope == "patch" and patch is not None:
                 target = [p.patch for p in self.tracks[owner].pieces if p.patch is not None]
                 target_colors = [p.patch_colors for p in self.tracks[owner].pieces if p.patch is not None]
                 if target:
@@ -304,15 +374,53 @@ class FusionWindow:
                     patch = patch @ T[:3, :3].T + T[:3, 3]
                     if around is not None:
                         around = around @ T[:3, :3].T + T[:3, 3]
+                    T_piece = T @ T_piece
             if owner is None:
                 owner = self._next_track
                 self._next_track += 1
                 self.tracks[owner] = Track(owner)
             self.tracks[owner].pieces.append(
-                ViewPiece(self._view, pts, keys[i], patch, patch_colors[i], around)
+                ViewPiece(self._view, pts, keys[i], patch, patch_colors[i], around, T_piece)
             )
             ids.append(owner)
         return ids
+
+    def _register_view(
+        self,
+        patches_camera: list[np.ndarray | None],
+        patch_colors: list[np.ndarray | None],
+        T_world_camera: np.ndarray,
+    ) -> np.ndarray:
+        """The view's pose corrected as :func:`register_view` does, against the window's
+        earlier views (the reported pose where there is nothing to register, or the fit
+        is refused); one ``icp_log`` entry when there was something to register. Each
+        view's cloud (its patches' union, voxelled, with normals, where registration put
+        it) is kept for the views after it: built once, not once per later view."""
+        T_world_camera = np.asarray(T_world_camera, dtype=np.float64)
+        mine = [(p, c) for p, c in zip(patches_camera, patch_colors, strict=True) if p is not None]
+        mine = [(p, c) for p, c in mine if len(p)]
+        if not mine:
+            return T_world_camera
+        icp = self.config.icp
+        colors = None if any(c is None for _, c in mine) else np.concatenate([c for _, c in mine])
+        colored = icp.method == "colored" and colors is not None
+        src = _cloud(
+            np.concatenate([to_world(p, T_world_camera) for p, _ in mine]),
+            colors if colored else None,
+            icp.voxel_m,
+        )
+        theirs = [c for c in self._view_clouds.values() if c.has_colors() == colored]
+        T = np.eye(4)
+        if theirs:
+            tgt = o3d.geometry.PointCloud()
+            for c in theirs:
+                tgt += c
+            T, info = _icp(src, tgt, icp, icp.view_correspondences_m, colored)
+            info["scope"] = "view"
+            self.icp_log.append(info)
+            src.transform(T)
+        self._view_clouds[self._view] = src
+        return T @ T_world_camera
 
     def track(self, track_id: int) -> Track:
         return self.tracks[track_id]

@@ -11,7 +11,9 @@ model``: ``make_segmenter(PipelineConfig().segmenter)``, each instance matched t
 true shoot by mask IoU >= 0.5, one to one, best first). The pipeline's own stages do
 the rest: flying-pixel rejection and isolation, the
 :class:`~pipeline.fuse.FusionWindow` (world frame with the reported poses,
-association across views by 3D proximity, ICP of the local patch with ``--icp``),
+association across views by 3D proximity; with ``--icp`` each view registered to the
+window before association, or with ``--icp-scope patch`` each shoot's local patch to its
+track after it),
 cleaning (voxel + SOR as configured). Every method of
 :data:`pipeline.tea.METHODS` then estimates the pose line of the same fused clouds;
 ``harvestd`` also reads the shoot's fused surroundings (the depth points within
@@ -79,6 +81,13 @@ class Benchmark:
     pose_noise_mm: float = 0.0
     pose_noise_deg: float = 0.0
     icp: bool = False
+    #: ``view``: one registration per view; ``patch``: one per shoot (``IcpConfig.scope``)
+    icp_scope: str = "view"
+    #: where the errors are taken: ``world`` (the truth's frame: a wrong reported pose of
+    #: the first view counts); ``camera``: each shoot's last view's, as the pipeline
+    #: publishes it (the fused line taken back with the pose its own points went out
+    #: with, the truth with that view's true pose). The same with exact poses
+    frame: str = "world"
     #: ``configured``: ``PipelineConfig().segmenter``; or a segmenter type with its defaults
     segmenter: str = "configured"
     view_spacing_deg: float = 40.0
@@ -204,13 +213,15 @@ def scene_shoots(
     from sim_drivers.camera import SimCamera
 
     cam = SimCamera(**camera_config(b, seed))
-    icp = IcpConfig(enabled=b.icp)
+    icp = IcpConfig(enabled=b.icp, scope=b.icp_scope)
     window = FusionWindow(FuseConfig(**{**pcfg.fuse.model_dump(), "views": b.views, "icp": icp}))
     shoots: set[int] = set()
     stem_seen: set[int] = set()
+    true_pose: dict[int, np.ndarray] = {}  # the window's view number (= seq) -> true pose
     for seq in range(b.views):
         frame = cam.frame_at(seq)
         truth = cam.ground_truth(seq)
+        true_pose[seq] = truth.T_world_camera
         depth_m = frame.depth_m()
         apply_scenario(b.scenario, depth_m, truth, np.random.default_rng([seed, seq, 0x7EA]))
         shoots |= {t.instance_id for t in truth.labelled()}
@@ -267,15 +278,21 @@ def scene_shoots(
     out = []
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
+        # the truth in the world the fused cloud is in: as is, or (frame camera) as the
+        # track's last view saw it, moved out with the pose that view's points went with
+        M = np.eye(4)
+        if b.frame == "camera":
+            last = track.pieces[-1]
+            M = last.T_world_camera @ np.linalg.inv(true_pose[last.view])
         out.append(
             FusedShoot(
                 seed,
                 k,
                 track.points(),
-                kp.D,
-                kp.direction,
+                M[:3, :3] @ kp.D + M[:3, 3],
+                M[:3, :3] @ kp.direction,
                 track.n_views,
-                kp.C,
+                M[:3, :3] @ kp.C + M[:3, 3],
                 track.surroundings(),
                 k in stem_seen,
             )
@@ -370,6 +387,10 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         raise ValueError(f"--masks: expected gt or model, got {b.masks!r}")
     if b.views < 1 or b.scenes < 1:
         raise ValueError(f"--views and --scenes must be >= 1, got {b.views} and {b.scenes}")
+    if b.frame not in ("world", "camera"):
+        raise ValueError(f"--frame: expected world or camera, got {b.frame!r}")
+    if b.icp_scope not in ("view", "patch"):
+        raise ValueError(f"--icp-scope: expected view or patch, got {b.icp_scope!r}")
     pcfg = PipelineConfig()
     segmenter, seg_name = None, "ground truth"
     if b.masks == "model":
@@ -427,7 +448,8 @@ def format_tables(report: dict[str, Any]) -> str:
             if b["pose_noise_mm"] or b["pose_noise_deg"]
             else ""
         )
-        + (", ICP" if b["icp"] else "")
+        + (f", ICP ({b.get('icp_scope', 'patch')})" if b["icp"] else "")
+        + (", errors in the camera frame" if b.get("frame") == "camera" else "")
         + f"\n{c['shoots']} shoots, {c['tracked']} tracked, {c['posed']} posed "
         f"({c['mean_views_per_shoot']:.2f} views per shoot), {c['seconds']:.0f} s"
     )
@@ -507,13 +529,26 @@ def add_parser(evsub: Any) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, default="none", help="a failure case of the seed")
     p.add_argument("--pose-noise-mm", type=float, default=0.0, help="reported-pose error, 1 sigma per axis")
     p.add_argument("--pose-noise-deg", type=float, default=0.0, help="reported-pose error, 1 sigma per axis")
-    p.add_argument("--icp", action="store_true", help="register each view's local patch to its track")
+    p.add_argument("--icp", action="store_true", help="register the views when the reported poses are noisy")
+    p.add_argument(
+        "--icp-scope",
+        choices=("view", "patch"),
+        default="view",
+        help="with --icp: one registration per view (default), or each shoot's patch to its track",
+    )
     p.add_argument(
         "--tilt-deg",
         type=float,
         default=None,
         metavar="DEG",
         help="the views' tilt from straight down (the profile's 20 by default; up to 60: more from the side)",
+    )
+    p.add_argument(
+        "--frame",
+        choices=("world", "camera"),
+        default="world",
+        help="errors in the world frame (default), or in each shoot's last view's camera frame, "
+        "as the pipeline publishes targets (differs only when the reported poses are wrong)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
 
@@ -532,6 +567,8 @@ def cmd_eval_tea(args: argparse.Namespace) -> int:
         pose_noise_mm=args.pose_noise_mm,
         pose_noise_deg=args.pose_noise_deg,
         icp=args.icp,
+        icp_scope=args.icp_scope,
+        frame=args.frame,
         segmenter=args.segmenter,
         tilt_deg=args.tilt_deg,
     )

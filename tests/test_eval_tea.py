@@ -152,3 +152,23 @@ def test_cli_refuses_bad_arguments_in_one_line(capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("harvestd eval tea:") and "\n" not in err
     assert set(SCENARIOS) == {"none", "stem-missing", "partial", "far"}
+
+
+def test_errors_in_the_camera_frame_leave_out_the_first_view_s_reported_pose():
+    """With exact poses the camera frame changes nothing; with a wrong reported pose and
+    the views registered, the world-frame errors carry the first view's error (every
+    view is registered to it) and the camera-frame ones, what the pipeline publishes,
+    do not."""
+    exact = {f: run(Benchmark(seed=31, scenes=1, views=2, frame=f)) for f in ("world", "camera")}
+    exact = {f: r["_per_shoot"] for f, r in exact.items()}
+    for m in METHODS:
+        np.testing.assert_allclose(exact["camera"][m]["angle_deg"], exact["world"][m]["angle_deg"], atol=1e-9)
+    noisy = {
+        f: run(Benchmark(seed=31, scenes=1, views=2, pose_noise_mm=3, pose_noise_deg=1, icp=True, frame=f))
+        for f in ("world", "camera")
+    }
+    assert noisy["camera"]["benchmark"]["frame"] == "camera"
+    mm = {f: noisy[f]["methods"]["harvestd"]["distance_mm"]["mean"] for f in noisy}
+    assert mm["camera"] < 0.5 * mm["world"]
+    with pytest.raises(ValueError, match="--frame"):
+        run(Benchmark(seed=31, scenes=1, frame="tool"))

@@ -5,7 +5,9 @@
 Each row is one ``harvestd eval tea`` run (``service.eval_tea.run``) on the held-out
 scenes 2000-2011: the default benchmark (3 views, ground-truth masks), one view, the
 views tilted 35 deg, five views, the bundled model's masks and the colour segmenter's,
-the seed's failure cases as scenarios, and noisy reported poses with and without ICP.
+the seed's failure cases as scenarios, and noisy reported poses without registration,
+with one registration per view and with one per shoot's patch (errors in the world
+frame, and in the camera frame the pipeline publishes in).
 The first table is the seed's Tables 5 and 6 side by side for the three methods; the
 second splits harvestd's shoots by its own verdict (``stem_length_m`` against the
 pipeline's ``min_stem_length_m``: the targets the arm acts on, and those it flags as
@@ -41,8 +43,23 @@ BENCHMARKS: tuple[tuple[str, str, Benchmark], ...] = (
     ("3v-pose-noise", "3 views, gt, pose noise 2 mm / 1°", Benchmark(pose_noise_mm=2.0, pose_noise_deg=1.0)),
     (
         "3v-pose-noise-icp",
-        "3 views, gt, pose noise 2 mm / 1°, ICP",
+        "3 views, gt, pose noise 2 mm / 1°, ICP of each view",
         Benchmark(pose_noise_mm=2.0, pose_noise_deg=1.0, icp=True),
+    ),
+    (
+        "3v-pose-noise-camera",
+        "3 views, gt, pose noise 2 mm / 1°, errors in the camera frame",
+        Benchmark(pose_noise_mm=2.0, pose_noise_deg=1.0, frame="camera"),
+    ),
+    (
+        "3v-pose-noise-icp-camera",
+        "3 views, gt, pose noise 2 mm / 1°, ICP of each view, errors in the camera frame",
+        Benchmark(pose_noise_mm=2.0, pose_noise_deg=1.0, icp=True, frame="camera"),
+    ),
+    (
+        "3v-pose-noise-icp-patch",
+        "3 views, gt, pose noise 2 mm / 1°, ICP of each shoot's patch",
+        Benchmark(pose_noise_mm=2.0, pose_noise_deg=1.0, icp=True, icp_scope="patch"),
     ),
 )
 METHODS = ("lsq", "pso-wls", "harvestd")

@@ -23,3 +23,11 @@ pipeline:
   estimator: harvestd      # tea pose line: pca | lsq | pso-wls (the seed) | harvestd
   pick_offset_m: 0.005     # picking point: this far up the stem from its lowest point
   min_stem_length_m: 0.010 # harvestd: less stem seen than this -> quality.stem_seen false
+  fuse:                    # multi-view: each shoot from its points of the last N frames
+    views: 1               #   (1: single view, the default; needs each frame's pose, camera.yaml)
+    icp:                   # register the views when the reported poses are off by more
+      enabled: false       #   than about 0.5 mm / 0.1 deg (arm kinematics x hand-eye)
+      scope: view          # view: one registration per view, before association (default);
+                           #   patch: each shoot's local patch to its track, after it
+      max_correction_m: 0.03    # refuse a correction larger than this (a wrong ICP minimum)
+      max_correction_deg: 5.0
