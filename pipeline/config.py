@@ -163,6 +163,17 @@ class IcpConfig(_Strict):
     max_correction_deg: float = Field(5.0, gt=0)
 
 
+class MaskVoteConfig(_Strict):
+    """The views' masks vote on each fused point (``pipeline/fuse.py``, ``mask_vote``)."""
+
+    #: drop a point of one view that more of the shoot's other views see (their depth at
+    #: its pixel within ``depth_tol_m`` of its own) outside their mask grown by
+    #: ``dilate_px`` than inside it: the canopy a mask took past the shoot's edge
+    enabled: bool = True
+    depth_tol_m: float = Field(0.002, gt=0)
+    dilate_px: int = Field(3, ge=0, le=20)
+
+
 class FuseConfig(_Strict):
     """Multi-view fusion (``pipeline/fuse.py``): a window of the last ``views`` frames."""
 
@@ -174,6 +185,7 @@ class FuseConfig(_Strict):
     overlap_radius_m: float = Field(0.004, gt=0)
     min_overlap: float = Field(0.2, ge=0, le=1)
     icp: IcpConfig = IcpConfig()
+    mask_vote: MaskVoteConfig = MaskVoteConfig()
 
 
 class PipelineConfig(_Strict):

@@ -88,6 +88,9 @@ class Pipeline:
             patches_camera=patches,
             patch_colors=colors,
             surroundings_camera=[self._surroundings(depth_m, frame, inst, pts) for inst, pts in clouds],
+            depth_m=depth_m,
+            intrinsics=frame.intrinsics,
+            masks=[(inst.box, inst.mask) for inst, _ in clouds],
         )
         out = []
         for (inst, _), tid in zip(clouds, ids, strict=True):
@@ -98,7 +101,7 @@ class Pipeline:
             here = track.pieces[-1].T_world_camera
             around = track.surroundings()
             around = None if around is None else to_camera(around, here)
-            out.append((inst, to_camera(track.points(), here), track.n_views, around))
+            out.append((inst, to_camera(self.window.points(tid), here), track.n_views, around))
         return out
 
     def _surroundings(

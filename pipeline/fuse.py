@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
+from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
 
 from drivers.types import Intrinsics
@@ -213,6 +214,63 @@ def register_view(
     return _icp(src, tgt, config, config.view_correspondences_m, colored)
 
 
+def grow_mask(
+    box: tuple[int, int, int, int], mask: np.ndarray, px: int
+) -> tuple[tuple[int, int, int, int], np.ndarray]:
+    """A box-cropped mask grown by ``px`` pixels (4-connected steps), with its box."""
+    if px <= 0:
+        return tuple(int(v) for v in box), np.asarray(mask, dtype=bool)
+    grown = binary_dilation(np.pad(np.asarray(mask, dtype=bool), px), iterations=px)
+    x0, y0, x1, y1 = (int(v) for v in box)
+    return (x0 - px, y0 - px, x1 + px, y1 + px), grown
+
+
+def mask_vote(
+    pieces: list[ViewPiece], views: dict[int, tuple[np.ndarray, Intrinsics]], depth_tol_m: float
+) -> list[np.ndarray]:
+    """Which points of each piece the shoot's other views agree are the shoot's.
+
+    Each piece's world points are projected into every other view of the same track
+    that has its depth image (``views``: view -> ``(depth_m (H, W), intrinsics)``) and
+    the piece's grown mask (``vote_box`` / ``vote_mask``). Where that view's depth at
+    the pixel is within ``depth_tol_m`` of the point's own depth, the view sees the
+    point and votes: inside its mask, or outside. Occluded points (a nearer surface),
+    pixels with no depth and points out of the image do not vote. A point is dropped
+    when more views vote outside than inside: a segmenter's mask that spills past the
+    shoot's edge takes canopy that the other views see beside the shoot, outside their
+    masks. Returns one bool keep-array per piece (all True for a piece nobody votes on).
+    """
+    keep = []
+    for pi in pieces:
+        pts = pi.points
+        inside = np.zeros(len(pts), dtype=np.int32)
+        outside = np.zeros(len(pts), dtype=np.int32)
+        for pj in pieces:
+            if pj.view == pi.view or pj.vote_mask is None or pj.view not in views:
+                continue
+            depth, K = views[pj.view]
+            c = to_camera(pts, pj.T_world_camera)
+            z = c[:, 2]
+            H, W = depth.shape
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = np.rint(c[:, 0] * K.fx / z + K.cx)
+                v = np.rint(c[:, 1] * K.fy / z + K.cy)
+                ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            iu, iv = u[ok].astype(np.intp), v[ok].astype(np.intp)
+            with np.errstate(invalid="ignore"):
+                seen = np.abs(depth[iv, iu] - z[ok]) < depth_tol_m  # NaN depth: False
+            x0, y0, x1, y1 = pj.vote_box
+            m = pj.vote_mask
+            inb = seen & (iu >= x0) & (iu < x1) & (iv >= y0) & (iv < y1)
+            inm = np.zeros(len(iu), dtype=bool)
+            inm[inb] = m[iv[inb] - y0, iu[inb] - x0]
+            idx = np.flatnonzero(ok)
+            inside[idx] += inm
+            outside[idx] += seen & ~inm
+        keep.append(outside <= inside)
+    return keep
+
+
 @dataclass
 class ViewPiece:
     """One instance seen in one view, world frame: ``points`` ``(N, 3)``, optional
@@ -220,7 +278,8 @@ class ViewPiece:
     optional ``surroundings`` ``(S, 3)`` (the patch without the instance's own pixels,
     for the estimator), ``key``: whatever the caller wants back, and
     ``T_world_camera``: the pose its points were moved into the world with (the reported
-    one, or as registration corrected it)."""
+    one, or as registration corrected it); ``vote_box`` / ``vote_mask``: the instance's
+    mask grown by ``mask_vote.dilate_px`` and its box, for :func:`mask_vote`."""
 
     view: int
     points: np.ndarray
@@ -229,6 +288,8 @@ class ViewPiece:
     patch_colors: np.ndarray | None = None
     surroundings: np.ndarray | None = None
     T_world_camera: np.ndarray | None = None
+    vote_box: tuple[int, int, int, int] | None = None
+    vote_mask: np.ndarray | None = None
 
 
 @dataclass
@@ -273,16 +334,23 @@ class FusionWindow:
         self.icp_log: list[dict] = []
         #: view -> its registration cloud (``icp.scope == "view"``), the window's views only
         self._view_clouds: dict[int, o3d.geometry.PointCloud] = {}
+        #: view -> (depth image, intrinsics) for the mask vote, the window's views only
+        self._view_depth: dict[int, tuple[np.ndarray, Intrinsics]] = {}
+        #: the mask vote's running count: points it looked at and points it dropped
+        self.vote_counts: dict[str, int] = {"points": 0, "dropped": 0}
 
     def reset(self) -> None:
         self.tracks.clear()
         self._view_clouds.clear()
+        self._view_depth.clear()
         self._view = -1
 
     def _expire(self) -> None:
         oldest = self._view - self.config.views + 1
         for v in [v for v in self._view_clouds if v < oldest]:
             del self._view_clouds[v]
+        for v in [v for v in self._view_depth if v < oldest]:
+            del self._view_depth[v]
         for t in list(self.tracks.values()):
             t.pieces = [p for p in t.pieces if p.view >= oldest]
             if not t.pieces:
@@ -334,6 +402,9 @@ class FusionWindow:
         patches_camera: list[np.ndarray | None] | None = None,
         patch_colors: list[np.ndarray | None] | None = None,
         surroundings_camera: list[np.ndarray | None] | None = None,
+        depth_m: np.ndarray | None = None,
+        intrinsics: Intrinsics | None = None,
+        masks: list[tuple[tuple[int, int, int, int], np.ndarray]] | None = None,
     ) -> list[int]:
         """Add one view: ``clouds_camera`` the ``(N_i, 3)`` instance clouds in its
         optical frame, ``T_world_camera`` its ``(4, 4)`` pose; optional ``keys`` (one
@@ -342,7 +413,10 @@ class FusionWindow:
         round each instance that are not its own, moved by the same registration).
         With ``icp.scope == "view"`` the view is registered to the window first and
         ``T_world_camera`` corrected; each piece keeps the pose its points were moved
-        with (``ViewPiece.T_world_camera``). Returns the track id of every cloud."""
+        with (``ViewPiece.T_world_camera``). With ``mask_vote.enabled``, the view's
+        ``depth_m`` (the image the clouds came from), its ``intrinsics`` and each
+        instance's ``(box, box-cropped mask)`` in ``masks`` let the views vote on each
+        other's points (:meth:`points`). Returns the track id of every cloud."""
         self._view += 1
         self._expire()
         n = len(clouds_camera)
@@ -350,6 +424,11 @@ class FusionWindow:
         patches_camera = patches_camera or [None] * n
         patch_colors = patch_colors or [None] * n
         surroundings_camera = surroundings_camera or [None] * n
+        vote = self.config.mask_vote
+        voting = vote.enabled and self.config.views > 1 and depth_m is not None
+        voting = voting and intrinsics is not None and masks is not None
+        if voting:
+            self._view_depth[self._view] = (depth_m, intrinsics)
         icp = self.config.icp
         if icp.enabled and icp.scope == "view" and self.config.views > 1:
             T_world_camera = self._register_view(patches_camera, patch_colors, T_world_camera)
@@ -379,8 +458,9 @@ class FusionWindow:
                 owner = self._next_track
                 self._next_track += 1
                 self.tracks[owner] = Track(owner)
+            box, grown = grow_mask(*masks[i], vote.dilate_px) if voting else (None, None)
             self.tracks[owner].pieces.append(
-                ViewPiece(self._view, pts, keys[i], patch, patch_colors[i], around, T_piece)
+                ViewPiece(self._view, pts, keys[i], patch, patch_colors[i], around, T_piece, box, grown)
             )
             ids.append(owner)
         return ids
@@ -421,6 +501,18 @@ class FusionWindow:
             src.transform(T)
         self._view_clouds[self._view] = src
         return T @ T_world_camera
+
+    def points(self, track_id: int) -> np.ndarray:
+        """``(N, 3)`` world: the track's fused points, those the views' masks vote out
+        (:func:`mask_vote`) left out when ``mask_vote.enabled`` and the views came with
+        their depth and masks; else ``track(track_id).points()``."""
+        track = self.tracks[track_id]
+        if not self.config.mask_vote.enabled or len(track.pieces) < 2:
+            return track.points()
+        keep = mask_vote(track.pieces, self._view_depth, self.config.mask_vote.depth_tol_m)
+        self.vote_counts["points"] += sum(len(k) for k in keep)
+        self.vote_counts["dropped"] += sum(int((~k).sum()) for k in keep)
+        return np.concatenate([p.points[k] for p, k in zip(track.pieces, keep, strict=True)])
 
     def track(self, track_id: int) -> Track:
         return self.tracks[track_id]

@@ -265,7 +265,17 @@ def scene_shoots(
                 patch_points(depth_m, frame.intrinsics, i.box, p.mean(axis=0), radius, pcfg.depth_range_m)[0]
                 for i, p in clouds
             ]
-        window.add_view([p for _, p in clouds], frame.T_world_camera, keys, patches, None, around)
+        window.add_view(
+            [p for _, p in clouds],
+            frame.T_world_camera,
+            keys,
+            patches,
+            None,
+            around,
+            depth_m,
+            frame.intrinsics,
+            [(i.box, i.mask) for i, _ in clouds],
+        )
     best: dict[int, tuple[int, Any]] = {}
     for track in window.tracks.values():
         votes = Counter(p.key for p in track.pieces if p.key is not None)
@@ -288,7 +298,7 @@ def scene_shoots(
             FusedShoot(
                 seed,
                 k,
-                track.points(),
+                window.points(track.track_id),
                 M[:3, :3] @ kp.D + M[:3, 3],
                 M[:3, :3] @ kp.direction,
                 track.n_views,

@@ -1,5 +1,5 @@
 """Multi-view fusion: frames, association across views, the window, patch registration,
-and the pipeline fusing a simulated arc of views."""
+the mask vote, and the pipeline fusing a simulated arc of views."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from drivers.types import Intrinsics
 from pipeline.config import ColorSegmenterConfig, FuseConfig, IcpConfig, PipelineConfig
 from pipeline.core import Pipeline
 from pipeline.fuse import FusionWindow, refine_patch, to_camera, to_world
@@ -155,6 +156,7 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     assert len(last) >= 5
     assert np.mean([t.n_views == 3 for t in last]) >= 0.5
     assert "fuse" in results[2].timings_ms
+    assert pipe.window.vote_counts["points"] > 0  # the views' masks voted on the fused points
     for t in last:  # targets stay in the frame's optical frame, in front of the camera
         assert 0.15 < t.action_point[2] < 0.5 and abs(np.linalg.norm(t.axis) - 1) < 1e-9
 
@@ -225,3 +227,113 @@ def test_fused_targets_come_back_where_this_view_saw_its_shoots():
         if t.n_views == 2 and t.box_xyxy in single
     ]
     assert len(gaps) >= 4 and np.median(gaps) < 0.003
+
+
+# --- the mask vote: a shoot in front of a flat canopy, rendered analytically -------------
+
+K_VOTE = Intrinsics(width=160, height=120, fx=400.0, fy=400.0, cx=80.0, cy=60.0)
+SHOOT_Z, CANOPY_Z = 0.30, 0.32  # a 10 x 20 mm plate 2 cm above the canopy
+
+
+def render(T_world_camera: np.ndarray, occluders=()) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (H, W) and the shoot's pixels of a camera looking down world +z;
+    ``occluders``: ``(x0, x1, y0, y1, z)`` plates nearer the camera (not the shoot's)."""
+    v, u = np.mgrid[0 : K_VOTE.height, 0 : K_VOTE.width]
+    rays = np.stack([(u - K_VOTE.cx) / K_VOTE.fx, (v - K_VOTE.cy) / K_VOTE.fy, np.ones_like(u, float)], -1)
+    R, o = T_world_camera[:3, :3], T_world_camera[:3, 3]
+    d = rays @ R.T  # world directions (z component > 0)
+
+    def plate(x0, x1, y0, y1, z):
+        t = (z - o[2]) / d[..., 2]
+        hit = o + t[..., None] * d
+        return t, (hit[..., 0] >= x0) & (hit[..., 0] <= x1) & (hit[..., 1] >= y0) & (hit[..., 1] <= y1)
+
+    t, on_shoot = plate(-0.005, 0.005, -0.010, 0.010, SHOOT_Z)
+    t = np.where(on_shoot, t, (CANOPY_Z - o[2]) / d[..., 2])
+    for occ in occluders:
+        t_occ, on = plate(*occ)
+        t = np.where(on, t_occ, t)
+        on_shoot &= ~on
+    return (t * rays[..., 2]).astype(np.float32), on_shoot  # depth is the camera-frame z
+
+
+def view_cloud(depth: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, tuple, np.ndarray]:
+    ys, xs = np.nonzero(mask)
+    box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+    crop = mask[box[1] : box[3], box[0] : box[2]]
+    z = depth[ys, xs].astype(np.float64)
+    pts = np.stack([(xs - K_VOTE.cx) * z / K_VOTE.fx, (ys - K_VOTE.cy) * z / K_VOTE.fy, z], 1)
+    return pts, box, crop
+
+
+def vote_window(masks_of: dict[int, callable], enabled: bool = True, occluders=()):
+    """Views 0, 1, 2 at x = 0, +15, -15 mm; ``masks_of[view](shoot_pixels)`` its mask."""
+    window = FusionWindow(FuseConfig(views=3, mask_vote={"enabled": enabled}, max_centroid_m=0.05))
+    ids = []
+    for view, mask_of in masks_of.items():
+        T = pose((0, 0, 0), ((0.0, 0.015, -0.015)[view], 0.0, 0.0))
+        depth, shoot = render(T, occluders)
+        pts, box, crop = view_cloud(depth, mask_of(shoot))
+        ids += window.add_view([pts], T, depth_m=depth, intrinsics=K_VOTE, masks=[(box, crop)])
+    assert len(set(ids)) == 1
+    return window, ids[0]
+
+
+def spill(px):
+    from scipy.ndimage import binary_dilation
+
+    return lambda shoot: binary_dilation(shoot, iterations=px)
+
+
+def outside_mm(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's distance from the shoot's plate in x / y (L2 and L1), mm."""
+    dx = np.maximum(np.abs(pts[:, 0]) - 0.005, 0) * 1e3
+    dy = np.maximum(np.abs(pts[:, 1]) - 0.010, 0) * 1e3
+    return np.hypot(dx, dy), dx + dy
+
+
+def test_mask_vote_drops_the_canopy_a_mask_took_past_the_shoot_s_edge():
+    window, tid = vote_window({0: spill(8), 1: lambda s: s, 2: lambda s: s})  # view 0 spills 8 px
+    raw, fused = window.track(tid).points(), window.points(tid)
+    px_mm = CANOPY_Z / K_VOTE.fx * 1e3  # 0.8 mm
+    l2, l1 = outside_mm(raw)
+    canopy = np.isclose(raw[:, 2], CANOPY_Z, atol=1e-4)
+    far, near = canopy & (l2 > 4.5 * px_mm), canopy & (l1 < 2 * px_mm)  # beyond / within 3 px
+    assert far.sum() > 300 and near.sum() > 100
+    kept = np.isin(raw.view([("", raw.dtype)] * 3), fused.view([("", fused.dtype)] * 3)).ravel()
+    assert not kept[far].any()  # the spill the other views see outside their masks
+    assert kept[near].all()  # within the masks' 3 px growth: the edge's benefit of the doubt
+    assert kept[~canopy].all()  # every point of the shoot
+    assert window.vote_counts["dropped"] == (~kept).sum()
+    off, tid_off = vote_window({0: spill(8), 1: lambda s: s, 2: lambda s: s}, enabled=False)
+    assert len(off.points(tid_off)) == len(off.track(tid_off).points())
+
+
+def test_mask_vote_keeps_what_only_one_of_two_other_views_misses():
+    """A view whose mask misses the shoot's lower half votes its points out; the third
+    view votes them in, and a tie keeps them. With only the two views they go."""
+
+    def half(shoot):
+        out = shoot.copy()
+        out[: np.nonzero(shoot.any(axis=1))[0].mean().astype(int)] = False
+        return out
+
+    three, tid = vote_window({0: lambda s: s, 1: half, 2: lambda s: s})
+    assert len(three.points(tid)) == len(three.track(tid).points())
+    two, tid2 = vote_window({0: lambda s: s, 1: half})
+    raw, fused = two.track(tid2).points(), two.points(tid2)
+    assert 0.2 * len(raw) < len(raw) - len(fused) < 0.5 * len(raw)
+    assert fused[:, 1].min() > -0.010 + 0.002  # view 0's half the other mask lacks: gone
+
+
+def test_mask_vote_leaves_points_the_other_views_cannot_see():
+    """Two plates 15 cm from the cameras hide the shoot's middle from views 1 and 2 (not
+    from view 0): those views see a nearer surface outside their masks there, which says
+    nothing about view 0's points behind it."""
+    occluders = [(0.004, 0.011, -0.003, 0.003, 0.15), (-0.011, -0.004, -0.003, 0.003, 0.15)]
+    exact = {v: (lambda s: s) for v in range(3)}
+    depth0, shoot0 = render(pose(), occluders)
+    depth1, shoot1 = render(pose(t=(0.015, 0, 0)), occluders)
+    assert shoot0.sum() > shoot1.sum() + 50  # view 1 lost a band of the shoot, view 0 did not
+    window, tid = vote_window(exact, occluders=occluders)
+    assert len(window.points(tid)) == len(window.track(tid).points())
