@@ -428,7 +428,10 @@ class FusionWindow:
         voting = vote.enabled and self.config.views > 1 and depth_m is not None
         voting = voting and intrinsics is not None and masks is not None
         if voting:
-            self._view_depth[self._view] = (depth_m, intrinsics)
+            if len(masks) != n:
+                raise ValueError(f"add_view: {len(masks)} masks for {n} clouds")
+            # a copy: a driver may hand the same buffer to the next frame
+            self._view_depth[self._view] = (np.array(depth_m, dtype=np.float32), intrinsics)
         icp = self.config.icp
         if icp.enabled and icp.scope == "view" and self.config.views > 1:
             T_world_camera = self._register_view(patches_camera, patch_colors, T_world_camera)
@@ -448,6 +451,7 @@ class FusionWindow:
                     T, info = refine_patch(
                         patch, np.concatenate(target), self.config.icp, patch_colors[i], tc
                     )
+                    info["scope"] = "patch"
                     self.icp_log.append(info)
                     pts = pts @ T[:3, :3].T + T[:3, 3]
                     patch = patch @ T[:3, :3].T + T[:3, 3]

@@ -189,7 +189,7 @@ def test_pipeline_registers_views_when_the_reported_poses_are_noisy(scope, metho
         e["moved_m"] <= icp.max_correction_m and e["angle_deg"] <= icp.max_correction_deg for e in accepted
     )
     if scope == "patch":
-        assert len(log) >= 3
+        assert len(log) >= 3 and {e["scope"] for e in log} == {"patch"}
         if method == "point_to_plane":  # coloured ICP turns many of these patches 5-10 deg: refused
             assert len(accepted) >= 0.8 * len(log)
         return
@@ -337,3 +337,23 @@ def test_mask_vote_leaves_points_the_other_views_cannot_see():
     assert shoot0.sum() > shoot1.sum() + 50  # view 1 lost a band of the shoot, view 0 did not
     window, tid = vote_window(exact, occluders=occluders)
     assert len(window.points(tid)) == len(window.track(tid).points())
+
+
+def test_the_window_keeps_its_own_copy_of_each_view_s_depth_and_wants_a_mask_per_cloud():
+    window = FusionWindow(FuseConfig(views=2))
+    depth, shoot = render(pose())
+    pts, box, crop = view_cloud(depth, shoot)
+    window.add_view([pts], np.eye(4), depth_m=depth, intrinsics=K_VOTE, masks=[(box, crop)])
+    depth[:] = np.nan  # the driver reuses its buffer for the next frame
+    depth1, shoot1 = render(pose(t=(0.015, 0, 0)))
+    pts1, box1, crop1 = view_cloud(depth1, binary_dilation_px(shoot1, 8))
+    tid = window.add_view(
+        [pts1], pose(t=(0.015, 0, 0)), depth_m=depth1, intrinsics=K_VOTE, masks=[(box1, crop1)]
+    )[0]
+    assert len(window.points(tid)) < len(window.track(tid).points())  # view 0 still voted
+    with pytest.raises(ValueError, match="2 masks for 1 clouds"):
+        window.add_view([pts], np.eye(4), depth_m=depth1, intrinsics=K_VOTE, masks=[(box, crop)] * 2)
+
+
+def binary_dilation_px(mask: np.ndarray, px: int) -> np.ndarray:
+    return spill(px)(mask)
