@@ -168,7 +168,8 @@ class MaskVoteConfig(_Strict):
 
     #: drop a point of one view that more of the shoot's other views see (their depth at
     #: its pixel within ``depth_tol_m`` of its own) outside their mask grown by
-    #: ``dilate_px`` than inside it: the canopy a mask took past the shoot's edge
+    #: ``dilate_px`` than inside it: the canopy a mask took past the shoot's edge. The
+    #: share kept is published as ``quality.mask_agreement``
     enabled: bool = True
     depth_tol_m: float = Field(0.002, gt=0)
     dilate_px: int = Field(3, ge=0, le=20)

@@ -101,7 +101,8 @@ class Pipeline:
             here = track.pieces[-1].T_world_camera
             around = track.surroundings()
             around = None if around is None else to_camera(around, here)
-            out.append((inst, to_camera(self.window.points(tid), here), track.n_views, around))
+            points, agreement = self.window.voted_points(tid)
+            out.append((inst, to_camera(points, here), track.n_views, around, agreement))
         return out
 
     def _surroundings(
@@ -149,15 +150,16 @@ class Pipeline:
         else:
             with timer.stage("isolate"):  # the surroundings are isolated too
                 fused = [
-                    (inst, pts, 1, self._surroundings(depth_m, frame, inst, pts)) for inst, pts in clouds
+                    (inst, pts, 1, self._surroundings(depth_m, frame, inst, pts), None)
+                    for inst, pts in clouds
                 ]
         with timer.stage("clean"):
             fused = [
-                (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), n_views, around)
-                for inst, pts, n_views, around in fused
+                (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), n_views, around, agree)
+                for inst, pts, n_views, around, agree in fused
             ]
         with timer.stage("estimate"):
-            for inst, pts, n_views, around in fused:
+            for inst, pts, n_views, around, agreement in fused:
                 if len(pts) < max(cfg.min_points, 10) or len(result.targets) >= cfg.max_targets:
                     continue
                 pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m, around)
@@ -178,6 +180,7 @@ class Pipeline:
                         residual_mm=pose.residual_m * 1e3,
                         stem_length_mm=None if stem_m is None else stem_m * 1e3,
                         stem_seen=None if stem_m is None else bool(stem_seen(stem_m, cfg.min_stem_length_m)),
+                        mask_agreement=agreement,
                         extras={"stem_point": pose.stem_point, **info},
                     )
                 )

@@ -510,13 +510,21 @@ class FusionWindow:
         """``(N, 3)`` world: the track's fused points, those the views' masks vote out
         (:func:`mask_vote`) left out when ``mask_vote.enabled`` and the views came with
         their depth and masks; else ``track(track_id).points()``."""
+        return self.voted_points(track_id)[0]
+
+    def voted_points(self, track_id: int) -> tuple[np.ndarray, float | None]:
+        """:meth:`points` and the share of the fused points the vote kept (its
+        *agreement*: 1.0 when the views' masks agree on every point), or None where
+        nothing was voted on (one view, or the vote off)."""
         track = self.tracks[track_id]
         if not self.config.mask_vote.enabled or len(track.pieces) < 2:
-            return track.points()
+            return track.points(), None
         keep = mask_vote(track.pieces, self._view_depth, self.config.mask_vote.depth_tol_m)
-        self.vote_counts["points"] += sum(len(k) for k in keep)
-        self.vote_counts["dropped"] += sum(int((~k).sum()) for k in keep)
-        return np.concatenate([p.points[k] for p, k in zip(track.pieces, keep, strict=True)])
+        n, dropped = sum(len(k) for k in keep), sum(int((~k).sum()) for k in keep)
+        self.vote_counts["points"] += n
+        self.vote_counts["dropped"] += dropped
+        points = np.concatenate([p.points[k] for p, k in zip(track.pieces, keep, strict=True)])
+        return points, (1.0 - dropped / n) if n else None
 
     def track(self, track_id: int) -> Track:
         return self.tracks[track_id]

@@ -58,6 +58,9 @@ class Target:
     #: enough (``min_stem_length_m``) for C to be the stem's foot
     stem_length_mm: float | None = None
     stem_seen: bool | None = None
+    #: multi-view with the mask vote: the share of the fused points the views' masks
+    #: agreed were the shoot's (``pipeline.fuse.mask_vote``); None otherwise
+    mask_agreement: float | None = None
     extras: dict = field(default_factory=dict)
 
     def to_dict(self, index: int) -> dict:
@@ -83,6 +86,7 @@ class Target:
                 "residual_mm": float(max(self.residual_mm, 0.0)),
                 **({} if self.stem_length_mm is None else {"stem_length_mm": float(self.stem_length_mm)}),
                 **({} if self.stem_seen is None else {"stem_seen": bool(self.stem_seen)}),
+                **({} if self.mask_agreement is None else {"mask_agreement": float(self.mask_agreement)}),
             },
         }
 

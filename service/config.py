@@ -121,6 +121,10 @@ class ArmClientSection(_Strict):
     #: refuse tea targets marked ``quality.stem_seen: false`` (the stem's foot was hidden,
     #: the cut would land on the bud or leaf): they are picked from a later view instead
     require_stem_seen: bool = True
+    #: refuse targets whose ``quality.mask_agreement`` (the share of a fused shoot's
+    #: points its views' masks agreed on) is below this: where the views disagree by
+    #: more than 5 %, the pose line is wrong half the time (docs/tea-pose.md); 0: off
+    min_mask_agreement: float = Field(0.95, ge=0, le=1)
     #: static pose of the camera in base (fixed mount); used when a message has none
     T_base_camera: list[float] | None = None
     #: hand-eye extrinsic (eye-in-hand): camera pose in the tool frame
@@ -137,9 +141,7 @@ class ArmClientSection(_Strict):
         if self.speed_mps > self.max_speed_mps:
             raise ValueError(f"speed_mps {self.speed_mps} exceeds max_speed_mps {self.max_speed_mps}")
         if self.accel_mps2 > self.max_accel_mps2:
-            raise ValueError(
-                f"accel_mps2 {self.accel_mps2} exceeds max_accel_mps2 {self.max_accel_mps2}"
-            )
+            raise ValueError(f"accel_mps2 {self.accel_mps2} exceeds max_accel_mps2 {self.max_accel_mps2}")
         return self
 
 

@@ -54,6 +54,7 @@ from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
 from pipeline.tea import METHODS, estimate, stem_seen
+from service.config import ArmClientSection
 
 #: first scene seed of the benchmark
 EVAL_SEED = 2000
@@ -66,6 +67,8 @@ SEED_TABLES = {
     "distance_mm": {"pso-wls": (8.60, 2.83, 2.57, 0.81), "lsq": (19.75, 7.15, 6.69, 1.99)},
 }
 STEM, BUD, LEAF = 1, 2, 3
+#: the arm client's default: it refuses targets whose views agreed on less of their mask
+MIN_MASK_AGREEMENT = ArmClientSection().min_mask_agreement
 
 
 @dataclass(frozen=True)
@@ -112,6 +115,8 @@ class FusedShoot:
     surroundings: np.ndarray | None = None  # (M, 3) world: depth points round the shoot, not its own
     #: the simulator saw its stem in at least one view (tea_Y or tea_I there, not tea_V)
     stem_seen: bool = True
+    #: the share of its fused points the views' masks agreed on (the mask vote), or None
+    mask_agreement: float | None = None
 
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
@@ -288,6 +293,7 @@ def scene_shoots(
     out = []
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
+        points, agreement = window.voted_points(track.track_id)
         # the truth in the world the fused cloud is in: as is, or (frame camera) as the
         # track's last view saw it, moved out with the pose that view's points went with
         M = np.eye(4)
@@ -298,13 +304,14 @@ def scene_shoots(
             FusedShoot(
                 seed,
                 k,
-                window.points(track.track_id),
+                points,
                 M[:3, :3] @ kp.D + M[:3, 3],
                 M[:3, :3] @ kp.direction,
                 track.n_views,
                 M[:3, :3] @ kp.C + M[:3, 3],
                 track.surroundings(),
                 k in stem_seen,
+                agreement,
             )
         )
     return out, len(shoots)
@@ -336,6 +343,9 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             "distance_mm": np.array(dist),
             "time_ms": np.array(ms),
             "stem_seen": seen,
+            "mask_agreement": np.array(
+                [np.nan if s.mask_agreement is None else s.mask_agreement for s, _ in clouds], float
+            ),
             # the method's own verdict (harvestd): the pipeline's quality.stem_seen
             "stem_length_m": np.array(stem, dtype=np.float64),
         }
@@ -350,7 +360,10 @@ def _method_report(r: dict[str, np.ndarray], recall: float, min_stem_m: float) -
     """One method's entry of the JSON; with no shoot posed (a segmenter that found
     nothing) the statistics are None and ``n`` is 0, so the report still comes out.
     A method that measures the stem (harvestd) also gets ``flagged``: its shoots split
-    by its own verdict, as the pipeline publishes it (``quality.stem_seen``)."""
+    by its own verdict, as the pipeline publishes it (``quality.stem_seen``), and
+    ``arm_takes``: the trusted shoots whose mask agreement (``quality.mask_agreement``,
+    multi-view) reaches the arm client's default ``min_mask_agreement`` — what the arm
+    would act on."""
     n = len(r["angle_deg"])
     empty = {"max": None, "mean": None, "median": None, "mad": None, "mean_ci95": None}
     t = r["time_ms"]
@@ -362,6 +375,9 @@ def _method_report(r: dict[str, np.ndarray], recall: float, min_stem_m: float) -
                 "min_stem_length_mm": 1e3 * min_stem_m,
                 "stem_seen": _subset(r, trusted),
                 "stem_unseen": _subset(r, ~trusted),
+                "min_mask_agreement": MIN_MASK_AGREEMENT,
+                # NaN (no vote: one view) passes, as the arm client lets it
+                "arm_takes": _subset(r, trusted & ~(r["mask_agreement"] < MIN_MASK_AGREEMENT)),
             }
         }
     return {
@@ -509,6 +525,13 @@ def format_tables(report: dict[str, Any]) -> str:
                 f"{f['min_stem_length_mm']:g} mm): {x['n']} shoots, {stats}, "
                 f"{x['n_angle_over_7.5_deg']} over 7.5 deg"
             )
+        x = f["arm_takes"]
+        a = x["angle_deg"]
+        stats = f"mean {a['mean']:.2f}, max {a['max']:.1f} deg" if a else "-"
+        lines.append(
+            f"the arm takes (stem seen, mask agreement >= {f['min_mask_agreement']:g}): {x['n']} shoots, "
+            f"{stats}, {x['n_angle_over_7.5_deg']} over 7.5 deg"
+        )
     lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
     return "\n".join(lines)
 

@@ -32,6 +32,7 @@ ARM_OUTSIDE_WORKSPACE = "arm_outside_workspace"
 LIMITS = "limits"
 #: a tea target whose stem the perception did not see (``quality.stem_seen: false``)
 STEM_UNSEEN = "stem_unseen"
+MASKS_DISAGREE = "masks_disagree"
 
 #: names of the planned poses, in execution order
 POSE_NAMES = ("pre_approach", "approach", "retreat")
@@ -264,11 +265,14 @@ def plan_message(
     pre_approach_m: float,
     retreat_m: float,
     require_stem_seen: bool = False,
+    min_mask_agreement: float = 0.0,
 ) -> tuple[Plan | None, dict[int, str]]:
     """Plan every target of ``msg`` and choose one.
 
     With ``require_stem_seen``, a target marked ``quality.stem_seen: false`` is refused
     (``stem_unseen``); a target without the mark (not a tea ``harvestd`` pose) is not.
+    A target whose ``quality.mask_agreement`` (multi-view fusion's mask vote) is below
+    ``min_mask_agreement`` is refused (``masks_disagree``); one without it is not.
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.
     """
@@ -277,6 +281,10 @@ def plan_message(
     for target in msg["targets"]:
         if require_stem_seen and target.get("quality", {}).get("stem_seen") is False:
             refused[int(target["id"])] = STEM_UNSEEN
+            continue
+        agreement = target.get("quality", {}).get("mask_agreement")
+        if agreement is not None and agreement < min_mask_agreement:
+            refused[int(target["id"])] = MASKS_DISAGREE
             continue
         try:
             plan = plan_target(target, T_base_frame, pre_approach_m, retreat_m)
@@ -299,7 +307,7 @@ def summarise_refusals(refused: dict[int, str]) -> str:
     a pose the perception does not trust, then broken target geometry.
     """
     reasons = set(refused.values())
-    priority = (ARM_OUTSIDE_WORKSPACE, OUT_OF_WORKSPACE, STEM_UNSEEN, INVALID_TARGET)
+    priority = (ARM_OUTSIDE_WORKSPACE, OUT_OF_WORKSPACE, STEM_UNSEEN, MASKS_DISAGREE, INVALID_TARGET)
     return next((r for r in priority if r in reasons), INVALID_TARGET)
 
 

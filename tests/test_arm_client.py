@@ -215,6 +215,36 @@ def test_require_stem_seen_off_takes_the_unseen_stem(rig):
     assert r.client.counters["stem_unseen"] == 0
 
 
+def _doubtful(t: dict, agreement: float = 0.9) -> dict:
+    t["quality"]["mask_agreement"] = agreement
+    return t
+
+
+def test_a_target_whose_views_disagreed_on_its_mask_is_refused_unless_configured(rig):
+    r = rig()
+    doubtful = _doubtful(target(id=0, score=0.99))
+    agreed = target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5)
+    agreed["quality"]["mask_agreement"] = 0.99
+    r.send(targets=[doubtful, agreed])
+    assert wait_until(lambda: r.events_of("executed"))
+    (accepted,) = r.events_of("accepted")
+    assert accepted["target"]["id"] == 1
+    moves = len(r.arm.commands)
+    r.send(seq=1, targets=[doubtful])
+    assert wait_until(lambda: r.events_of("rejected", "masks_disagree")), r.events
+    (rejected,) = r.events_of("rejected", "masks_disagree")
+    assert rejected["target"]["refused"] == {"0": "masks_disagree"}
+    assert len(r.arm.commands) == moves and r.client.counters["masks_disagree"] == 1
+    assert_every_message_counted(r.client.counters)
+
+
+def test_min_mask_agreement_zero_takes_the_doubtful_target(rig):
+    r = rig({"min_mask_agreement": 0.0})
+    r.send(targets=[_doubtful(target(id=0))])
+    assert wait_until(lambda: r.events_of("executed")), r.events
+    assert r.client.counters["masks_disagree"] == 0
+
+
 def test_arm_state_is_published_with_the_tcp_pose(rig):
     r = rig()
     state = validate(r.states[-1], "harvestd.arm_state/1")

@@ -104,6 +104,13 @@ def test_harvestd_s_own_verdict_on_the_stem_splits_its_shoots(report):
     assert f["stem_seen"]["angle_deg"]["max"] == pytest.approx(per["angle_deg"][trusted].max())
     assert "flagged" not in report["methods"]["lsq"]  # only harvestd measures the stem
     assert "harvestd says stem seen" in format_tables(report)
+    # what the arm takes: trusted, and the views agreed on at least 95 % of the points
+    agree = per["mask_agreement"]  # NaN: a shoot one view saw, nothing to vote with
+    voted = np.isfinite(agree)
+    assert voted.sum() > 10 and ((agree[voted] > 0.5) & (agree[voted] <= 1)).all()
+    takes = trusted & ~(agree < f["min_mask_agreement"])
+    assert f["arm_takes"]["n"] == takes.sum() and f["min_mask_agreement"] == 0.95
+    assert "the arm takes" in format_tables(report)
 
 
 def test_tilt_moves_the_views_and_lands_in_the_report():

@@ -157,6 +157,13 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     assert np.mean([t.n_views == 3 for t in last]) >= 0.5
     assert "fuse" in results[2].timings_ms
     assert pipe.window.vote_counts["points"] > 0  # the views' masks voted on the fused points
+    assert all(
+        t.mask_agreement is None and "mask_agreement" not in t.to_dict(0)["quality"]
+        for t in results[0].targets
+    )
+    fused = [t for t in last if t.n_views > 1]
+    assert fused and all(0.5 < t.mask_agreement <= 1.0 for t in fused)
+    assert all(t.to_dict(0)["quality"]["mask_agreement"] == t.mask_agreement for t in fused)
     for t in last:  # targets stay in the frame's optical frame, in front of the camera
         assert 0.15 < t.action_point[2] < 0.5 and abs(np.linalg.norm(t.axis) - 1) < 1e-9
 

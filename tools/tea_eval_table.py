@@ -96,17 +96,21 @@ def methods_table(rows: list[tuple[str, dict]]) -> str:
 
 
 def trusted_table(rows: list[tuple[str, dict]]) -> str:
-    """harvestd's shoots split by its own verdict: trusted (stem seen) and flagged."""
+    """harvestd's shoots split by its own verdict: trusted (stem seen) and flagged; and
+    the trusted ones the arm client takes (mask agreement at least its default)."""
     out = [
-        "| benchmark | trusted: n | mean | median | max | > 7.5° | flagged: n | mean | max | > 7.5° |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| benchmark | trusted: n | mean | median | max | > 7.5° | flagged: n | mean | max | > 7.5° "
+        "| arm takes: n | mean | max | > 7.5° |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, report in rows:
         f = report["methods"]["harvestd"].get("flagged")
         if not f:
             continue
         cells = []
-        for key, stats in (("stem_seen", ("mean", "median", "max")), ("stem_unseen", ("mean", "max"))):
+        parts = (("stem_seen", ("mean", "median", "max")), ("stem_unseen", ("mean", "max")))
+        parts += (("arm_takes", ("mean", "max")),) if "arm_takes" in f else ()
+        for key, stats in parts:
             part = f[key]
             if not part["n"]:
                 cells += ["0"] + [""] * (len(stats) + 1)

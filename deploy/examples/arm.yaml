@@ -18,6 +18,8 @@ arm_client:
   retreat_m: 0.08            # back out this far after acting
   require_stem_seen: true    # refuse tea targets marked quality.stem_seen: false (stem foot
                              #   hidden: the cut would land on the bud); picked from a later view
+  min_mask_agreement: 0.95   # refuse targets whose fused views disagreed on more than 5 % of
+                             #   their points (quality.mask_agreement; multi-view only); 0: off
   # T_base_camera: fixed camera pose in base (16 numbers, row-major), used when a
   #   targets message carries no T_base_frame.
   # T_tool_camera: hand-eye extrinsic for an eye-in-hand camera (also what perception
