@@ -517,7 +517,8 @@ class FusionWindow:
         *agreement*: 1.0 when the views' masks agree on every point), or None where
         nothing was voted on (one view, or the vote off)."""
         track = self.tracks[track_id]
-        if not self.config.mask_vote.enabled or len(track.pieces) < 2:
+        voters = [p for p in track.pieces if p.vote_mask is not None and p.view in self._view_depth]
+        if not self.config.mask_vote.enabled or len(track.pieces) < 2 or not voters:
             return track.points(), None
         keep = mask_vote(track.pieces, self._view_depth, self.config.mask_vote.depth_tol_m)
         n, dropped = sum(len(k) for k in keep), sum(int((~k).sum()) for k in keep)

@@ -364,3 +364,11 @@ def test_the_window_keeps_its_own_copy_of_each_view_s_depth_and_wants_a_mask_per
 
 def binary_dilation_px(mask: np.ndarray, px: int) -> np.ndarray:
     return spill(px)(mask)
+
+
+def test_views_that_came_without_depth_and_masks_cast_no_vote():
+    rng = np.random.default_rng(9)
+    window = FusionWindow(FuseConfig(views=2))
+    ids = [window.add_view([blob(rng, (0, 0, 0.3))], np.eye(4))[0] for _ in range(2)]
+    points, agreement = window.voted_points(ids[0])
+    assert ids[0] == ids[1] and agreement is None and len(points) == 800
