@@ -12,7 +12,7 @@ first (one instance per track per view). A new instance nobody claims starts a t
 When the reported poses are noisy (``icp.enabled``), the views are registered on
 their *local patches*: every depth point around a shoot, canopy included, which has far
 more structure than a 3 mm stem. With ``icp.scope == "view"`` (the default) the whole
-view is registered once, before association (:func:`register_view`): the union of its
+view is registered once, before association (``FusionWindow._register_view``): the union of its
 patches against the union of the window's earlier views', point-to-plane ICP (or
 Open3D's coloured ICP) coarse to fine. A reported pose's error is one rigid motion of
 the whole view, and the union pins it far better than any one patch; corrected first,
@@ -151,18 +151,22 @@ def _icp(
     return T, info
 
 
-def _clouds(
+def _register(
     source: np.ndarray,
     target: np.ndarray,
     config: IcpConfig,
+    distances_m: tuple[float, ...],
     source_colors: np.ndarray | None,
     target_colors: np.ndarray | None,
-) -> tuple[o3d.geometry.PointCloud, o3d.geometry.PointCloud, bool]:
-    """Both clouds voxelled with normals (and colours when coloured ICP can use them)."""
+) -> tuple[np.ndarray, dict]:
+    """:func:`_icp` of two point arrays, voxelled with normals (and colours when
+    coloured ICP can use them); the identity for fewer than 30 points either side."""
+    if len(source) < 30 or len(target) < 30:
+        return np.eye(4), {"accepted": False, "fitness": 0.0, "rmse_m": 0.0}
     colored = config.method == "colored" and source_colors is not None and target_colors is not None
     src = _cloud(source, source_colors if colored else None, config.voxel_m)
     tgt = _cloud(target, target_colors if colored else None, config.voxel_m)
-    return src, tgt, colored
+    return _icp(src, tgt, config, distances_m, colored)
 
 
 def refine_patch(
@@ -184,34 +188,7 @@ def refine_patch(
 
     Returns ``(T (4, 4) correction to apply to the source's world points, info)``.
     """
-    if len(source) < 30 or len(target) < 30:
-        return np.eye(4), {"accepted": False, "fitness": 0.0, "rmse_m": 0.0}
-    src, tgt, colored = _clouds(source, target, config, source_colors, target_colors)
-    return _icp(src, tgt, config, (config.max_correspondence_m,), colored)
-
-
-def register_view(
-    source: np.ndarray,
-    target: np.ndarray,
-    config: IcpConfig,
-    source_colors: np.ndarray | None = None,
-    target_colors: np.ndarray | None = None,
-) -> tuple[np.ndarray, dict]:
-    """Register a whole view to the window: ``source`` ``(N, 3)`` the union of the
-    view's local patches (world frame, reported pose), ``target`` ``(M, 3)`` the union of
-    the window's. A reported pose's error is one rigid motion for the whole view, and
-    the union of the patches (the canopy round every shoot) has far more structure than
-    any one of them, so one registration per view is both better and cheaper than one
-    per patch. Coarse to fine over ``config.view_correspondences_m`` (an error of 1 deg
-    is 5 mm at 0.3 m: too far for a fine run to start from), point-to-plane or coloured
-    as ``config.method``, accepted as :func:`refine_patch`'s.
-
-    Returns ``(T (4, 4) correction to apply to the view's world points, info)``.
-    """
-    if len(source) < 30 or len(target) < 30:
-        return np.eye(4), {"accepted": False, "fitness": 0.0, "rmse_m": 0.0}
-    src, tgt, colored = _clouds(source, target, config, source_colors, target_colors)
-    return _icp(src, tgt, config, config.view_correspondences_m, colored)
+    return _register(source, target, config, (config.max_correspondence_m,), source_colors, target_colors)
 
 
 def grow_mask(
@@ -475,11 +452,18 @@ class FusionWindow:
         patch_colors: list[np.ndarray | None],
         T_world_camera: np.ndarray,
     ) -> np.ndarray:
-        """The view's pose corrected as :func:`register_view` does, against the window's
-        earlier views (the reported pose where there is nothing to register, or the fit
-        is refused); one ``icp_log`` entry when there was something to register. Each
-        view's cloud (its patches' union, voxelled, with normals, where registration put
-        it) is kept for the views after it: built once, not once per later view."""
+        """The view's pose corrected by registering it as a whole to the window's earlier
+        views (the reported pose where there is nothing to register, or the fit is
+        refused); one ``icp_log`` entry when there was something to register.
+
+        The union of the view's local patches (world frame, reported pose) against the
+        union of the earlier views'. A reported pose's error is one rigid motion for the
+        whole view, and the union (the canopy round every shoot) has far more structure
+        than any one patch. Coarse to fine over ``icp.view_correspondences_m`` (an error
+        of 1 deg is 5 mm at 0.3 m: too far for a fine run to start from), point-to-plane
+        or coloured as ``icp.method``, accepted as :func:`refine_patch`'s. Each view's
+        cloud (voxelled, with normals, where registration put it) is kept for the views
+        after it: built once, not once per later view."""
         T_world_camera = np.asarray(T_world_camera, dtype=np.float64)
         mine = [(p, c) for p, c in zip(patches_camera, patch_colors, strict=True) if p is not None]
         mine = [(p, c) for p, c in mine if len(p)]
