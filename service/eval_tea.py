@@ -7,9 +7,10 @@ camera's static view, 0.30 m above the row tilted 20 deg; the others 40 deg of
 azimuth apart at the same distance and elevation); each frame carries the pose an arm
 would report (``--pose-noise-mm`` / ``--pose-noise-deg`` make it wrong). Instance masks
 are the ground truth's (``--masks gt``) or the configured segmenter's (``--masks
-model``: ``make_segmenter(PipelineConfig().segmenter)``, each instance matched to a
-true shoot by mask IoU >= 0.5, one to one, best first). The pipeline's own stages do
-the rest: flying-pixel rejection and isolation, the
+model``: ``make_segmenter(pipeline.segmenter)``, each instance matched to a true shoot
+by mask IoU >= 0.5, one to one, best first). The pipeline section is the embedded
+default's, or that of the service config ``--config`` names. Its own stages do the
+rest: flying-pixel rejection and isolation, the
 :class:`~pipeline.fuse.FusionWindow` (world frame with the reported poses,
 association across views by 3D proximity; with ``--icp`` each view registered to the
 window before association, or with ``--icp-scope patch`` each shoot's local patch to its
@@ -48,13 +49,13 @@ from typing import Any
 import numpy as np
 
 from pipeline.clean import clean, voxel_down
-from pipeline.config import FuseConfig, IcpConfig, PipelineConfig
+from pipeline.config import FuseConfig, PipelineConfig
 from pipeline.fuse import FusionWindow, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
 from pipeline.tea import METHODS, estimate, stem_seen
-from service.config import ArmClientSection
+from service.config import load as load_config
 
 #: first scene seed of the benchmark
 EVAL_SEED = 2000
@@ -67,8 +68,6 @@ SEED_TABLES = {
     "distance_mm": {"pso-wls": (8.60, 2.83, 2.57, 0.81), "lsq": (19.75, 7.15, 6.69, 1.99)},
 }
 STEM, BUD, LEAF = 1, 2, 3
-#: the arm client's default: it refuses targets whose views agreed on less of their mask
-MIN_MASK_AGREEMENT = ArmClientSection().min_mask_agreement
 
 
 @dataclass(frozen=True)
@@ -99,6 +98,9 @@ class Benchmark:
     #: image size; None: the sensor's mode nearest 848 px wide (the D405's 848x480)
     width: int | None = None
     height: int | None = None
+    #: a service config whose ``pipeline`` section (and ``arm_client.min_mask_agreement``)
+    #: the run uses; None: the embedded default. Views and ICP come from the benchmark
+    config: str | None = None
 
 
 @dataclass
@@ -218,7 +220,7 @@ def scene_shoots(
     from sim_drivers.camera import SimCamera
 
     cam = SimCamera(**camera_config(b, seed))
-    icp = IcpConfig(enabled=b.icp, scope=b.icp_scope)
+    icp = pcfg.fuse.icp.model_copy(update={"enabled": b.icp, "scope": b.icp_scope})
     window = FusionWindow(FuseConfig(**{**pcfg.fuse.model_dump(), "views": b.views, "icp": icp}))
     shoots: set[int] = set()
     stem_seen: set[int] = set()
@@ -356,14 +358,16 @@ def _stats(e: ErrorSummary) -> dict[str, Any]:
     return {"max": e.max, "mean": e.mean, "median": e.median, "mad": e.mad, "mean_ci95": list(e.ci95_mean)}
 
 
-def _method_report(r: dict[str, np.ndarray], recall: float, min_stem_m: float) -> dict[str, Any]:
+def _method_report(
+    r: dict[str, np.ndarray], recall: float, min_stem_m: float, min_agreement: float
+) -> dict[str, Any]:
     """One method's entry of the JSON; with no shoot posed (a segmenter that found
     nothing) the statistics are None and ``n`` is 0, so the report still comes out.
     A method that measures the stem (harvestd) also gets ``flagged``: its shoots split
     by its own verdict, as the pipeline publishes it (``quality.stem_seen``), and
     ``arm_takes``: the trusted shoots whose mask agreement (``quality.mask_agreement``,
-    multi-view) reaches the arm client's default ``min_mask_agreement`` — what the arm
-    would act on."""
+    multi-view) reaches ``min_agreement`` (the arm client's ``min_mask_agreement``) —
+    what the arm would act on."""
     n = len(r["angle_deg"])
     empty = {"max": None, "mean": None, "median": None, "mad": None, "mean_ci95": None}
     t = r["time_ms"]
@@ -375,9 +379,9 @@ def _method_report(r: dict[str, np.ndarray], recall: float, min_stem_m: float) -
                 "min_stem_length_mm": 1e3 * min_stem_m,
                 "stem_seen": _subset(r, trusted),
                 "stem_unseen": _subset(r, ~trusted),
-                "min_mask_agreement": MIN_MASK_AGREEMENT,
+                "min_mask_agreement": min_agreement,
                 # NaN (no vote: one view) passes, as the arm client lets it
-                "arm_takes": _subset(r, trusted & ~(r["mask_agreement"] < MIN_MASK_AGREEMENT)),
+                "arm_takes": _subset(r, trusted & ~(r["mask_agreement"] < min_agreement)),
             }
         }
     return {
@@ -417,7 +421,8 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         raise ValueError(f"--frame: expected world or camera, got {b.frame!r}")
     if b.icp_scope not in ("view", "patch"):
         raise ValueError(f"--icp-scope: expected view or patch, got {b.icp_scope!r}")
-    pcfg = PipelineConfig()
+    cfg = load_config(b.config)
+    pcfg, min_agreement = cfg.pipeline, cfg.arm_client.min_mask_agreement
     segmenter, seg_name = None, "ground truth"
     if b.masks == "model":
         from pipeline.config import ColorSegmenterConfig, YoloSegmenterConfig
@@ -441,7 +446,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     results, n_posed = measure(fused, pcfg)
     methods = {}
     for name, r in results.items():
-        methods[name] = _method_report(r, n_posed / max(n_shoots, 1), pcfg.min_stem_length_m)
+        methods[name] = _method_report(r, n_posed / max(n_shoots, 1), pcfg.min_stem_length_m, min_agreement)
     return {
         "benchmark": {
             **asdict(b),
@@ -583,6 +588,12 @@ def add_parser(evsub: Any) -> None:
         help="errors in the world frame (default), or in each shoot's last view's camera frame, "
         "as the pipeline publishes targets (differs only when the reported poses are wrong)",
     )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="a service config: its pipeline section (and arm_client.min_mask_agreement) instead of "
+        "the embedded default's; views and ICP still come from the options above",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
 
 
@@ -604,6 +615,7 @@ def cmd_eval_tea(args: argparse.Namespace) -> int:
         frame=args.frame,
         segmenter=args.segmenter,
         tilt_deg=args.tilt_deg,
+        config=args.config,
     )
     log = None if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
     try:

@@ -179,3 +179,20 @@ def test_errors_in_the_camera_frame_leave_out_the_first_view_s_reported_pose():
     assert mm["camera"] < 0.5 * mm["world"]
     with pytest.raises(ValueError, match="--frame"):
         run(Benchmark(seed=31, scenes=1, frame="tool"))
+
+
+def test_a_service_config_s_pipeline_is_what_the_benchmark_runs(tmp_path, capsys):
+    path = tmp_path / "no-vote.yaml"
+    path.write_text(
+        "pipeline:\n  fuse: {views: 1, mask_vote: {enabled: false}}\narm_client: {min_mask_agreement: 0.5}\n"
+    )
+    r = run(Benchmark(seed=31, scenes=1, views=2, config=str(path)))
+    assert r["benchmark"]["config"] == str(path)
+    assert np.isnan(r["_per_shoot"]["harvestd"]["mask_agreement"]).all()  # no vote: nothing measured
+    assert r["methods"]["harvestd"]["flagged"]["min_mask_agreement"] == 0.5
+    assert r["counts"]["mean_views_per_shoot"] > 1.2  # the benchmark's views, not the config's
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("pipeline: {fuse: {mask_vote: {depth_tol_m: -1}}}\n")
+    assert main(["eval", "tea", "--scenes", "1", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("harvestd eval tea:") and "depth_tol_m" in err and "\n" not in err
