@@ -32,6 +32,7 @@ ARM_OUTSIDE_WORKSPACE = "arm_outside_workspace"
 LIMITS = "limits"
 #: a tea target whose stem the perception did not see (``quality.stem_seen: false``)
 STEM_UNSEEN = "stem_unseen"
+#: a target whose fused views disagreed on its mask (``quality.mask_agreement`` low)
 MASKS_DISAGREE = "masks_disagree"
 
 #: names of the planned poses, in execution order

@@ -235,6 +235,10 @@ def test_summarise_refusals_ranks_the_arm_then_the_workspace_then_geometry():
     assert planning.summarise_refusals({0: inv, 1: ws}) == ws
     assert planning.summarise_refusals({0: inv}) == inv
     assert planning.summarise_refusals({0: ws, 1: arm}) == arm
+    stem, masks = planning.STEM_UNSEEN, planning.MASKS_DISAGREE
+    assert planning.summarise_refusals({0: masks, 1: inv}) == masks  # untrusted outranks broken
+    assert planning.summarise_refusals({0: masks, 1: stem}) == stem
+    assert planning.summarise_refusals({0: masks, 1: ws}) == ws
 
 
 # -- arm pose at capture time ----------------------------------------------------------
