@@ -496,20 +496,27 @@ class FusionWindow:
         their depth and masks; else ``track(track_id).points()``."""
         return self.voted_points(track_id)[0]
 
+    def vote(self, track_id: int) -> np.ndarray | None:
+        """``(N,)`` bool over ``track(track_id).points()``: the points the views' masks
+        keep (:func:`mask_vote`); None where nothing is voted on (one view, the vote
+        off, or no view came with its depth and masks)."""
+        track = self.tracks[track_id]
+        voters = [p for p in track.pieces if p.vote_mask is not None and p.view in self._view_depth]
+        if not self.config.mask_vote.enabled or len(track.pieces) < 2 or not voters:
+            return None
+        keep = np.concatenate(mask_vote(track.pieces, self._view_depth, self.config.mask_vote.depth_tol_m))
+        self.vote_counts["points"] += len(keep)
+        self.vote_counts["dropped"] += int((~keep).sum())
+        return keep
+
     def voted_points(self, track_id: int) -> tuple[np.ndarray, float | None]:
         """:meth:`points` and the share of the fused points the vote kept (its
         *agreement*: 1.0 when the views' masks agree on every point), or None where
         nothing was voted on (one view, or the vote off)."""
-        track = self.tracks[track_id]
-        voters = [p for p in track.pieces if p.vote_mask is not None and p.view in self._view_depth]
-        if not self.config.mask_vote.enabled or len(track.pieces) < 2 or not voters:
-            return track.points(), None
-        keep = mask_vote(track.pieces, self._view_depth, self.config.mask_vote.depth_tol_m)
-        n, dropped = sum(len(k) for k in keep), sum(int((~k).sum()) for k in keep)
-        self.vote_counts["points"] += n
-        self.vote_counts["dropped"] += dropped
-        points = np.concatenate([p.points[k] for p, k in zip(track.pieces, keep, strict=True)])
-        return points, (1.0 - dropped / n) if n else None
+        points, keep = self.tracks[track_id].points(), self.vote(track_id)
+        if keep is None or not len(keep):
+            return points, None
+        return points[keep], float(keep.mean())
 
     def track(self, track_id: int) -> Track:
         return self.tracks[track_id]

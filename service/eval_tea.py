@@ -119,6 +119,8 @@ class FusedShoot:
     stem_seen: bool = True
     #: the share of its fused points the views' masks agreed on (the mask vote), or None
     mask_agreement: float | None = None
+    #: (K, 3) world: the fused points the mask vote took out (None: no vote)
+    voted_out: np.ndarray | None = None
 
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
@@ -295,7 +297,9 @@ def scene_shoots(
     out = []
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
-        points, agreement = window.voted_points(track.track_id)
+        raw, keep = track.points(), window.vote(track.track_id)
+        points = raw if keep is None else raw[keep]
+        agreement = float(keep.mean()) if keep is not None and len(keep) else None
         # the truth in the world the fused cloud is in: as is, or (frame camera) as the
         # track's last view saw it, moved out with the pose that view's points went with
         M = np.eye(4)
@@ -314,6 +318,7 @@ def scene_shoots(
                 track.surroundings(),
                 k in stem_seen,
                 agreement,
+                None if keep is None else raw[~keep],
             )
         )
     return out, len(shoots)

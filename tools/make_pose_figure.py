@@ -2,6 +2,7 @@
 like the tea seed's Figure 13, into ``docs/img/tea-pose-fused.png``.
 
     python tools/make_pose_figure.py [--seed 3] [--views 3] [--shoots 4,9,12,15] [--out PATH]
+    python tools/make_pose_figure.py --vote [--seed 3] [--out docs/img/tea-mask-vote.png]
 
 Each panel is one shoot of a simulated scene as ``harvestd eval tea`` builds it
 (D405 views on an arc, ground-truth masks, flying-pixel rejection, fusion in the world
@@ -12,6 +13,11 @@ Points are shaded by depth (near is light). Red: the simulator's line D->C, blue
 last panel is the scene's worst shoot; the caption gives the angle and the
 line-to-line distance errors (Eqs. 18-19). Open3D's offscreen renderer needs a GPU
 that this project's machines lack, so this is plain numpy + OpenCV drawing.
+
+``--vote`` draws the mask vote at work instead (``pipeline.fuse.mask_vote``): the
+bundled model's masks, the four shoots of the scene that lost the largest share of
+their fused points to it, the points it took out in red; grey the line harvestd fits
+without the vote, blue with it.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from service.eval_tea import Benchmark, scene_shoots
 PANEL = 420
 RED = (40, 40, 230)  # BGR
 BLUE = (230, 110, 30)
+GREY = (150, 150, 150)
 
 
 def side_view(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -43,10 +50,17 @@ def side_view(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.cross(up, thin), up, thin
 
 
-def panel(points: np.ndarray, lines: list[tuple[np.ndarray, np.ndarray, tuple]], caption: str) -> np.ndarray:
-    """One ``(PANEL, PANEL, 3)`` BGR image: the cloud and the lines ``(start, end, colour)``."""
+def panel(
+    points: np.ndarray,
+    lines: list[tuple[np.ndarray, np.ndarray, tuple]],
+    caption: str,
+    marked: np.ndarray | None = None,
+) -> np.ndarray:
+    """One ``(PANEL, PANEL, 3)`` BGR image: the cloud, the ``marked`` points (red
+    crosses, drawn over it) and the lines ``(start, end, colour)``."""
     right, up, towards = side_view(points)
-    every = np.vstack([points] + [np.stack([a, b]) for a, b, _ in lines])
+    marked = np.zeros((0, 3)) if marked is None else marked
+    every = np.vstack([points, marked] + [np.stack([a, b]) for a, b, _ in lines])
     uv = np.stack([every @ right, -(every @ up)], axis=1)
     lo, hi = uv.min(axis=0), uv.max(axis=0)
     scale = 0.82 * PANEL / max(float((hi - lo).max()), 1e-6)
@@ -63,6 +77,8 @@ def panel(points: np.ndarray, lines: list[tuple[np.ndarray, np.ndarray, tuple]],
     colours = np.stack([60 + 60 * shade, 120 + 100 * shade, 40 + 60 * shade], axis=1).astype(np.uint8)
     for (u, v), c in zip(px(points[order]), colours, strict=True):
         cv2.circle(img, (int(u), int(v)), 2, tuple(int(x) for x in c), -1, cv2.LINE_AA)
+    for u, v in px(marked):
+        cv2.drawMarker(img, (int(u), int(v)), RED, cv2.MARKER_TILTED_CROSS, 5, 1, cv2.LINE_AA)
     for a, b, colour in lines:
         (u0, v0), (u1, v1) = px(np.stack([a, b]))
         cv2.line(img, (int(u0), int(v0)), (int(u1), int(v1)), colour, 2, cv2.LINE_AA)
@@ -82,8 +98,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--shoots", default="", help="shoot ids, comma-separated (default: four spread over the row)"
     )
-    ap.add_argument("--out", default="docs/img/tea-pose-fused.png")
+    ap.add_argument("--vote", action="store_true", help="the mask vote on the bundled model's masks")
+    ap.add_argument("--out", help="default: docs/img/tea-pose-fused.png, or tea-mask-vote.png with --vote")
     args = ap.parse_args(argv)
+    if args.vote:
+        return vote_figure(args.seed, args.views, args.out or "docs/img/tea-mask-vote.png")
+    args.out = args.out or "docs/img/tea-pose-fused.png"
 
     pcfg = PipelineConfig()
     shoots, _ = scene_shoots(Benchmark(views=args.views), args.seed, pcfg, None)
@@ -106,15 +126,49 @@ def main(argv: list[str] | None = None) -> None:
         caption = f"shoot {k}, {s.n_views} views, {len(pts)} pts: {a:.1f} deg, {d:.2f} mm"
         lines = [(*segment(s.D, s.C), RED), (*segment(line.point, line.stem_point), BLUE)]
         tiles.append(panel(pts, lines, caption))
+    write_grid(tiles, args.out)
+    print(f"wrote {args.out} ({len(wanted)} shoots of scene {args.seed})")
+
+
+def write_grid(tiles: list[np.ndarray], path: str) -> None:
+    """Two panels a row, a thin frame round them, written to ``path``."""
     while len(tiles) % 2:
         tiles.append(np.full_like(tiles[0], 255))
-    rows = [np.hstack(tiles[i : i + 2]) for i in range(0, len(tiles), 2)]
-    grid = np.vstack(rows)
+    grid = np.vstack([np.hstack(tiles[i : i + 2]) for i in range(0, len(tiles), 2)])
     cv2.rectangle(grid, (0, 0), (grid.shape[1] - 1, grid.shape[0] - 1), (200, 200, 200), 1)
-    out = Path(args.out)
+    out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), grid)
-    print(f"wrote {out} ({len(wanted)} shoots of scene {args.seed})")
+
+
+def vote_figure(seed: int, views: int, path: str) -> None:
+    """The four shoots of scene ``seed`` (bundled model's masks) whose fused points the
+    mask vote thinned most: kept points shaded, voted-out ones red, the true line red,
+    harvestd's without the vote grey and with it blue."""
+    from pipeline.segment import make_segmenter
+
+    pcfg = PipelineConfig()
+    shoots, _ = scene_shoots(
+        Benchmark(views=views, masks="model"), seed, pcfg, make_segmenter(pcfg.segmenter)
+    )
+    up = np.array([0.0, 0.0, 1.0])
+    voted = [s for s in shoots if s.voted_out is not None and len(s.voted_out)]
+    voted.sort(key=lambda s: -len(s.voted_out) / (len(s.voted_out) + len(s.points)))
+    tiles = []
+    for s in voted[:4]:
+        lines, errs = [(*segment(s.D, s.C), RED)], []
+        for cloud, colour in ((np.vstack([s.points, s.voted_out]), GREY), (s.points, BLUE)):
+            pts = clean(cloud, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+            line = estimate("harvestd", pts, up, canopy=s.surroundings)
+            lines.append((*segment(line.point, line.stem_point), colour))
+            errs.append(float(angle_error_deg(line.direction, s.direction)))
+        share = 100 * len(s.voted_out) / (len(s.voted_out) + len(s.points))
+        caption = f"shoot {s.shoot}: {share:.0f} % voted out, {errs[0]:.1f} -> {errs[1]:.1f} deg"
+        tiles.append(panel(s.points, lines, caption, s.voted_out))
+    if not tiles:
+        raise SystemExit(f"make_pose_figure: the vote took nothing out in scene {seed}")
+    write_grid(tiles, path)
+    print(f"wrote {path} ({len(tiles)} shoots of scene {seed}, bundled model's masks)")
 
 
 if __name__ == "__main__":
