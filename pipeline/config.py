@@ -169,10 +169,19 @@ class MaskVoteConfig(_Strict):
     #: drop a point of one view that more of the shoot's other views see (their depth at
     #: its pixel within ``depth_tol_m`` of its own) outside their mask grown by
     #: ``dilate_px`` than inside it: the canopy a mask took past the shoot's edge. The
-    #: share kept is published as ``quality.mask_agreement``
-    enabled: bool = True
+    #: share kept is published as ``quality.mask_agreement``. ``auto``: on, except with
+    #: the colour segmenter, whose masks miss most stems in every view (the vote would
+    #: take out the stem one view held: docs/tea-pose.md)
+    enabled: bool | Literal["auto"] = "auto"
     depth_tol_m: float = Field(0.002, gt=0)
     dilate_px: int = Field(3, ge=0, le=20)
+
+    def resolved(self, segmenter_type: str | None) -> MaskVoteConfig:
+        """This config with ``auto`` decided for masks from ``segmenter_type`` (None:
+        ground-truth masks)."""
+        if self.enabled != "auto":
+            return self
+        return self.model_copy(update={"enabled": segmenter_type != "color"})
 
 
 class FuseConfig(_Strict):

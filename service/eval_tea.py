@@ -439,6 +439,8 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         seg_cfg = named.get(b.segmenter, pcfg.segmenter)
         segmenter = make_segmenter(seg_cfg)
         seg_name = seg_cfg.type + (f" ({seg_cfg.model})" if hasattr(seg_cfg, "model") else "")
+    vote = pcfg.fuse.mask_vote.resolved(seg_cfg.type if b.masks == "model" else None)
+    pcfg = pcfg.model_copy(update={"fuse": pcfg.fuse.model_copy(update={"mask_vote": vote})})
     t0 = time.perf_counter()
     fused: list[FusedShoot] = []
     n_shoots = 0

@@ -148,7 +148,8 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     from sim_drivers.camera import SimCamera
 
     cam = SimCamera(seed=31, realtime=False, path={"type": "arc", "n_views": 3, "span_deg": 80.0})
-    cfg = PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="harvestd", fuse=FuseConfig(views=3))
+    fuse = FuseConfig(views=3, mask_vote={"enabled": True})  # auto: off for the colour segmenter
+    cfg = PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="harvestd", fuse=fuse)
     pipe = Pipeline(cfg)
     results = [pipe.process(cam.frame_at(seq)) for seq in range(3)]
     assert all(t.n_views == 1 for t in results[0].targets)
@@ -372,3 +373,20 @@ def test_views_that_came_without_depth_and_masks_cast_no_vote():
     ids = [window.add_view([blob(rng, (0, 0, 0.3))], np.eye(4))[0] for _ in range(2)]
     points, agreement = window.voted_points(ids[0])
     assert ids[0] == ids[1] and agreement is None and len(points) == 800
+
+
+def test_the_vote_decides_auto_by_the_segmenter():
+    """On by default, off with the colour segmenter (its masks miss the stems in every
+    view, and the vote would take out the stem one view held)."""
+    from pipeline.config import MaskVoteConfig, YoloSegmenterConfig
+
+    assert MaskVoteConfig().enabled == "auto"
+    assert (
+        MaskVoteConfig().resolved("yolo").enabled is True and MaskVoteConfig().resolved(None).enabled is True
+    )
+    assert MaskVoteConfig().resolved("color").enabled is False
+    assert MaskVoteConfig(enabled=True).resolved("color").enabled is True  # said so: kept
+    views = FuseConfig(views=3)
+    color = Pipeline(PipelineConfig(segmenter=ColorSegmenterConfig(), fuse=views)).window.config
+    yolo = Pipeline(PipelineConfig(segmenter=YoloSegmenterConfig(), fuse=views)).window.config
+    assert color.mask_vote.enabled is False and yolo.mask_vote.enabled is True

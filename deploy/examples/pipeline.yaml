@@ -32,6 +32,8 @@ pipeline:
       max_correction_m: 0.03    # refuse a correction larger than this (a wrong ICP minimum)
       max_correction_deg: 5.0
     mask_vote:             # drop a fused point that more of the shoot's other views see
-      enabled: true        #   outside their mask than inside (canopy a mask took past the
-      depth_tol_m: 0.002   #   shoot's edge); "see": their depth there within this of the
-      dilate_px: 3         #   point's; their masks grown by this first
+      enabled: auto        #   outside their mask than inside (canopy a mask took past the
+                           #   shoot's edge; auto: on, off with type color: true / false
+                           #   force it); a point the other views "see": their depth
+      depth_tol_m: 0.002   #   there within this of the point's
+      dilate_px: 3         # their masks grown by this first
