@@ -197,6 +197,11 @@ class FuseConfig(_Strict):
     icp: IcpConfig = IcpConfig()
     mask_vote: MaskVoteConfig = MaskVoteConfig()
 
+    def for_segmenter(self, segmenter_type: str | None) -> FuseConfig:
+        """This config with the mask vote's ``auto`` decided for masks from
+        ``segmenter_type`` (None: ground-truth masks)."""
+        return self.model_copy(update={"mask_vote": self.mask_vote.resolved(segmenter_type)})
+
 
 class PipelineConfig(_Strict):
     profile: Literal["tea"] = "tea"

@@ -58,9 +58,7 @@ class Pipeline:
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = config or PipelineConfig()
         self.segmenter = make_segmenter(self.config.segmenter)
-        fuse = self.config.fuse
-        vote = fuse.mask_vote.resolved(self.config.segmenter.type)
-        self.window = FusionWindow(fuse.model_copy(update={"mask_vote": vote}))
+        self.window = FusionWindow(self.config.fuse.for_segmenter(self.config.segmenter.type))
 
     def _fused(self, frame: RGBDFrame, depth_m: np.ndarray, clouds: list) -> list:
         """``(inst, fused raw cloud in the camera frame, n_views)`` of every instance,

@@ -248,6 +248,12 @@ def mask_vote(
     return keep
 
 
+def agreement(keep: np.ndarray | None) -> float | None:
+    """The share of the points a mask vote kept (``keep`` from :meth:`FusionWindow.vote`),
+    or None where nothing was voted on."""
+    return float(keep.mean()) if keep is not None and len(keep) else None
+
+
 @dataclass
 class ViewPiece:
     """One instance seen in one view, world frame: ``points`` ``(N, 3)``, optional
@@ -514,9 +520,7 @@ class FusionWindow:
         *agreement*: 1.0 when the views' masks agree on every point), or None where
         nothing was voted on (one view, or the vote off)."""
         points, keep = self.tracks[track_id].points(), self.vote(track_id)
-        if keep is None or not len(keep):
-            return points, None
-        return points[keep], float(keep.mean())
+        return (points if keep is None else points[keep]), agreement(keep)
 
     def track(self, track_id: int) -> Track:
         return self.tracks[track_id]

@@ -50,7 +50,7 @@ import numpy as np
 
 from pipeline.clean import clean, voxel_down
 from pipeline.config import FuseConfig, PipelineConfig
-from pipeline.fuse import FusionWindow, patch_points
+from pipeline.fuse import FusionWindow, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
@@ -299,7 +299,6 @@ def scene_shoots(
         kp = cam.scene.targets[k - 1].keypoints
         raw, keep = track.points(), window.vote(track.track_id)
         points = raw if keep is None else raw[keep]
-        agreement = float(keep.mean()) if keep is not None and len(keep) else None
         # the truth in the world the fused cloud is in: as is, or (frame camera) as the
         # track's last view saw it, moved out with the pose that view's points went with
         M = np.eye(4)
@@ -317,7 +316,7 @@ def scene_shoots(
                 M[:3, :3] @ kp.C + M[:3, 3],
                 track.surroundings(),
                 k in stem_seen,
-                agreement,
+                agreement(keep),
                 None if keep is None else raw[~keep],
             )
         )
@@ -439,8 +438,8 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         seg_cfg = named.get(b.segmenter, pcfg.segmenter)
         segmenter = make_segmenter(seg_cfg)
         seg_name = seg_cfg.type + (f" ({seg_cfg.model})" if hasattr(seg_cfg, "model") else "")
-    vote = pcfg.fuse.mask_vote.resolved(seg_cfg.type if b.masks == "model" else None)
-    pcfg = pcfg.model_copy(update={"fuse": pcfg.fuse.model_copy(update={"mask_vote": vote})})
+    fuse = pcfg.fuse.for_segmenter(seg_cfg.type if b.masks == "model" else None)
+    pcfg = pcfg.model_copy(update={"fuse": fuse})
     t0 = time.perf_counter()
     fused: list[FusedShoot] = []
     n_shoots = 0

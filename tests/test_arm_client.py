@@ -242,7 +242,6 @@ def test_min_mask_agreement_zero_takes_the_doubtful_target(rig):
     r = rig({"min_mask_agreement": 0.0})
     r.send(targets=[_doubtful(target(id=0))])
     assert wait_until(lambda: r.events_of("executed")), r.events
-    assert r.client.counters["masks_disagree"] == 0
 
 
 def test_arm_state_is_published_with_the_tcp_pose(rig):

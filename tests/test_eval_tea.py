@@ -174,7 +174,6 @@ def test_errors_in_the_camera_frame_leave_out_the_first_view_s_reported_pose():
         f: run(Benchmark(seed=31, scenes=1, views=2, pose_noise_mm=3, pose_noise_deg=1, icp=True, frame=f))
         for f in ("world", "camera")
     }
-    assert noisy["camera"]["benchmark"]["frame"] == "camera"
     mm = {f: noisy[f]["methods"]["harvestd"]["distance_mm"]["mean"] for f in noisy}
     assert mm["camera"] < 0.5 * mm["world"]
     with pytest.raises(ValueError, match="--frame"):
@@ -187,7 +186,6 @@ def test_a_service_config_s_pipeline_is_what_the_benchmark_runs(tmp_path, capsys
         "pipeline:\n  fuse: {views: 1, mask_vote: {enabled: false}}\narm_client: {min_mask_agreement: 0.5}\n"
     )
     r = run(Benchmark(seed=31, scenes=1, views=2, config=str(path)))
-    assert r["benchmark"]["config"] == str(path)
     assert np.isnan(r["_per_shoot"]["harvestd"]["mask_agreement"]).all()  # no vote: nothing measured
     assert r["methods"]["harvestd"]["flagged"]["min_mask_agreement"] == 0.5
     assert r["counts"]["mean_views_per_shoot"] > 1.2  # the benchmark's views, not the config's

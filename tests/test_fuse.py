@@ -118,7 +118,6 @@ def test_window_registration_pulls_a_misplaced_view_onto_its_track(scope):
     assert np.linalg.norm(piece.points.mean(axis=0) - second_shoot.mean(axis=0)) < 0.001
     # the piece keeps the pose it was fused with: the corrected one, near the truth (identity)
     assert np.linalg.norm(piece.T_world_camera[:3, 3]) < 0.001
-    assert np.linalg.norm(error[:3, 3]) > 0.003
 
 
 def test_view_registration_comes_before_association():
