@@ -4,6 +4,7 @@ the canopy surface under it, and C is put there."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from pipeline.tea import estimate
 
@@ -34,10 +35,15 @@ def shoot_on_canopy(rng, hidden_to_m: float):
 
 def test_a_hidden_stem_foot_is_put_on_the_canopy_under_it():
     pts, canopy, *_ = shoot_on_canopy(np.random.default_rng(0), hidden_to_m=0.015)
-    blind = estimate("harvestd", pts, UP)
-    told = estimate("harvestd", pts, UP, canopy=canopy)
+    blind = estimate("harvestd", pts, UP, bud_stem_m=0.0)  # the stem not continued (6c)
+    told = estimate("harvestd", pts, UP, canopy=canopy, bud_stem_m=0.0)
     assert blind.stem_point[2] > 0.013  # the lowest visible point
     assert abs(told.stem_point[2]) < 0.002 and told.info["canopy_drop_m"] > 0.013
+    # continued down the bud's axis to 18 mm of stem first, then dropped the rest
+    both = estimate("harvestd", pts, UP, canopy=canopy)
+    assert both.info["stem_continued_m"] == pytest.approx(0.018 - both.info["stem_length_m"])
+    assert both.info["stem_continued_m"] > 0.002 and both.info["canopy_drop_m"] > 0.005
+    assert abs(both.stem_point[2]) < 0.002
 
 
 def test_a_visible_foot_on_the_canopy_barely_moves():
@@ -69,7 +75,7 @@ def test_a_stem_the_mask_missed_is_traced_through_the_surroundings():
         stem = pts[(pts[:, 2] < 0.025) & (np.hypot(pts[:, 0], pts[:, 1]) < 0.002)]
         around = np.vstack([canopy, stem[::3]])  # the surroundings are sampled coarser
         traced = estimate("harvestd", own, UP, canopy=around)
-        off = estimate("harvestd", own, UP, canopy=around, trace_max_stem_m=0.0)
+        off = estimate("harvestd", own, UP, canopy=around, trace_max_stem_m=0.0, bud_stem_m=0.0)
         assert traced.info["stem_traced_m"] > 0.015, seed
         # it stops where the canopy is within reach, a few mm above the surface
         assert np.linalg.norm(traced.stem_point - C) < 0.004, seed

@@ -257,16 +257,38 @@ def test_part_labels_name_the_apices():
     np.testing.assert_allclose(line.keypoints[2], C, atol=3e-3)
 
 
-def test_a_hidden_stem_is_placed_below_the_bud_when_parts_say_it_is_hidden():
+def test_a_hidden_stem_is_continued_down_the_bud_with_or_without_parts():
     rng = np.random.default_rng(9)
     pts, parts, A, B, C = shoot(rng, tilt_deg=20.0, splay_deg=40.0, stem_m=0.024)
     seen = parts != STEM  # the stem is behind an old leaf: only bud and leaf are seen
     D, d = pose_line_truth(A, B, C)
-    blind = estimate("harvestd", pts[seen], UP)
-    told = estimate("harvestd", pts[seen], UP, parts[seen], hidden_stem_m=0.024)
-    assert told.info["stem_hidden"] and not blind.info["stem_hidden"]
-    assert np.linalg.norm(told.stem_point - C) < 4e-3
-    assert angle_error_deg(told.direction, d) < 0.5 * angle_error_deg(blind.direction, d)
+    cut = estimate("harvestd", pts[seen], UP, bud_stem_m=0.0)  # C at the foot of bud and leaf
+    blind = estimate("harvestd", pts[seen], UP, bud_stem_m=0.024)
+    told = estimate("harvestd", pts[seen], UP, parts[seen], bud_stem_m=0.024)
+    assert "stem_continued_m" not in cut.info
+    for line in (blind, told):
+        # the seen stem stays what it was: the pipeline still flags the target
+        assert line.info["stem_length_m"] < PipelineConfig().min_stem_length_m
+        assert line.info["stem_continued_m"] == pytest.approx(0.024 - line.info["stem_length_m"])
+        assert np.linalg.norm(line.stem_point - C) < 4e-3
+        assert angle_error_deg(line.direction, d) < 0.3 * angle_error_deg(cut.direction, d)
+
+
+def test_the_stem_is_not_continued_along_a_branch_that_leans_like_no_bud():
+    # a shoot lying 70 deg from vertical: its bud's axis leans past bud_max_tilt_deg (55)
+    pts, parts, A, B, C = shoot(np.random.default_rng(9), tilt_deg=70.0, splay_deg=40.0, stem_m=0.024)
+    seen = parts != STEM
+    assert "stem_continued_m" not in estimate("harvestd", pts[seen], UP, bud_stem_m=0.024).info
+    assert (
+        "stem_continued_m" in estimate("harvestd", pts[seen], UP, bud_stem_m=0.024, bud_max_tilt_deg=80).info
+    )
+
+
+def test_a_stem_seen_long_enough_is_not_continued():
+    pts, parts, A, B, C = shoot(np.random.default_rng(9), tilt_deg=20.0, splay_deg=40.0, stem_m=0.024)
+    line = estimate("harvestd", pts, UP)
+    assert line.info["stem_length_m"] > 0.018 and "stem_continued_m" not in line.info
+    assert np.linalg.norm(line.stem_point - C) < 3e-3
 
 
 def test_the_stem_length_tells_a_seen_foot_from_a_hidden_one():
@@ -577,7 +599,7 @@ def test_harvestd_follows_a_sparse_stem_foot_across_a_gap():
     trail counts as seen stem (the pose is trusted)."""
     for seed in range(6):
         pts, _, A, B, C = sparse_foot_shoot(np.random.default_rng(40 + seed))
-        off = estimate("harvestd", pts, UP, stem_grow_m=0.0)
+        off = estimate("harvestd", pts, UP, stem_grow_m=0.0, bud_stem_m=0.0)
         on = estimate("harvestd", pts, UP)
         assert np.linalg.norm(off.stem_point - C) > 0.015  # C at the top of the hidden stretch
         assert np.linalg.norm(on.stem_point - C) < 0.004, seed  # the trail's lowest point
@@ -756,5 +778,13 @@ def test_on_simulated_single_views_harvestd_beats_the_seeds_methods(sim_clouds):
     assert mean["harvestd"] < mean["pso-wls"] and mean["harvestd"] < mean["lsq"], mean
     assert mean["harvestd"] < 0.5 * min(mean["pso-wls"], mean["lsq"]), mean
     assert np.median(errors["harvestd"]) < 3.0, mean
-    # knowing the parts, a hidden stem is extrapolated instead of cut short
-    assert mean["harvestd +parts"] <= mean["harvestd"], mean
+    # a hidden stem is continued down the bud's axis with or without the parts (which
+    # name the bud instead of taking T2 for it): both far better than the seed's methods
+    assert mean["harvestd +parts"] < 0.5 * min(mean["pso-wls"], mean["lsq"]), mean
+    cut = np.array(
+        [
+            float(angle_error_deg(estimate("harvestd", p, up, bud_stem_m=0.0).direction, kp.direction))
+            for p, lab, up, kp in sim_clouds
+        ]
+    )
+    assert mean["harvestd"] < 0.9 * cut.mean(), (mean, cut.mean())
