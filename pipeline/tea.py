@@ -697,23 +697,19 @@ def _stem_is_surface(
     return bool(across >= 0.0025**2)
 
 
-def _bud_axis(
-    graph: csr_matrix, q: np.ndarray, g_c: np.ndarray, g_1: np.ndarray, t2: int, c: int, frac: float
+def _branch_axis(
+    q: np.ndarray, g_c: np.ndarray, g_t: np.ndarray, g_o: np.ndarray, t: int, c: int, frac: float
 ) -> np.ndarray | None:
-    """The bud's axis, unit, pointing to its apex ``T2``: the principal axis of the
-    nodes nearer (along the graph) to ``T2`` than to ``T1`` and within ``frac`` of
-    ``T2``'s distance to C (node ``c``) — the bud's spindle, without the leaf's base
-    where the two meet; None with fewer than 5 such nodes. ``T2`` is taken for the
-    bud: the leaf is the longer branch (25-45 mm against 15-25 mm on the simulator),
-    so ``T1``, the farthest by reach, is its apex (on the tuning scenes, three views
-    on ground-truth masks, ``T2`` is nearer the true bud apex on 95 % of the shoots)."""
-    g_2 = dijkstra(graph, indices=t2, min_only=True)
-    sel = (g_c >= 0) & np.isfinite(g_2) & (g_2 < g_1) & (g_2 <= frac * g_2[c])
+    """The axis, unit, pointing to apex ``t``, of the nodes nearer (along the graph) to
+    ``t`` than to the other apex (``g_t``, ``g_o``: the geodesic distances from them) and
+    within ``frac`` of ``t``'s distance to C (node ``c``): the branch without its base,
+    where bud and leaf meet; None with fewer than 5 such nodes."""
+    sel = (g_c >= 0) & np.isfinite(g_t) & np.isfinite(g_o) & (g_t < g_o) & (g_t <= frac * g_t[c])
     if np.count_nonzero(sel) < 5:
         return None
     centre, axes, _ = principal_axis(q[sel])
     a = axes[:, 0]
-    return a if (q[t2] - centre) @ a >= 0 else -a
+    return a if (q[t] - centre) @ a >= 0 else -a
 
 
 def _on_path(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float) -> np.ndarray:
@@ -962,9 +958,11 @@ def fit_harvestd(
        (``info["stem_continued_m"]``). The bud's axis: with labels, the principal axis
        of the bud's nodes; without, of the nodes nearer ``T2`` than ``T1`` along the
        graph and within ``bud_axis_frac`` of ``T2``'s distance from C
-       (:func:`_bud_axis`: the leaf is the longer branch, so ``T2`` is the bud's apex),
-       and not when it leans more than ``bud_max_tilt_deg`` from ``up`` (a bud does not:
-       such a branch is a piece of leaf). ``stem_length_m`` stays what was seen, so the
+       (:func:`_branch_axis`: the leaf is the longer branch, so ``T2`` is the bud's apex;
+       on the tuning scenes, three views on ground-truth masks, ``T2`` is nearer the
+       true bud apex on 95 % of the shoots); when that leans more than
+       ``bud_max_tilt_deg`` from ``up`` (a bud does not: it is the leaf's branch) ``T1``'s
+       branch, under the same limit. ``stem_length_m`` stays what was seen, so the
        pipeline still flags the target below ``min_stem_length_m``: the continuation
        mends the guess, not the verdict. ``bud_stem_m=0`` turns it off.
     7. With ``canopy`` (``(M, 3)``: the depth points round the shoot that are not its
@@ -1168,9 +1166,14 @@ def fit_harvestd(
                 a = principal_axis(bud)[1][:, 0]
                 a = a if a @ u >= 0 else -a
         elif t2 != t1:
-            a = _bud_axis(graph, q, g_c, g_1, t2, c_node, bud_axis_frac)
-            if a is not None and a @ u < math.cos(math.radians(bud_max_tilt_deg)):
-                a = None  # leaning further than a bud does: the branch is not the bud
+            g_2 = dijkstra(graph, indices=t2, min_only=True)
+            cos_max = math.cos(math.radians(bud_max_tilt_deg))
+            a = _branch_axis(q, g_c, g_2, g_1, t2, c_node, bud_axis_frac)
+            if a is not None and a @ u < cos_max:
+                # leaning further than a bud does: the branch is a leaf's; T1's may be the bud
+                a = _branch_axis(q, g_c, g_1, g_2, t1, c_node, bud_axis_frac)
+                if a is not None and a @ u < cos_max:
+                    a = None
         if a is not None:
             info["stem_continued_m"] = bud_stem_m - info["stem_length_m"]
             stem = stem - info["stem_continued_m"] * a

@@ -284,6 +284,27 @@ def test_the_stem_is_not_continued_along_a_branch_that_leans_like_no_bud():
     )
 
 
+def test_when_t2s_branch_leans_like_a_leaf_the_stem_is_continued_along_t1s():
+    # a bud longer than its leaf (T1 is the bud's apex) and the leaf splayed flat: T2's
+    # branch leans past 55 deg, so the stem goes on along T1's, the bud's
+    for seed in range(3):
+        pts, parts, A, B, C = shoot(
+            np.random.default_rng(seed),
+            tilt_deg=10.0,
+            splay_deg=65.0,
+            stem_m=0.024,
+            bud_m=0.035,
+            leaf_m=0.022,
+        )
+        seen = parts != STEM
+        d = pose_line_truth(A, B, C)[1]
+        line = estimate("harvestd", pts[seen], UP, bud_stem_m=0.024)
+        along_t2 = estimate("harvestd", pts[seen], UP, bud_stem_m=0.024, bud_max_tilt_deg=89.0)
+        assert np.linalg.norm(line.stem_point - C) < 3e-3, seed
+        assert np.linalg.norm(along_t2.stem_point - C) > 0.015, seed  # down the leaf's axis
+        assert angle_error_deg(line.direction, d) < 4.0 < 20.0 < angle_error_deg(along_t2.direction, d)
+
+
 def test_a_stem_seen_long_enough_is_not_continued():
     pts, parts, A, B, C = shoot(np.random.default_rng(9), tilt_deg=20.0, splay_deg=40.0, stem_m=0.024)
     line = estimate("harvestd", pts, UP)
@@ -507,7 +528,7 @@ def test_harvestd_does_not_take_a_blob_hanging_beside_the_stem_for_the_bud():
         bridge = joint + np.outer(np.linspace(0, 1, 8)[1:-1], centre - joint)
         cloud = np.concatenate([pts, bridge, blob + rng.normal(0, 1e-4, blob.shape)])
         _, d = pose_line_truth(A, B, C)
-        plain = estimate("harvestd", cloud, UP, apex_short_m=0.0)
+        plain = estimate("harvestd", cloud, UP, apex_short_m=0.0, bud_stem_m=0.0)  # 3b alone, not 6c
         line = estimate("harvestd", cloud, UP)
         assert min(np.linalg.norm(plain.keypoints[:2] - B, axis=1)) > 0.015  # the blob, not the bud
         assert min(np.linalg.norm(line.keypoints[:2] - B, axis=1)) < 0.004, seed
