@@ -3,6 +3,7 @@ like the tea seed's Figure 13, into ``docs/img/tea-pose-fused.png``.
 
     python tools/make_pose_figure.py [--seed 3] [--views 3] [--shoots 4,9,12,15] [--out PATH]
     python tools/make_pose_figure.py --vote [--seed 3] [--out docs/img/tea-mask-vote.png]
+    python tools/make_pose_figure.py --continued [--shoots 1/11,14/3,7/18,7/17] [--out PATH]
 
 Each panel is one shoot of a simulated scene as ``harvestd eval tea`` builds it
 (D405 views on an arc, ground-truth masks, flying-pixel rejection, fusion in the world
@@ -18,6 +19,12 @@ that this project's machines lack, so this is plain numpy + OpenCV drawing.
 bundled model's masks, the four shoots of the scene that lost the largest share of
 their fused points to it, the points it took out in red; grey the line harvestd fits
 without the vote, blue with it.
+
+``--continued`` draws the stem continued down the bud's axis (``fit_harvestd``'s step
+6c, ``bud_stem_m``) on shoots of the tuning scenes whose stem no view saw: grey the
+line harvestd fits without the continuation (``bud_stem_m=0``), blue with it, light
+blue the stretch C moved; ``--shoots`` takes ``seed/shoot`` pairs (the default: three
+it mends and one it spoils, 7/17, where ``T2``'s branch is the leaf's).
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ PANEL = 420
 RED = (40, 40, 230)  # BGR
 BLUE = (230, 110, 30)
 GREY = (150, 150, 150)
+LIGHT_BLUE = (240, 200, 120)
 
 
 def side_view(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -99,10 +107,22 @@ def main(argv: list[str] | None = None) -> None:
         "--shoots", default="", help="shoot ids, comma-separated (default: four spread over the row)"
     )
     ap.add_argument("--vote", action="store_true", help="the mask vote on the bundled model's masks")
-    ap.add_argument("--out", help="default: docs/img/tea-pose-fused.png, or tea-mask-vote.png with --vote")
+    ap.add_argument(
+        "--continued", action="store_true", help="the stem continued down the bud's axis (seed/shoot pairs)"
+    )
+    ap.add_argument(
+        "--out",
+        help="default: docs/img/tea-pose-fused.png, tea-mask-vote.png with --vote, "
+        "tea-stem-continued.png with --continued",
+    )
     args = ap.parse_args(argv)
     if args.vote:
         return vote_figure(args.seed, args.views, args.out or "docs/img/tea-mask-vote.png")
+    if args.continued:
+        picks = [
+            tuple(int(x) for x in p.split("/")) for p in (args.shoots or "1/11,14/3,7/18,7/17").split(",")
+        ]
+        return continued_figure(picks, args.views, args.out or "docs/img/tea-stem-continued.png")
     args.out = args.out or "docs/img/tea-pose-fused.png"
 
     pcfg = PipelineConfig()
@@ -169,6 +189,40 @@ def vote_figure(seed: int, views: int, path: str) -> None:
         raise SystemExit(f"make_pose_figure: the vote took nothing out in scene {seed}")
     write_grid(tiles, path)
     print(f"wrote {path} ({len(tiles)} shoots of scene {seed}, bundled model's masks)")
+
+
+def continued_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:
+    """The shoots ``(seed, shoot)`` (ground-truth masks): the true line red, harvestd's
+    without the stem's continuation grey and with it blue, the stretch C moved light
+    blue."""
+    pcfg = PipelineConfig()
+    up = np.array([0.0, 0.0, 1.0])
+    tiles = []
+    for seed in sorted({sd for sd, _ in picks}):
+        shoots, _ = scene_shoots(Benchmark(views=views), seed, pcfg, None)
+        by_id = {s.shoot: s for s in shoots}
+        for sd, k in picks:
+            if sd != seed:
+                continue
+            if k not in by_id:
+                raise SystemExit(f"make_pose_figure: no shoot {k} fused in scene {seed}")
+            s = by_id[k]
+            pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+            cut = estimate("harvestd", pts, up, canopy=s.surroundings, bud_stem_m=0.0)
+            line = estimate("harvestd", pts, up, canopy=s.surroundings)
+            errs = [float(angle_error_deg(x.direction, s.direction)) for x in (cut, line)]
+            lines = [
+                (cut.stem_point, line.stem_point, LIGHT_BLUE),
+                (*segment(s.D, s.C), RED),
+                (*segment(cut.point, cut.stem_point), GREY),
+                (*segment(line.point, line.stem_point), BLUE),
+            ]
+            seen = 1e3 * line.info["stem_length_m"]
+            more = 1e3 * line.info.get("stem_continued_m", 0.0)
+            caption = f"{seed}/{k}: stem {seen:.0f} + {more:.0f} mm, {errs[0]:.1f} -> {errs[1]:.1f} deg"
+            tiles.append((picks.index((sd, k)), panel(pts, lines, caption)))
+    write_grid([t for _, t in sorted(tiles, key=lambda t: t[0])], path)
+    print(f"wrote {path} ({len(tiles)} shoots: {', '.join(f'{a}/{b}' for a, b in picks)})")
 
 
 if __name__ == "__main__":
