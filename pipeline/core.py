@@ -180,6 +180,7 @@ class Pipeline:
                         residual_mm=pose.residual_m * 1e3,
                         stem_length_mm=None if stem_m is None else stem_m * 1e3,
                         stem_seen=None if stem_m is None else bool(stem_seen(stem_m, cfg.min_stem_length_m)),
+                        stem_continued_mm=None if stem_m is None else 1e3 * info.get("stem_continued_m", 0.0),
                         mask_agreement=agreement,
                         extras={"stem_point": pose.stem_point, **info},
                     )

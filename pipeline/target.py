@@ -58,6 +58,9 @@ class Target:
     #: enough (``min_stem_length_m``) for C to be the stem's foot
     stem_length_mm: float | None = None
     stem_seen: bool | None = None
+    #: tea ``harvestd`` only: how far C was continued down the bud's axis past the stem
+    #: seen (``bud_stem_m``: a stem seen over less than that is partly hidden); 0: not
+    stem_continued_mm: float | None = None
     #: multi-view with the mask vote: the share of the fused points the views' masks
     #: agreed were the shoot's (``pipeline.fuse.mask_vote``); None otherwise
     mask_agreement: float | None = None
@@ -86,6 +89,11 @@ class Target:
                 "residual_mm": float(max(self.residual_mm, 0.0)),
                 **({} if self.stem_length_mm is None else {"stem_length_mm": float(self.stem_length_mm)}),
                 **({} if self.stem_seen is None else {"stem_seen": bool(self.stem_seen)}),
+                **(
+                    {}
+                    if self.stem_continued_mm is None
+                    else {"stem_continued_mm": float(max(self.stem_continued_mm, 0.0))}
+                ),
                 **({} if self.mask_agreement is None else {"mask_agreement": float(self.mask_agreement)}),
             },
         }

@@ -158,9 +158,11 @@ def test_pipeline_gives_a_valid_message_with_a_target_per_shoot():
     # harvestd says how long a stem it saw, and whether that is enough to trust C
     for q in (t["quality"] for t in msg["targets"]):
         assert q["stem_seen"] == (q["stem_length_mm"] >= 1e3 * PipelineConfig().min_stem_length_m)
+        assert q["stem_continued_mm"] >= 0.0  # see test_targets_say_how_far_their_stem_was_continued
     pca = Pipeline(PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="pca")).process(frame)
     quality = [t["quality"] for t in pca.to_message("robot1", "d405", 30)["targets"]]
-    assert len(quality) == 2 and not any("stem_seen" in q or "stem_length_mm" in q for q in quality)
+    assert len(quality) == 2
+    assert not any(k in q for q in quality for k in ("stem_seen", "stem_length_mm", "stem_continued_mm"))
 
 
 def test_down_in_camera_follows_the_camera_pose():
@@ -191,3 +193,26 @@ def test_color_segmenter_on_the_simulated_tea_row_finds_most_shoots():
     on_shoots = [(m & (ids > 0)).sum() / m.sum() for m in masks]
     assert np.mean(np.array(best) >= 0.5) >= 0.6
     assert sum(f < 0.5 for f in on_shoots) <= 2
+
+
+def test_targets_say_how_far_their_stem_was_continued():
+    """On a simulated tea frame (bundled model, one view: many stems short or missing
+    in the masks) the targets carry ``quality.stem_continued_mm``: 0 where the stem
+    seen reached 18 mm, else the rest of the way to 18 mm down the bud's axis (or 0
+    where no bud axis was found); the picking point moved with C."""
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(realtime=False, seed=31)
+    with cam:
+        frame = cam.read()
+    result = Pipeline(PipelineConfig()).process(frame)
+    msg = validate(result.to_message("robot1", "d405", 30))
+    quality = [t["quality"] for t in msg["targets"]]
+    assert len(quality) >= 8
+    continued = [q for q in quality if q["stem_continued_mm"] > 0]
+    assert continued and len(continued) < len(quality)
+    for q in continued:
+        assert q["stem_continued_mm"] == pytest.approx(18.0 - q["stem_length_mm"])
+    for t in result.targets:  # the picking point stays pick_offset_m up the line from C
+        c = t.extras["stem_point"]
+        np.testing.assert_allclose(t.action_point, c - PipelineConfig().pick_offset_m * t.axis, atol=1e-9)
