@@ -712,6 +712,41 @@ def _branch_axis(
     return a if (q[t] - centre) @ a >= 0 else -a
 
 
+def _bud_axis(
+    graph: csr_matrix,
+    q: np.ndarray,
+    g_c: np.ndarray,
+    g_1: np.ndarray,
+    t1: int,
+    t2: int,
+    c: int,
+    frac: float,
+    up: np.ndarray,
+    max_tilt_deg: float,
+    bud_nodes: np.ndarray | None,
+) -> np.ndarray | None:
+    """The bud's axis, unit, towards its apex; None if none is found. With labels
+    (``bud_nodes``: the labelled bud's nodes, or an empty array when too few), their
+    principal axis. Without (None), :func:`_branch_axis` of ``T2``'s branch (the leaf is
+    the longer branch, so ``T2`` is the bud's apex), or of ``T1``'s when ``T2``'s leans
+    more than ``max_tilt_deg`` from ``up`` (a leaf's does; a bud's does not), or None
+    when both do or the shoot shows one branch."""
+    if bud_nodes is not None:
+        if len(bud_nodes) < 2:
+            return None
+        a = principal_axis(bud_nodes)[1][:, 0]
+        return a if a @ up >= 0 else -a
+    if t1 == t2:
+        return None
+    g_2 = dijkstra(graph, indices=t2, min_only=True)
+    cos_max = math.cos(math.radians(max_tilt_deg))
+    for t, g_t, g_o in ((t2, g_2, g_1), (t1, g_1, g_2)):
+        a = _branch_axis(q, g_c, g_t, g_o, t, c, frac)
+        if a is not None and a @ up >= cos_max:
+            return a
+    return None
+
+
 def _on_path(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float) -> np.ndarray:
     """``(M,)`` bool: the nodes along the shortest path C->``T1`` (their detour through
     the path, ``g_C + g_1 - g_C(T1)``, within 3 spacings)."""
@@ -883,6 +918,7 @@ def fit_harvestd(
     bud_stem_m: float = 0.018,
     bud_axis_frac: float = 0.7,
     bud_max_tilt_deg: float = 55.0,
+    trace_bud_max_deg: float = 35.0,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -947,7 +983,10 @@ def fit_harvestd(
        stem leaves its depth among the surroundings. :func:`_trace_stem` follows a rod
        of points down from C (steps of ``trace_step_m`` within ``trace_tube_m`` of the
        line, turning with it) until it reaches a surface; a trace of at least
-       ``trace_min_m`` in 3 steps or more moves C to its end (``info["stem_traced_m"]``).
+       ``trace_min_m`` in 3 steps or more moves C to its end (``info["stem_traced_m"]``),
+       unless it leaves the bud's axis (6c) by more than ``trace_bud_max_deg``: a stem
+       continues its bud, so that rod is a twig or another shoot's stem, and 6c runs
+       instead (``info["trace_refused"]``; ``trace_bud_max_deg=0`` turns the check off).
        It is not counted as seen stem: the target stays flagged. ``trace_max_stem_m=0``
        turns it off.
     6c. The stem continued (``bud_stem_m``; not after 6, 6b or the hanging-leaf test of
@@ -1008,9 +1047,9 @@ def fit_harvestd(
         max_stem_width_m: widest "stem" (equivalent width) before it is a leaf (10).
         apex_straightness: weight of the straight-line distance in the apices' reach (3).
         trace_max_stem_m, trace_step_m, trace_tube_m, trace_wide_r_m, trace_wide_n,
-            trace_min_m, trace_max_steps: the stem traced through the surroundings (6b;
-            ``trace_wide_n`` points within ``trace_wide_r_m`` beside the tip, not above
-            it, are the surface it stops on).
+            trace_min_m, trace_max_steps, trace_bud_max_deg: the stem traced through the
+            surroundings (6b; ``trace_wide_n`` points within ``trace_wide_r_m`` beside the
+            tip, not above it, are the surface it stops on).
         rod_off_m, rod_tube_m, rod_rise_m, rod_min_stem_m: the rod's end (4b);
             ``rod_off_m=0`` turns it off.
         apex_short_m, apex_sink_m: a second apex that hangs (3b); ``apex_short_m=0``
@@ -1108,6 +1147,18 @@ def fit_harvestd(
             info["stem_length_m"] = float(
                 max(info["stem_length_m"] - g_c[e], np.linalg.norm(q[p] - q[e]), 0.0)
             )
+    bud_axis_memo: list = []
+
+    def bud_axis() -> np.ndarray | None:  # the bud's axis (6b, 6c), found once when first asked for
+        if not bud_axis_memo:
+            bud = None if lab is None else q[lab[used] == BUD]
+            if bud is not None and len(bud) < min_bud_points:
+                bud = bud[:0]
+            bud_axis_memo.append(
+                _bud_axis(graph, q, g_c, g_1, t1, t2, c_node, bud_axis_frac, u, bud_max_tilt_deg, bud)
+            )
+        return bud_axis_memo[0]
+
     # stem_hidden can only come from the hanging-leaf branch
     around = None if canopy is None or not len(canopy) else np.asarray(canopy, dtype=np.float64)
     if stem_grow_m > 0 and not info.get("stem_surface"):
@@ -1145,7 +1196,13 @@ def fit_harvestd(
             trace_wide_n,
             trace_max_steps,
         )
-        if length >= trace_min_m and n_steps >= 3:
+        ok = length >= trace_min_m and n_steps >= 3
+        if ok and trace_bud_max_deg > 0 and (a := bud_axis()) is not None:
+            v = stem - tip  # a stem continues the bud: a trace that turns away is something else
+            if v @ v > 0 and _unit(v) @ a < math.cos(math.radians(trace_bud_max_deg)):
+                ok = False
+                info["trace_refused"] = True
+        if ok:
             stem = tip
             info["stem_traced_m"] = length  # not counted as seen: the mask did not hold it
     if lab is not None:
@@ -1159,21 +1216,7 @@ def fit_harvestd(
         and "stem_grown_m" not in info
         and "stem_traced_m" not in info
     ):  # too little stem seen, and nothing found below it: the stem goes on along the bud's axis
-        a = None
-        if lab is not None:
-            bud = q[lq == BUD]
-            if len(bud) >= min_bud_points:
-                a = principal_axis(bud)[1][:, 0]
-                a = a if a @ u >= 0 else -a
-        elif t2 != t1:
-            g_2 = dijkstra(graph, indices=t2, min_only=True)
-            cos_max = math.cos(math.radians(bud_max_tilt_deg))
-            a = _branch_axis(q, g_c, g_2, g_1, t2, c_node, bud_axis_frac)
-            if a is not None and a @ u < cos_max:
-                # leaning further than a bud does: the branch is a leaf's; T1's may be the bud
-                a = _branch_axis(q, g_c, g_1, g_2, t1, c_node, bud_axis_frac)
-                if a is not None and a @ u < cos_max:
-                    a = None
+        a = bud_axis()
         if a is not None:
             info["stem_continued_m"] = bud_stem_m - info["stem_length_m"]
             stem = stem - info["stem_continued_m"] * a

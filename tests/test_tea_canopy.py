@@ -85,6 +85,28 @@ def test_a_stem_the_mask_missed_is_traced_through_the_surroundings():
         assert traced.info["stem_length_m"] < 0.010  # flagged: the stem was not in its mask
 
 
+def test_a_trace_that_turns_away_from_the_bud_is_refused():
+    """A rod among the surroundings leaving the foot of bud and leaf 30 deg off the
+    bud's axis (a twig, another shoot's stem), with the shoot's own stem hidden: the
+    trace follows it unless it may not turn more than ``trace_bud_max_deg`` from the
+    bud's axis; refused, the stem is continued down the bud's axis instead."""
+    tilt = np.radians(30.0)
+    down, across = np.array([np.sin(tilt), 0.0, -np.cos(tilt)]), np.array([np.cos(tilt), 0.0, np.sin(tilt)])
+    for seed in (3, 7):
+        rng = np.random.default_rng(seed)
+        pts, canopy, A, B, C = shoot_on_canopy(rng, hidden_to_m=0.0005)
+        own = pts[pts[:, 2] >= 0.025]  # the stem hidden
+        t, a = rng.uniform(0, 0.03, 120), rng.uniform(0, 2 * np.pi, 120)
+        rod = np.array([0, 0, 0.025]) + np.outer(t, down)
+        rod += 0.0012 * (np.outer(np.cos(a), across) + np.outer(np.sin(a), [0.0, 1.0, 0.0]))
+        around = np.vstack([canopy, rod[rod[:, 2] > 0.001][::3]])
+        strict = estimate("harvestd", own, UP, canopy=around, trace_bud_max_deg=20.0)
+        loose = estimate("harvestd", own, UP, canopy=around, trace_bud_max_deg=35.0)
+        assert loose.info["stem_traced_m"] > 0.02 and np.linalg.norm(loose.stem_point - C) > 0.01, seed
+        assert strict.info["trace_refused"] and "stem_traced_m" not in strict.info, seed
+        assert strict.info["stem_continued_m"] > 0.01 and np.linalg.norm(strict.stem_point - C) < 0.002, seed
+
+
 def test_no_stem_round_the_shoot_no_trace():
     """Bud and leaf over a canopy with nothing between: no trace (the canopy rule puts
     C on the surface under the cloud instead)."""
