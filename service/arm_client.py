@@ -63,6 +63,7 @@ MESSAGE_OUTCOMES = (
     planning.NO_TRANSFORM,  # no way to put the message's frame in base
     planning.OUT_OF_WORKSPACE,  # every target's plan leaves the workspace
     planning.STEM_UNSEEN,  # every other target is a tea shoot whose stem was not seen
+    planning.STEM_CONTINUED,  # every other target's C was continued past its stem seen further than allowed
     planning.MASKS_DISAGREE,  # every other target's views disagreed on its mask
     planning.INVALID_TARGET,  # every target has broken geometry (zero approach, NaN)
     planning.ARM_OUTSIDE_WORKSPACE,  # the arm itself is outside the box: no move is safe
@@ -371,6 +372,7 @@ class ArmClient:
             s.retreat_m,
             s.require_stem_seen,
             s.min_mask_agreement,
+            s.max_stem_continued_mm,
         )
         if plan is None:
             reason = planning.summarise_refusals(refused)

@@ -125,6 +125,11 @@ class ArmClientSection(_Strict):
     #: points its views' masks agreed on) is below this: where the views disagree by
     #: more than 5 %, the pose line is wrong half the time (docs/tea-pose.md); 0: off
     min_mask_agreement: float = Field(0.95, ge=0, le=1)
+    #: refuse tea targets whose C, and the picking point with it, was continued down the
+    #: bud's axis past the stem seen (``quality.stem_continued_mm``) by more than this:
+    #: the cut would land on stem no view saw, perhaps behind an old leaf; None: no limit
+    #: (targets with under 10 mm of stem seen are refused by ``require_stem_seen``)
+    max_stem_continued_mm: float | None = Field(None, ge=0)
     #: static pose of the camera in base (fixed mount); used when a message has none
     T_base_camera: list[float] | None = None
     #: hand-eye extrinsic (eye-in-hand): camera pose in the tool frame

@@ -34,6 +34,9 @@ LIMITS = "limits"
 STEM_UNSEEN = "stem_unseen"
 #: a target whose fused views disagreed on its mask (``quality.mask_agreement`` low)
 MASKS_DISAGREE = "masks_disagree"
+#: a tea target whose C (and picking point) was continued past the stem seen by more
+#: than the arm client allows (``quality.stem_continued_mm``)
+STEM_CONTINUED = "stem_continued"
 
 #: names of the planned poses, in execution order
 POSE_NAMES = ("pre_approach", "approach", "retreat")
@@ -267,6 +270,7 @@ def plan_message(
     retreat_m: float,
     require_stem_seen: bool = False,
     min_mask_agreement: float = 0.0,
+    max_stem_continued_mm: float | None = None,
 ) -> tuple[Plan | None, dict[int, str]]:
     """Plan every target of ``msg`` and choose one.
 
@@ -274,6 +278,9 @@ def plan_message(
     (``stem_unseen``); a target without the mark (not a tea ``harvestd`` pose) is not.
     A target whose ``quality.mask_agreement`` (multi-view fusion's mask vote) is below
     ``min_mask_agreement`` is refused (``masks_disagree``); one without it is not.
+    With ``max_stem_continued_mm``, a target whose ``quality.stem_continued_mm`` (how
+    far its C was continued down the bud's axis past the stem seen) exceeds it is
+    refused (``stem_continued``); None: no limit.
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.
     """
@@ -286,6 +293,10 @@ def plan_message(
         agreement = target.get("quality", {}).get("mask_agreement")
         if agreement is not None and agreement < min_mask_agreement:
             refused[int(target["id"])] = MASKS_DISAGREE
+            continue
+        continued = target.get("quality", {}).get("stem_continued_mm")
+        if max_stem_continued_mm is not None and continued is not None and continued > max_stem_continued_mm:
+            refused[int(target["id"])] = STEM_CONTINUED
             continue
         try:
             plan = plan_target(target, T_base_frame, pre_approach_m, retreat_m)
@@ -308,7 +319,14 @@ def summarise_refusals(refused: dict[int, str]) -> str:
     a pose the perception does not trust, then broken target geometry.
     """
     reasons = set(refused.values())
-    priority = (ARM_OUTSIDE_WORKSPACE, OUT_OF_WORKSPACE, STEM_UNSEEN, MASKS_DISAGREE, INVALID_TARGET)
+    priority = (
+        ARM_OUTSIDE_WORKSPACE,
+        OUT_OF_WORKSPACE,
+        STEM_UNSEEN,
+        STEM_CONTINUED,
+        MASKS_DISAGREE,
+        INVALID_TARGET,
+    )
     return next((r for r in priority if r in reasons), INVALID_TARGET)
 
 

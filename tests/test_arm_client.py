@@ -215,6 +215,35 @@ def test_require_stem_seen_off_takes_the_unseen_stem(rig):
     assert r.client.counters["stem_unseen"] == 0
 
 
+def _continued(t: dict, mm: float) -> dict:
+    t["quality"].update(stem_length_mm=18.0 - mm, stem_seen=True, stem_continued_mm=mm)
+    return t
+
+
+def test_a_target_continued_past_its_stem_further_than_allowed_is_refused(rig):
+    r = rig({"max_stem_continued_mm": 3.0})
+    far = _continued(target(id=0, score=0.99), 6.0)
+    near = _continued(target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5), 2.0)
+    r.send(targets=[far, near])
+    assert wait_until(lambda: r.events_of("executed"))
+    (accepted,) = r.events_of("accepted")
+    assert accepted["target"]["id"] == 1
+    moves = len(r.arm.commands)
+    r.send(seq=1, targets=[far])
+    assert wait_until(lambda: r.events_of("rejected", "stem_continued")), r.events
+    (rejected,) = r.events_of("rejected", "stem_continued")
+    assert rejected["target"]["refused"] == {"0": "stem_continued"}
+    assert len(r.arm.commands) == moves and r.client.counters["stem_continued"] == 1
+    assert_every_message_counted(r.client.counters)
+
+
+def test_no_limit_on_the_continued_stem_by_default(rig):
+    r = rig()
+    r.send(targets=[_continued(target(id=0), 8.0)])
+    assert wait_until(lambda: r.events_of("executed")), r.events
+    assert r.client.counters["stem_continued"] == 0
+
+
 def _doubtful(t: dict, agreement: float = 0.9) -> dict:
     t["quality"]["mask_agreement"] = agreement
     return t

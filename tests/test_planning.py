@@ -239,6 +239,9 @@ def test_summarise_refusals_ranks_the_arm_then_the_workspace_then_geometry():
     assert planning.summarise_refusals({0: masks, 1: inv}) == masks  # untrusted outranks broken
     assert planning.summarise_refusals({0: masks, 1: stem}) == stem
     assert planning.summarise_refusals({0: masks, 1: ws}) == ws
+    continued = planning.STEM_CONTINUED  # between the unseen stem and the masks
+    assert planning.summarise_refusals({0: masks, 1: continued}) == continued
+    assert planning.summarise_refusals({0: continued, 1: stem}) == stem
 
 
 # -- arm pose at capture time ----------------------------------------------------------

@@ -20,6 +20,9 @@ arm_client:
                              #   hidden: the cut would land on the bud); picked from a later view
   min_mask_agreement: 0.95   # refuse targets whose fused views disagreed on more than 5 % of
                              #   their points (quality.mask_agreement; multi-view only); 0: off
+  # max_stem_continued_mm: 3   # refuse tea targets whose picking point was continued down the
+                             #   bud's axis past the stem seen by more than this
+                             #   (quality.stem_continued_mm); unset: no limit
   # T_base_camera: fixed camera pose in base (16 numbers, row-major), used when a
   #   targets message carries no T_base_frame.
   # T_tool_camera: hand-eye extrinsic for an eye-in-hand camera (also what perception
