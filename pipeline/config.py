@@ -125,6 +125,21 @@ class SORConfig(_Strict):
     std_ratio: float = Field(2.0, gt=0)
 
 
+class HarvestdConfig(_Strict):
+    """The ``harvestd`` tea estimator's priors a user may set from the crop
+    (``pipeline.tea.fit_harvestd`` step 6c, docs/tea-pose.md step 9); the defaults are
+    the simulator's and the estimator's own."""
+
+    #: a stem seen over less than this is continued down the bud's axis to this length
+    #: (the cultivar's typical stem, from the canopy to where bud and leaf part); 0: off
+    bud_stem_m: float = Field(0.018, ge=0, le=0.1)
+    #: a branch leaning further than this from vertical is not taken for the bud
+    bud_max_tilt_deg: float = Field(55.0, gt=0, le=180)
+    #: a stem traced through the surroundings that leaves the bud's axis by more than
+    #: this is refused (a twig, another shoot's stem); 0: no check
+    trace_bud_max_deg: float = Field(35.0, ge=0, le=180)
+
+
 class FlyingPixelConfig(_Strict):
     """Image-space flying-pixel rejection before isolation (``pipeline.isolate.flying_pixels``):
     a pixel is dropped when fewer than ``min_support`` of its 8 neighbours have a depth
@@ -218,6 +233,7 @@ class PipelineConfig(_Strict):
     max_targets: int = Field(20, ge=1)
     #: tea pose method: ``pca`` (principal axis), or a pipeline.tea method (docs/tea-pose.md)
     estimator: Literal["pca", "lsq", "pso-wls", "harvestd"] = "harvestd"
+    harvestd: HarvestdConfig = HarvestdConfig()
     fuse: FuseConfig = FuseConfig()
     #: picking point: this far up the stem from its lowest point, metres
     pick_offset_m: float = Field(0.005, ge=0)

@@ -41,13 +41,15 @@ def estimate_pose(
     down_camera: np.ndarray,
     pick_offset_m: float,
     surroundings_camera: np.ndarray | None = None,
+    harvestd: dict | None = None,
 ) -> tuple[TeaPose, dict]:
     """A shoot's :class:`TeaPose` in the camera frame by ``method`` (``pca`` or a
     :data:`pipeline.tea.METHODS` name), and the method's details. ``harvestd`` also
-    reads ``surroundings_camera`` (the depth points round the shoot, not its own)."""
+    reads ``surroundings_camera`` (the depth points round the shoot, not its own) and
+    its parameters ``harvestd`` (``HarvestdConfig.model_dump()``; None: its defaults)."""
     if method == "pca":
         return estimate_pca(points_camera, down_camera, pick_offset_m), {"method": "pca"}
-    extra = {"canopy": surroundings_camera} if method == "harvestd" else {}
+    extra = {"canopy": surroundings_camera, **(harvestd or {})} if method == "harvestd" else {}
     line = estimate(method, points_camera, -np.asarray(down_camera), **extra)
     return to_tea_pose(line, pick_offset_m), {"method": method, **line.info}
 
@@ -162,7 +164,9 @@ class Pipeline:
             for inst, pts, n_views, around, agreement in fused:
                 if len(pts) < max(cfg.min_points, 10) or len(result.targets) >= cfg.max_targets:
                     continue
-                pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m, around)
+                pose, info = estimate_pose(
+                    cfg.estimator, pts, down, cfg.pick_offset_m, around, cfg.harvestd.model_dump()
+                )
                 stem_m = info.get("stem_length_m")
                 result.targets.append(
                     Target(

@@ -338,7 +338,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
         ang, dist, ms, stem = [], [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
-            extra = {"canopy": s.surroundings} if method == "harvestd" else {}
+            extra = {"canopy": s.surroundings, **pcfg.harvestd.model_dump()} if method == "harvestd" else {}
             line = estimate(method, pts, up, **extra)
             ms.append(1e3 * (time.perf_counter() - t0))
             ang.append(float(angle_error_deg(line.direction, s.direction)))

@@ -216,3 +216,20 @@ def test_targets_say_how_far_their_stem_was_continued():
     for t in result.targets:  # the picking point stays pick_offset_m up the line from C
         c = t.extras["stem_point"]
         np.testing.assert_allclose(t.action_point, c - PipelineConfig().pick_offset_m * t.axis, atol=1e-9)
+    # the prior is the service config's (pipeline.harvestd): off, nothing is continued
+    off = Pipeline(PipelineConfig(harvestd={"bud_stem_m": 0.0})).process(frame)
+    assert [t.stem_continued_mm for t in off.targets] == [0.0] * len(off.targets)
+    assert len(off.targets) == len(result.targets)
+
+
+def test_the_harvestd_config_defaults_are_the_estimators():
+    import inspect
+
+    from pipeline.config import HarvestdConfig
+    from pipeline.tea import fit_harvestd
+
+    defaults = inspect.signature(fit_harvestd).parameters
+    for name, value in HarvestdConfig().model_dump().items():
+        assert defaults[name].default == value, name
+    with pytest.raises(ValueError, match="bud_stem_m"):
+        PipelineConfig(harvestd={"bud_stem_m": -0.01})

@@ -23,6 +23,12 @@ pipeline:
   estimator: harvestd      # tea pose line: pca | lsq | pso-wls (the seed) | harvestd
   pick_offset_m: 0.005     # picking point: this far up the stem from its lowest point
   min_stem_length_m: 0.010 # harvestd: less stem seen than this -> quality.stem_seen false
+  harvestd:                # the tea estimator's priors (docs/tea-pose.md, step 9)
+    bud_stem_m: 0.018      #   a stem seen shorter than this is continued down the bud's axis
+                           #   to this length: set it to the cultivar's stem (0: off)
+    bud_max_tilt_deg: 55   #   a branch leaning further from vertical is not the bud
+    trace_bud_max_deg: 35  #   a stem traced round the shoot that turns further from the
+                           #   bud's axis is refused (0: no check)
   fuse:                    # multi-view: each shoot from its points of the last N frames
     views: 1               #   (1: single view, the default; needs each frame's pose, camera.yaml)
     icp:                   # register the views when the reported poses are off by more
