@@ -220,21 +220,27 @@ def _continued(t: dict, mm: float) -> dict:
     return t
 
 
+def _refused_beside_a_good_one(r, bad: dict, good: dict, reason: str) -> None:
+    """``bad`` (the better score) beside ``good``: ``good`` is taken; ``bad`` alone: the
+    message is rejected with ``reason``, no motion."""
+    r.send(targets=[bad, good])
+    assert wait_until(lambda: r.events_of("executed"))
+    (accepted,) = r.events_of("accepted")
+    assert accepted["target"]["id"] == good["id"]
+    moves = len(r.arm.commands)
+    r.send(seq=1, targets=[bad])
+    assert wait_until(lambda: r.events_of("rejected", reason)), r.events
+    (rejected,) = r.events_of("rejected", reason)
+    assert rejected["target"]["refused"] == {str(bad["id"]): reason}
+    assert len(r.arm.commands) == moves and r.client.counters[reason] == 1
+    assert_every_message_counted(r.client.counters)
+
+
 def test_a_target_continued_past_its_stem_further_than_allowed_is_refused(rig):
     r = rig({"max_stem_continued_mm": 3.0})
     far = _continued(target(id=0, score=0.99), 6.0)
     near = _continued(target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5), 2.0)
-    r.send(targets=[far, near])
-    assert wait_until(lambda: r.events_of("executed"))
-    (accepted,) = r.events_of("accepted")
-    assert accepted["target"]["id"] == 1
-    moves = len(r.arm.commands)
-    r.send(seq=1, targets=[far])
-    assert wait_until(lambda: r.events_of("rejected", "stem_continued")), r.events
-    (rejected,) = r.events_of("rejected", "stem_continued")
-    assert rejected["target"]["refused"] == {"0": "stem_continued"}
-    assert len(r.arm.commands) == moves and r.client.counters["stem_continued"] == 1
-    assert_every_message_counted(r.client.counters)
+    _refused_beside_a_good_one(r, far, near, "stem_continued")
 
 
 def test_no_limit_on_the_continued_stem_by_default(rig):
@@ -254,17 +260,7 @@ def test_a_target_whose_views_disagreed_on_its_mask_is_refused_unless_configured
     doubtful = _doubtful(target(id=0, score=0.99))
     agreed = target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5)
     agreed["quality"]["mask_agreement"] = 0.99
-    r.send(targets=[doubtful, agreed])
-    assert wait_until(lambda: r.events_of("executed"))
-    (accepted,) = r.events_of("accepted")
-    assert accepted["target"]["id"] == 1
-    moves = len(r.arm.commands)
-    r.send(seq=1, targets=[doubtful])
-    assert wait_until(lambda: r.events_of("rejected", "masks_disagree")), r.events
-    (rejected,) = r.events_of("rejected", "masks_disagree")
-    assert rejected["target"]["refused"] == {"0": "masks_disagree"}
-    assert len(r.arm.commands) == moves and r.client.counters["masks_disagree"] == 1
-    assert_every_message_counted(r.client.counters)
+    _refused_beside_a_good_one(r, doubtful, agreed, "masks_disagree")
 
 
 def test_min_mask_agreement_zero_takes_the_doubtful_target(rig):
