@@ -161,12 +161,11 @@ class Pipeline:
                 for inst, pts, n_views, around, agree in fused
             ]
         with timer.stage("estimate"):
+            harvestd = cfg.harvestd.model_dump()
             for inst, pts, n_views, around, agreement in fused:
                 if len(pts) < max(cfg.min_points, 10) or len(result.targets) >= cfg.max_targets:
                     continue
-                pose, info = estimate_pose(
-                    cfg.estimator, pts, down, cfg.pick_offset_m, around, cfg.harvestd.model_dump()
-                )
+                pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd)
                 stem_m = info.get("stem_length_m")
                 result.targets.append(
                     Target(

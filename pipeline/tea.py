@@ -723,19 +723,11 @@ def _bud_axis(
     frac: float,
     up: np.ndarray,
     max_tilt_deg: float,
-    bud_nodes: np.ndarray | None,
 ) -> np.ndarray | None:
-    """The bud's axis, unit, towards its apex; None if none is found. With labels
-    (``bud_nodes``: the labelled bud's nodes, or an empty array when too few), their
-    principal axis. Without (None), :func:`_branch_axis` of ``T2``'s branch (the leaf is
-    the longer branch, so ``T2`` is the bud's apex), or of ``T1``'s when ``T2``'s leans
-    more than ``max_tilt_deg`` from ``up`` (a leaf's does; a bud's does not), or None
-    when both do or the shoot shows one branch."""
-    if bud_nodes is not None:
-        if len(bud_nodes) < 2:
-            return None
-        a = principal_axis(bud_nodes)[1][:, 0]
-        return a if a @ up >= 0 else -a
+    """The bud's axis without labels, unit, towards its apex: :func:`_branch_axis` of
+    ``T2``'s branch (the leaf is the longer branch, so ``T2`` is the bud's apex), or of
+    ``T1``'s when ``T2``'s leans more than ``max_tilt_deg`` from ``up`` (a leaf's does; a
+    bud's does not); None when both do or the shoot shows one branch."""
     if t1 == t2:
         return None
     g_2 = dijkstra(graph, indices=t2, min_only=True)
@@ -1151,12 +1143,13 @@ def fit_harvestd(
 
     def bud_axis() -> np.ndarray | None:  # the bud's axis (6b, 6c), found once when first asked for
         if not bud_axis_memo:
-            bud = None if lab is None else q[lab[used] == BUD]
-            if bud is not None and len(bud) < min_bud_points:
-                bud = bud[:0]
-            bud_axis_memo.append(
-                _bud_axis(graph, q, g_c, g_1, t1, t2, c_node, bud_axis_frac, u, bud_max_tilt_deg, bud)
-            )
+            if lab is None:
+                a = _bud_axis(graph, q, g_c, g_1, t1, t2, c_node, bud_axis_frac, u, bud_max_tilt_deg)
+            else:  # the labelled bud's principal axis
+                bud = q[lab[used] == BUD]
+                a = principal_axis(bud)[1][:, 0] if len(bud) >= min_bud_points else None
+                a = a if a is None or a @ u >= 0 else -a
+            bud_axis_memo.append(a)
         return bud_axis_memo[0]
 
     # stem_hidden can only come from the hanging-leaf branch

@@ -327,6 +327,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     """Per method: per-shoot angle (deg), distance (mm) and time (ms) arrays on the
     same cleaned clouds; and how many shoots had a cloud to pose."""
     up = np.array([0.0, 0.0, 1.0])
+    harvestd = pcfg.harvestd.model_dump()
     clouds = []
     for s in fused:
         pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
@@ -338,7 +339,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
         ang, dist, ms, stem = [], [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
-            extra = {"canopy": s.surroundings, **pcfg.harvestd.model_dump()} if method == "harvestd" else {}
+            extra = {"canopy": s.surroundings, **harvestd} if method == "harvestd" else {}
             line = estimate(method, pts, up, **extra)
             ms.append(1e3 * (time.perf_counter() - t0))
             ang.append(float(angle_error_deg(line.direction, s.direction)))
