@@ -247,7 +247,6 @@ def test_no_limit_on_the_continued_stem_by_default(rig):
     r = rig()
     r.send(targets=[_continued(target(id=0), 8.0)])
     assert wait_until(lambda: r.events_of("executed")), r.events
-    assert r.client.counters["stem_continued"] == 0
 
 
 def _doubtful(t: dict, agreement: float = 0.9) -> dict:

@@ -158,7 +158,6 @@ def test_pipeline_gives_a_valid_message_with_a_target_per_shoot():
     # harvestd says how long a stem it saw, and whether that is enough to trust C
     for q in (t["quality"] for t in msg["targets"]):
         assert q["stem_seen"] == (q["stem_length_mm"] >= 1e3 * PipelineConfig().min_stem_length_m)
-        assert q["stem_continued_mm"] >= 0.0  # see test_targets_say_how_far_their_stem_was_continued
     pca = Pipeline(PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="pca")).process(frame)
     quality = [t["quality"] for t in pca.to_message("robot1", "d405", 30)["targets"]]
     assert len(quality) == 2

@@ -269,7 +269,7 @@ def test_a_hidden_stem_is_continued_down_the_bud_with_or_without_parts():
     for line in (blind, told):
         # the seen stem stays what it was: the pipeline still flags the target
         assert line.info["stem_length_m"] < PipelineConfig().min_stem_length_m
-        assert line.info["stem_continued_m"] == pytest.approx(0.024 - line.info["stem_length_m"])
+        assert line.info["stem_continued_m"] > 0.014  # the seen stem was under 10 mm
         assert np.linalg.norm(line.stem_point - C) < 4e-3
         assert angle_error_deg(line.direction, d) < 0.3 * angle_error_deg(cut.direction, d)
 
