@@ -827,6 +827,10 @@ def _rod_end(
     off_m: float,
     tube_m: float,
     rise_m: float,
+    spacing: float = 0.0,
+    patch_r_m: float = 0.0,
+    patch_width_m: float = 0.0,
+    patch_rise: float = 0.0,
     fit: tuple[float, float] = (0.4, 0.8),
 ) -> int | None:
     """The node where the stem's rod ends, when C (``c``, from the lowest node ``s``)
@@ -841,7 +845,13 @@ def _rod_end(
     that stretch within ``tube_m`` of the line (on the path or not: the path from a
     patch beside the foot may join the stem above the foot) — if it is at most
     ``rise_m`` above the lowest node (a stem bent away from the line leaves the tube
-    higher up, and is left as it is). Returns that node, or None."""
+    higher up, and is left as it is). Higher up, up to ``patch_rise`` of the stem's
+    length, when the lowest node's patch is sparse: its nodes within ``patch_r_m``
+    (``spacing``: the graph's, each node standing for about ``spacing**2`` of
+    surface) cover less than a strip ``patch_width_m`` wide across that ball. A
+    stem's foot, bent or not, is a rod at least its own width across; the flying
+    pixels that took the canopy's depth are a scatter of a few nodes.
+    ``patch_width_m <= 0`` turns that off. Returns the node, or None."""
     on_line = on_path & (g_c >= fit[0] * stem_length_m) & (g_c <= fit[1] * stem_length_m)
     if np.count_nonzero(on_line) < 4:
         return None
@@ -860,7 +870,15 @@ def _rod_end(
     if not len(below):
         return None
     e = int(below[h[below].argmin()])
-    return e if h[e] - h[s] <= rise_m else None
+    rise = h[e] - h[s]
+    if rise <= rise_m:
+        return e
+    if patch_width_m > 0 and patch_r_m > 0 and rise <= patch_rise * stem_length_m:
+        d = q - q[s]
+        n = int(np.count_nonzero(np.einsum("ij,ij->i", d, d) <= patch_r_m**2))
+        if n * spacing * spacing / (2.0 * patch_r_m) < patch_width_m:
+            return e
+    return None
 
 
 def fit_harvestd(
@@ -902,6 +920,9 @@ def fit_harvestd(
     rod_off_m: float = 0.004,
     rod_tube_m: float = 0.002,
     rod_rise_m: float = 0.003,
+    rod_patch_r_m: float = 0.004,
+    rod_patch_width_m: float = 0.0025,
+    rod_patch_rise: float = 0.2,
     rod_min_stem_m: float = 0.012,
     apex_short_m: float = 0.015,
     apex_sink_m: float = 0.001,
@@ -951,8 +972,13 @@ def fit_harvestd(
        the canopy's depth behind it. C moves to the lowest node below that stretch
        within ``rod_tube_m`` of the line, if it is at most ``rod_rise_m`` above the
        lowest node (a stem bent off the line leaves the tube higher up and is left
-       alone); the stem's length is then measured from there (``info["rod_end_moved_m"]``:
-       the distance moved). ``rod_off_m=0`` turns it off.
+       alone) — or at most ``rod_patch_rise`` of the stem's length above it when the
+       lowest node's patch is sparse: its nodes within ``rod_patch_r_m`` cover less
+       than a strip ``rod_patch_width_m`` wide (each node about ``spacing**2``; a
+       stem's foot is a rod at least its width across, flying pixels a scatter);
+       the stem's length is then measured from there (``info["rod_end_moved_m"]``:
+       the distance moved). ``rod_off_m=0`` turns it off; ``rod_patch_width_m=0``
+       keeps the rise limit alone.
     5. With ``parts`` (``(N,)``, 1 stem, 2 bud, 3 leaf): C is the lowest *stem* node
        when there are at least ``min_stem_points`` (a drooping leaf apex can be lower
        than the stem's foot). The labels also tell A from B, and give the bud's axis
@@ -1042,8 +1068,8 @@ def fit_harvestd(
             trace_min_m, trace_max_steps, trace_bud_max_deg: the stem traced through the
             surroundings (6b; ``trace_wide_n`` points within ``trace_wide_r_m`` beside the
             tip, not above it, are the surface it stops on).
-        rod_off_m, rod_tube_m, rod_rise_m, rod_min_stem_m: the rod's end (4b);
-            ``rod_off_m=0`` turns it off.
+        rod_off_m, rod_tube_m, rod_rise_m, rod_min_stem_m, rod_patch_r_m, rod_patch_width_m,
+            rod_patch_rise: the rod's end (4b); ``rod_off_m=0`` turns it off.
         apex_short_m, apex_sink_m: a second apex that hangs (3b); ``apex_short_m=0``
             turns it off.
         apex_far_m, apex_far_up: a second apex off the line when the graph saw one (3).
@@ -1127,7 +1153,22 @@ def fit_harvestd(
             apex2 = _mean_near(q, q[t2], apex_radius_m)
     c_node = s
     if rod_off_m > 0 and not info.get("stem_surface") and info["stem_length_m"] >= rod_min_stem_m:
-        e = _rod_end(q, h, g_c, on_path, s, stem, info["stem_length_m"], rod_off_m, rod_tube_m, rod_rise_m)
+        e = _rod_end(
+            q,
+            h,
+            g_c,
+            on_path,
+            s,
+            stem,
+            info["stem_length_m"],
+            rod_off_m,
+            rod_tube_m,
+            rod_rise_m,
+            spacing,
+            rod_patch_r_m,
+            rod_patch_width_m,
+            rod_patch_rise,
+        )
         if e is not None:  # C was a patch beside the stem's foot: the rod's end is C
             c_node = e
             stem = _mean_near(q, q[e], c_radius_m)

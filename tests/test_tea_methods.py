@@ -509,6 +509,46 @@ def test_harvestd_takes_the_rods_end_not_a_patch_beside_the_foot():
     assert np.linalg.norm(kept.stem_point - (C + 0.008 * side)) < 0.0025  # at the bent foot
 
 
+def test_harvestd_takes_the_rods_end_above_a_sparse_patch_lower_down():
+    """Where the canopy slopes away under a leaning stem, the flying pixels that took its
+    depth land lower than the foot: here 4-4.5 mm, over the 3 mm rise the rod's end is
+    allowed. A scatter of eight nodes is no stem's foot (they cover less than a 2.5 mm
+    strip across the 4 mm ball round the lowest node), so the rod's end is taken up to
+    20 % of the stem's length above it. A dense patch there (a surface, 25 nodes) and
+    a sparse one further down than that (9 mm, more than 20 % of the 26-29 mm stem)
+    leave C where the rise limit left it."""
+    rng = np.random.default_rng(8)
+    pts, _, A, B, C = shoot(rng, tilt_deg=20.0, azimuth_deg=30.0, splay_deg=50.0)
+    lean = tilted(90.0, 30.0)
+    side = np.cross(UP, lean)
+    r = 0.002 * np.sqrt(rng.uniform(0, 1, 8))
+    a = rng.uniform(0, 2 * np.pi, 8)
+    patch = C + 0.006 * lean + np.outer(r * np.cos(a), lean) + np.outer(r * np.sin(a), side)
+    patch[:, 2] = C[2] - rng.uniform(0.004, 0.0045, 8)
+    D, d = pose_line_truth(A, B, C)
+    cloud = np.concatenate([pts, patch])
+    limit_only = estimate("harvestd", cloud, UP, rod_patch_width_m=0.0)
+    line = estimate("harvestd", cloud, UP)
+    assert np.linalg.norm(limit_only.stem_point - C) > 0.005  # C in the patch
+    assert "rod_end_moved_m" not in limit_only.info
+    assert np.linalg.norm(line.stem_point - C) < 0.0025, line.stem_point - C
+    assert line.info["rod_end_moved_m"] > 0.005
+    assert angle_error_deg(line.direction, d) < angle_error_deg(limit_only.direction, d) - 2.0
+    # a dense patch at the same place: a surface, not a scatter
+    gx, gy = np.meshgrid(np.arange(-2, 3) * 0.0008, np.arange(-2, 3) * 0.0008)
+    dense = C + 0.006 * lean + np.outer(gx.ravel(), lean) + np.outer(gy.ravel(), side)
+    dense[:, 2] = C[2] - 0.0042
+    kept = estimate("harvestd", np.concatenate([pts, dense]), UP)
+    assert "rod_end_moved_m" not in kept.info
+    assert np.linalg.norm(kept.stem_point - C) > 0.005
+    # the sparse patch 9 mm down: beyond 20 % of the stem's length
+    deep = patch.copy()
+    deep[:, 2] = C[2] - 0.009
+    low = estimate("harvestd", np.concatenate([pts, deep]), UP)
+    assert 0.2 * line.info["stem_length_m"] < 0.009 - 0.002
+    assert "rod_end_moved_m" not in low.info
+
+
 def test_harvestd_does_not_take_a_blob_hanging_beside_the_stem_for_the_bud():
     """A short bud (12 mm), a leaf close to it (25 deg), and a blob of 16 points joined
     to the stem half-way up by a thin bridge, 9 mm out and 4 mm below where it joins:
