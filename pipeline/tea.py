@@ -793,6 +793,8 @@ def _second_apex(
     sink_m: float,
     short_m: float,
     min_branch_m: float,
+    s: int = -1,
+    low_frac: float = 0.0,
 ) -> int:
     """``T2``, or a better second apex when ``T2`` hangs: a branch shorter than
     ``short_m`` whose end lies more than ``sink_m`` below the point where it leaves the
@@ -800,7 +802,13 @@ def _second_apex(
     seen past an occluder), not the bud's or the leaf's apex, which stand up from where
     they part (or, a leaf splayed flat or drooping, is longer). The second apex is then
     the best-scoring node that neither hangs so nor makes a branch shorter than
-    ``2 * min_branch_m``; if there is none, ``T2``. ``on_path``: :func:`_on_path`."""
+    ``2 * min_branch_m``; if there is none, ``T2``. ``on_path``: :func:`_on_path`.
+
+    With ``low_frac > 0`` (and C's node ``s``) a short branch whose end is *low* is no
+    apex either: less than ``low_frac`` of the way from C's height to ``T1``'s, at the
+    foot, where bud and leaf do not reach (they begin at the stem's top). The second
+    apex is then the best-scoring node that is neither low, nor hangs, nor makes a
+    short branch; if there is none, ``T1`` (the shoot shows one apex)."""
     if branch[t2] >= 2.0 * short_m:
         return t2
     band = on_path.nonzero()[0]
@@ -811,6 +819,11 @@ def _second_apex(
     part = np.clip((g_c + g_c[t1] - g_1) / 2.0, 0.0, g_c[t1])
     rise = h - np.interp(part, g_c[band][o], h[band][o])
     ok = (rise >= -sink_m) & (branch >= 2.0 * min_branch_m)
+    if low_frac > 0 and s >= 0:
+        low = h - h[s] < low_frac * (h[t1] - h[s])
+        if low[t2]:
+            ok &= ~low
+            return int(np.where(ok, score, -np.inf).argmax()) if ok.any() else t1
     if rise[t2] >= -sink_m or not ok.any():
         return t2
     return int(np.where(ok, score, -np.inf).argmax())
@@ -926,6 +939,7 @@ def fit_harvestd(
     rod_min_stem_m: float = 0.012,
     apex_short_m: float = 0.015,
     apex_sink_m: float = 0.001,
+    apex_low_frac: float = 0.15,
     apex_far_m: float = 0.010,
     apex_far_up: float = 0.5,
     bud_stem_m: float = 0.018,
@@ -963,7 +977,12 @@ def fit_harvestd(
        ``apex_sink_m`` below the point where its branch leaves the path C->``T1``, it
        is a blob beside the stem, not an apex (:func:`_second_apex`); ``T2`` becomes
        the best-scoring node that does not hang (``info["second_apex_moved_m"]``).
-       ``apex_short_m=0`` turns it off.
+       Nor is a short branch's end at the foot: less than ``apex_low_frac`` of the way
+       from C's height to ``T1``'s (bud and leaf begin at the stem's top), a second
+       foot point or a blob beside it; ``T2`` becomes the best-scoring node that is
+       neither low nor hangs, or, with none, the shoot has one apex (and 3's test for
+       an apex off the line runs). ``apex_short_m=0`` turns both off,
+       ``apex_low_frac=0`` the second.
     4b. Rod's end (not after the hanging-leaf test of 10 has fired; with at least
        ``rod_min_stem_m`` of stem): when C lies more than ``rod_off_m`` from the stem's
        line (the nodes along the path to ``T1`` between 40 and 80 % of the stem's
@@ -1070,8 +1089,8 @@ def fit_harvestd(
             tip, not above it, are the surface it stops on).
         rod_off_m, rod_tube_m, rod_rise_m, rod_min_stem_m, rod_patch_r_m, rod_patch_width_m,
             rod_patch_rise: the rod's end (4b); ``rod_off_m=0`` turns it off.
-        apex_short_m, apex_sink_m: a second apex that hangs (3b); ``apex_short_m=0``
-            turns it off.
+        apex_short_m, apex_sink_m, apex_low_frac: a second apex that hangs or is low
+            (3b); ``apex_short_m=0`` turns it off.
         apex_far_m, apex_far_up: a second apex off the line when the graph saw one (3).
     """
     pts, u, lab = _check(points, up, parts, 10)
@@ -1144,11 +1163,31 @@ def fit_harvestd(
     on_path = _on_path(g_c, g_1, t1, spacing)  # T1 stays T1 from here on
     if apex_short_m > 0 and not info.get("stem_surface"):
         t2n = _second_apex(
-            q, h, g_c, g_1, t1, t2, branch, score, on_path, apex_sink_m, apex_short_m, min_branch_m
+            q,
+            h,
+            g_c,
+            g_1,
+            t1,
+            t2,
+            branch,
+            score,
+            on_path,
+            apex_sink_m,
+            apex_short_m,
+            min_branch_m,
+            s,
+            apex_low_frac,
         )
-        if t2n != t2:  # T2 was a short branch hanging below where it leaves the path: not an apex
+        if t2n != t2:  # T2 was a short branch hanging below where it leaves the path, or low: not an apex
             info["second_apex_moved_m"] = float(np.linalg.norm(q[t2n] - q[t2]))
             t2 = t2n
+            if t2 == t1:  # no second apex stands up: one apex, unless one lies off the line (3)
+                info["one_apex"] = True
+                far = _far_apex(q, h, g_c, s, t1, apex_far_m, apex_far_up) if apex_far_m > 0 else None
+                if far is not None:
+                    t2 = far
+                    info["one_apex"] = False
+                    info["apex_far"] = True
             info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
             apex2 = _mean_near(q, q[t2], apex_radius_m)
     c_node = s

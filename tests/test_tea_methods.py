@@ -549,6 +549,36 @@ def test_harvestd_takes_the_rods_end_above_a_sparse_patch_lower_down():
     assert "rod_end_moved_m" not in low.info
 
 
+def test_harvestd_does_not_take_a_spur_at_the_foot_for_the_second_apex():
+    """Bud and leaf seen as one (here: the leaf left out), and a 12 mm spur of points
+    leaving the stem 1 mm above its foot and rising 2 mm (a second foot point seen past
+    an occluder, flying pixels along the canopy). The spur is the only second branch,
+    so it would be taken for the second apex, the stem measured to where it leaves (a
+    millimetre or two: flagged, and continued 15 mm up the bud's axis). Its end is at
+    the foot's height, where bud and leaf do not reach: with ``apex_low_frac`` it is no
+    apex, the shoot has one, and C stays at the foot."""
+    rng = np.random.default_rng(3)
+    pts, parts, A, B, C = shoot(rng, tilt_deg=15.0, azimuth_deg=30.0, splay_deg=40.0)
+    side = np.cross(UP, tilted(90.0, 30.0))
+    t = np.linspace(0, 1, 60)
+    spur = C + 0.001 * UP + np.outer(t, 0.012 * side + 0.002 * UP) + rng.normal(0, 2e-4, (60, 3))
+    cloud = np.concatenate([pts[parts != LEAF], spur])
+    off = estimate("harvestd", cloud, UP, apex_low_frac=0.0)
+    assert np.linalg.norm(off.keypoints[1] - spur[-1]) < 0.003  # the spur's end as an apex
+    assert off.info["stem_length_m"] < 0.005 and "stem_continued_m" in off.info
+    assert np.linalg.norm(off.stem_point - C) > 0.01
+    on = estimate("harvestd", cloud, UP)
+    assert on.info["second_apex_moved_m"] > 0.03 and on.info["one_apex"]
+    assert np.linalg.norm(on.keypoints[1] - B) < 0.003
+    assert "stem_continued_m" not in on.info and on.info["stem_length_m"] > 0.02
+    assert np.linalg.norm(on.stem_point - C) < 0.0025
+    # the whole shoot: the leaf is the second apex, standing up, and the rule does nothing
+    whole, whole_off = (estimate("harvestd", pts, UP, apex_low_frac=f) for f in (0.15, 0.0))
+    assert "second_apex_moved_m" not in whole.info
+    assert np.array_equal(whole.keypoints, whole_off.keypoints)
+    assert np.linalg.norm(whole.stem_point - C) < 0.0025
+
+
 def test_harvestd_does_not_take_a_blob_hanging_beside_the_stem_for_the_bud():
     """A short bud (12 mm), a leaf close to it (25 deg), and a blob of 16 points joined
     to the stem half-way up by a thin bridge, 9 mm out and 4 mm below where it joins:
