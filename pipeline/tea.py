@@ -1026,10 +1026,11 @@ def fit_harvestd(
        instead (``info["trace_refused"]``; ``trace_bud_max_deg=0`` turns the check off).
        It is not counted as seen stem: the target stays flagged. ``trace_max_stem_m=0``
        turns it off.
-    6c. The stem continued (``bud_stem_m``; not after 6, 6b or the hanging-leaf test of
+    6c. The stem continued (``bud_stem_m``; not after 6b or the hanging-leaf test of
        10): a stem seen over less than ``bud_stem_m`` along the graph (the stem length of
-       9) is hidden in part or whole, behind its own leaf or an old one, and C is the
-       bottom of what was seen, or the foot of bud and leaf. The stem continues the
+       9, the sparse foot's trail of 6 counted) is hidden in part or whole, behind its
+       own leaf or an old one, and C is the bottom of what was seen, or the foot of bud
+       and leaf. The stem continues the
        bud, so C moves ``bud_stem_m`` minus the seen length down the bud's axis
        (``info["stem_continued_m"]``). The bud's axis: with labels, the principal axis
        of the bud's nodes; without, of the nodes nearer ``T2`` than ``T1`` along the
@@ -1286,9 +1287,8 @@ def fit_harvestd(
         bud_stem_m > 0
         and info["stem_length_m"] < bud_stem_m
         and not info.get("stem_surface")
-        and "stem_grown_m" not in info
         and "stem_traced_m" not in info
-    ):  # too little stem seen, and nothing found below it: the stem goes on along the bud's axis
+    ):  # too little stem seen (a sparse foot's trail counted), none traced: it goes on down the bud's axis
         a = bud_axis()
         if a is not None:
             info["stem_continued_m"] = bud_stem_m - info["stem_length_m"]

@@ -698,6 +698,32 @@ def test_harvestd_follows_a_sparse_stem_foot_across_a_gap():
         assert angle_error_deg(on.direction, pose_line_truth(A, B, C)[1]) < 3.0
 
 
+def test_harvestd_continues_a_stem_still_short_after_its_sparse_foot():
+    """A 36 mm stem seen at its top (30-36 mm), hidden over 24-30 mm, seen as a sparse
+    trail over 18-24 mm and hidden below: the foot recovery follows the trail, but seen
+    and trail together make 14-17 mm of stem, less than the 18 mm prior, so the stem
+    goes on down the bud's axis from the trail's bottom, for what the prior leaves."""
+    for seed in range(40, 43):
+        rng = np.random.default_rng(seed)
+        pts, parts, A, B, C = shoot(rng, tilt_deg=10.0, stem_m=0.036)
+        up_stem = (pts - C) @ tilted(10.0, 30.0)
+        stem = parts == STEM
+        hidden = stem & (((up_stem > 0.024) & (up_stem < 0.030)) | (up_stem < 0.018))
+        trail = np.flatnonzero(stem & (up_stem >= 0.018) & (up_stem <= 0.024))
+        thinned = np.zeros(len(pts), dtype=bool)
+        thinned[trail[np.arange(len(trail)) % 8 != 0]] = True
+        cloud = pts[~hidden & ~thinned]
+        grown = estimate("harvestd", cloud, UP, bud_stem_m=0.0)
+        line = estimate("harvestd", cloud, UP)
+        assert line.info["stem_grown_m"] > 0.008 and line.info["stem_length_m"] < 0.018
+        assert line.info["stem_continued_m"] > 0.001
+        moved = np.linalg.norm(line.stem_point - grown.stem_point)
+        assert abs(moved - line.info["stem_continued_m"]) < 0.002  # down the axis, C dropping little
+        assert np.linalg.norm(line.stem_point - C) < np.linalg.norm(grown.stem_point - C) - 0.001
+        d = pose_line_truth(A, B, C)[1]
+        assert angle_error_deg(line.direction, d) < angle_error_deg(grown.direction, d)
+
+
 def test_harvestd_ignores_scattered_points_below_the_stem():
     """Stray depth under the shoot (isolated points, no cluster of 5 within 3 mm) is not a
     stem's foot: C stays on the stem."""
