@@ -94,3 +94,25 @@ def test_a_scene_run_reports_every_shoot_with_the_foot_seen_bound_exact():
         assert np.isfinite([x["harvestd_deg"], x["bound_deg"], x["bound_harvestd_apices_deg"]]).all()
         assert 0.0 <= x["lowest_seen_mm"] <= x["stem_mm"] + 1e-6
     assert r["bound"]["mean"] < r["harvestd"]["mean"]
+
+
+def test_the_figure_marks_the_shoots_above_the_line(tmp_path):
+    """Two shoots: one under 7.5 deg (drawn blue), one above it (drawn red, named)."""
+    import cv2
+
+    shoots = [
+        {"shoot": "1/1", "harvestd_deg": 1.0, "bound_deg": 0.5},
+        {"shoot": "1/2", "harvestd_deg": 12.0, "bound_deg": 0.3},
+    ]
+    r = {"benchmark": {"seed": 1, "scenes": 1, "views": 3}, "n": 2, "shoots": shoots}
+    path = tmp_path / "bound.png"
+    bound.draw_figure(r, str(path))
+    img = cv2.imread(str(path))
+    assert img.shape == (560, 560, 3)
+    red = (img[:, :, 2] > 180) & (img[:, :, 0] < 80) & (img[:, :, 1] < 80)
+    blue = (img[:, :, 0] > 150) & (img[:, :, 2] < 60)
+    assert red.sum() > 20 and blue.sum() > 10
+    # the red shoot is drawn above the 7.5 deg line: in the upper part of the plot
+    assert np.nonzero(red)[0].min() < 560 // 2
+    with pytest.raises(OSError):
+        bound.draw_figure(r, str(tmp_path / "no" / "such" / "dir" / "x.png"))

@@ -1,7 +1,7 @@
 """How well could any estimator pose the tea benchmark's shoots from what the views saw?
 
     python tools/tea_pose_bound.py [--seed 2000] [--scenes 12] [--views 3] [--tilt-deg T]
-                                   [--prior-mm 18] [--json]
+                                   [--prior-mm 18] [--json] [--figure PNG]
 
 A diagnosis of ``harvestd eval tea`` (ground-truth masks), not a method: it reads the
 simulator's geometry. For every shoot it takes the fused, cleaned cloud the estimators
@@ -22,8 +22,9 @@ would that knew everything seen exactly and nothing else:
 What the bound gets wrong is the hidden stem's length, which the cloud does not hold:
 the stem's length is drawn from 15-40 mm independently of the bud and leaf. So the
 shoots above 7.5 deg in the bound are above it for any estimator that reads the cloud
-alone; the gap between harvestd and the bound is the estimator's. Progress goes to
-stderr; a 12-scene run takes about a minute on 2 cores.
+alone; the gap between harvestd and the bound is the estimator's. ``--figure`` draws
+each shoot's two errors against each other (log axes, the 7.5 deg lines). Progress
+goes to stderr; a 12-scene run takes about 20 s on 2 cores.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import json
 import sys
 import time
 
+import cv2
 import numpy as np
 
 from pipeline.clean import clean
@@ -160,6 +162,47 @@ def run(b: Benchmark, prior_m: float, log=None) -> dict:
     }
 
 
+def draw_figure(r: dict, path: str, size: int = 560) -> None:
+    """Each shoot as a dot: the bound's angle error across, harvestd's up (log axes,
+    0.05-100 deg), the diagonal, and the 7.5 deg lines. Above the horizontal line and
+    left of the vertical: harvestd's errors the data did not force."""
+    lo, hi, pad = np.log10(0.05), np.log10(100.0), 60
+    span = size - 2 * pad
+    img = np.full((size, size, 3), 255, np.uint8)
+
+    def xy(b: float, h: float) -> tuple[int, int]:
+        fx = (np.log10(max(b, 0.05)) - lo) / (hi - lo)
+        fy = (np.log10(max(h, 0.05)) - lo) / (hi - lo)
+        return int(pad + fx * span), int(size - pad - fy * span)
+
+    grey, dark, font = (200, 200, 200), (40, 40, 40), cv2.FONT_HERSHEY_SIMPLEX
+    for v in (0.1, 1.0, 10.0, 100.0):
+        x, y = xy(v, v)
+        cv2.line(img, (x, pad), (x, size - pad), grey, 1)
+        cv2.line(img, (pad, y), (size - pad, y), grey, 1)
+        cv2.putText(img, f"{v:g}", (x - 10, size - pad + 18), font, 0.45, dark, 1, cv2.LINE_AA)
+        cv2.putText(img, f"{v:g}", (pad - 40, y + 5), font, 0.45, dark, 1, cv2.LINE_AA)
+    cv2.line(img, xy(0.05, 0.05), xy(100, 100), (150, 150, 150), 1, cv2.LINE_AA)
+    x75, y75 = xy(7.5, 7.5)
+    cv2.line(img, (x75, pad), (x75, size - pad), (80, 80, 220), 1, cv2.LINE_AA)
+    cv2.line(img, (pad, y75), (size - pad, y75), (80, 80, 220), 1, cv2.LINE_AA)
+    for x in r["shoots"]:
+        over = x["harvestd_deg"] > 7.5
+        colour = (40, 40, 200) if over else (180, 110, 30)
+        cv2.circle(img, xy(x["bound_deg"], x["harvestd_deg"]), 3, colour, -1, cv2.LINE_AA)
+        if over:
+            u, v = xy(x["bound_deg"], x["harvestd_deg"])
+            cv2.putText(img, x["shoot"], (u + 5, v - 4), font, 0.4, colour, 1, cv2.LINE_AA)
+    b = r["benchmark"]
+    title = f"scenes {b['seed']}-{b['seed'] + b['scenes'] - 1}, {b['views']} view(s), {r['n']} shoots"
+    cv2.putText(img, title, (pad, 24), font, 0.5, dark, 1, cv2.LINE_AA)
+    cv2.putText(img, "harvestd's angle error (deg)", (8, 44), font, 0.45, dark, 1, cv2.LINE_AA)
+    label = "bound's angle error (deg): what the views saw allows"
+    cv2.putText(img, label, (pad, size - 16), font, 0.45, dark, 1, cv2.LINE_AA)
+    if not cv2.imwrite(path, img):
+        raise OSError(f"could not write {path}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seed", type=int, default=2000, help="first scene (2000: the held-out scenes)")
@@ -168,10 +211,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tilt-deg", type=float, default=None)
     p.add_argument("--prior-mm", type=float, default=None, help="the stem's length prior (bud_stem_m)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--figure", metavar="PNG", help="draw harvestd's error against the bound's")
     args = p.parse_args(argv)
     b = Benchmark(seed=args.seed, scenes=args.scenes, views=args.views, tilt_deg=args.tilt_deg)
     prior = load_config(None).pipeline.harvestd.bud_stem_m if args.prior_mm is None else args.prior_mm * 1e-3
     r = run(b, prior, log=lambda m: print(m, file=sys.stderr))
+    if args.figure:
+        draw_figure(r, args.figure)
     if args.json:
         print(json.dumps(r, indent=1))
         return 0
