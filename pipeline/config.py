@@ -138,10 +138,6 @@ class HarvestdConfig(_Strict):
     #: a stem traced through the surroundings that leaves the bud's axis by more than
     #: this is refused (a twig, another shoot's stem); 0: no check
     trace_bud_max_deg: float = Field(35.0, ge=0, le=180)
-    #: the lowest point is taken for a drooping leaf's tip (step 10) only when the
-    #: farthest apex stands less than this above it; 0: at any height (a crop whose
-    #: leaves hang below the stem's foot)
-    hang_max_rise_m: float = Field(0.028, ge=0, le=0.2)
 
 
 class FlyingPixelConfig(_Strict):

@@ -906,7 +906,6 @@ def fit_harvestd(
     min_fragment: int = 6,
     link_max_m: float = 0.04,
     hidden_stem_m: float = 0.022,
-    hang_max_rise_m: float = 0.028,
     min_stem_points: int = 10,
     min_bud_points: int = 5,
     min_branch_m: float = 0.005,
@@ -1057,11 +1056,7 @@ def fit_harvestd(
        10-20 degrees); the pipeline flags such targets (``min_stem_length_m``).
     10. Without labels: when what lies between C and that parting is as wide as a blade
        (:func:`_stem_is_surface`, ``max_stem_width_m``) and the farthest apex stands
-       10 mm or more above C — but less than ``hang_max_rise_m``: a leaf drooping so
-       its tip is the lowest point seen hangs to about the bud's base, and the bud's
-       tip stands a bud's length or so above it; higher, a whole shoot stands on C and
-       the wide foot is something else's (a spur, the canopy a mask took) — C was the
-       apex of a leaf hanging below the stem's foot
+       10 mm or more above C, C was the apex of a leaf hanging below the stem's foot
        (``info["stem_surface"]``): that node becomes A
        and the farthest apex B. If the second branch is at least 10 mm long and a rod
        (its nodes' second principal variance at most ``line_ratio`` times the first)
@@ -1081,8 +1076,7 @@ def fit_harvestd(
         c_radius_m, apex_radius_m: keypoint averaging radii (4), metres; 0 takes the
             extreme nodes themselves.
         min_stem_points, min_bud_points: the labels' stem (5) and bud (6c).
-        hidden_stem_m, hang_max_rise_m: the hidden stem under a hanging leaf, and how
-            far above C the farthest apex may stand for C to be one (10).
+        hidden_stem_m: the hidden stem under a hanging leaf (10).
         bud_stem_m, bud_axis_frac, bud_max_tilt_deg: the stem continued (6c).
         stem_grow_m, stem_grow_cone_deg, stem_grow_min, stem_grow_cluster_m,
             stem_grow_min_cluster: the stem foot's recovery (6); ``stem_grow_m=0``
@@ -1143,9 +1137,7 @@ def fit_harvestd(
     if apex_radius_m > 0:
         apex1 = _mean0(q[(g_1 >= 0) & (g_1 <= apex_radius_m)])
         apex2 = _mean_near(q, q[t2], apex_radius_m)
-    rise = h[t1] - h[s]
-    stands = rise >= 2.0 * min_branch_m  # the far apex 10 mm above C: not a flat blob
-    stands &= hang_max_rise_m <= 0 or rise < hang_max_rise_m  # higher: a whole shoot stands on C
+    stands = h[t1] - h[s] >= 2.0 * min_branch_m  # the far apex 10 mm above C: not a flat blob
     if lab is None and stands and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m):
         # the "stem" is as wide as a blade: the lowest node is a drooping leaf's apex.
         # Seen from there the bud's apex is the farthest node and the second branch, if

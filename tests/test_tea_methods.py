@@ -347,11 +347,7 @@ def test_without_parts_a_leaf_hanging_below_the_stems_foot_is_told_from_a_stem(s
     # the foot is hidden: only the blade and the bud are in view
     hidden = parts != STEM
     off = estimate("harvestd", pts[hidden], UP, max_stem_width_m=0.0)
-    # the bud's tip stands 62 mm above this leaf's: past hang_max_rise_m (28 mm), beyond
-    # which the lowest point is taken for a whole shoot's foot, so the test is asked for
-    # any height, as a crop whose leaves hang below the stem's foot would set it
-    assert not estimate("harvestd", pts[hidden], UP).info.get("stem_surface")
-    on = estimate("harvestd", pts[hidden], UP, hang_max_rise_m=0.0)
+    on = estimate("harvestd", pts[hidden], UP)
     assert off.info["stem_length_m"] > seen_length and not off.info.get("stem_surface")
     assert angle_error_deg(off.direction, d) > 60.0  # the line runs up the blade
     assert on.info["stem_surface"] and on.info["stem_hidden"]
@@ -360,31 +356,11 @@ def test_without_parts_a_leaf_hanging_below_the_stems_foot_is_told_from_a_stem(s
     np.testing.assert_allclose(on.keypoints[1], B, atol=3e-3)
     assert angle_error_deg(on.direction, d) < 15.0  # C from the hidden-stem prior
     # the stem in view: the second branch is a rod, and its end is C
-    full = estimate("harvestd", pts, UP, hang_max_rise_m=0.0)
+    full = estimate("harvestd", pts, UP)
     assert full.info["stem_surface"] and not full.info["stem_hidden"]
     assert 0.8 * 0.028 < full.info["stem_length_m"] < 1.2 * 0.028
     assert np.linalg.norm(full.stem_point - C) < 3e-3
     assert angle_error_deg(full.direction, d) < 4.0
-
-
-def test_a_wide_foot_under_a_whole_shoot_is_not_taken_for_a_hanging_leaf():
-    """A dense 12 mm spur at the foot of a whole shoot (a weed, an old leaf's edge, the
-    canopy a mask took) makes what lies between C and the parting as wide as a blade.
-    The bud's tip stands 45 mm above C: more than a drooping leaf's tip lies below it
-    (``hang_max_rise_m``, 28 mm), so C stays the foot; asked at any height, the
-    hanging-leaf test takes C for a leaf's tip and puts it centimetres off."""
-    rng = np.random.default_rng(3)
-    pts, parts, A, B, C = shoot(rng, tilt_deg=15.0, azimuth_deg=30.0, splay_deg=40.0)
-    side = np.cross(UP, tilted(90.0, 30.0))
-    t = np.linspace(0, 1, 60)
-    spur = C + 0.001 * UP + np.outer(t, 0.012 * side + 0.002 * UP) + rng.normal(0, 2e-4, (60, 3))
-    cloud = np.concatenate([pts, spur])
-    anywhere = estimate("harvestd", cloud, UP, hang_max_rise_m=0.0)
-    assert anywhere.info.get("stem_surface") and np.linalg.norm(anywhere.stem_point - C) > 0.03
-    line = estimate("harvestd", cloud, UP)
-    assert not line.info.get("stem_surface")
-    assert np.linalg.norm(line.stem_point - C) < 0.004
-    assert angle_error_deg(line.direction, pose_line_truth(A, B, C)[1]) < 3.0
 
 
 def test_the_graph_keeps_a_thin_stem_as_a_line_of_points_and_drops_strays():

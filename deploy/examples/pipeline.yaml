@@ -29,9 +29,6 @@ pipeline:
     bud_max_tilt_deg: 55   #   a branch leaning further from vertical is not the bud
     trace_bud_max_deg: 35  #   a stem traced round the shoot that turns further from the
                            #   bud's axis is refused (0: no check)
-    hang_max_rise_m: 0.028 #   the lowest point is a drooping leaf's tip only if the far apex
-                           #   stands less than this above it (0: any height; leaves that
-                           #   hang below the stem's foot)
   fuse:                    # multi-view: each shoot from its points of the last N frames
     views: 1               #   (1: single view, the default; needs each frame's pose, camera.yaml)
     icp:                   # register the views when the reported poses are off by more
