@@ -981,7 +981,10 @@ def fit_harvestd(
        from C's height to ``T1``'s (bud and leaf begin at the stem's top), a second
        foot point or a blob beside it; ``T2`` becomes the best-scoring node that is
        neither low nor hangs, or, with none, the shoot has one apex (and 3's test for
-       an apex off the line runs). ``apex_short_m=0`` turns both off,
+       an apex off the line runs); the stem's length (9) is then measured to where the
+       paths to ``T1`` and the new ``T2`` part — with one apex, the whole path to
+       ``T1``, so such a shoot counts as one whose stem was seen (on the tuning shoots
+       it fired on, the foot was). ``apex_short_m=0`` turns both off,
        ``apex_low_frac=0`` the second.
     4b. Rod's end (not after the hanging-leaf test of 10 has fired; with at least
        ``rod_min_stem_m`` of stem): when C lies more than ``rod_off_m`` from the stem's
