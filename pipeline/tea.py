@@ -1125,14 +1125,18 @@ def fit_harvestd(
     g_c, t1, g_1, t2, branch, score = _apices(graph, s, q, apex_straightness)
     # where the paths C->T1 and C->T2 part: the top of the stem, the bottom of bud and leaf
     info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
-    if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
-        t2 = t1
+
+    def lone_apex() -> int:  # T1 alone, unless a node lies off the line C->T1 (3)
         info["one_apex"] = True
         far = _far_apex(q, h, g_c, s, t1, apex_far_m, apex_far_up) if apex_far_m > 0 else None
-        if far is not None:  # the path to T1 ran through the other apex
-            t2 = far
-            info["one_apex"] = False
-            info["apex_far"] = True
+        if far is None:
+            return t1
+        info["one_apex"] = False  # the path to T1 ran through the other apex
+        info["apex_far"] = True
+        return far
+
+    if branch[t2] < 2.0 * min_branch_m:  # no second branch: a rod, or bud and leaf as one
+        t2 = lone_apex()
     apex1, apex2, stem = q[t1], q[t2], q[s]
     near_c = (g_c >= 0) & (g_c <= c_radius_m)
     if c_radius_m > 0:
@@ -1184,14 +1188,7 @@ def fit_harvestd(
         )
         if t2n != t2:  # T2 was a short branch hanging below where it leaves the path, or low: not an apex
             info["second_apex_moved_m"] = float(np.linalg.norm(q[t2n] - q[t2]))
-            t2 = t2n
-            if t2 == t1:  # no second apex stands up: one apex, unless one lies off the line (3)
-                info["one_apex"] = True
-                far = _far_apex(q, h, g_c, s, t1, apex_far_m, apex_far_up) if apex_far_m > 0 else None
-                if far is not None:
-                    t2 = far
-                    info["one_apex"] = False
-                    info["apex_far"] = True
+            t2 = lone_apex() if t2n == t1 else t2n  # none stands up: one apex, or one off the line
             info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
             apex2 = _mean_near(q, q[t2], apex_radius_m)
     c_node = s

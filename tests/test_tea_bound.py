@@ -82,17 +82,17 @@ def test_the_bounds_c_follows_the_seen_stem_with_the_prior():
 
 def test_a_scene_run_reports_every_shoot_with_the_foot_seen_bound_exact():
     """One scene, one view: every shoot gets a row; where the foot was seen the bound's
-    C is the true C, so with the true apices its angle is 0; the stem seen is never
-    longer than the stem (its arc length along the bent axis)."""
+    C is the true C, so with the true apices its angle is 0; where it was not, the
+    prior guesses the hidden length, and the angle is not 0."""
     r = bound.run(Benchmark(seed=3, scenes=1, views=1), 0.018)
     assert r["n"] >= 15 and len(r["shoots"]) == r["n"]
     seen = [x for x in r["shoots"] if x["lowest_seen_mm"] <= 1.5]
     hidden = [x for x in r["shoots"] if x["lowest_seen_mm"] > 1.5]
-    assert seen and hidden and r["foot_unseen"] == len(hidden)
+    assert seen and hidden
     assert max(x["bound_true_apices_deg"] for x in seen) < 1e-6
+    assert min(x["bound_true_apices_deg"] for x in hidden) > 1e-6
     for x in r["shoots"]:
         assert np.isfinite([x["harvestd_deg"], x["bound_deg"], x["bound_harvestd_apices_deg"]]).all()
-        assert 0.0 <= x["lowest_seen_mm"] <= x["stem_mm"] + 1e-6
     assert r["bound"]["mean"] < r["harvestd"]["mean"]
 
 

@@ -36,6 +36,7 @@ import time
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from pipeline.clean import clean
 from pipeline.metrics import angle_error_deg
@@ -67,9 +68,8 @@ def seen_stem_bottom(
     pts = np.asarray(points, dtype=np.float64)
     if not len(pts):
         return float(arc[-1])
-    d2 = ((pts[:, None, :] - dense[None, :, :]) ** 2).sum(axis=2)
-    nearest = d2.argmin(axis=1)
-    on = np.sqrt(d2[np.arange(len(pts)), nearest]) <= geometry.stem_diameter_m / 2 + tol_m
+    dist, nearest = cKDTree(dense).query(pts)
+    on = dist <= geometry.stem_diameter_m / 2 + tol_m
     arcs = arc[nearest[on]]
     arcs = arcs[arcs < arc[-1] - top_skip_m]
     return float(arcs.min()) if len(arcs) else float(arc[-1])
