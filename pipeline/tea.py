@@ -795,6 +795,8 @@ def _second_apex(
     min_branch_m: float,
     s: int = -1,
     low_frac: float = 0.0,
+    fold_frac: float = 1.0,
+    fold_m: float = 0.006,
 ) -> int:
     """``T2``, or a better second apex when ``T2`` hangs: a branch shorter than
     ``short_m`` whose end lies more than ``sink_m`` below the point where it leaves the
@@ -808,9 +810,14 @@ def _second_apex(
     apex either: less than ``low_frac`` of the way from C's height to ``T1``'s, at the
     foot, where bud and leaf do not reach (they begin at the stem's top). The second
     apex is then the best-scoring node that is neither low, nor hangs, nor makes a
-    short branch; if there is none, ``T1`` (the shoot shows one apex)."""
-    if branch[t2] >= 2.0 * short_m:
-        return t2
+    short branch; if there is none, ``T1`` (the shoot shows one apex).
+
+    With ``fold_frac < 1`` a branch of any length is no apex when it leaves the path
+    C->``T1`` more than ``fold_frac`` of the way to ``T1`` and its end hangs more than
+    ``fold_m`` below that point: bud and leaf part at the stem's top, not near the leaf's
+    tip; such a branch is a fold of the blade (its far half seen past a gap, joined near
+    the tip). The second apex is then the best-scoring node that neither hangs, nor
+    makes a short branch, nor is such a fold; if there is none, ``T2``."""
     band = on_path.nonzero()[0]
     if len(band) < 2:
         return t2
@@ -818,7 +825,12 @@ def _second_apex(
     # each node's path leaves C->T1 at this geodesic distance from C (clipped to the path)
     part = np.clip((g_c + g_c[t1] - g_1) / 2.0, 0.0, g_c[t1])
     rise = h - np.interp(part, g_c[band][o], h[band][o])
-    ok = (rise >= -sink_m) & (branch >= 2.0 * min_branch_m)
+    fold = (part > fold_frac * g_c[t1]) & (rise < -fold_m)
+    if branch[t2] >= 2.0 * short_m and not fold[t2]:
+        return t2
+    ok = (rise >= -sink_m) & (branch >= 2.0 * min_branch_m) & ~fold
+    if fold[t2]:
+        return int(np.where(ok, score, -np.inf).argmax()) if ok.any() else t2
     if low_frac > 0 and s >= 0:
         low = h - h[s] < low_frac * (h[t1] - h[s])
         if low[t2]:
@@ -940,6 +952,8 @@ def fit_harvestd(
     apex_short_m: float = 0.015,
     apex_sink_m: float = 0.001,
     apex_low_frac: float = 0.15,
+    apex_fold_frac: float = 0.8,
+    apex_fold_m: float = 0.006,
     apex_far_m: float = 0.010,
     apex_far_up: float = 0.5,
     bud_stem_m: float = 0.018,
@@ -985,7 +999,11 @@ def fit_harvestd(
        paths to ``T1`` and the new ``T2`` part — with one apex, the whole path to
        ``T1``, so such a shoot counts as one whose stem was seen (on the tuning shoots
        it fired on, the foot was). ``apex_short_m=0`` turns both off,
-       ``apex_low_frac=0`` the second.
+       ``apex_low_frac=0`` the second. Nor is a branch of any length an apex when it
+       leaves the path C->``T1`` more than ``apex_fold_frac`` of the way to ``T1`` and
+       ends more than ``apex_fold_m`` below that point (bud and leaf part at the stem's
+       top): a fold of the blade joined near its tip; ``T2`` becomes the best-scoring
+       node that is none of these (``apex_fold_frac=1`` turns it off).
     4b. Rod's end (not after the hanging-leaf test of 10 has fired; with at least
        ``rod_min_stem_m`` of stem): when C lies more than ``rod_off_m`` from the stem's
        line (the nodes along the path to ``T1`` between 40 and 80 % of the stem's
@@ -1093,8 +1111,9 @@ def fit_harvestd(
             tip, not above it, are the surface it stops on).
         rod_off_m, rod_tube_m, rod_rise_m, rod_min_stem_m, rod_patch_r_m, rod_patch_width_m,
             rod_patch_rise: the rod's end (4b); ``rod_off_m=0`` turns it off.
-        apex_short_m, apex_sink_m, apex_low_frac: a second apex that hangs or is low
-            (3b); ``apex_short_m=0`` turns it off.
+        apex_short_m, apex_sink_m, apex_low_frac, apex_fold_frac, apex_fold_m: a second
+            apex that hangs, is low, or is a fold of the blade (3b); ``apex_short_m=0``
+            turns all three off.
         apex_far_m, apex_far_up: a second apex off the line when the graph saw one (3).
     """
     pts, u, lab = _check(points, up, parts, 10)
@@ -1185,6 +1204,8 @@ def fit_harvestd(
             min_branch_m,
             s,
             apex_low_frac,
+            apex_fold_frac,
+            apex_fold_m,
         )
         if t2n != t2:  # T2 was a short branch hanging below where it leaves the path, or low: not an apex
             info["second_apex_moved_m"] = float(np.linalg.norm(q[t2n] - q[t2]))

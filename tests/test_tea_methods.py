@@ -363,6 +363,26 @@ def test_without_parts_a_leaf_hanging_below_the_stems_foot_is_told_from_a_stem(s
     assert angle_error_deg(full.direction, d) < 4.0
 
 
+@pytest.mark.parametrize("seed", [2, 3, 6])
+def test_a_long_branch_hanging_from_near_the_leafs_tip_is_no_apex(seed):
+    """A flap of blade 32 mm long hanging from 4 mm short of the leaf's apex (its far
+    half seen past a gap, joined near the tip) makes a longer branch than the bud's, so
+    it is T2; it leaves the path to T1 near T1 and hangs, which no bud does."""
+    rng = np.random.default_rng(seed)
+    pts, parts, A, B, C = shoot(rng, 10.0, 30.0, 50.0, leaf_m=0.045, bud_m=0.015)
+    side = unit(np.cross(UP, A - C))
+    t, w = rng.uniform(0.0, 1.0, 250), rng.uniform(-0.002, 0.002, 250)
+    flap = A - 0.004 * unit(A - C) - np.outer(t * 0.032, UP) + np.outer(w, side)
+    cloud = np.vstack([pts, flap + rng.normal(0.0, 1.5e-4, flap.shape)])
+    _, d = pose_line_truth(A, B, C)
+    line = estimate("harvestd", cloud, UP)
+    taken = estimate("harvestd", cloud, UP, apex_fold_frac=1.0)  # the rule off: the flap's end is T2
+    assert np.linalg.norm(taken.keypoints[1] - B) > 0.02 and angle_error_deg(taken.direction, d) > 15.0
+    assert "second_apex_moved_m" in line.info
+    np.testing.assert_allclose(line.keypoints[1], B, atol=3e-3)
+    assert angle_error_deg(line.direction, d) < 2.0
+
+
 def test_the_graph_keeps_a_thin_stem_as_a_line_of_points_and_drops_strays():
     """A leaf (a dense 1 mm grid) with a stem under it seen as one line of points
     1.3 mm apart (a 2 mm stem on a 1 mm voxel grid): the 4th-neighbour test calls the
