@@ -1084,7 +1084,13 @@ def fit_harvestd(
        it is the stem, and its end is C; else the stem went unseen: C is put
        ``hidden_stem_m`` straight below the narrowest place of the path from A to B
        (:func:`_neck`: where the blade meets the bud), and the stem length is 0 (the
-       pipeline flags the target).
+       pipeline flags the target). When instead ``T1`` stands less than 10 mm above C,
+       the second apex 10 mm or more, and the stretch from C is a blade: C is a leaf's
+       apex hanging level with the stem's foot (whose low end the density test dropped),
+       ``T1``, the node farthest from it, that foot, and ``T2`` the bud's apex. If what
+       lies between ``T1`` and where its paths to C and to ``T2`` part is not a blade
+       too, it is the stem: ``T1``'s end is C, the old C is A, and the stem's length is
+       that stretch (``info["foot_at_t1"]``).
 
     Args:
         points: ``(N, 3)`` cleaned shoot cloud, metres, any frame (N >= 10).
@@ -1187,6 +1193,24 @@ def fit_harvestd(
             info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
         apex1, apex2 = a_leaf, apex1
         info["stem_surface"] = True
+    elif (
+        lab is None
+        and not stands
+        and t2 != t1
+        and h[t2] - h[s] >= 2.0 * min_branch_m
+        and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m)
+    ):
+        # a leaf's apex hanging level with the stem's foot, whose low end the density
+        # test dropped: the farthest node from it, T1, is that foot, not standing above
+        # it, and T2 the bud's apex. When what lies between T1 and where its paths to C
+        # and to T2 part is no surface, that is the stem, and T1's end is C
+        length_1 = _stem_length(g_1, g_c, s, t2)
+        if not _stem_is_surface(q, g_1, length_1, spacing, max_stem_width_m):
+            apex1 = stem
+            stem = _mean0(q[(g_1 >= 0) & (g_1 <= c_radius_m)]) if c_radius_m > 0 else q[t1]
+            info["stem_length_m"] = length_1
+            info["stem_surface"] = True
+            info["foot_at_t1"] = True
     on_path = _on_path(g_c, g_1, t1, spacing)  # T1 stays T1 from here on
     if apex_short_m > 0 and not info.get("stem_surface"):
         t2n = _second_apex(

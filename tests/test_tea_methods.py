@@ -363,6 +363,28 @@ def test_without_parts_a_leaf_hanging_below_the_stems_foot_is_told_from_a_stem(s
     assert angle_error_deg(full.direction, d) < 4.0
 
 
+@pytest.mark.parametrize("seed", [1, 3, 5])
+def test_a_leaf_hanging_level_with_the_foot_is_told_from_it(seed):
+    """A long leaf splayed 100 deg from a leaning stem droops to the foot's height, and
+    the foot's lowest 0.4 mm is not in the cloud (the density test drops a sparse foot):
+    the lowest node is the leaf's apex, and the node farthest from it is the foot, not
+    the bud's apex standing above it. The blade between is a surface, the stem a rod:
+    the foot is C."""
+    pts, parts, A, B, C = shoot(np.random.default_rng(seed), 28.0, 185.0, 100.0, 0.027, 0.012, 0.046, 0.025)
+    pts = pts[~((parts == STEM) & (pts[:, 2] < C[2] + 4e-4))]
+    assert A[2] < C[2] + 0.002  # the setup: the leaf's apex as low as the foot
+    _, d = pose_line_truth(A, B, C)
+    line = estimate("harvestd", pts, UP)
+    assert line.info["foot_at_t1"] and not line.info["stem_hidden"]
+    assert np.linalg.norm(line.stem_point - C) < 3e-3
+    np.testing.assert_allclose(line.keypoints[0], A, atol=3e-3)  # the low end is the leaf's apex
+    np.testing.assert_allclose(line.keypoints[1], B, atol=3e-3)
+    assert angle_error_deg(line.direction, d) < 4.0
+    assert 0.8 * 0.027 < line.info["stem_length_m"] < 1.2 * 0.027
+    # without the surface tests the leaf's apex is C and the line points up the shoot
+    assert angle_error_deg(estimate("harvestd", pts, UP, max_stem_width_m=0.0).direction, d) > 90.0
+
+
 @pytest.mark.parametrize("seed", [2, 3, 6])
 def test_a_long_branch_hanging_from_near_the_leafs_tip_is_no_apex(seed):
     """A flap of blade 32 mm long hanging from 4 mm short of the leaf's apex (its far
