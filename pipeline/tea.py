@@ -699,17 +699,19 @@ def _stem_is_surface(
 
 def _branch_axis(
     q: np.ndarray, g_c: np.ndarray, g_t: np.ndarray, g_o: np.ndarray, t: int, c: int, frac: float
-) -> np.ndarray | None:
+) -> tuple[np.ndarray, np.ndarray, int] | None:
     """The axis, unit, pointing to apex ``t``, of the nodes nearer (along the graph) to
     ``t`` than to the other apex (``g_t``, ``g_o``: the geodesic distances from them) and
     within ``frac`` of ``t``'s distance to C (node ``c``): the branch without its base,
-    where bud and leaf meet; None with fewer than 5 such nodes."""
+    where bud and leaf meet; with the nodes' centroid and count, ``(axis, centre, n)``.
+    None with fewer than 5 such nodes."""
     sel = (g_c >= 0) & np.isfinite(g_t) & np.isfinite(g_o) & (g_t < g_o) & (g_t <= frac * g_t[c])
-    if np.count_nonzero(sel) < 5:
+    n = int(np.count_nonzero(sel))
+    if n < 5:
         return None
     centre, axes, _ = principal_axis(q[sel])
     a = axes[:, 0]
-    return a if (q[t] - centre) @ a >= 0 else -a
+    return (a if (q[t] - centre) @ a >= 0 else -a), centre, n
 
 
 def _bud_axis(
@@ -723,19 +725,20 @@ def _bud_axis(
     frac: float,
     up: np.ndarray,
     max_tilt_deg: float,
-) -> np.ndarray | None:
+) -> tuple[np.ndarray, np.ndarray, int] | None:
     """The bud's axis without labels, unit, towards its apex: :func:`_branch_axis` of
     ``T2``'s branch (the leaf is the longer branch, so ``T2`` is the bud's apex), or of
     ``T1``'s when ``T2``'s leans more than ``max_tilt_deg`` from ``up`` (a leaf's does; a
-    bud's does not); None when both do or the shoot shows one branch."""
+    bud's does not), as ``(axis, centre, n)``; None when both do or the shoot shows one
+    branch."""
     if t1 == t2:
         return None
     g_2 = dijkstra(graph, indices=t2, min_only=True)
     cos_max = math.cos(math.radians(max_tilt_deg))
     for t, g_t, g_o in ((t2, g_2, g_1), (t1, g_1, g_2)):
-        a = _branch_axis(q, g_c, g_t, g_o, t, c, frac)
-        if a is not None and a @ up >= cos_max:
-            return a
+        b = _branch_axis(q, g_c, g_t, g_o, t, c, frac)
+        if b is not None and b[0] @ up >= cos_max:
+            return b
     return None
 
 
@@ -959,6 +962,11 @@ def fit_harvestd(
     bud_stem_m: float = 0.018,
     bud_axis_frac: float = 0.7,
     bud_max_tilt_deg: float = 55.0,
+    bud_start_max_m: float = 0.008,
+    bud_start_off_m: float = 0.005,
+    bud_start_tube_m: float = 0.003,
+    bud_start_rise_m: float = 0.010,
+    bud_start_min_nodes: int = 40,
     trace_bud_max_deg: float = 35.0,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
@@ -1063,6 +1071,14 @@ def fit_harvestd(
        branch, under the same limit. ``stem_length_m`` stays what was seen, so the
        pipeline still flags the target below ``min_stem_length_m``: the continuation
        mends the guess, not the verdict. ``bud_stem_m=0`` turns it off.
+       Where it starts: a "stem" seen over less than ``bud_start_max_m`` (no sparse
+       trail) that ends more than ``bud_start_off_m`` from the bud's line (the axis
+       through the centroid of the nodes it was fitted to, at least
+       ``bud_start_min_nodes`` of them) is a leaf's base or a fold of it hanging beside
+       the stem's top, not the stem: the start moves to the lowest node within
+       ``bud_start_tube_m`` of that line and at most ``bud_start_rise_m`` above the old
+       C, the stem's top under the bud (``info["stem_start_moved_m"]``);
+       ``bud_start_max_m=0`` turns it off.
     7. With ``canopy`` (``(M, 3)``: the depth points round the shoot that are not its
        own, in the same frame), and the hidden-stem branch of 10 not having fired (after
        6c, from the continued C): the stem grows
@@ -1105,6 +1121,8 @@ def fit_harvestd(
         min_stem_points, min_bud_points: the labels' stem (5) and bud (6c).
         hidden_stem_m: the hidden stem under a hanging leaf (10).
         bud_stem_m, bud_axis_frac, bud_max_tilt_deg: the stem continued (6c).
+        bud_start_max_m, bud_start_off_m, bud_start_tube_m, bud_start_rise_m,
+            bud_start_min_nodes: where the continuation starts (6c).
         stem_grow_m, stem_grow_cone_deg, stem_grow_min, stem_grow_cluster_m,
             stem_grow_min_cluster: the stem foot's recovery (6); ``stem_grow_m=0``
             turns it off.
@@ -1265,18 +1283,26 @@ def fit_harvestd(
             info["stem_length_m"] = float(
                 max(info["stem_length_m"] - g_c[e], np.linalg.norm(q[p] - q[e]), 0.0)
             )
-    bud_axis_memo: list = []
+    bud_line_memo: list = []
 
-    def bud_axis() -> np.ndarray | None:  # the bud's axis (6b, 6c), found once when first asked for
-        if not bud_axis_memo:
+    def bud_line() -> tuple[np.ndarray, np.ndarray, int] | None:  # (6b, 6c), found once when first asked for
+        """The bud's axis, the centroid of the nodes it was fitted to, and their count."""
+        if not bud_line_memo:
             if lab is None:
-                a = _bud_axis(graph, q, g_c, g_1, t1, t2, c_node, bud_axis_frac, u, bud_max_tilt_deg)
+                b = _bud_axis(graph, q, g_c, g_1, t1, t2, c_node, bud_axis_frac, u, bud_max_tilt_deg)
             else:  # the labelled bud's principal axis
                 bud = q[lab[used] == BUD]
-                a = principal_axis(bud)[1][:, 0] if len(bud) >= min_bud_points else None
-                a = a if a is None or a @ u >= 0 else -a
-            bud_axis_memo.append(a)
-        return bud_axis_memo[0]
+                b = None
+                if len(bud) >= min_bud_points:
+                    centre, axes, _ = principal_axis(bud)
+                    a = axes[:, 0]
+                    b = (a if a @ u >= 0 else -a), centre, len(bud)
+            bud_line_memo.append(b)
+        return bud_line_memo[0]
+
+    def bud_axis() -> np.ndarray | None:
+        b = bud_line()
+        return None if b is None else b[0]
 
     # stem_hidden can only come from the hanging-leaf branch
     around = None if canopy is None or not len(canopy) else np.asarray(canopy, dtype=np.float64)
@@ -1335,6 +1361,22 @@ def fit_harvestd(
         and "stem_traced_m" not in info
     ):  # too little stem seen (a sparse foot's trail counted), none traced: it goes on down the bud's axis
         a = bud_axis()
+        if (
+            a is not None
+            and info["stem_length_m"] < bud_start_max_m
+            and "stem_grown_m" not in info
+            and bud_line()[2] >= bud_start_min_nodes
+        ):  # a short "stem" ending beside the bud's line: C was a leaf's base, not the stem's
+            centre = bud_line()[1]
+            r = q - centre
+            off2 = np.einsum("ij,ij->i", r, r) - (r @ a) ** 2  # squared distance to the bud's line
+            r0 = stem - centre
+            if r0 @ r0 - (r0 @ a) ** 2 > bud_start_off_m**2:
+                near = (off2 <= bud_start_tube_m**2) & (h <= h[c_node] + bud_start_rise_m) & (g_c >= 0)
+                if near.any():  # the lowest node under the bud is where the stem goes on
+                    k = int(np.where(near, h, np.inf).argmin())
+                    info["stem_start_moved_m"] = float(np.linalg.norm(q[k] - stem))
+                    stem = _mean_near(q, q[k], c_radius_m)
         if a is not None:
             info["stem_continued_m"] = bud_stem_m - info["stem_length_m"]
             stem = stem - info["stem_continued_m"] * a

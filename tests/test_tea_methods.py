@@ -305,6 +305,29 @@ def test_when_t2s_branch_leans_like_a_leaf_the_stem_is_continued_along_t1s():
         assert angle_error_deg(line.direction, d) < 4.0 < 20.0 < angle_error_deg(along_t2.direction, d)
 
 
+@pytest.mark.parametrize("seed", [0, 4, 8])
+def test_a_short_stem_ending_beside_the_buds_line_is_continued_from_under_the_bud(seed):
+    """Only the stem's top 3 mm in view, and a fold of the leaf's base hanging 2 mm
+    lower, 6.5 mm to the side: the lowest node is on the leaf, not the stem, and the
+    stem continued from there runs beside the true one. The start moves to the lowest
+    node within 3 mm of the bud's line: the stem's top, under the bud."""
+    rng = np.random.default_rng(seed)
+    stem_m = 0.024
+    pts, parts, A, B, C = shoot(rng, 15.0, 30.0, 45.0, stem_m=stem_m, bud_m=0.02, leaf_m=0.035)
+    g = tilted(15.0, 30.0)
+    seen = ~((parts == STEM) & ((pts - C) @ g < stem_m - 0.003))
+    base = pts[(parts == LEAF) & (np.linalg.norm(pts - (C + 0.88 * stem_m * g), axis=1) < 0.006)]
+    fold = base - 0.002 * UP + 0.0065 * unit(np.cross(g, A - C))
+    cloud = np.vstack([pts[seen], fold])
+    _, d = pose_line_truth(A, B, C)
+    line = estimate("harvestd", cloud, UP)
+    beside = estimate("harvestd", cloud, UP, bud_start_max_m=0.0)  # the rule off
+    assert "stem_start_moved_m" not in beside.info and angle_error_deg(beside.direction, d) > 9.0
+    assert line.info["stem_start_moved_m"] > 0.005 and line.info["stem_length_m"] < 0.008
+    assert angle_error_deg(line.direction, d) < angle_error_deg(beside.direction, d) - 4.0
+    assert angle_error_deg(line.direction, d) < 6.0
+
+
 def test_a_stem_seen_long_enough_is_not_continued():
     pts, parts, A, B, C = shoot(np.random.default_rng(9), tilt_deg=20.0, splay_deg=40.0, stem_m=0.024)
     line = estimate("harvestd", pts, UP)
