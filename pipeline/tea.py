@@ -1300,10 +1300,6 @@ def fit_harvestd(
             bud_line_memo.append(b)
         return bud_line_memo[0]
 
-    def bud_axis() -> np.ndarray | None:
-        b = bud_line()
-        return None if b is None else b[0]
-
     # stem_hidden can only come from the hanging-leaf branch
     around = None if canopy is None or not len(canopy) else np.asarray(canopy, dtype=np.float64)
     if stem_grow_m > 0 and not info.get("stem_surface"):
@@ -1342,9 +1338,9 @@ def fit_harvestd(
             trace_max_steps,
         )
         ok = length >= trace_min_m and n_steps >= 3
-        if ok and trace_bud_max_deg > 0 and (a := bud_axis()) is not None:
+        if ok and trace_bud_max_deg > 0 and (b := bud_line()) is not None:
             v = stem - tip  # a stem continues the bud: a trace that turns away is something else
-            if v @ v > 0 and _unit(v) @ a < math.cos(math.radians(trace_bud_max_deg)):
+            if v @ v > 0 and _unit(v) @ b[0] < math.cos(math.radians(trace_bud_max_deg)):
                 ok = False
                 info["trace_refused"] = True
         if ok:
@@ -1360,24 +1356,21 @@ def fit_harvestd(
         and not info.get("stem_surface")
         and "stem_traced_m" not in info
     ):  # too little stem seen (a sparse foot's trail counted), none traced: it goes on down the bud's axis
-        a = bud_axis()
-        if (
-            a is not None
-            and info["stem_length_m"] < bud_start_max_m
-            and "stem_grown_m" not in info
-            and bud_line()[2] >= bud_start_min_nodes
-        ):  # a short "stem" ending beside the bud's line: C was a leaf's base, not the stem's
-            centre = bud_line()[1]
-            r = q - centre
-            off2 = np.einsum("ij,ij->i", r, r) - (r @ a) ** 2  # squared distance to the bud's line
-            r0 = stem - centre
-            if r0 @ r0 - (r0 @ a) ** 2 > bud_start_off_m**2:
-                near = (off2 <= bud_start_tube_m**2) & (h <= h[c_node] + bud_start_rise_m) & (g_c >= 0)
+        b = bud_line()
+        if b is not None:
+            a, centre, n_bud = b
+            if (
+                info["stem_length_m"] < bud_start_max_m
+                and "stem_grown_m" not in info
+                and n_bud >= bud_start_min_nodes
+                and line_distances2(stem, centre, a)[0] > bud_start_off_m**2
+            ):  # a short "stem" ending beside the bud's line: C was a leaf's base, not the stem's
+                near = line_distances2(q, centre, a) <= bud_start_tube_m**2
+                near &= (h <= h[c_node] + bud_start_rise_m) & (g_c >= 0)
                 if near.any():  # the lowest node under the bud is where the stem goes on
                     k = int(np.where(near, h, np.inf).argmin())
                     info["stem_start_moved_m"] = float(np.linalg.norm(q[k] - stem))
                     stem = _mean_near(q, q[k], c_radius_m)
-        if a is not None:
             info["stem_continued_m"] = bud_stem_m - info["stem_length_m"]
             stem = stem - info["stem_continued_m"] * a
     if around is not None and not info["stem_hidden"]:

@@ -302,7 +302,8 @@ def test_when_t2s_branch_leans_like_a_leaf_the_stem_is_continued_along_t1s():
         along_t2 = estimate("harvestd", pts[seen], UP, bud_stem_m=0.024, bud_max_tilt_deg=89.0)
         assert np.linalg.norm(line.stem_point - C) < 3e-3, seed
         assert np.linalg.norm(along_t2.stem_point - C) > 0.015, seed  # down the leaf's axis
-        assert angle_error_deg(line.direction, d) < 4.0 < 20.0 < angle_error_deg(along_t2.direction, d)
+        assert angle_error_deg(line.direction, d) < 4.0
+        assert angle_error_deg(along_t2.direction, d) > 20.0
 
 
 @pytest.mark.parametrize("seed", [0, 4, 8])
@@ -395,8 +396,9 @@ def test_a_leaf_hanging_level_with_the_foot_is_told_from_it(seed):
     the foot is C."""
     pts, parts, A, B, C = shoot(np.random.default_rng(seed), 28.0, 185.0, 100.0, 0.027, 0.012, 0.046, 0.025)
     pts = pts[~((parts == STEM) & (pts[:, 2] < C[2] + 4e-4))]
-    assert A[2] < C[2] + 0.002  # the setup: the leaf's apex as low as the foot
     _, d = pose_line_truth(A, B, C)
+    blind = estimate("harvestd", pts, UP, max_stem_width_m=0.0)  # without the surface tests
+    assert np.linalg.norm(blind.stem_point - A) < 3e-3  # the lowest node is the leaf's apex
     line = estimate("harvestd", pts, UP)
     assert line.info["foot_at_t1"] and not line.info["stem_hidden"]
     assert np.linalg.norm(line.stem_point - C) < 3e-3
@@ -404,8 +406,7 @@ def test_a_leaf_hanging_level_with_the_foot_is_told_from_it(seed):
     np.testing.assert_allclose(line.keypoints[1], B, atol=3e-3)
     assert angle_error_deg(line.direction, d) < 4.0
     assert 0.8 * 0.027 < line.info["stem_length_m"] < 1.2 * 0.027
-    # without the surface tests the leaf's apex is C and the line points up the shoot
-    assert angle_error_deg(estimate("harvestd", pts, UP, max_stem_width_m=0.0).direction, d) > 90.0
+    assert angle_error_deg(blind.direction, d) > 90.0  # and the line points up the shoot
 
 
 @pytest.mark.parametrize("seed", [2, 3, 6])
