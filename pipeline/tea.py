@@ -825,12 +825,18 @@ def _second_apex(
     if len(band) < 2:
         return t2
     o = np.argsort(g_c[band])
-    # each node's path leaves C->T1 at this geodesic distance from C (clipped to the path)
-    part = np.clip((g_c + g_c[t1] - g_1) / 2.0, 0.0, g_c[t1])
-    rise = h - np.interp(part, g_c[band][o], h[band][o])
+    path_g, path_h = g_c[band][o], h[band][o]
+
+    def part_rise(i):  # node(s) i: where the path leaves C->T1 (geodesic distance from C,
+        # clipped to the path), and how far the end stands above that point
+        part = np.clip((g_c[i] + g_c[t1] - g_1[i]) / 2.0, 0.0, g_c[t1])
+        return part, h[i] - np.interp(part, path_g, path_h)
+
+    part_2, rise_2 = part_rise(t2)
+    if branch[t2] >= 2.0 * short_m and not (part_2 > fold_frac * g_c[t1] and rise_2 < -fold_m):
+        return t2  # a long branch that is no fold: most shoots stop here, before the arrays
+    part, rise = part_rise(slice(None))
     fold = (part > fold_frac * g_c[t1]) & (rise < -fold_m)
-    if branch[t2] >= 2.0 * short_m and not fold[t2]:
-        return t2
     ok = (rise >= -sink_m) & (branch >= 2.0 * min_branch_m) & ~fold
     if fold[t2]:
         return int(np.where(ok, score, -np.inf).argmax()) if ok.any() else t2
