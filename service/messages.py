@@ -37,12 +37,31 @@ def schema(name: str) -> dict[str, Any]:
     return json.loads(text)
 
 
+NUMBER = {"type": "number"}
+
+
+def _fast_items(base):
+    """jsonschema's ``items`` keyword with a shortcut for arrays of plain numbers (the
+    messages' points, vectors and poses: most of a targets message), which it would
+    otherwise check one element at a time, a validator for each. Only a list whose
+    elements are all ``int`` / ``float`` (not ``bool``) against exactly ``{"type":
+    "number"}`` takes it; anything else, and every error, goes to the keyword itself."""
+
+    def items(validator, items, instance, schema):
+        if items == NUMBER and type(instance) is list and all(type(v) in (float, int) for v in instance):
+            return
+        yield from base(validator, items, instance, schema)
+
+    return items
+
+
 @cache
 def _validator(name: str) -> jsonschema.protocols.Validator:
     s = schema(name)
     cls = jsonschema.validators.validator_for(s)
     cls.check_schema(s)
-    return cls(s)
+    fast = jsonschema.validators.extend(cls, {"items": _fast_items(cls.VALIDATORS["items"])})
+    return fast(s)
 
 
 def validate(msg: Any, expected: str | None = None) -> dict[str, Any]:

@@ -1,0 +1,60 @@
+"""The bus messages' validation: the shortcut for arrays of numbers takes nothing that
+jsonschema itself would refuse, and the errors still name the field."""
+
+from __future__ import annotations
+
+import copy
+
+import jsonschema
+import pytest
+from helpers_messages import look_down, target, targets_message
+
+from service.messages import MessageError, schema, validate
+
+
+def _plain_errors(msg: dict) -> list[str]:
+    """What jsonschema's own validator of the schema says, without our shortcut."""
+    s = schema(msg["schema"])
+    cls = jsonschema.validators.validator_for(s)
+    return sorted(e.message for e in cls(s).iter_errors(msg))
+
+
+def _mutations():
+    base = targets_message(targets=[target(0), target(1)], T_base_frame=look_down())
+    yield "valid", base, None
+    for name, path, value in [
+        ("a bool in a point", ("targets", 1, "action_point", 2), True),
+        ("a string in a direction", ("targets", 0, "approach", 0), "0.0"),
+        ("a None in the box", ("targets", 0, "box_xyxy", 3), None),
+        ("a nested list in a quaternion", ("targets", 1, "tool_pose", "quaternion_xyzw", 0), [0.0]),
+        ("a point of two numbers", ("targets", 0, "axis_point"), [0.0, 0.1]),
+        ("a point of four numbers", ("targets", 0, "action_point"), [0.0, 0.1, 0.2, 0.3]),
+        ("a transform with a bool", ("T_base_frame", 5), False),
+        ("a point that is a dict", ("targets", 0, "axis"), {"x": 1.0}),
+    ]:
+        msg = copy.deepcopy(base)
+        node = msg
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+        yield name, msg, "/".join(str(p) for p in path[: 3 if path[0] == "targets" else 1])
+
+
+@pytest.mark.parametrize("name,msg,where", list(_mutations()), ids=[m[0] for m in _mutations()])
+def test_number_arrays_are_checked_as_jsonschema_checks_them(name, msg, where):
+    plain = _plain_errors(msg)
+    if where is None:
+        assert plain == []
+        assert validate(msg) is msg
+        return
+    assert plain, f"{name}: the mutation must be invalid for jsonschema itself"
+    with pytest.raises(MessageError) as e:
+        validate(msg)
+    assert str(e.value).startswith(where), (name, str(e.value))
+
+
+def test_integers_and_floats_both_pass_as_numbers():
+    msg = targets_message(targets=[target(0)])
+    msg["targets"][0]["action_point"] = [0, 1, 0.25]  # JSON has one number type
+    assert _plain_errors(msg) == []
+    assert validate(msg) is msg
