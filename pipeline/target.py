@@ -66,9 +66,14 @@ class Target:
     mask_agreement: float | None = None
     extras: dict = field(default_factory=dict)
 
-    def to_dict(self, index: int) -> dict:
-        from scipy.spatial.transform import Rotation
+    def to_dict(self, index: int, quaternion_xyzw: np.ndarray | None = None) -> dict:
+        """This target as the message's ``targets[index]``; ``quaternion_xyzw``: the
+        tool rotation's quaternion when the caller made it already (one scipy call for
+        a whole frame's targets, :meth:`FrameResult.to_message`)."""
+        if quaternion_xyzw is None:
+            from scipy.spatial.transform import Rotation
 
+            quaternion_xyzw = Rotation.from_matrix(self.tool_rotation).as_quat()
         return {
             "id": index,
             "class": self.class_name,
@@ -81,7 +86,7 @@ class Target:
             "axis_point": [float(v) for v in self.axis_point],
             "tool_pose": {
                 "position": [float(v) for v in self.action_point],
-                "quaternion_xyzw": [float(v) for v in Rotation.from_matrix(self.tool_rotation).as_quat()],
+                "quaternion_xyzw": [float(v) for v in quaternion_xyzw],
             },
             "quality": {
                 "n_points": int(self.n_points),
@@ -134,6 +139,11 @@ class FrameResult:
         T = None
         if self.T_base_frame is not None:
             T = [float(v) for v in np.asarray(self.T_base_frame).reshape(16)]
+        quats: list = []
+        if self.targets:  # every target's tool quaternion in one call (scipy's is slow per call)
+            from scipy.spatial.transform import Rotation
+
+            quats = list(Rotation.from_matrix(np.stack([t.tool_rotation for t in self.targets])).as_quat())
         return {
             "schema": SCHEMA,
             "robot": robot,
@@ -146,6 +156,6 @@ class FrameResult:
             "frame_id": self.frame_id,
             "T_base_frame": T,
             "image": {"width": int(self.width), "height": int(self.height)},
-            "targets": [t.to_dict(i) for i, t in enumerate(self.targets)],
+            "targets": [t.to_dict(i, q) for i, (t, q) in enumerate(zip(self.targets, quats, strict=True))],
             "timings_ms": {k: round(float(v), 4) for k, v in self.timings_ms.items()},
         }
