@@ -75,6 +75,8 @@ def patch_points(
     x0, y0, x1, y1 = max(x0 - grow, 0), max(y0 - grow, 0), min(x1 + grow, W), min(y1 + grow, H)
     z = depth_m[y0:y1, x0:x1]
     near, far = depth_range_m
+    cz = float(centre[2])  # a point within the radius is within it in depth too (a margin
+    near, far = max(near, cz - radius_m - 1e-4), min(far, cz + radius_m + 1e-4)  # for float32 z)
     with np.errstate(invalid="ignore"):
         ok = (z >= near) & (z <= far)
     if exclude is not None:
