@@ -6,6 +6,7 @@ pixels or points), so isolating 20 targets on 848x480 stays within a few ms.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from scipy.ndimage import minimum_filter
@@ -60,15 +61,21 @@ def depth_support(depth_m: np.ndarray, tol_m: float, tol_rel: float) -> np.ndarr
     ``max(tol_m, tol_rel * z)`` of its own (NaN neighbours never count)."""
     z = np.asarray(depth_m, dtype=np.float32)
     H, W = z.shape
-    pad = np.pad(z, 1, constant_values=np.nan)
-    tol = np.maximum(np.float32(tol_m), np.float32(tol_rel) * z)
-    count = np.zeros((H, W), dtype=np.int8)
-    with np.errstate(invalid="ignore"):
-        for dy in (0, 1, 2):
-            for dx in (0, 1, 2):
-                if dy == 1 and dx == 1:
-                    continue
-                count += np.abs(pad[dy : dy + H, dx : dx + W] - z) <= tol
+    # OpenCV's element-wise kernels (twice numpy's speed here); no NaN goes into them, so
+    # no platform's SIMD path has to agree on NaN comparisons: a missing neighbour is far
+    # above every depth, a missing pixel far below, and neither is within tolerance
+    pad = cv2.copyMakeBorder(z, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=1e9)
+    cv2.patchNaNs(pad, 1e9)
+    centre = z.copy()
+    cv2.patchNaNs(centre, -1e9)
+    tol = np.maximum(np.float32(tol_m), np.float32(tol_rel) * centre)
+    count = np.zeros((H, W), dtype=np.uint8)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dy == 1 and dx == 1:
+                continue
+            near = cv2.compare(cv2.absdiff(pad[dy : dy + H, dx : dx + W], centre), tol, cv2.CMP_LE)
+            count = cv2.add(count, cv2.bitwise_and(near, 1))
     return count
 
 
