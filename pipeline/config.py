@@ -241,6 +241,12 @@ class PipelineConfig(_Strict):
     #: part) is shorter than this is published with ``quality.stem_seen: false`` -- its
     #: foot was hidden and its C is likely the bottom of the bud or leaf; 0: never
     min_stem_length_m: float = Field(0.010, ge=0)
+    #: harvestd: a target whose C lies nearer than this to the bud's apex B (straight)
+    #: is published with ``quality.stem_seen: false`` too -- a stem seen and a whole bud
+    #: do not fit in less (the simulator's buds are 15-25 mm, the stem seen at least
+    #: ``min_stem_length_m``): the mask stopped short of the stem and C is on the bud.
+    #: Set it from the crop (smaller shoots: lower); 0: never
+    min_c_to_b_m: float = Field(0.022, ge=0)
 
     @model_validator(mode="after")
     def _check_range(self) -> PipelineConfig:

@@ -182,7 +182,12 @@ class Pipeline:
                         n_views=n_views,
                         residual_mm=pose.residual_m * 1e3,
                         stem_length_mm=None if stem_m is None else stem_m * 1e3,
-                        stem_seen=None if stem_m is None else bool(stem_seen(stem_m, cfg.min_stem_length_m)),
+                        stem_seen=None
+                        if stem_m is None
+                        else bool(
+                            stem_seen(stem_m, cfg.min_stem_length_m, info.get("c_to_b_m"), cfg.min_c_to_b_m)
+                        ),
+                        c_to_b_mm=None if "c_to_b_m" not in info else 1e3 * info["c_to_b_m"],
                         stem_continued_mm=None if stem_m is None else 1e3 * info.get("stem_continued_m", 0.0),
                         mask_agreement=agreement,
                         extras={"stem_point": pose.stem_point, **info},

@@ -61,6 +61,9 @@ class Target:
     #: tea ``harvestd`` only: how far C was continued down the bud's axis past the stem
     #: seen (``bud_stem_m``: a stem seen over less than that is partly hidden); 0: not
     stem_continued_mm: float | None = None
+    #: tea ``harvestd`` only: the straight distance from C to the bud's apex B (a short
+    #: one is part of ``stem_seen``'s verdict, ``pipeline.min_c_to_b_m``)
+    c_to_b_mm: float | None = None
     #: multi-view with the mask vote: the share of the fused points the views' masks
     #: agreed were the shoot's (``pipeline.fuse.mask_vote``); None otherwise
     mask_agreement: float | None = None
@@ -99,6 +102,7 @@ class Target:
                     if self.stem_continued_mm is None
                     else {"stem_continued_mm": float(max(self.stem_continued_mm, 0.0))}
                 ),
+                **({} if self.c_to_b_mm is None else {"c_to_b_mm": float(max(self.c_to_b_mm, 0.0))}),
                 **({} if self.mask_agreement is None else {"mask_agreement": float(self.mask_agreement)}),
             },
         }

@@ -1396,15 +1396,24 @@ def fit_harvestd(
         return PoseLine("harvestd", line.point, line.direction, line.stem_point, None, line.residual_m, info)
     direction = _unit(v)
     keypoints = np.stack([apex1, apex2, stem])
+    info["c_to_b_m"] = float(np.linalg.norm(apex2 - stem))  # C to the bud's apex, straight
     return PoseLine(
         "harvestd", d_point, direction, stem, keypoints, line_residual_rms(pts, d_point, direction), info
     )
 
 
-def stem_seen(stem_length_m, min_stem_length_m: float):
+def stem_seen(stem_length_m, min_stem_length_m: float, c_to_b_m=None, min_c_to_b_m: float = 0.0):
     """The pipeline's verdict on a harvestd pose (``quality.stem_seen``): enough stem
-    seen (``info["stem_length_m"]``, a float or an array) for C to be the stem's foot."""
-    return stem_length_m >= min_stem_length_m
+    seen (``info["stem_length_m"]``, a float or an array) for C to be the stem's foot,
+    and, with ``c_to_b_m`` (``info["c_to_b_m"]``, same shape), C far enough from the
+    bud's apex B for a stem and a whole bud to lie between them: where a mask stops
+    short of the stem, what passes for 10-20 mm of stem is the bud's own lower part,
+    and C sits a bud's length or less below B. NaN (no keypoints) passes that test."""
+    seen = stem_length_m >= min_stem_length_m
+    if c_to_b_m is None or min_c_to_b_m <= 0:
+        return seen
+    with np.errstate(invalid="ignore"):
+        return seen & ~(np.asarray(c_to_b_m, dtype=np.float64) < min_c_to_b_m)
 
 
 # --------------------------------------------------------------------------- registry

@@ -336,7 +336,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     seen = np.array([s.stem_seen for s, _ in clouds], dtype=bool)
     out = {}
     for method in METHODS:
-        ang, dist, ms, stem = [], [], [], []
+        ang, dist, ms, stem, c_to_b = [], [], [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
             extra = {"canopy": s.surroundings, **harvestd} if method == "harvestd" else {}
@@ -345,6 +345,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             ang.append(float(angle_error_deg(line.direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, line.direction, s.D, s.direction)))
             stem.append(line.info.get("stem_length_m", np.nan))
+            c_to_b.append(line.info.get("c_to_b_m", np.nan))
         out[method] = {
             "angle_deg": np.array(ang),
             "distance_mm": np.array(dist),
@@ -355,6 +356,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             ),
             # the method's own verdict (harvestd): the pipeline's quality.stem_seen
             "stem_length_m": np.array(stem, dtype=np.float64),
+            "c_to_b_m": np.array(c_to_b, dtype=np.float64),
         }
     return out, len(clouds)
 
@@ -364,7 +366,11 @@ def _stats(e: ErrorSummary) -> dict[str, Any]:
 
 
 def _method_report(
-    r: dict[str, np.ndarray], recall: float, min_stem_m: float, min_agreement: float
+    r: dict[str, np.ndarray],
+    recall: float,
+    min_stem_m: float,
+    min_agreement: float,
+    min_c_to_b_m: float = 0.0,
 ) -> dict[str, Any]:
     """One method's entry of the JSON; with no shoot posed (a segmenter that found
     nothing) the statistics are None and ``n`` is 0, so the report still comes out.
@@ -378,10 +384,11 @@ def _method_report(
     t = r["time_ms"]
     flagged = {}
     if n and np.isfinite(r["stem_length_m"]).all():
-        trusted = stem_seen(r["stem_length_m"], min_stem_m)
+        trusted = stem_seen(r["stem_length_m"], min_stem_m, r.get("c_to_b_m"), min_c_to_b_m)
         flagged = {
             "flagged": {
                 "min_stem_length_mm": 1e3 * min_stem_m,
+                "min_c_to_b_mm": 1e3 * min_c_to_b_m,
                 "stem_seen": _subset(r, trusted),
                 "stem_unseen": _subset(r, ~trusted),
                 "min_mask_agreement": min_agreement,
@@ -453,7 +460,9 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     results, n_posed = measure(fused, pcfg)
     methods = {}
     for name, r in results.items():
-        methods[name] = _method_report(r, n_posed / max(n_shoots, 1), pcfg.min_stem_length_m, min_agreement)
+        methods[name] = _method_report(
+            r, n_posed / max(n_shoots, 1), pcfg.min_stem_length_m, min_agreement, pcfg.min_c_to_b_m
+        )
     return {
         "benchmark": {
             **asdict(b),
@@ -528,13 +537,17 @@ def format_tables(report: dict[str, Any]) -> str:
         f = methods[n].get("flagged")
         if not f:
             continue
+        stem_mm, c_to_b_mm = f["min_stem_length_mm"], f.get("min_c_to_b_mm", 0.0)
+        rule = {
+            "stem_seen": f"stem >= {stem_mm:g} mm and C to B >= {c_to_b_mm:g} mm",
+            "stem_unseen": f"stem < {stem_mm:g} mm or C to B < {c_to_b_mm:g} mm",
+        }
         for verdict in ("stem_seen", "stem_unseen"):
             x = f[verdict]
             a = x["angle_deg"]
             stats = f"mean {a['mean']:.2f}, max {a['max']:.1f} deg" if a else "-"
             lines.append(
-                f"{n} says {verdict.replace('_', ' ')} (stem {'>=' if verdict == 'stem_seen' else '<'} "
-                f"{f['min_stem_length_mm']:g} mm): {x['n']} shoots, {stats}, "
+                f"{n} says {verdict.replace('_', ' ')} ({rule[verdict]}): {x['n']} shoots, {stats}, "
                 f"{x['n_angle_over_7.5_deg']} over 7.5 deg"
             )
         x = f["arm_takes"]

@@ -156,12 +156,15 @@ def test_pipeline_gives_a_valid_message_with_a_target_per_shoot():
     assert msg["seq"] == 3 and len(msg["targets"]) == 2
     assert set(msg["timings_ms"]) >= {"segment", "isolate", "clean", "estimate", "total"}
     # harvestd says how long a stem it saw, and whether that is enough to trust C
+    cfg = PipelineConfig()
     for q in (t["quality"] for t in msg["targets"]):
-        assert q["stem_seen"] == (q["stem_length_mm"] >= 1e3 * PipelineConfig().min_stem_length_m)
+        long_enough = q["stem_length_mm"] >= 1e3 * cfg.min_stem_length_m
+        assert q["stem_seen"] == (long_enough and q["c_to_b_mm"] >= 1e3 * cfg.min_c_to_b_m)
     pca = Pipeline(PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="pca")).process(frame)
     quality = [t["quality"] for t in pca.to_message("robot1", "d405", 30)["targets"]]
     assert len(quality) == 2
-    assert not any(k in q for q in quality for k in ("stem_seen", "stem_length_mm", "stem_continued_mm"))
+    harvestd_only = ("stem_seen", "stem_length_mm", "stem_continued_mm", "c_to_b_mm")
+    assert not any(k in q for q in quality for k in harvestd_only)
 
 
 def test_down_in_camera_follows_the_camera_pose():

@@ -352,6 +352,31 @@ def test_the_stem_length_tells_a_seen_foot_from_a_hidden_one():
         assert hidden < 0.8 * threshold < seen, (k, hidden)
 
 
+def test_c_is_trusted_only_with_room_for_a_stem_and_a_bud_below_the_buds_apex():
+    """quality.stem_seen also asks that C lie ``min_c_to_b_m`` (22 mm) or more from the
+    bud's apex: where a mask stops short of the stem, 10-20 mm of the bud's own lower
+    part passes for the stem seen, and C is then less than a bud's length below B."""
+    cfg = PipelineConfig()
+    for seed in range(3):
+        rng = np.random.default_rng(40 + seed)
+        pts, _, _, B, C = shoot(rng, tilt_deg=15.0, splay_deg=45.0, stem_m=0.028, bud_m=0.020, leaf_m=0.03)
+        info = estimate("harvestd", pts, UP).info
+        assert abs(info["c_to_b_m"] - np.linalg.norm(B - C)) < 0.004  # apices are means inside the tip
+        assert stem_seen(info["stem_length_m"], cfg.min_stem_length_m, info["c_to_b_m"], cfg.min_c_to_b_m)
+        # 15 mm of "stem" under 6 mm of "bud": long enough a stem, too short a span
+        pts, _, _, B, C = shoot(rng, tilt_deg=15.0, splay_deg=45.0, stem_m=0.015, bud_m=0.006, leaf_m=0.03)
+        info = estimate("harvestd", pts, UP).info
+        assert info["stem_length_m"] >= cfg.min_stem_length_m
+        assert info["c_to_b_m"] < cfg.min_c_to_b_m
+        assert not stem_seen(info["stem_length_m"], cfg.min_stem_length_m, info["c_to_b_m"], cfg.min_c_to_b_m)
+        assert stem_seen(info["stem_length_m"], cfg.min_stem_length_m, info["c_to_b_m"], 0.0)  # 0: off
+    # arrays, as harvestd eval tea splits its shoots; no keypoints (NaN) passes the span test
+    got = stem_seen(
+        np.array([0.012, 0.012, 0.005, 0.012]), 0.010, np.array([0.030, 0.015, 0.030, np.nan]), 0.022
+    )
+    assert got.tolist() == [True, False, False, True]
+
+
 def test_with_parts_a_leaf_hanging_below_the_stems_foot_is_not_taken_for_c():
     pts, parts, A, B, C = shoot(np.random.default_rng(12), tilt_deg=0.0, splay_deg=140.0)
     assert A[2] < C[2] - 0.003  # the leaf apex is the lowest point of this shoot

@@ -27,6 +27,7 @@ pipeline:
   max_targets: 20
   estimator: harvestd
   min_stem_length_m: 0.010  # shorter stem (C up to where bud and leaf part): quality.stem_seen false
+  min_c_to_b_m: 0.022  # C nearer the bud's apex than this: quality.stem_seen false (set from the crop)
   fuse: {views: 1}
 
 service:
