@@ -55,13 +55,82 @@ def _fast_items(base):
     return items
 
 
+#: a leaf schema's keywords :func:`_plainly_valid` knows; a schema with any other is no leaf
+_LEAF_KEYS = frozenset(
+    ("type", "minimum", "maximum", "minLength", "enum", "const", "minItems", "maxItems", "items")
+    + ("description", "title")
+)
+_PLAIN_TYPES = {
+    "string": (str,),
+    "integer": (int,),
+    "number": (int, float),
+    "boolean": (bool,),
+    "array": (list,),
+    "object": (dict,),
+}
+
+
+def _plainly_valid(value: Any, s: Any) -> bool:
+    """True only when ``value`` certainly satisfies the leaf schema ``s`` (one built of
+    :data:`_LEAF_KEYS`, a single ``type``, string ``enum`` / ``const`` values, ``items``
+    only as ``{"type": "number"}``). False means "ask jsonschema", never "invalid":
+    the test is stricter than the schema (``bool`` is no number, ``1.0`` no integer
+    here), so it can only send a valid value the long way, not pass an invalid one."""
+    if not isinstance(s, dict) or not s.keys() <= _LEAF_KEYS:
+        return False
+    kind = s.get("type")
+    if kind is not None and (not isinstance(kind, str) or type(value) not in _PLAIN_TYPES.get(kind, ())):
+        return False
+    if "minimum" in s or "maximum" in s:
+        if type(value) not in (int, float):
+            return False
+        if ("minimum" in s and not value >= s["minimum"]) or ("maximum" in s and not value <= s["maximum"]):
+            return False
+    if "minLength" in s and not (type(value) is str and len(value) >= s["minLength"]):
+        return False
+    if "enum" in s and not (type(value) is str and value in s["enum"]):
+        return False
+    if "const" in s and not (type(value) is str and value == s["const"]):
+        return False
+    if s.keys() & {"minItems", "maxItems", "items"}:
+        if type(value) is not list:
+            return False
+        if len(value) < s.get("minItems", 0) or len(value) > s.get("maxItems", len(value)):
+            return False
+        if "items" in s and not (s["items"] == NUMBER and all(type(v) in (float, int) for v in value)):
+            return False
+    return True
+
+
+def _fast_properties(base):
+    """jsonschema's ``properties`` keyword without a validator for each property whose
+    value :func:`_plainly_valid` passes against a leaf schema (most of a targets
+    message's fields); the rest, and so every error, go to the keyword itself."""
+
+    def properties(validator, properties, instance, schema):
+        if type(instance) is dict:
+            properties = {
+                k: sub
+                for k, sub in properties.items()
+                if k in instance and not _plainly_valid(instance[k], sub)
+            }
+            if not properties:
+                return
+        yield from base(validator, properties, instance, schema)
+
+    return properties
+
+
 @cache
 def _validator(name: str) -> jsonschema.protocols.Validator:
     s = schema(name)
     cls = jsonschema.validators.validator_for(s)
     cls.check_schema(s)
-    fast = jsonschema.validators.extend(cls, {"items": _fast_items(cls.VALIDATORS["items"])})
-    return fast(s)
+    keywords = {
+        "items": _fast_items(cls.VALIDATORS["items"]),
+        "properties": _fast_properties(cls.VALIDATORS["properties"]),
+    }
+    return jsonschema.validators.extend(cls, keywords)(s)
 
 
 def validate(msg: Any, expected: str | None = None) -> dict[str, Any]:

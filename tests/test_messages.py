@@ -1,5 +1,6 @@
-"""The bus messages' validation: the shortcut for arrays of numbers takes nothing that
-jsonschema itself would refuse, and the errors still name the field."""
+"""The bus messages' validation: the shortcuts for arrays of numbers and for plain
+fields take nothing that jsonschema itself would refuse, and the errors still name
+the field."""
 
 from __future__ import annotations
 
@@ -31,6 +32,20 @@ def _mutations():
         ("a point of four numbers", ("targets", 0, "action_point"), [0.0, 0.1, 0.2, 0.3]),
         ("a transform with a bool", ("T_base_frame", 5), False),
         ("a point that is a dict", ("targets", 0, "axis"), {"x": 1.0}),
+        ("a score above 1", ("targets", 1, "score"), 1.5),
+        ("a negative id", ("targets", 0, "id"), -1),
+        ("an empty class", ("targets", 0, "class"), ""),
+        ("an unknown action", ("targets", 1, "action"), "cut"),
+        ("a bool for a count", ("targets", 0, "quality", "n_points"), True),
+        ("a fraction for a count", ("targets", 0, "quality", "n_views"), 1.5),
+        ("a string for a flag", ("targets", 1, "quality", "stem_seen"), "yes"),
+        ("an agreement above 1", ("targets", 1, "quality", "mask_agreement"), 1.2),
+        ("a negative residual", ("targets", 0, "quality", "residual_mm"), -0.1),
+        ("an image 0 wide", ("image", "width"), 0),
+        ("an empty frame id", ("frame_id",), ""),
+        ("an unknown profile", ("profile",), "wheat"),
+        ("a negative timing", ("timings_ms", "segment"), -1.0),
+        ("a string for a sequence number", ("seq",), "3"),
     ]:
         msg = copy.deepcopy(base)
         node = msg
@@ -41,7 +56,7 @@ def _mutations():
 
 
 @pytest.mark.parametrize("name,msg,where", list(_mutations()), ids=[m[0] for m in _mutations()])
-def test_number_arrays_are_checked_as_jsonschema_checks_them(name, msg, where):
+def test_fields_are_checked_as_jsonschema_checks_them(name, msg, where):
     plain = _plain_errors(msg)
     if where is None:
         assert plain == []
@@ -53,8 +68,11 @@ def test_number_arrays_are_checked_as_jsonschema_checks_them(name, msg, where):
     assert str(e.value).startswith(where), (name, str(e.value))
 
 
-def test_integers_and_floats_both_pass_as_numbers():
+def test_what_jsonschema_takes_passes_the_long_way_round_too():
     msg = targets_message(targets=[target(0)])
     msg["targets"][0]["action_point"] = [0, 1, 0.25]  # JSON has one number type
+    msg["targets"][0]["score"] = 1  # an integer is a number
+    msg["targets"][0]["quality"]["n_points"] = 500.0  # draft 2020-12: 500.0 is an integer
+    msg["targets"][0]["quality"]["stem_seen"] = False
     assert _plain_errors(msg) == []
     assert validate(msg) is msg
