@@ -12,8 +12,11 @@ are timed on the shoots as they are), then turned into its ``harvestd.targets/1`
 message, validated, encoded and put on a Zenoh publisher with a subscriber on loopback
 (127.0.0.1) — the service's own path. Printed: each stage's median and 95th percentile
 per frame, per target where the budget is per target, and the budget; the resident
-memory before the pipeline, after the warm-up and at the end (peak). Progress goes to
-stderr. The run is bounded by ``--frames``; nothing leaves the machine.
+memory before the pipeline, after the warm-up and at the end (peak). "End to end" is
+from the frame in hand to the message on the bus: the capture itself (the camera's
+transfer, the service's mailbox) is not in it; ``harvestd demo``'s report gives the
+service's capture -> publish. Progress goes to stderr. The run is bounded by
+``--frames``; nothing leaves the machine.
 """
 
 from __future__ import annotations
@@ -215,7 +218,10 @@ def format_report(r: dict[str, Any]) -> str:
     for row in r["budget"]:
         mark = "ok  " if row["within"] else "OVER"
         what = f"{row['statistic']} {row['measured_ms']:7.2f} ms per {row['per']:<6s}"
-        note = " at 640 px; measured at the model's input size" if row["stage"] == "segment" else ""
+        note = {
+            "segment": " at 640 px; measured at the model's input size",
+            "end to end": " from capture; measured from the frame in hand",
+        }.get(row["stage"], "")
         out.append(f"  {mark} {row['stage']:<11s} {what} (budget {row['budget_ms']:g} ms{note})")
     m = r["memory_mb"]
     out.append(
