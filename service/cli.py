@@ -176,6 +176,13 @@ def _add_sim_parser(sub: Any) -> None:
         p.add_argument("--sensor", default=None, metavar="NAME", help="sensor model (default d405)")
         p.add_argument("--width", type=int, default=None, metavar="PX", help="image width (848)")
         p.add_argument("--height", type=int, default=None, metavar="PX", help="image height (480)")
+        p.add_argument(
+            "--scene",
+            default=None,
+            metavar="FILE",
+            help="the profile's scene parameters (sizes of the crop, ...; docs/simulator.md): a YAML "
+            "mapping, or a service config's camera.scene",
+        )
 
     p = simsub.add_parser(
         "export",
@@ -626,11 +633,15 @@ _SIM_OPTION = {
     "camera.sensor": "--sensor",
     "camera.width": "--width",
     "camera.height": "--height",
+    "camera.scene": "--scene",
 }
 
 
 def _sim_config_error(e: ConfigError) -> ConfigError:
     """A SimCamera ``ConfigError`` renamed to the command-line option that set it."""
+    _, dot, rest = e.field.partition(".scene.")
+    if dot:  # camera.scene.<key>: a parameter of --scene FILE
+        return ConfigError(f"--scene.{rest}", e.problem)
     return ConfigError(_SIM_OPTION.get(e.field, e.field), e.problem)
 
 
@@ -644,6 +655,10 @@ def _sim_camera_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         kwargs["width"], kwargs["height"] = args.width, args.height
     if args.seed < 0:
         raise ConfigError("--seed", f"must be an integer >= 0, got {args.seed}")
+    if args.scene is not None:
+        from sim_drivers.scene import load_scene_file
+
+        kwargs["scene"] = load_scene_file(args.scene)
     return kwargs
 
 

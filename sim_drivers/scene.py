@@ -259,6 +259,33 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and np.isfinite(v)
 
 
+def load_scene_file(path: str, option: str = "--scene") -> dict[str, Any]:
+    """A scene-parameter mapping from a YAML file (a command line's ``--scene FILE``): the
+    file is the mapping itself, or a service config whose ``camera.scene`` holds it (a
+    file with a top-level ``camera`` key; no scene parameter has that name). Keys and
+    values are checked where the camera is built (``params_from_dict``); here only that
+    the file reads and is a mapping -- else ``ConfigError(option, ...)`` naming the file."""
+    import yaml
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = yaml.safe_load(f)
+    except OSError as e:
+        raise ConfigError(option, f"cannot read {path}: {e.strerror}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(option, f"{path} is not YAML: {' '.join(str(e).split())}") from None
+    if isinstance(data, dict) and "camera" in data:
+        camera = data["camera"] or {}
+        if not isinstance(camera, dict):
+            raise ConfigError(option, f"{path}: camera must be a mapping, got {camera!r}")
+        data = camera.get("scene")
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(option, f"{path}: expected a mapping of scene parameters, got {data!r}")
+    return data
+
+
 def params_from_dict(cls: type, d: dict[str, Any] | None, prefix: str, what: str):
     """A profile's frozen parameter dataclass from a config mapping.
 

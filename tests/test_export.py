@@ -324,3 +324,63 @@ def test_sim_export_argument_errors_are_one_line_and_exit_2(tmp_path, capsys, ar
     assert rc == 2
     assert len(err.splitlines()) == 1 and err.startswith(fragment), err
     assert not out.exists()
+
+
+def test_sim_export_renders_the_crop_of_scene_and_records_it(tmp_path, capsys):
+    from service.cli import main
+
+    crop = tmp_path / "crop.yaml"
+    crop.write_text("stem_length_mm: [50, 60]\nbud_length_mm: [26, 30]\n")
+    small = ["--width", "424", "--height", "240", "--formats", "coco", "--quiet"]
+    for name, extra in (("default", []), ("crop", ["--scene", str(crop)])):
+        assert (
+            main(
+                [
+                    "sim",
+                    "export",
+                    "--profile",
+                    "tea",
+                    "--n",
+                    "1",
+                    "--out",
+                    str(tmp_path / name),
+                    *small,
+                    *extra,
+                ]
+            )
+            == 0
+        )
+    capsys.readouterr()
+    record = json.loads((tmp_path / "crop" / "export.json").read_text())
+    assert record["camera_kwargs"]["scene"] == {"stem_length_mm": [50, 60], "bud_length_mm": [26, 30]}
+    assert "scene" not in json.loads((tmp_path / "default" / "export.json").read_text())["camera_kwargs"]
+    images = [next((tmp_path / n / "images" / "train").iterdir()).read_bytes() for n in ("default", "crop")]
+    assert images[0] != images[1]  # the same seed and pose, another crop
+
+    bad = {
+        "typo.yaml": ("stem_lenght_mm: [50, 60]\n", "--scene.stem_lenght_mm: unknown tea scene parameter"),
+        "reversed.yaml": ("bud_length_mm: [30, 26]\n", "--scene.bud_length_mm: expected 0 < lo <= hi"),
+        "list.yaml": ("[50, 60]\n", "--scene: "),
+    }
+    for name, (text, fragment) in bad.items():
+        (tmp_path / name).write_text(text)
+        out = tmp_path / f"ds-{name}"
+        rc = main(
+            [
+                "sim",
+                "export",
+                "--profile",
+                "tea",
+                "--n",
+                "1",
+                "--out",
+                str(out),
+                *small,
+                "--scene",
+                str(tmp_path / name),
+            ]
+        )
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.splitlines()) == 1, (name, err)
+        assert err.startswith("harvestd: config error: " + fragment), (name, err)
+        assert not out.exists()
