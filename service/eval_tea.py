@@ -32,6 +32,11 @@ from the shoots in every view: ``stem-missing`` (no depth on any stem),
 ``partial`` (about half of each bud and each leaf gone, cut by a random line),
 ``far`` (shoots 0.6x the size, camera 0.40 m above the row).
 
+``--scene FILE`` renders another crop: tea scene parameters (stem, bud and leaf sizes,
+the stems' lean, ...; :class:`~sim_drivers.tea.TeaSceneParams`) over the profile's, to
+see what harvestd's priors, set from that crop or left at the defaults, make of it
+(docs/tea-pose.md, "Set harvestd for your crop").
+
 Scene seeds :data:`EVAL_SEED` up are used by nothing else (harvestd's parameters
 were chosen on seeds 0-17; the tests use 31-32 and the method benchmark 100-111).
 """
@@ -43,7 +48,7 @@ import json
 import sys
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -101,6 +106,9 @@ class Benchmark:
     #: a service config whose ``pipeline`` section (and ``arm_client.min_mask_agreement``)
     #: the run uses; None: the embedded default. Views and ICP come from the benchmark
     config: str | None = None
+    #: the simulated crop: tea scene parameters (``TeaSceneParams``, docs/simulator.md)
+    #: over the profile's (and over ``far``'s sizes); empty: the profile's own
+    scene: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -159,6 +167,8 @@ def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
             "leaf_length_mm": [15.0, 27.0],
             "leaf_width_mm": [7.0, 13.0],
         }
+    if b.scene:
+        cfg["scene"] = {**cfg.get("scene", {}), **b.scene}
     return cfg
 
 
@@ -433,6 +443,9 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         raise ValueError(f"--frame: expected world or camera, got {b.frame!r}")
     if b.icp_scope not in ("view", "patch"):
         raise ValueError(f"--icp-scope: expected view or patch, got {b.icp_scope!r}")
+    from sim_drivers.tea import TeaSceneParams
+
+    TeaSceneParams.from_dict(camera_config(b, b.seed).get("scene"), "--scene")
     cfg = load_config(b.config)
     pcfg, min_agreement = cfg.pipeline, cfg.arm_client.min_mask_agreement
     segmenter, seg_name = None, "ground truth"
@@ -482,6 +495,10 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     }
 
 
+def _crop_value(v: Any) -> str:
+    return "-".join(f"{x:g}" for x in v) if isinstance(v, (list, tuple)) else f"{v:g}"
+
+
 def format_tables(report: dict[str, Any]) -> str:
     """The seed's Tables 5 and 6, one column per method (and the seed's own figures)."""
     b, methods, c = report["benchmark"], report["methods"], report["counts"]
@@ -497,6 +514,11 @@ def format_tables(report: dict[str, Any]) -> str:
         )
         + (f", ICP ({b.get('icp_scope', 'patch')})" if b["icp"] else "")
         + (", errors in the camera frame" if b.get("frame") == "camera" else "")
+        + (
+            ", crop " + ", ".join(f"{k} {_crop_value(v)}" for k, v in b["scene"].items())
+            if b.get("scene")
+            else ""
+        )
         + f"\n{c['shoots']} shoots, {c['tracked']} tracked, {c['posed']} posed "
         f"({c['mean_views_per_shoot']:.2f} views per shoot), {c['seconds']:.0f} s"
     )
@@ -614,14 +636,28 @@ def add_parser(evsub: Any) -> None:
         help="a service config: its pipeline section (and arm_client.min_mask_agreement) instead of "
         "the embedded default's; views and ICP still come from the options above",
     )
+    p.add_argument(
+        "--scene",
+        metavar="FILE",
+        help="the simulated crop: a YAML mapping of tea scene parameters (stem_length_mm, "
+        "bud_length_mm, leaf_splay_deg, ...; docs/simulator.md), or a service config's camera.scene; "
+        "over the profile's own (docs/tea-pose.md, 'Set harvestd for your crop')",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
 
 
 def cmd_eval_tea(args: argparse.Namespace) -> int:
     """Run ``harvestd eval tea``; 0, or 2 with a one-line error for a bad argument."""
     from drivers.errors import ConfigError
+    from sim_drivers.scene import load_scene_file
 
+    try:
+        scene = load_scene_file(args.scene) if args.scene else {}
+    except ConfigError as e:
+        print(f"harvestd eval tea: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
     b = Benchmark(
+        scene=scene,
         seed=args.seed,
         scenes=args.scenes,
         views=args.views,

@@ -194,3 +194,58 @@ def test_a_service_config_s_pipeline_is_what_the_benchmark_runs(tmp_path, capsys
     assert main(["eval", "tea", "--scenes", "1", "--config", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("harvestd eval tea:") and "depth_tol_m" in err and "\n" not in err
+
+
+def test_the_simulated_crop_of_scene_is_what_the_benchmark_renders(tmp_path, capsys):
+    from service.eval_tea import camera_config, scene_shoots
+    from sim_drivers.scene import load_scene_file as load_scene
+
+    long_stems = {"stem_length_mm": [50.0, 60.0], "bud_length_mm": [26.0, 30.0]}
+    assert "scene" not in camera_config(Benchmark(), 2000)  # the profile's own crop
+    assert camera_config(Benchmark(scene=long_stems), 2000)["scene"] == long_stems
+    far = camera_config(Benchmark(scenario="far", scene={"stem_length_mm": [30.0, 40.0]}), 2000)["scene"]
+    assert far["stem_length_mm"] == [30.0, 40.0] and far["bud_length_mm"] == [9.0, 15.0]  # the file wins
+
+    from pipeline.config import PipelineConfig
+
+    def span_mm(b):  # D (the centroid of A, B and C) to C (the stem's foot), per shoot
+        shoots, _ = scene_shoots(b, 31, PipelineConfig(), None)
+        return np.array([np.linalg.norm(s.D - s.C) * 1e3 for s in shoots])
+
+    default, grown = span_mm(Benchmark(views=1)), span_mm(Benchmark(views=1, scene=long_stems))
+    assert len(default) > 5 and len(grown) > 5
+    # C is 50-60 mm below the stem's top (15-40 mm in the profile's crop), B 26 mm or more above it
+    assert grown.min() > 45 and default.min() < 30
+    assert np.median(grown) > np.median(default) + 15
+
+    plain = tmp_path / "crop.yaml"
+    plain.write_text("stem_length_mm: [50, 60]\nbud_length_mm: [26, 30]\n")
+    service = tmp_path / "service.yaml"
+    service.write_text("camera: {name: d405, type: sim, scene: {stem_length_mm: [50, 60]}}\npipeline: {}\n")
+    assert load_scene(str(plain)) == {"stem_length_mm": [50, 60], "bud_length_mm": [26, 30]}
+    assert load_scene(str(service)) == {"stem_length_mm": [50, 60]}  # a service config's camera.scene
+    (tmp_path / "empty.yaml").write_text("")
+    assert load_scene(str(tmp_path / "empty.yaml")) == {}
+
+    bad = {
+        "typo.yaml": ("stem_lenght_mm: [50, 60]\n", "--scene.stem_lenght_mm: unknown tea scene parameter"),
+        "reversed.yaml": ("stem_length_mm: [60, 50]\n", "--scene.stem_length_mm: expected 0 < lo <= hi"),
+        "list.yaml": ("- 50\n- 60\n", "expected a mapping of scene parameters"),
+        "broken.yaml": ("stem_length_mm: [50, 60\n", "is not YAML"),
+        "camera.yaml": ("camera: [1, 2]\n", "camera must be a mapping"),
+    }
+    for name, (text, message) in bad.items():
+        (tmp_path / name).write_text(text)
+        assert main(["eval", "tea", "--scenes", "1", "--scene", str(tmp_path / name)]) == 2, name
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("harvestd eval tea:") and message in err and "\n" not in err, (name, err)
+    assert main(["eval", "tea", "--scenes", "1", "--scene", str(tmp_path / "missing.yaml")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_a_crop_s_report_names_its_crop(capsys):
+    b = Benchmark(seed=31, scenes=1, views=1, scene={"stem_length_mm": [30.0, 60.0]})
+    r = run(b)
+    assert r["benchmark"]["scene"] == {"stem_length_mm": [30.0, 60.0]}
+    assert "crop stem_length_mm 30-60" in format_tables(r).splitlines()[0]
+    assert r["methods"]["harvestd"]["n"] > 5
