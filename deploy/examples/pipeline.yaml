@@ -23,6 +23,8 @@ pipeline:
   estimator: harvestd      # tea pose line: pca | lsq | pso-wls (the seed) | harvestd
   pick_offset_m: 0.005     # picking point: this far up the stem from its lowest point
   min_stem_length_m: 0.010 # harvestd: less stem seen than this -> quality.stem_seen false
+  min_c_to_b_m: 0.022      # harvestd: C nearer the bud's apex than this -> stem_seen false too
+                           #   (docs/tea-pose.md, 'Set harvestd for your crop': set these from it)
   harvestd:                # the tea estimator's priors (docs/tea-pose.md, step 9)
     bud_stem_m: 0.018      #   a stem seen shorter than this is continued down the bud's axis
                            #   to this length: set it to the cultivar's stem (0: off)
