@@ -33,3 +33,27 @@ def test_the_camera_example_builds_its_camera():
 def test_every_zenoh_file_is_a_zenoh_config(path):
     cfg = zenoh.Config.from_file(str(path))
     assert cfg.get_json("scouting/multicast/enabled") == "false"
+
+
+CROPS = DEPLOY.parent / "benchmarks" / "crops"
+
+
+@pytest.mark.parametrize("path", sorted(CROPS.glob("*.yaml")), ids=lambda p: p.name)
+def test_every_benchmark_crop_is_a_tea_scene(path):
+    from sim_drivers.scene import load_scene_file
+    from sim_drivers.tea import TeaSceneParams
+
+    scene = load_scene_file(str(path))
+    params = TeaSceneParams.from_dict(scene, str(path))
+    assert scene and all(getattr(params, k) != getattr(TeaSceneParams(), k) for k in scene)
+
+
+def test_the_crop_example_simulates_the_long_stemmed_crop_and_builds_its_camera():
+    from sim_drivers.scene import load_scene_file
+
+    example = DEPLOY / "examples" / "tea-crop.yaml"
+    assert load_scene_file(str(example)) == load_scene_file(str(CROPS / "long-stems.yaml"))
+    cfg = config.parse(yaml.safe_load(example.read_text()), str(example))
+    assert cfg.pipeline.harvestd.bud_stem_m == 0.033 and cfg.pipeline.min_c_to_b_m == 0.027
+    cam = create("camera", cfg.camera.params(), name=cfg.camera.name)
+    assert cam.scene_params.stem_length_mm == (30.0, 60.0)
