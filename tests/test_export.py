@@ -329,27 +329,13 @@ def test_sim_export_argument_errors_are_one_line_and_exit_2(tmp_path, capsys, ar
 def test_sim_export_renders_the_crop_of_scene_and_records_it(tmp_path, capsys):
     from service.cli import main
 
+    def export(out, *extra):
+        small = ["--width", "424", "--height", "240", "--formats", "coco", "--quiet"]
+        return main(["sim", "export", "--profile", "tea", "--n", "1", "--out", str(out), *small, *extra])
+
     crop = tmp_path / "crop.yaml"
     crop.write_text("stem_length_mm: [50, 60]\nbud_length_mm: [26, 30]\n")
-    small = ["--width", "424", "--height", "240", "--formats", "coco", "--quiet"]
-    for name, extra in (("default", []), ("crop", ["--scene", str(crop)])):
-        assert (
-            main(
-                [
-                    "sim",
-                    "export",
-                    "--profile",
-                    "tea",
-                    "--n",
-                    "1",
-                    "--out",
-                    str(tmp_path / name),
-                    *small,
-                    *extra,
-                ]
-            )
-            == 0
-        )
+    assert export(tmp_path / "default") == 0 and export(tmp_path / "crop", "--scene", str(crop)) == 0
     capsys.readouterr()
     record = json.loads((tmp_path / "crop" / "export.json").read_text())
     assert record["camera_kwargs"]["scene"] == {"stem_length_mm": [50, 60], "bud_length_mm": [26, 30]}
@@ -365,21 +351,7 @@ def test_sim_export_renders_the_crop_of_scene_and_records_it(tmp_path, capsys):
     for name, (text, fragment) in bad.items():
         (tmp_path / name).write_text(text)
         out = tmp_path / f"ds-{name}"
-        rc = main(
-            [
-                "sim",
-                "export",
-                "--profile",
-                "tea",
-                "--n",
-                "1",
-                "--out",
-                str(out),
-                *small,
-                "--scene",
-                str(tmp_path / name),
-            ]
-        )
+        rc = export(out, "--scene", str(tmp_path / name))
         err = capsys.readouterr().err
         assert rc == 2 and len(err.splitlines()) == 1, (name, err)
         assert err.startswith("harvestd: config error: " + fragment), (name, err)
