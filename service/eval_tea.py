@@ -443,9 +443,10 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         raise ValueError(f"--frame: expected world or camera, got {b.frame!r}")
     if b.icp_scope not in ("view", "patch"):
         raise ValueError(f"--icp-scope: expected view or patch, got {b.icp_scope!r}")
-    from sim_drivers.tea import TeaSceneParams
+    if b.scene:  # checked here so that its errors name --scene (SimCamera's say camera.scene)
+        from sim_drivers.tea import TeaSceneParams
 
-    TeaSceneParams.from_dict(camera_config(b, b.seed).get("scene"), "--scene")
+        TeaSceneParams.from_dict(camera_config(b, b.seed)["scene"], "--scene")
     cfg = load_config(b.config)
     pcfg, min_agreement = cfg.pipeline, cfg.arm_client.min_mask_agreement
     segmenter, seg_name = None, "ground truth"
@@ -651,30 +652,25 @@ def cmd_eval_tea(args: argparse.Namespace) -> int:
     from drivers.errors import ConfigError
     from sim_drivers.scene import load_scene_file
 
-    try:
-        scene = load_scene_file(args.scene) if args.scene else {}
-    except ConfigError as e:
-        print(f"harvestd eval tea: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    b = Benchmark(
-        scene=scene,
-        seed=args.seed,
-        scenes=args.scenes,
-        views=args.views,
-        masks=args.masks,
-        sensor=args.sensor,
-        scenario=args.scenario,
-        pose_noise_mm=args.pose_noise_mm,
-        pose_noise_deg=args.pose_noise_deg,
-        icp=args.icp,
-        icp_scope=args.icp_scope,
-        frame=args.frame,
-        segmenter=args.segmenter,
-        tilt_deg=args.tilt_deg,
-        config=args.config,
-    )
     log = None if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
     try:
+        b = Benchmark(
+            scene=load_scene_file(args.scene) if args.scene else {},
+            seed=args.seed,
+            scenes=args.scenes,
+            views=args.views,
+            masks=args.masks,
+            sensor=args.sensor,
+            scenario=args.scenario,
+            pose_noise_mm=args.pose_noise_mm,
+            pose_noise_deg=args.pose_noise_deg,
+            icp=args.icp,
+            icp_scope=args.icp_scope,
+            frame=args.frame,
+            segmenter=args.segmenter,
+            tilt_deg=args.tilt_deg,
+            config=args.config,
+        )
         report = run(b, log)
     except (ValueError, ConfigError) as e:
         print(f"harvestd eval tea: {' '.join(str(e).split())}", file=sys.stderr)
