@@ -60,7 +60,9 @@ def test_report_has_the_documented_shape(report):
         for key in ("angle_deg", "distance_mm"):
             assert set(r[key]) >= set(STATS)
             lo, hi = r[key]["mean_ci95"]
-            assert 0 <= r[key]["median"] <= r[key]["max"] and lo <= r[key]["mean"] <= hi
+            per_shoot = report["_per_shoot"][m][key]  # the table's figures are the shoots' own
+            assert r[key]["median"] == pytest.approx(float(np.median(per_shoot)))
+            assert r[key]["max"] == pytest.approx(float(per_shoot.max())) and lo <= r[key]["mean"] <= hi
 
 
 def test_every_method_is_scored_on_the_same_shoots(report):
@@ -75,7 +77,9 @@ def test_every_method_is_scored_on_the_same_shoots(report):
 def test_values_are_sane(report):
     m = report["methods"]
     for name in METHODS:
-        assert 0 <= m[name]["angle_deg"]["mean"] <= 180 and 0 <= m[name]["distance_mm"]["mean"] < 20
+        angles = report["_per_shoot"][name]["angle_deg"]
+        assert m[name]["angle_deg"]["mean"] == pytest.approx(float(angles.mean()))
+        assert 0 <= m[name]["distance_mm"]["mean"] < 20
     # ours is the one that finds D->C on gt masks with two views; the line fits do not
     assert m["harvestd"]["angle_deg"]["median"] < 5.0
     assert m["harvestd"]["angle_deg"]["mean"] < m["pso-wls"]["angle_deg"]["mean"]
