@@ -18,8 +18,9 @@ import numpy as np
 from drivers.types import RGBDFrame
 from pipeline.clean import clean, voxel_down
 from pipeline.config import PipelineConfig
-from pipeline.fuse import FusionWindow, patch_points, to_camera
+from pipeline.fuse import FusionWindow, ViewPiece, patch_points, to_camera
 from pipeline.isolate import backproject_instance, flying_pixels
+from pipeline.metrics import angle_error_deg
 from pipeline.segment import make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
 from pipeline.tea import TeaPose, estimate, estimate_pca, stem_seen, to_tea_pose
@@ -54,6 +55,47 @@ def estimate_pose(
     return to_tea_pose(line, pick_offset_m), {"method": method, **line.info}
 
 
+#: world "down" (the frames' poses put z up)
+DOWN_WORLD = np.array([0.0, 0.0, -1.0])
+
+
+def view_spread_deg(pieces: list[ViewPiece], axis_world: np.ndarray, cfg: PipelineConfig) -> float | None:
+    """How far a fused shoot's pose is from what its views say alone: each view's piece
+    of the shoot (:class:`~pipeline.fuse.ViewPiece`, world frame) with at least
+    ``cfg.fuse.view_spread_min_points`` points is cleaned and posed on its own with the
+    configured estimator and its surroundings, as a single-view pipeline would pose it
+    (once: the axis is kept on the piece while the window holds it), and the median of
+    the angles (degrees) between those axes and the fused one ``axis_world`` is
+    returned; None with fewer than two views posed (or ``view_spread_min_points`` 0).
+
+    A fused pose that the views' own poses leave by tens of degrees is a gross error:
+    on the bundled model's masks (three views) the shoots with a median over 25 deg are
+    mostly poses more than 30 deg off (docs/tea-pose.md, "The views' own poses")."""
+    floor = cfg.fuse.view_spread_min_points
+    if floor <= 0:
+        return None
+    axis = np.asarray(axis_world, dtype=np.float64)
+    angles = []
+    for piece in pieces:
+        if len(piece.points) < floor:
+            continue
+        if not piece.own_posed:
+            piece.own_posed = True
+            own = clean(piece.points, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio)
+            if len(own) >= max(cfg.min_points, 10):
+                harvestd = cfg.harvestd.model_dump()
+                try:
+                    pose, _ = estimate_pose(
+                        cfg.estimator, own, DOWN_WORLD, cfg.pick_offset_m, piece.surroundings, harvestd
+                    )
+                    piece.own_axis = pose.axis
+                except ValueError:  # a piece the estimator cannot pose (too flat, too few apices)
+                    pass
+        if piece.own_axis is not None:
+            angles.append(float(angle_error_deg(piece.own_axis, axis)))
+    return float(np.median(angles)) if len(angles) >= 2 else None
+
+
 class Pipeline:
     """The configured perception pipeline for one profile (see the module docstring)."""
 
@@ -63,8 +105,10 @@ class Pipeline:
         self.window = FusionWindow(self.config.fuse.for_segmenter(self.config.segmenter.type))
 
     def _fused(self, frame: RGBDFrame, depth_m: np.ndarray, clouds: list) -> list:
-        """``(inst, fused raw cloud in the camera frame, n_views)`` of every instance,
-        its points from the window's views moved into this frame."""
+        """``(inst, fused raw cloud in the camera frame, n_views, surroundings (camera),
+        mask agreement, (the track's pieces, world; the rotation world <- this frame) or
+        None with one view)`` of every instance, its points from the window's views
+        moved into this frame."""
         cfg = self.config
         T = frame.T_world_camera
         patches = colors = None
@@ -104,7 +148,8 @@ class Pipeline:
             around = track.surroundings()
             around = None if around is None else to_camera(around, here)
             points, agreement = self.window.voted_points(tid)
-            out.append((inst, to_camera(points, here), track.n_views, around, agreement))
+            views = (track.pieces, here[:3, :3]) if len(track.pieces) > 1 else None
+            out.append((inst, to_camera(points, here), track.n_views, around, agreement, views))
         return out
 
     def _surroundings(
@@ -152,17 +197,18 @@ class Pipeline:
         else:
             with timer.stage("isolate"):  # the surroundings are isolated too
                 fused = [
-                    (inst, pts, 1, self._surroundings(depth_m, frame, inst, pts), None)
+                    (inst, pts, 1, self._surroundings(depth_m, frame, inst, pts), None, None)
                     for inst, pts in clouds
                 ]
         with timer.stage("clean"):
             fused = [
-                (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), n_views, around, agree)
-                for inst, pts, n_views, around, agree in fused
+                (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), *rest)
+                for inst, pts, *rest in fused
             ]
+        to_check = []  # (target, the views' pieces, fused axis in the world) for view_spread_deg
         with timer.stage("estimate"):
             harvestd = cfg.harvestd.model_dump()
-            for inst, pts, n_views, around, agreement in fused:
+            for inst, pts, n_views, around, agreement, views in fused:
                 if len(pts) < max(cfg.min_points, 10) or len(result.targets) >= cfg.max_targets:
                     continue
                 pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd)
@@ -193,5 +239,11 @@ class Pipeline:
                         extras={"stem_point": pose.stem_point, **info},
                     )
                 )
+                if views is not None:
+                    to_check.append((result.targets[-1], views[0], views[1] @ pose.axis))
+        if to_check:
+            with timer.stage("views"):  # each view's own pose of the fused shoots
+                for target, pieces, axis_world in to_check:
+                    target.view_spread_deg = view_spread_deg(pieces, axis_world, cfg)
         result.timings_ms = timer.total()
         return result

@@ -264,7 +264,10 @@ class ViewPiece:
     for the estimator), ``key``: whatever the caller wants back, and
     ``T_world_camera``: the pose its points were moved into the world with (the reported
     one, or as registration corrected it); ``vote_box`` / ``vote_mask``: the instance's
-    mask grown by ``mask_vote.dilate_px`` and its box, for :func:`mask_vote`."""
+    mask grown by ``mask_vote.dilate_px`` and its box, for :func:`mask_vote`;
+    ``own_axis``: the piece's own pose's axis (world), set the first time the pipeline
+    needs it (:func:`pipeline.core.view_spread_deg`; None: not posed yet, or, with
+    ``own_posed``, it could not be)."""
 
     view: int
     points: np.ndarray
@@ -275,6 +278,8 @@ class ViewPiece:
     T_world_camera: np.ndarray | None = None
     vote_box: tuple[int, int, int, int] | None = None
     vote_mask: np.ndarray | None = None
+    own_axis: np.ndarray | None = None
+    own_posed: bool = False
 
 
 @dataclass

@@ -67,6 +67,10 @@ class Target:
     #: multi-view with the mask vote: the share of the fused points the views' masks
     #: agreed were the shoot's (``pipeline.fuse.mask_vote``); None otherwise
     mask_agreement: float | None = None
+    #: multi-view: the median angle (degrees) between the fused pose's axis and each
+    #: view's own pose of the shoot (``pipeline.fuse.view_spread_min_points``); None with
+    #: fewer than two views to pose
+    view_spread_deg: float | None = None
     extras: dict = field(default_factory=dict)
 
     def to_dict(self, index: int, quaternion_xyzw: np.ndarray | None = None) -> dict:
@@ -104,6 +108,7 @@ class Target:
                 ),
                 **({} if self.c_to_b_mm is None else {"c_to_b_mm": float(max(self.c_to_b_mm, 0.0))}),
                 **({} if self.mask_agreement is None else {"mask_agreement": float(self.mask_agreement)}),
+                **({} if self.view_spread_deg is None else {"view_spread_deg": float(self.view_spread_deg)}),
             },
         }
 

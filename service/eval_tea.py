@@ -55,7 +55,8 @@ import numpy as np
 
 from pipeline.clean import clean, voxel_down
 from pipeline.config import FuseConfig, PipelineConfig
-from pipeline.fuse import FusionWindow, agreement, patch_points
+from pipeline.core import view_spread_deg
+from pipeline.fuse import FusionWindow, ViewPiece, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
@@ -129,6 +130,9 @@ class FusedShoot:
     mask_agreement: float | None = None
     #: (K, 3) world: the fused points the mask vote took out (None: no vote)
     voted_out: np.ndarray | None = None
+    #: the track's pieces (each view's points and surroundings, world), which the pipeline
+    #: poses one by one for ``quality.view_spread_deg``; None with one view
+    pieces: list[ViewPiece] | None = None
 
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
@@ -328,6 +332,7 @@ def scene_shoots(
                 k in stem_seen,
                 agreement(keep),
                 None if keep is None else raw[~keep],
+                track.pieces if len(track.pieces) > 1 else None,
             )
         )
     return out, len(shoots)
@@ -338,6 +343,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     same cleaned clouds; and how many shoots had a cloud to pose."""
     up = np.array([0.0, 0.0, 1.0])
     harvestd = pcfg.harvestd.model_dump()
+    own = pcfg.model_copy(update={"estimator": "harvestd"})
     clouds = []
     for s in fused:
         pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
@@ -346,12 +352,18 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     seen = np.array([s.stem_seen for s, _ in clouds], dtype=bool)
     out = {}
     for method in METHODS:
-        ang, dist, ms, stem, c_to_b = [], [], [], [], []
+        ang, dist, ms, stem, c_to_b, spread = [], [], [], [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
             extra = {"canopy": s.surroundings, **harvestd} if method == "harvestd" else {}
             line = estimate(method, pts, up, **extra)
             ms.append(1e3 * (time.perf_counter() - t0))
+            # the arm client's view check is harvestd's (the pipeline's estimator)
+            spread.append(
+                view_spread_deg(s.pieces, line.direction, own)
+                if method == "harvestd" and s.pieces is not None
+                else None
+            )
             ang.append(float(angle_error_deg(line.direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, line.direction, s.D, s.direction)))
             stem.append(line.info.get("stem_length_m", np.nan))
@@ -367,6 +379,8 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             # the method's own verdict (harvestd): the pipeline's quality.stem_seen
             "stem_length_m": np.array(stem, dtype=np.float64),
             "c_to_b_m": np.array(c_to_b, dtype=np.float64),
+            # quality.view_spread_deg (multi-view harvestd); NaN: none (one view, or < 2 posed)
+            "view_spread_deg": np.array([np.nan if x is None else x for x in spread], dtype=np.float64),
         }
     return out, len(clouds)
 
@@ -381,20 +395,27 @@ def _method_report(
     min_stem_m: float,
     min_agreement: float,
     min_c_to_b_m: float = 0.0,
+    max_view_spread_deg: float | None = None,
 ) -> dict[str, Any]:
     """One method's entry of the JSON; with no shoot posed (a segmenter that found
     nothing) the statistics are None and ``n`` is 0, so the report still comes out.
     A method that measures the stem (harvestd) also gets ``flagged``: its shoots split
     by its own verdict, as the pipeline publishes it (``quality.stem_seen``), and
     ``arm_takes``: the trusted shoots whose mask agreement (``quality.mask_agreement``,
-    multi-view) reaches ``min_agreement`` (the arm client's ``min_mask_agreement``) —
-    what the arm would act on."""
+    multi-view) reaches ``min_agreement`` (the arm client's ``min_mask_agreement``) and
+    whose view spread (``quality.view_spread_deg``, multi-view) is at most
+    ``max_view_spread_deg`` (the arm client's; None: no limit) — what the arm would act
+    on; ``views_disagree``: the trusted shoots of good agreement that the spread alone
+    refuses."""
     n = len(r["angle_deg"])
     empty = {"max": None, "mean": None, "median": None, "mad": None, "mean_ci95": None}
     t = r["time_ms"]
     flagged = {}
     if n and np.isfinite(r["stem_length_m"]).all():
         trusted = stem_seen(r["stem_length_m"], min_stem_m, r.get("c_to_b_m"), min_c_to_b_m)
+        agreed = trusted & ~(r["mask_agreement"] < min_agreement)
+        spread = r.get("view_spread_deg", np.full(n, np.nan))
+        spread_over = np.zeros(n, bool) if max_view_spread_deg is None else spread > max_view_spread_deg
         flagged = {
             "flagged": {
                 "min_stem_length_mm": 1e3 * min_stem_m,
@@ -402,8 +423,10 @@ def _method_report(
                 "stem_seen": _subset(r, trusted),
                 "stem_unseen": _subset(r, ~trusted),
                 "min_mask_agreement": min_agreement,
-                # NaN (no vote: one view) passes, as the arm client lets it
-                "arm_takes": _subset(r, trusted & ~(r["mask_agreement"] < min_agreement)),
+                "max_view_spread_deg": max_view_spread_deg,
+                # NaN (no vote, no views posed: one view) passes, as the arm client lets it
+                "arm_takes": _subset(r, agreed & ~spread_over),
+                "views_disagree": _subset(r, agreed & spread_over),
             }
         }
     return {
@@ -449,6 +472,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         TeaSceneParams.from_dict(camera_config(b, b.seed)["scene"], "--scene")
     cfg = load_config(b.config)
     pcfg, min_agreement = cfg.pipeline, cfg.arm_client.min_mask_agreement
+    max_spread = cfg.arm_client.max_view_spread_deg
     segmenter, seg_name = None, "ground truth"
     if b.masks == "model":
         from pipeline.config import ColorSegmenterConfig, YoloSegmenterConfig
@@ -475,7 +499,12 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     methods = {}
     for name, r in results.items():
         methods[name] = _method_report(
-            r, n_posed / max(n_shoots, 1), pcfg.min_stem_length_m, min_agreement, pcfg.min_c_to_b_m
+            r,
+            n_posed / max(n_shoots, 1),
+            pcfg.min_stem_length_m,
+            min_agreement,
+            pcfg.min_c_to_b_m,
+            max_spread,
         )
     return {
         "benchmark": {
@@ -573,13 +602,21 @@ def format_tables(report: dict[str, Any]) -> str:
                 f"{n} says {verdict.replace('_', ' ')} ({rule[verdict]}): {x['n']} shoots, {stats}, "
                 f"{x['n_angle_over_7.5_deg']} over 7.5 deg"
             )
-        x = f["arm_takes"]
+        x, out = f["arm_takes"], f.get("views_disagree")
         a = x["angle_deg"]
         stats = f"mean {a['mean']:.2f}, max {a['max']:.1f} deg" if a else "-"
+        spread = f.get("max_view_spread_deg")
+        limit = "" if spread is None else f", view spread <= {spread:g} deg"
         lines.append(
-            f"the arm takes (stem seen, mask agreement >= {f['min_mask_agreement']:g}): {x['n']} shoots, "
-            f"{stats}, {x['n_angle_over_7.5_deg']} over 7.5 deg"
+            f"the arm takes (stem seen, mask agreement >= {f['min_mask_agreement']:g}{limit}): "
+            f"{x['n']} shoots, {stats}, {x['n_angle_over_7.5_deg']} over 7.5 deg"
         )
+        if out and out["n"]:
+            a = out["angle_deg"]
+            lines.append(
+                f"  refused for the views' own poses (view spread > {spread:g} deg): {out['n']} shoots, "
+                f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {out['n_angle_over_7.5_deg']} over 7.5 deg"
+            )
     lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
     return "\n".join(lines)
 

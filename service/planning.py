@@ -34,6 +34,9 @@ LIMITS = "limits"
 STEM_UNSEEN = "stem_unseen"
 #: a target whose fused views disagreed on its mask (``quality.mask_agreement`` low)
 MASKS_DISAGREE = "masks_disagree"
+#: a fused target whose views' own poses leave its pose by more than the arm client allows
+#: (``quality.view_spread_deg``)
+VIEWS_DISAGREE = "views_disagree"
 #: a tea target whose C (and picking point) was continued past the stem seen by more
 #: than the arm client allows (``quality.stem_continued_mm``)
 STEM_CONTINUED = "stem_continued"
@@ -271,6 +274,7 @@ def plan_message(
     require_stem_seen: bool = False,
     min_mask_agreement: float = 0.0,
     max_stem_continued_mm: float | None = None,
+    max_view_spread_deg: float | None = None,
 ) -> tuple[Plan | None, dict[int, str]]:
     """Plan every target of ``msg`` and choose one.
 
@@ -280,7 +284,10 @@ def plan_message(
     ``min_mask_agreement`` is refused (``masks_disagree``); one without it is not.
     With ``max_stem_continued_mm``, a target whose ``quality.stem_continued_mm`` (how
     far its C was continued down the bud's axis past the stem seen) exceeds it is
-    refused (``stem_continued``); None: no limit.
+    refused (``stem_continued``); None: no limit. With ``max_view_spread_deg``, a target
+    whose ``quality.view_spread_deg`` (the median angle between its fused pose and each
+    view's own) exceeds it is refused (``views_disagree``); one without it, or None, is
+    not.
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.
     """
@@ -293,6 +300,10 @@ def plan_message(
         agreement = target.get("quality", {}).get("mask_agreement")
         if agreement is not None and agreement < min_mask_agreement:
             refused[int(target["id"])] = MASKS_DISAGREE
+            continue
+        spread = target.get("quality", {}).get("view_spread_deg")
+        if max_view_spread_deg is not None and spread is not None and spread > max_view_spread_deg:
+            refused[int(target["id"])] = VIEWS_DISAGREE
             continue
         continued = target.get("quality", {}).get("stem_continued_mm")
         if max_stem_continued_mm is not None and continued is not None and continued > max_stem_continued_mm:
@@ -325,6 +336,7 @@ def summarise_refusals(refused: dict[int, str]) -> str:
         STEM_UNSEEN,
         STEM_CONTINUED,
         MASKS_DISAGREE,
+        VIEWS_DISAGREE,
         INVALID_TARGET,
     )
     return next((r for r in priority if r in reasons), INVALID_TARGET)

@@ -268,6 +268,31 @@ def test_min_mask_agreement_zero_takes_the_doubtful_target(rig):
     assert wait_until(lambda: r.events_of("executed")), r.events
 
 
+def _spread(t: dict, deg: float) -> dict:
+    t["quality"].update(n_views=3, view_spread_deg=deg)
+    return t
+
+
+def test_a_target_whose_views_own_poses_leave_its_pose_is_refused(rig):
+    r = rig()  # max_view_spread_deg 25 by default
+    off = _spread(target(id=0, score=0.99), 40.0)
+    supported = _spread(target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5), 3.0)
+    _refused_beside_a_good_one(r, off, supported, "views_disagree")
+
+
+def test_max_view_spread_off_takes_the_target_its_views_disagree_with(rig):
+    r = rig({"max_view_spread_deg": None})
+    r.send(targets=[_spread(target(id=0), 90.0)])
+    assert wait_until(lambda: r.events_of("executed")), r.events
+    assert r.client.counters["views_disagree"] == 0
+
+
+def test_a_target_at_the_view_spread_limit_is_taken(rig):
+    r = rig({"max_view_spread_deg": 25.0})
+    r.send(targets=[_spread(target(id=0), 25.0)])
+    assert wait_until(lambda: r.events_of("executed")), r.events
+
+
 def test_arm_state_is_published_with_the_tcp_pose(rig):
     r = rig()
     state = validate(r.states[-1], "harvestd.arm_state/1")

@@ -996,3 +996,39 @@ def test_on_simulated_single_views_harvestd_beats_the_seeds_methods(sim_clouds):
         ]
     )
     assert mean["harvestd"] < 0.9 * cut.mean(), (mean, cut.mean())
+
+
+def test_view_spread_is_small_where_the_views_agree_and_the_angle_where_the_fused_pose_is_off():
+    from pipeline.core import view_spread_deg
+    from pipeline.fuse import ViewPiece
+
+    rng = np.random.default_rng(41)
+    # three views of one shoot: its dense cloud dealt out into three samplings
+    pts, _, A, B, C = shoot(rng, density=3.0)
+    deal = rng.integers(0, 3, len(pts))
+    pieces = [ViewPiece(k, pts[deal == k]) for k in range(3)]
+    _, truth = pose_line_truth(A, B, C)
+    cfg = PipelineConfig()
+    assert all(len(p.points) >= cfg.fuse.view_spread_min_points for p in pieces)
+    fused = estimate("harvestd", pts, UP).direction
+    assert angle_error_deg(fused, truth) < 5.0
+    assert view_spread_deg(pieces, fused, cfg) < 5.0
+    # each piece was posed once, and keeps its own axis for the next frame's check
+    assert all(p.own_posed and angle_error_deg(p.own_axis, truth) < 10.0 for p in pieces)
+    # a fused axis 40 deg off what every view says alone: the spread is about 40 deg
+    off = Rotation.from_rotvec(np.radians(40.0) * unit(np.cross(fused, UP))).apply(fused)
+    assert 32.0 < view_spread_deg(pieces, off, cfg) < 48.0
+    # one view to pose (the others too small), or the check off: no figure
+    small = [ViewPiece(0, pieces[0].points)] + [ViewPiece(k, pieces[k].points[:100]) for k in (1, 2)]
+    assert view_spread_deg(small, fused, cfg) is None
+    assert small[0].own_posed and not small[1].own_posed
+    off_cfg = cfg.model_copy(update={"fuse": cfg.fuse.model_copy(update={"view_spread_min_points": 0})})
+    assert view_spread_deg([ViewPiece(k, p.points) for k, p in enumerate(pieces)], fused, off_cfg) is None
+    # one view that says something else (a flat scatter: posed lying down) does not move
+    # the median of three; a view that cleaning leaves nothing of is left out
+    flat = ViewPiece(3, np.column_stack([rng.uniform(0, 0.03, (300, 2)), np.zeros(300)]))
+    assert view_spread_deg(pieces[:2] + [flat], fused, cfg) < 5.0
+    assert angle_error_deg(flat.own_axis, fused) > 45.0
+    blob = ViewPiece(4, np.tile(pts[:1], (300, 1)))
+    assert view_spread_deg([pieces[0], blob], fused, cfg) is None
+    assert blob.own_posed and blob.own_axis is None
