@@ -35,7 +35,7 @@ import numpy as np
 BUDGET = (
     ("segment", 55.0, "frame"),  # bundled nano model at 640 px (15 ms at 320)
     ("isolate", 5.0, "frame"),  # all targets
-    ("geometry", 2.0, "target"),  # fuse + clean + estimate, per target
+    ("geometry", 2.0, "target"),  # fuse + clean + estimate + views, per target
     ("publish", 1.0, "frame"),
     ("end to end", 120.0, "frame"),  # capture -> targets on the bus, 95th percentile
 )
@@ -135,8 +135,9 @@ def run(frames: int, seed: int, masks: str, views: int, warmup: int, log=None) -
                 continue
             ms = dict(result.timings_ms)
             n = len(result.targets)
-            geometry = sum(ms.get(k, 0.0) for k in ("fuse", "clean", "estimate"))
-            stages = {k: ms[k] for k in ("segment", "isolate", "fuse", "clean", "estimate") if k in ms}
+            geometry = sum(ms.get(k, 0.0) for k in ("fuse", "clean", "estimate", "views"))
+            names = ("segment", "isolate", "fuse", "clean", "estimate", "views")
+            stages = {k: ms[k] for k in names if k in ms}
             stages.update(
                 {
                     "geometry": geometry,

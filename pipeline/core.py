@@ -69,8 +69,9 @@ def view_spread_deg(pieces: list[ViewPiece], axis_world: np.ndarray, cfg: Pipeli
     returned; None with fewer than two views posed (or ``view_spread_min_points`` 0).
 
     A fused pose that the views' own poses leave by tens of degrees is a gross error:
-    on the bundled model's masks (three views) the shoots with a median over 25 deg are
-    mostly poses more than 30 deg off (docs/tea-pose.md, "The views' own poses")."""
+    of the 18 tuning shoots the arm took on the bundled model's masks (three views) with
+    a spread over 30 deg, 11 were posed more than 7.5 deg off and 9 more than 30 deg
+    (docs/tea-pose.md, "The views' own poses")."""
     floor = cfg.fuse.view_spread_min_points
     if floor <= 0:
         return None

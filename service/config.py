@@ -134,7 +134,7 @@ class ArmClientSection(_Strict):
     #: fused pose and each view's own pose of the shoot; multi-view only) is above this:
     #: a fused pose its views do not support is a gross error (docs/tea-pose.md, "The
     #: views' own poses"); None: off
-    max_view_spread_deg: float | None = Field(25.0, ge=0, le=180)
+    max_view_spread_deg: float | None = Field(30.0, ge=0, le=180)
     #: static pose of the camera in base (fixed mount); used when a message has none
     T_base_camera: list[float] | None = None
     #: hand-eye extrinsic (eye-in-hand): camera pose in the tool frame

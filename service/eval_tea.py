@@ -104,7 +104,8 @@ class Benchmark:
     #: image size; None: the sensor's mode nearest 848 px wide (the D405's 848x480)
     width: int | None = None
     height: int | None = None
-    #: a service config whose ``pipeline`` section (and ``arm_client.min_mask_agreement``)
+    #: a service config whose ``pipeline`` section (and ``arm_client.min_mask_agreement``,
+    #: ``max_view_spread_deg``)
     #: the run uses; None: the embedded default. Views and ICP come from the benchmark
     config: str | None = None
     #: the simulated crop: tea scene parameters (``TeaSceneParams``, docs/simulator.md)

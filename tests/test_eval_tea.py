@@ -112,8 +112,13 @@ def test_harvestd_s_own_verdict_on_the_stem_splits_its_shoots(report):
     agree = per["mask_agreement"]  # NaN: a shoot one view saw, nothing to vote with
     voted = np.isfinite(agree)
     assert voted.sum() > 10 and ((agree[voted] > 0.5) & (agree[voted] <= 1)).all()
-    takes = trusted & ~(agree < f["min_mask_agreement"])
-    assert f["arm_takes"]["n"] == takes.sum() and f["min_mask_agreement"] == 0.95
+    agreed = trusted & ~(agree < f["min_mask_agreement"])
+    # ... and the fused pose within 30 deg of its views' own (NaN: fewer than two posed)
+    spread = per["view_spread_deg"]
+    assert np.isfinite(spread).sum() > 10 and np.nanmedian(spread) < 10.0
+    over = spread > f["max_view_spread_deg"]
+    assert f["arm_takes"]["n"] == (agreed & ~over).sum() and f["views_disagree"]["n"] == (agreed & over).sum()
+    assert f["min_mask_agreement"] == 0.95 and f["max_view_spread_deg"] == 30.0
     assert "the arm takes" in format_tables(report)
 
 
@@ -187,11 +192,14 @@ def test_errors_in_the_camera_frame_leave_out_the_first_view_s_reported_pose():
 def test_a_service_config_s_pipeline_is_what_the_benchmark_runs(tmp_path, capsys):
     path = tmp_path / "no-vote.yaml"
     path.write_text(
-        "pipeline:\n  fuse: {views: 1, mask_vote: {enabled: false}}\narm_client: {min_mask_agreement: 0.5}\n"
+        "pipeline:\n  fuse: {views: 1, mask_vote: {enabled: false}, view_spread_min_points: 0}\n"
+        "arm_client: {min_mask_agreement: 0.5, max_view_spread_deg: null}\n"
     )
     r = run(Benchmark(seed=31, scenes=1, views=2, config=str(path)))
     assert np.isnan(r["_per_shoot"]["harvestd"]["mask_agreement"]).all()  # no vote: nothing measured
     assert r["methods"]["harvestd"]["flagged"]["min_mask_agreement"] == 0.5
+    assert np.isnan(r["_per_shoot"]["harvestd"]["view_spread_deg"]).all()  # the view check off
+    assert r["methods"]["harvestd"]["flagged"]["max_view_spread_deg"] is None
     assert r["counts"]["mean_views_per_shoot"] > 1.2  # the benchmark's views, not the config's
     bad = tmp_path / "bad.yaml"
     bad.write_text("pipeline: {fuse: {mask_vote: {depth_tol_m: -1}}}\n")

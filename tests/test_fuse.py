@@ -164,7 +164,7 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     fused = [t for t in last if t.n_views > 1]
     assert fused and all(0.5 < t.mask_agreement <= 1.0 for t in fused)
     assert all(t.to_dict(0)["quality"]["mask_agreement"] == t.mask_agreement for t in fused)
-    # each view's own pose of a fused shoot, against the fused one: most agree within 25 deg
+    # each view's own pose of a fused shoot, against the fused one: most agree closely
     spread = [t.view_spread_deg for t in fused if t.view_spread_deg is not None]
     assert len(spread) >= 0.5 * len(fused) and "views" in results[2].timings_ms
     assert np.median(spread) < 10.0 and all(0.0 <= x <= 180.0 for x in spread)

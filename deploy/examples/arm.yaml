@@ -20,7 +20,7 @@ arm_client:
                              #   hidden: the cut would land on the bud); picked from a later view
   min_mask_agreement: 0.95   # refuse targets whose fused views disagreed on more than 5 % of
                              #   their points (quality.mask_agreement; multi-view only); 0: off
-  max_view_spread_deg: 25     # refuse targets whose fused pose is this far (median, degrees) from
+  max_view_spread_deg: 30     # refuse targets whose fused pose is this far (median, degrees) from
                              #   each view's own pose of the shoot (quality.view_spread_deg;
                              #   multi-view only); null: off
   # max_stem_continued_mm: 3   # refuse tea targets whose picking point was continued down the
