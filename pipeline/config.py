@@ -218,6 +218,13 @@ class FuseConfig(_Strict):
     #: "The views' own poses"). Fewer points than this and a view's own pose is noise
     #: (small shoots far away: 40-250 per view). 0: off
     view_spread_min_points: int = Field(250, ge=0)
+    #: ... and where those views' own poses agree with each other within
+    #: ``view_consensus_agree_deg`` (every pair) but the fused pose lies more than
+    #: ``view_consensus_min_deg`` (median) from them, the target takes their mean axis
+    #: through the fused D (extras ``axis_from_views``): the fused cloud's C was wrong
+    #: (docs/tea-pose.md, "The views' own poses"). ``view_consensus_min_deg`` 0: off
+    view_consensus_min_deg: float = Field(7.0, ge=0, le=180)
+    view_consensus_agree_deg: float = Field(3.0, gt=0, le=180)
 
     def for_segmenter(self, segmenter_type: str | None) -> FuseConfig:
         """This config with the mask vote's ``auto`` decided for masks from

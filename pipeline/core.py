@@ -13,6 +13,8 @@ optical frame.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from drivers.types import RGBDFrame
@@ -23,7 +25,7 @@ from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import angle_error_deg
 from pipeline.segment import make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
-from pipeline.tea import TeaPose, estimate, estimate_pca, stem_seen, to_tea_pose
+from pipeline.tea import TeaPose, estimate, estimate_pca, stem_seen, to_tea_pose, with_axis
 from pipeline.timing import StageTimer
 
 
@@ -59,26 +61,16 @@ def estimate_pose(
 DOWN_WORLD = np.array([0.0, 0.0, -1.0])
 
 
-def view_spread_deg(pieces: list[ViewPiece], axis_world: np.ndarray, cfg: PipelineConfig) -> float | None:
-    """How far a fused shoot's pose is from what its views say alone: each view's piece
-    of the shoot (:class:`~pipeline.fuse.ViewPiece`, world frame) with at least
-    ``cfg.fuse.view_spread_min_points`` points is cleaned and posed on its own with the
-    configured estimator and its surroundings, as a single-view pipeline would pose it
-    (once: the axis is kept on the piece while the window holds it), and the median of
-    the angles (degrees) between those axes and the fused one ``axis_world`` is
-    returned; None with fewer than two views posed (or ``view_spread_min_points`` 0).
-
-    A fused pose that the views' own poses leave by tens of degrees is a gross error:
-    of the 18 tuning shoots the arm took on the bundled model's masks (three views) with
-    a spread over 30 deg, 11 were posed more than 7.5 deg off and 9 more than 30 deg
-    (docs/tea-pose.md, "The views' own poses")."""
+def _own_axes(pieces: list[ViewPiece], cfg: PipelineConfig) -> list[np.ndarray]:
+    """The own pose's axis (world) of each piece with at least
+    ``cfg.fuse.view_spread_min_points`` points: cleaned and posed on its own with the
+    configured estimator and its surroundings, as a single-view pipeline would pose it,
+    once (kept on the piece while the window holds it). Pieces that cleaning leaves too
+    small, or the estimator cannot pose, have none."""
     floor = cfg.fuse.view_spread_min_points
-    if floor <= 0:
-        return None
-    axis = np.asarray(axis_world, dtype=np.float64)
-    angles = []
+    axes = []
     for piece in pieces:
-        if len(piece.points) < floor:
+        if floor <= 0 or len(piece.points) < floor:
             continue
         if not piece.own_posed:
             piece.own_posed = True
@@ -93,8 +85,51 @@ def view_spread_deg(pieces: list[ViewPiece], axis_world: np.ndarray, cfg: Pipeli
                 except ValueError:  # a piece the estimator cannot pose (too flat, too few apices)
                     pass
         if piece.own_axis is not None:
-            angles.append(float(angle_error_deg(piece.own_axis, axis)))
-    return float(np.median(angles)) if len(angles) >= 2 else None
+            axes.append(piece.own_axis)
+    return axes
+
+
+def view_check(
+    pieces: list[ViewPiece], axis_world: np.ndarray, cfg: PipelineConfig
+) -> tuple[np.ndarray | None, float | None]:
+    """What a fused shoot's views say alone about its pose (world frame):
+    ``(axis, spread)``. Each view's piece with enough points is posed on its own
+    (:func:`_own_axes`). Where two or more were, and they agree with each other within
+    ``cfg.fuse.view_consensus_agree_deg`` while the fused ``axis_world`` lies more than
+    ``view_consensus_min_deg`` (median) from them, ``axis`` is their mean, for the
+    target to take; else None. ``spread`` is the median angle (degrees) between the
+    views' own axes and the axis the target keeps (``quality.view_spread_deg``); None
+    with fewer than two views posed.
+
+    A fused pose that its views' own poses leave by tens of degrees is a gross error:
+    of the 18 tuning shoots the arm took on the bundled model's masks (three views) with
+    a spread over 30 deg, 11 were posed more than 7.5 deg off and 9 more than 30 deg; and
+    where the views agree closely among themselves and not with the fused pose, they
+    are the better pose (docs/tea-pose.md, "The views' own poses")."""
+    own = _own_axes(pieces, cfg)
+    if len(own) < 2:
+        return None, None
+    axis = np.asarray(axis_world, dtype=np.float64)
+    spread = float(np.median(angle_error_deg(np.array(own), axis)))
+    f = cfg.fuse
+    if f.view_consensus_min_deg > 0 and spread > f.view_consensus_min_deg:
+        pairs = [float(angle_error_deg(a, b)) for a, b in itertools.combinations(own, 2)]
+        if max(pairs) <= f.view_consensus_agree_deg:
+            mean = np.sum(own, axis=0)
+            mean /= np.linalg.norm(mean)
+            return mean, float(np.median(angle_error_deg(np.array(own), mean)))
+    return None, spread
+
+
+def _turn(target: Target, pose: TeaPose) -> None:
+    """``target``'s geometry replaced by ``pose``'s (same frame)."""
+    target.action_point = pose.pick_point
+    target.approach = pose.approach
+    target.axis = pose.axis
+    target.axis_point = pose.axis_point
+    target.tool_rotation = tool_rotation(pose.approach, pose.axis)
+    target.residual_mm = pose.residual_m * 1e3
+    target.extras["stem_point"] = pose.stem_point
 
 
 class Pipeline:
@@ -206,7 +241,7 @@ class Pipeline:
                 (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), *rest)
                 for inst, pts, *rest in fused
             ]
-        to_check = []  # (target, the views' pieces, fused axis in the world) for view_spread_deg
+        to_check = []  # (target, its pose and cloud, the views' pieces, world <- frame) for view_check
         with timer.stage("estimate"):
             harvestd = cfg.harvestd.model_dump()
             for inst, pts, n_views, around, agreement, views in fused:
@@ -241,10 +276,13 @@ class Pipeline:
                     )
                 )
                 if views is not None:
-                    to_check.append((result.targets[-1], views[0], views[1] @ pose.axis))
+                    to_check.append((result.targets[-1], pose, pts, *views))
         if to_check:
             with timer.stage("views"):  # each view's own pose of the fused shoots
-                for target, pieces, axis_world in to_check:
-                    target.view_spread_deg = view_spread_deg(pieces, axis_world, cfg)
+                for target, pose, pts, pieces, R_wc in to_check:
+                    axis, target.view_spread_deg = view_check(pieces, R_wc @ pose.axis, cfg)
+                    target.extras["axis_from_views"] = axis is not None
+                    if axis is not None:  # the views agree, and not with the fused cloud
+                        _turn(target, with_axis(pose, R_wc.T @ axis, pts, cfg.pick_offset_m))
         result.timings_ms = timer.total()
         return result

@@ -266,7 +266,7 @@ class ViewPiece:
     one, or as registration corrected it); ``vote_box`` / ``vote_mask``: the instance's
     mask grown by ``mask_vote.dilate_px`` and its box, for :func:`mask_vote`;
     ``own_axis``: the piece's own pose's axis (world), set the first time the pipeline
-    needs it (:func:`pipeline.core.view_spread_deg`; None: not posed yet, or, with
+    needs it (:func:`pipeline.core.view_check`; None: not posed yet, or, with
     ``own_posed``, it could not be)."""
 
     view: int

@@ -67,9 +67,9 @@ class Target:
     #: multi-view with the mask vote: the share of the fused points the views' masks
     #: agreed were the shoot's (``pipeline.fuse.mask_vote``); None otherwise
     mask_agreement: float | None = None
-    #: multi-view: the median angle (degrees) between the fused pose's axis and each
-    #: view's own pose of the shoot (``pipeline.fuse.view_spread_min_points``); None with
-    #: fewer than two views to pose
+    #: multi-view: the median angle (degrees) between the target's axis and each view's
+    #: own pose of the shoot (``pipeline.core.view_check``); None with fewer than two
+    #: views to pose
     view_spread_deg: float | None = None
     extras: dict = field(default_factory=dict)
 

@@ -138,6 +138,18 @@ def to_tea_pose(line: PoseLine, pick_offset_m: float) -> TeaPose:
     )
 
 
+def with_axis(pose: TeaPose, axis: np.ndarray, points: np.ndarray, pick_offset_m: float) -> TeaPose:
+    """``pose`` turned onto another ``axis`` (D->C sense) through the same ``axis_point``
+    D: C moved onto the new line (its projection), the picking point ``pick_offset_m``
+    up the line from there, the approach across the new line, the residual that of
+    ``points`` (the cleaned cloud, same frame) to it."""
+    a = _unit(np.asarray(axis, dtype=np.float64))
+    c = pose.axis_point + float(np.dot(pose.stem_point - pose.axis_point, a)) * a
+    pick = c - pick_offset_m * a
+    residual = line_residual_rms(points, pose.axis_point, a)
+    return TeaPose(a, pose.axis_point, c, pick, _approach(pick, a), residual)
+
+
 # --------------------------------------------------------------------------- helpers
 
 

@@ -55,7 +55,7 @@ import numpy as np
 
 from pipeline.clean import clean, voxel_down
 from pipeline.config import FuseConfig, PipelineConfig
-from pipeline.core import view_spread_deg
+from pipeline.core import view_check
 from pipeline.fuse import FusionWindow, ViewPiece, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
@@ -353,20 +353,20 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     seen = np.array([s.stem_seen for s, _ in clouds], dtype=bool)
     out = {}
     for method in METHODS:
-        ang, dist, ms, stem, c_to_b, spread = [], [], [], [], [], []
+        ang, dist, ms, stem, c_to_b, spread, turned = [], [], [], [], [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
             extra = {"canopy": s.surroundings, **harvestd} if method == "harvestd" else {}
             line = estimate(method, pts, up, **extra)
             ms.append(1e3 * (time.perf_counter() - t0))
-            # the arm client's view check is harvestd's (the pipeline's estimator)
-            spread.append(
-                view_spread_deg(s.pieces, line.direction, own)
-                if method == "harvestd" and s.pieces is not None
-                else None
-            )
-            ang.append(float(angle_error_deg(line.direction, s.direction)))
-            dist.append(1e3 * float(line_distance(line.point, line.direction, s.D, s.direction)))
+            direction, views = line.direction, None
+            if method == "harvestd" and s.pieces is not None:  # the pipeline's view check
+                axis, views = view_check(s.pieces, line.direction, own)
+                direction = direction if axis is None else axis
+                turned.append(axis is not None)
+            spread.append(views)
+            ang.append(float(angle_error_deg(direction, s.direction)))
+            dist.append(1e3 * float(line_distance(line.point, direction, s.D, s.direction)))
             stem.append(line.info.get("stem_length_m", np.nan))
             c_to_b.append(line.info.get("c_to_b_m", np.nan))
         out[method] = {
@@ -382,6 +382,8 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             "c_to_b_m": np.array(c_to_b, dtype=np.float64),
             # quality.view_spread_deg (multi-view harvestd); NaN: none (one view, or < 2 posed)
             "view_spread_deg": np.array([np.nan if x is None else x for x in spread], dtype=np.float64),
+            # the views' own poses agreed, and not with the fused one: their axis was taken
+            "axis_from_views": np.array(turned, dtype=bool),
         }
     return out, len(clouds)
 

@@ -170,6 +170,10 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     assert np.median(spread) < 10.0 and all(0.0 <= x <= 180.0 for x in spread)
     assert all(t.to_dict(0)["quality"].get("view_spread_deg") == t.view_spread_deg for t in fused)
     assert all(t.view_spread_deg is None for t in results[0].targets)
+    # where the views' own poses agreed with each other and not with the fused one, the
+    # target took their axis: then it lies within their spread of them
+    assert all(isinstance(t.extras["axis_from_views"], bool) for t in fused)
+    assert all(t.view_spread_deg <= 3.0 for t in fused if t.extras["axis_from_views"])
     for t in last:  # targets stay in the frame's optical frame, in front of the camera
         assert 0.15 < t.action_point[2] < 0.5 and abs(np.linalg.norm(t.axis) - 1) < 1e-9
 

@@ -998,8 +998,8 @@ def test_on_simulated_single_views_harvestd_beats_the_seeds_methods(sim_clouds):
     assert mean["harvestd"] < 0.9 * cut.mean(), (mean, cut.mean())
 
 
-def test_view_spread_is_small_where_the_views_agree_and_the_angle_where_the_fused_pose_is_off():
-    from pipeline.core import view_spread_deg
+def test_the_view_check_measures_the_views_spread_and_takes_their_axis_where_they_agree():
+    from pipeline.core import view_check
     from pipeline.fuse import ViewPiece
 
     rng = np.random.default_rng(41)
@@ -1012,23 +1012,57 @@ def test_view_spread_is_small_where_the_views_agree_and_the_angle_where_the_fuse
     assert all(len(p.points) >= cfg.fuse.view_spread_min_points for p in pieces)
     fused = estimate("harvestd", pts, UP).direction
     assert angle_error_deg(fused, truth) < 5.0
-    assert view_spread_deg(pieces, fused, cfg) < 5.0
+    axis, spread = view_check(pieces, fused, cfg)
+    assert axis is None and spread < cfg.fuse.view_consensus_min_deg  # the views agree with it
     # each piece was posed once, and keeps its own axis for the next frame's check
     assert all(p.own_posed and angle_error_deg(p.own_axis, truth) < 10.0 for p in pieces)
-    # a fused axis 40 deg off what every view says alone: the spread is about 40 deg
+    own = np.array([p.own_axis for p in pieces])
+    # a fused axis 40 deg off what the views say alone: where they agree with each other
+    # (within view_consensus_agree_deg) their mean is taken, else the spread is about 40 deg
     off = Rotation.from_rotvec(np.radians(40.0) * unit(np.cross(fused, UP))).apply(fused)
-    assert 32.0 < view_spread_deg(pieces, off, cfg) < 48.0
-    # one view to pose (the others too small), or the check off: no figure
+    pair = max(angle_error_deg(own[i], own[j]) for i in range(3) for j in range(i + 1, 3))
+    tight = cfg.model_copy(
+        update={"fuse": cfg.fuse.model_copy(update={"view_consensus_agree_deg": pair + 0.1})}
+    )
+    axis, spread = view_check(pieces, off, tight)
+    assert axis is not None and angle_error_deg(axis, own.sum(axis=0)) < 1e-6 and spread <= pair
+    loose = cfg.model_copy(
+        update={"fuse": cfg.fuse.model_copy(update={"view_consensus_agree_deg": pair - 0.1})}
+    )
+    axis, spread = view_check(pieces, off, loose)
+    assert axis is None and 32.0 < spread < 48.0
+    off_cfg = cfg.model_copy(update={"fuse": cfg.fuse.model_copy(update={"view_consensus_min_deg": 0.0})})
+    assert view_check(pieces, off, off_cfg)[0] is None  # the consensus off: the spread alone
+    # one view to pose (the others too small), or the check off: nothing
     small = [ViewPiece(0, pieces[0].points)] + [ViewPiece(k, pieces[k].points[:100]) for k in (1, 2)]
-    assert view_spread_deg(small, fused, cfg) is None
+    assert view_check(small, fused, cfg) == (None, None)
     assert small[0].own_posed and not small[1].own_posed
-    off_cfg = cfg.model_copy(update={"fuse": cfg.fuse.model_copy(update={"view_spread_min_points": 0})})
-    assert view_spread_deg([ViewPiece(k, p.points) for k, p in enumerate(pieces)], fused, off_cfg) is None
+    none = cfg.model_copy(update={"fuse": cfg.fuse.model_copy(update={"view_spread_min_points": 0})})
+    assert view_check([ViewPiece(k, p.points) for k, p in enumerate(pieces)], fused, none) == (None, None)
     # one view that says something else (a flat scatter: posed lying down) does not move
-    # the median of three; a view that cleaning leaves nothing of is left out
+    # the median of three, nor is it a consensus; a view cleaning leaves nothing of is left out
     flat = ViewPiece(3, np.column_stack([rng.uniform(0, 0.03, (300, 2)), np.zeros(300)]))
-    assert view_spread_deg(pieces[:2] + [flat], fused, cfg) < 5.0
-    assert angle_error_deg(flat.own_axis, fused) > 45.0
+    axis, spread = view_check(pieces[:2] + [flat], fused, cfg)
+    assert axis is None and spread < 5.0 and angle_error_deg(flat.own_axis, fused) > 45.0
     blob = ViewPiece(4, np.tile(pts[:1], (300, 1)))
-    assert view_spread_deg([pieces[0], blob], fused, cfg) is None
+    assert view_check([pieces[0], blob], fused, cfg) == (None, None)
     assert blob.own_posed and blob.own_axis is None
+
+
+def test_a_pose_turned_onto_another_axis_keeps_d_and_moves_c_onto_the_new_line():
+    from pipeline.tea import with_axis
+
+    rng = np.random.default_rng(5)
+    pts, _, A, B, C = shoot(rng)
+    pose = to_tea_pose(estimate("harvestd", pts + [0.0, 0.0, 0.3], UP), 0.005)
+    turn = Rotation.from_rotvec(np.radians(12.0) * unit(np.cross(pose.axis, UP)))
+    new = with_axis(pose, 2.0 * turn.apply(pose.axis), pts + [0.0, 0.0, 0.3], 0.005)
+    assert (
+        angle_error_deg(new.axis, turn.apply(pose.axis)) < 1e-9 and abs(np.linalg.norm(new.axis) - 1) < 1e-12
+    )
+    np.testing.assert_allclose(new.axis_point, pose.axis_point)
+    # C on the new line through D, the picking point 5 mm up it, the approach across it
+    assert line_residual_rms(new.stem_point[None], new.axis_point, new.axis) < 1e-12
+    np.testing.assert_allclose(new.pick_point, new.stem_point - 0.005 * new.axis, atol=1e-12)
+    assert abs(new.approach @ new.axis) < 1e-9
+    assert new.residual_m == pytest.approx(line_residual_rms(pts + [0.0, 0.0, 0.3], new.axis_point, new.axis))
