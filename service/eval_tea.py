@@ -359,11 +359,11 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             extra = {"canopy": s.surroundings, **harvestd} if method == "harvestd" else {}
             line = estimate(method, pts, up, **extra)
             ms.append(1e3 * (time.perf_counter() - t0))
-            direction, views = line.direction, None
+            direction, views, axis = line.direction, None, None
             if method == "harvestd" and s.pieces is not None:  # the pipeline's view check
                 axis, views = view_check(s.pieces, line.direction, own)
                 direction = direction if axis is None else axis
-                turned.append(axis is not None)
+            turned.append(axis is not None)
             spread.append(views)
             ang.append(float(angle_error_deg(direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, direction, s.D, s.direction)))
@@ -432,6 +432,10 @@ def _method_report(
                 "views_disagree": _subset(r, agreed & spread_over),
             }
         }
+    if n and r["axis_from_views"].any():
+        # the shoots whose axis the views' consensus gave (multi-view): their errors are in
+        # the figures above, as the pipeline publishes them
+        flagged["axis_from_views"] = _subset(r, r["axis_from_views"])
     return {
         "n": n,
         "recall": recall,
@@ -619,6 +623,13 @@ def format_tables(report: dict[str, Any]) -> str:
             lines.append(
                 f"  refused for the views' own poses (view spread > {spread:g} deg): {out['n']} shoots, "
                 f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {out['n_angle_over_7.5_deg']} over 7.5 deg"
+            )
+        turned = methods[n].get("axis_from_views")
+        if turned and turned["n"]:
+            a = turned["angle_deg"]
+            lines.append(
+                f"{n} took the axis of its views' agreeing own poses on {turned['n']} shoots: "
+                f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {turned['n_angle_over_7.5_deg']} over 7.5 deg"
             )
     lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
     return "\n".join(lines)

@@ -119,6 +119,12 @@ def test_harvestd_s_own_verdict_on_the_stem_splits_its_shoots(report):
     over = spread > f["max_view_spread_deg"]
     assert f["arm_takes"]["n"] == (agreed & ~over).sum() and f["views_disagree"]["n"] == (agreed & over).sum()
     assert f["min_mask_agreement"] == 0.95 and f["max_view_spread_deg"] == 30.0
+    # the shoots whose axis came from their views' agreeing own poses are counted
+    turned = per["axis_from_views"]
+    h = report["methods"]["harvestd"]
+    assert turned.dtype == bool and len(turned) == h["n"]
+    assert h.get("axis_from_views", {"n": 0})["n"] == turned.sum()  # reported where there are any
+    assert not (turned & ~np.isfinite(spread)).any()  # only where two views or more were posed
     assert "the arm takes" in format_tables(report)
 
 
