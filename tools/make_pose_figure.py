@@ -4,6 +4,7 @@ like the tea seed's Figure 13, into ``docs/img/tea-pose-fused.png``.
     python tools/make_pose_figure.py [--seed 3] [--views 3] [--shoots 4,9,12,15] [--out PATH]
     python tools/make_pose_figure.py --vote [--seed 3] [--out docs/img/tea-mask-vote.png]
     python tools/make_pose_figure.py --continued [--shoots 1/11,14/3,7/18,7/17] [--out PATH]
+    python tools/make_pose_figure.py --views-own [--shoots 513/4,537/1,422/4,426/5] [--out PATH]
 
 Each panel is one shoot of a simulated scene as ``harvestd eval tea`` builds it
 (D405 views on an arc, ground-truth masks, flying-pixel rejection, fusion in the world
@@ -19,6 +20,12 @@ that this project's machines lack, so this is plain numpy + OpenCV drawing.
 bundled model's masks, the four shoots of the scene that lost the largest share of
 their fused points to it, the points it took out in red; grey the line harvestd fits
 without the vote, blue with it.
+
+``--views-own`` draws the views' own poses (``pipeline.core.view_check``) on shoots
+whose views agree with each other and not with the fused pose: orange each view's own
+axis through the fused D, grey the fused line, blue the line the target takes (the
+views' mean axis); ``--shoots`` takes ``seed/shoot`` pairs (the default: three it
+mends and one it does not, 426/5, where the views agree on the wrong line).
 
 ``--continued`` draws the stem continued down the bud's axis (``fit_harvestd``'s step
 6c, ``bud_stem_m``) on shoots of the tuning scenes whose stem no view saw: grey the
@@ -46,6 +53,7 @@ RED = (40, 40, 230)  # BGR
 BLUE = (230, 110, 30)
 GREY = (150, 150, 150)
 LIGHT_BLUE = (240, 200, 120)
+ORANGE = (0, 150, 255)
 
 
 def side_view(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -113,9 +121,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--out",
         help="default: docs/img/tea-pose-fused.png, tea-mask-vote.png with --vote, "
-        "tea-stem-continued.png with --continued",
+        "tea-stem-continued.png with --continued, tea-views-own.png with --views-own",
+    )
+    ap.add_argument(
+        "--views-own",
+        action="store_true",
+        help="the views' own poses turning a fused one (seed/shoot pairs)",
     )
     args = ap.parse_args(argv)
+    if args.views_own:
+        picks = [
+            tuple(int(x) for x in p.split("/")) for p in (args.shoots or "513/4,537/1,422/4,426/5").split(",")
+        ]
+        return views_figure(picks, args.views, args.out or "docs/img/tea-views-own.png")
     if args.vote:
         return vote_figure(args.seed, args.views, args.out or "docs/img/tea-mask-vote.png")
     if args.continued:
@@ -198,6 +216,29 @@ def continued_figure(picks: list[tuple[int, int]], views: int, path: str) -> Non
     pcfg = PipelineConfig()
     up = np.array([0.0, 0.0, 1.0])
     tiles = []
+    for i, seed, k, s in _picked_shoots(picks, views):
+        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+        cut = estimate("harvestd", pts, up, canopy=s.surroundings, bud_stem_m=0.0)
+        line = estimate("harvestd", pts, up, canopy=s.surroundings)
+        errs = [float(angle_error_deg(x.direction, s.direction)) for x in (cut, line)]
+        lines = [
+            (cut.stem_point, line.stem_point, LIGHT_BLUE),
+            (*segment(s.D, s.C), RED),
+            (*segment(cut.point, cut.stem_point), GREY),
+            (*segment(line.point, line.stem_point), BLUE),
+        ]
+        seen = 1e3 * line.info["stem_length_m"]
+        more = 1e3 * line.info.get("stem_continued_m", 0.0)
+        caption = f"{seed}/{k}: stem {seen:.0f} + {more:.0f} mm, {errs[0]:.1f} -> {errs[1]:.1f} deg"
+        tiles.append((i, panel(pts, lines, caption)))
+    write_grid([t for _, t in sorted(tiles, key=lambda t: t[0])], path)
+    print(f"wrote {path} ({len(tiles)} shoots: {', '.join(f'{a}/{b}' for a, b in picks)})")
+
+
+def _picked_shoots(picks: list[tuple[int, int]], views: int):
+    """``(index in picks, seed, shoot id, FusedShoot)`` of each ``(seed, shoot)`` pick
+    (ground-truth masks), each scene fused once."""
+    pcfg = PipelineConfig()
     for seed in sorted({sd for sd, _ in picks}):
         shoots, _ = scene_shoots(Benchmark(views=views), seed, pcfg, None)
         by_id = {s.shoot: s for s in shoots}
@@ -206,21 +247,35 @@ def continued_figure(picks: list[tuple[int, int]], views: int, path: str) -> Non
                 continue
             if k not in by_id:
                 raise SystemExit(f"make_pose_figure: no shoot {k} fused in scene {seed}")
-            s = by_id[k]
-            pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
-            cut = estimate("harvestd", pts, up, canopy=s.surroundings, bud_stem_m=0.0)
-            line = estimate("harvestd", pts, up, canopy=s.surroundings)
-            errs = [float(angle_error_deg(x.direction, s.direction)) for x in (cut, line)]
-            lines = [
-                (cut.stem_point, line.stem_point, LIGHT_BLUE),
-                (*segment(s.D, s.C), RED),
-                (*segment(cut.point, cut.stem_point), GREY),
-                (*segment(line.point, line.stem_point), BLUE),
-            ]
-            seen = 1e3 * line.info["stem_length_m"]
-            more = 1e3 * line.info.get("stem_continued_m", 0.0)
-            caption = f"{seed}/{k}: stem {seen:.0f} + {more:.0f} mm, {errs[0]:.1f} -> {errs[1]:.1f} deg"
-            tiles.append((picks.index((sd, k)), panel(pts, lines, caption)))
+            yield picks.index((sd, k)), seed, k, by_id[k]
+
+
+def views_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:
+    """The shoots ``(seed, shoot)`` (ground-truth masks): the true line red, each view's
+    own axis through the fused D orange, the fused line grey, the line the target takes
+    blue (the views' mean axis where they agree with each other and not with it)."""
+    from pipeline.core import view_check
+
+    pcfg = PipelineConfig()
+    up = np.array([0.0, 0.0, 1.0])
+    tiles = []
+    for i, seed, k, s in _picked_shoots(picks, views):
+        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+        line = estimate("harvestd", pts, up, canopy=s.surroundings)
+        axis, spread = view_check(s.pieces or [], line.direction, pcfg)
+        spread_txt = "" if spread is None else f", spread {spread:.1f}"
+        reach = float(np.linalg.norm(line.stem_point - line.point))
+        D = line.point
+        lines = [(*segment(s.D, s.C), RED)]
+        own = [p.own_axis for p in s.pieces or [] if p.own_axis is not None]
+        lines += [(*segment(D, D + reach * a), ORANGE) for a in own]
+        lines.append((*segment(D, line.stem_point), GREY))
+        taken = line.direction if axis is None else axis
+        lines.append((*segment(D, D + reach * taken), BLUE))
+        errs = [float(angle_error_deg(x, s.direction)) for x in (line.direction, taken)]
+        verdict = "taken" if axis is not None else "kept"
+        caption = f"{seed}/{k}: {errs[0]:.1f} -> {errs[1]:.1f} deg ({verdict}{spread_txt})"
+        tiles.append((i, panel(pts, lines, caption)))
     write_grid([t for _, t in sorted(tiles, key=lambda t: t[0])], path)
     print(f"wrote {path} ({len(tiles)} shoots: {', '.join(f'{a}/{b}' for a, b in picks)})")
 
