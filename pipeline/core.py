@@ -14,6 +14,7 @@ optical frame.
 from __future__ import annotations
 
 import itertools
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from drivers.types import RGBDFrame
 from pipeline.clean import clean, voxel_down
 from pipeline.config import PipelineConfig
 from pipeline.fuse import FusionWindow, ViewPiece, patch_points, to_camera
+from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import angle_error_deg
 from pipeline.segment import make_segmenter
@@ -121,15 +123,20 @@ def view_check(
     return None, spread
 
 
-def _turn(target: Target, pose: TeaPose) -> None:
-    """``target``'s geometry replaced by ``pose``'s (same frame)."""
-    target.action_point = pose.pick_point
-    target.approach = pose.approach
-    target.axis = pose.axis
-    target.axis_point = pose.axis_point
-    target.tool_rotation = tool_rotation(pose.approach, pose.axis)
-    target.residual_mm = pose.residual_m * 1e3
-    target.extras["stem_point"] = pose.stem_point
+@dataclass
+class _Posed:
+    """One instance posed in :meth:`Pipeline.process`, before its target is made:
+    ``views`` (the track's pieces and the rotation world <- frame) for a fused shoot,
+    ``checked`` (view spread, axis taken from the views) once :func:`view_check` ran."""
+
+    inst: Instance
+    pts: np.ndarray
+    n_views: int
+    agreement: float | None
+    views: tuple[list[ViewPiece], np.ndarray] | None
+    pose: TeaPose
+    info: dict
+    checked: tuple[float | None, bool] | None = None
 
 
 class Pipeline:
@@ -188,6 +195,37 @@ class Pipeline:
             out.append((inst, to_camera(points, here), track.n_views, around, agreement, views))
         return out
 
+    def _target(self, p: _Posed) -> Target:
+        """The published target of one posed instance, from its final pose."""
+        cfg, pose, info, inst = self.config, p.pose, p.info, p.inst
+        stem_m = info.get("stem_length_m")
+        extras = {"stem_point": pose.stem_point, **info}
+        if p.checked is not None:
+            extras["axis_from_views"] = p.checked[1]
+        return Target(
+            class_name=inst.class_name,
+            score=inst.score,
+            box_xyxy=tuple(float(v) for v in inst.box),
+            action="pick",
+            action_point=pose.pick_point,
+            approach=pose.approach,
+            axis=pose.axis,
+            axis_point=pose.axis_point,
+            tool_rotation=tool_rotation(pose.approach, pose.axis),
+            n_points=len(p.pts),
+            n_views=p.n_views,
+            residual_mm=pose.residual_m * 1e3,
+            stem_length_mm=None if stem_m is None else stem_m * 1e3,
+            stem_seen=None
+            if stem_m is None
+            else bool(stem_seen(stem_m, cfg.min_stem_length_m, info.get("c_to_b_m"), cfg.min_c_to_b_m)),
+            c_to_b_mm=None if "c_to_b_m" not in info else 1e3 * info["c_to_b_m"],
+            stem_continued_mm=None if stem_m is None else 1e3 * info.get("stem_continued_m", 0.0),
+            mask_agreement=p.agreement,
+            view_spread_deg=None if p.checked is None else p.checked[0],
+            extras=extras,
+        )
+
     def _surroundings(
         self, depth_m: np.ndarray, frame: RGBDFrame, inst, pts: np.ndarray
     ) -> np.ndarray | None:
@@ -241,48 +279,25 @@ class Pipeline:
                 (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), *rest)
                 for inst, pts, *rest in fused
             ]
-        to_check = []  # (target, its pose and cloud, the views' pieces, world <- frame) for view_check
+        posed: list[_Posed] = []
         with timer.stage("estimate"):
             harvestd = cfg.harvestd.model_dump()
             for inst, pts, n_views, around, agreement, views in fused:
-                if len(pts) < max(cfg.min_points, 10) or len(result.targets) >= cfg.max_targets:
+                if len(pts) < max(cfg.min_points, 10) or len(posed) >= cfg.max_targets:
                     continue
                 pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd)
-                stem_m = info.get("stem_length_m")
-                result.targets.append(
-                    Target(
-                        class_name=inst.class_name,
-                        score=inst.score,
-                        box_xyxy=tuple(float(v) for v in inst.box),
-                        action="pick",
-                        action_point=pose.pick_point,
-                        approach=pose.approach,
-                        axis=pose.axis,
-                        axis_point=pose.axis_point,
-                        tool_rotation=tool_rotation(pose.approach, pose.axis),
-                        n_points=len(pts),
-                        n_views=n_views,
-                        residual_mm=pose.residual_m * 1e3,
-                        stem_length_mm=None if stem_m is None else stem_m * 1e3,
-                        stem_seen=None
-                        if stem_m is None
-                        else bool(
-                            stem_seen(stem_m, cfg.min_stem_length_m, info.get("c_to_b_m"), cfg.min_c_to_b_m)
-                        ),
-                        c_to_b_mm=None if "c_to_b_m" not in info else 1e3 * info["c_to_b_m"],
-                        stem_continued_mm=None if stem_m is None else 1e3 * info.get("stem_continued_m", 0.0),
-                        mask_agreement=agreement,
-                        extras={"stem_point": pose.stem_point, **info},
-                    )
-                )
-                if views is not None:
-                    to_check.append((result.targets[-1], pose, pts, *views))
-        if to_check:
+                posed.append(_Posed(inst, pts, n_views, agreement, views, pose, info))
+        if any(p.views is not None for p in posed):
             with timer.stage("views"):  # each view's own pose of the fused shoots
-                for target, pose, pts, pieces, R_wc in to_check:
-                    axis, target.view_spread_deg = view_check(pieces, R_wc @ pose.axis, cfg)
-                    target.extras["axis_from_views"] = axis is not None
+                for p in posed:
+                    if p.views is None:
+                        continue
+                    pieces, R_wc = p.views
+                    axis, spread = view_check(pieces, R_wc @ p.pose.axis, cfg)
                     if axis is not None:  # the views agree, and not with the fused cloud
-                        _turn(target, with_axis(pose, R_wc.T @ axis, pts, cfg.pick_offset_m))
+                        p.pose = with_axis(p.pose, R_wc.T @ axis, p.pts, cfg.pick_offset_m)
+                    p.checked = (spread, axis is not None)
+        with timer.stage("estimate"):
+            result.targets = [self._target(p) for p in posed]
         result.timings_ms = timer.total()
         return result
