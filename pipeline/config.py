@@ -211,12 +211,12 @@ class FuseConfig(_Strict):
     min_overlap: float = Field(0.2, ge=0, le=1)
     icp: IcpConfig = IcpConfig()
     mask_vote: MaskVoteConfig = MaskVoteConfig()
-    #: each view of a fused shoot with at least this many points (after the mask vote)
-    #: is also posed on its own, and the median angle between those poses and the fused
-    #: one is published as ``quality.view_spread_deg`` (two such views at least); a
-    #: fused pose far from what each view says alone is a gross error (docs/tea-pose.md,
-    #: "The views' own poses"). Fewer points than this and a view's own pose is noise
-    #: (small shoots far away: 40-250 per view). 0: off
+    #: each view of a fused shoot with at least this many points (as the view saw it,
+    #: before the mask vote) is also posed on its own, and the median angle between those
+    #: poses and the target's is published as ``quality.view_spread_deg`` (two such views
+    #: at least); a fused pose far from what each view says alone is a gross error
+    #: (docs/tea-pose.md, "The views' own poses"). Fewer points than this and a view's own
+    #: pose is noise (small shoots far away: 40-250 per view). 0: off
     view_spread_min_points: int = Field(250, ge=0)
     #: ... and where those views' own poses agree with each other within
     #: ``view_consensus_agree_deg`` (every pair) but the fused pose lies more than

@@ -285,8 +285,8 @@ def plan_message(
     With ``max_stem_continued_mm``, a target whose ``quality.stem_continued_mm`` (how
     far its C was continued down the bud's axis past the stem seen) exceeds it is
     refused (``stem_continued``); None: no limit. With ``max_view_spread_deg``, a target
-    whose ``quality.view_spread_deg`` (the median angle between its fused pose and each
-    view's own) exceeds it is refused (``views_disagree``); one without it, or None, is
+    whose ``quality.view_spread_deg`` (the median angle between its pose and each view's
+    own) exceeds it is refused (``views_disagree``); one without it, or None, is
     not.
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.

@@ -274,7 +274,7 @@ def _spread(t: dict, deg: float) -> dict:
 
 
 def test_a_target_whose_views_own_poses_leave_its_pose_is_refused(rig):
-    r = rig()  # max_view_spread_deg 25 by default
+    r = rig()  # max_view_spread_deg 30 by default
     off = _spread(target(id=0, score=0.99), 40.0)
     supported = _spread(target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5), 3.0)
     _refused_beside_a_good_one(r, off, supported, "views_disagree")
