@@ -267,3 +267,21 @@ def test_a_crop_s_report_names_its_crop(capsys):
     assert r["benchmark"]["scene"] == {"stem_length_mm": [30.0, 60.0]}
     assert "crop stem_length_mm 30-60" in format_tables(r).splitlines()[0]
     assert r["methods"]["harvestd"]["n"] > 5
+
+
+def test_the_shoots_the_views_consensus_turned_are_counted_and_scored_as_published(tmp_path):
+    path = tmp_path / "always-turn.yaml"  # any disagreement, any agreement: every fused shoot turns
+    path.write_text("pipeline:\n  fuse: {view_consensus_min_deg: 0.001, view_consensus_agree_deg: 180}\n")
+    r = run(Benchmark(seed=31, scenes=1, views=2, config=str(path)))
+    plain = run(Benchmark(seed=31, scenes=1, views=2))
+    per, h = r["_per_shoot"]["harvestd"], r["methods"]["harvestd"]
+    turned = per["axis_from_views"]
+    assert turned.sum() > 10 and h["axis_from_views"]["n"] == turned.sum()
+    assert np.isfinite(per["view_spread_deg"][turned]).all()  # two views or more posed
+    assert "took the axis of its views' agreeing own poses" in format_tables(r)
+    # the turned shoots are scored on the axis they took; the others as without the check
+    before = plain["_per_shoot"]["harvestd"]["angle_deg"]
+    assert (per["angle_deg"][turned] != before[turned]).all()
+    np.testing.assert_array_equal(per["angle_deg"][~turned], before[~turned])
+    assert not r["_per_shoot"]["lsq"]["axis_from_views"].any()  # the check is harvestd's
+    assert "axis_from_views" not in r["methods"]["lsq"]

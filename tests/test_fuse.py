@@ -11,6 +11,7 @@ from drivers.types import Intrinsics
 from pipeline.config import ColorSegmenterConfig, FuseConfig, IcpConfig, PipelineConfig
 from pipeline.core import Pipeline
 from pipeline.fuse import FusionWindow, refine_patch, to_camera, to_world
+from pipeline.metrics import angle_error_deg
 
 
 def pose(rotvec_deg=(0.0, 0.0, 0.0), t=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -167,13 +168,39 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     # each view's own pose of a fused shoot, against the fused one: most agree closely
     spread = [t.view_spread_deg for t in fused if t.view_spread_deg is not None]
     assert len(spread) >= 0.5 * len(fused) and "views" in results[2].timings_ms
-    assert np.median(spread) < 10.0 and all(0.0 <= x <= 180.0 for x in spread)
+    assert np.median(spread) < 10.0
     assert all(t.to_dict(0)["quality"].get("view_spread_deg") == t.view_spread_deg for t in fused)
     assert all(t.view_spread_deg is None for t in results[0].targets)
-    # where the views' own poses agreed with each other and not with the fused one, the
-    # target took their axis: then it lies within their spread of them
     assert all(isinstance(t.extras["axis_from_views"], bool) for t in fused)
-    assert all(t.view_spread_deg <= 3.0 for t in fused if t.extras["axis_from_views"])
+
+
+def test_a_fused_target_takes_its_views_axis_in_its_own_frame():
+    """With the consensus forced (any disagreement, any agreement), every fused shoot
+    with two views posed takes the mean of its views' own axes (world), turned back
+    into the frame's optical frame, with C and the picking point on the new line."""
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(seed=31, realtime=False, path={"type": "arc", "n_views": 3, "span_deg": 80.0})
+    fuse = FuseConfig(
+        views=3, mask_vote={"enabled": True}, view_consensus_min_deg=1e-3, view_consensus_agree_deg=180.0
+    )
+    cfg = PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="harvestd", fuse=fuse)
+    pipe = Pipeline(cfg)
+    last = [pipe.process(cam.frame_at(seq)) for seq in range(3)][-1].targets
+    turned = [t for t in last if t.extras.get("axis_from_views")]
+    assert len(turned) >= 3
+    means = []
+    for track in pipe.window.tracks.values():
+        own = [p.own_axis for p in track.pieces if p.own_axis is not None]
+        if len(own) >= 2:
+            means.append(np.sum(own, axis=0) / np.linalg.norm(np.sum(own, axis=0)))
+    R_wc = cam.frame_at(2).T_world_camera[:3, :3]  # exact poses: the view's own
+    for t in turned:
+        assert min(float(angle_error_deg(R_wc @ t.axis, m)) for m in means) < 1e-6
+        c = t.extras["stem_point"]
+        np.testing.assert_allclose(t.action_point, c - cfg.pick_offset_m * t.axis, atol=1e-12)
+        off = (c - t.axis_point) - ((c - t.axis_point) @ t.axis) * t.axis
+        assert np.linalg.norm(off) < 1e-12  # C on the new line through D
     for t in last:  # targets stay in the frame's optical frame, in front of the camera
         assert 0.15 < t.action_point[2] < 0.5 and abs(np.linalg.norm(t.axis) - 1) < 1e-9
 
