@@ -250,6 +250,44 @@ def mask_vote(
     return keep
 
 
+def seen_through(
+    points_world: np.ndarray,
+    views: list[tuple[np.ndarray, Intrinsics, np.ndarray]],
+    tol_m: float,
+    radius_px: int = 1,
+) -> np.ndarray:
+    """``(N,)`` int: for each world point, how many of ``views`` (``(depth_m (H, W),
+    intrinsics, T_world_camera)``) saw through it: the point projects into the image in
+    front of the camera, and the view's depth at that pixel and at every pixel within
+    ``radius_px`` (a square) that has depth is more than ``tol_m`` behind the point --
+    the ray went past it to something farther, so nothing opaque stands there. A nearer
+    surface (the point is hidden), a square with no depth at all, or a point outside the
+    image counts as not seen through: only free space the view observed counts.
+    ``radius_px`` keeps a stem one or two pixels wide, or a pose a pixel off, from
+    reading as free space."""
+    pts = np.atleast_2d(np.asarray(points_world, dtype=np.float64))
+    count = np.zeros(len(pts), dtype=np.int32)
+    r = int(radius_px)
+    for depth, K, T in views:
+        c = to_camera(pts, T)
+        z = c[:, 2]
+        H, W = depth.shape
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.rint(c[:, 0] * K.fx / z + K.cx)
+            v = np.rint(c[:, 1] * K.fy / z + K.cy)
+            ok = (z > 0) & (u >= r) & (u < W - r) & (v >= r) & (v < H - r)
+        if not ok.any():
+            continue
+        iu, iv = u[ok].astype(np.intp), v[ok].astype(np.intp)
+        nearest = np.full(len(iu), np.inf, dtype=np.float64)
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                d = depth[iv + dy, iu + dx].astype(np.float64)
+                nearest = np.fmin(nearest, np.where(d > 0, d, np.nan))  # NaN, 0: no depth
+        count[np.flatnonzero(ok)] += np.isfinite(nearest) & (nearest > z[ok] + tol_m)
+    return count
+
+
 def agreement(keep: np.ndarray | None) -> float | None:
     """The share of the points a mask vote kept (``keep`` from :meth:`FusionWindow.vote`),
     or None where nothing was voted on."""
@@ -324,8 +362,11 @@ class FusionWindow:
         self.icp_log: list[dict] = []
         #: view -> its registration cloud (``icp.scope == "view"``), the window's views only
         self._view_clouds: dict[int, o3d.geometry.PointCloud] = {}
-        #: view -> (depth image, intrinsics) for the mask vote, the window's views only
+        #: view -> (depth image, intrinsics) for the mask vote and :meth:`seen_through`,
+        #: the window's views only
         self._view_depth: dict[int, tuple[np.ndarray, Intrinsics]] = {}
+        #: view -> its pose as its points went into the world (registration's, if any)
+        self._view_pose: dict[int, np.ndarray] = {}
         #: the mask vote's running count: points it looked at and points it dropped
         self.vote_counts: dict[str, int] = {"points": 0, "dropped": 0}
 
@@ -333,6 +374,7 @@ class FusionWindow:
         self.tracks.clear()
         self._view_clouds.clear()
         self._view_depth.clear()
+        self._view_pose.clear()
         self._view = -1
 
     def _expire(self) -> None:
@@ -341,6 +383,8 @@ class FusionWindow:
             del self._view_clouds[v]
         for v in [v for v in self._view_depth if v < oldest]:
             del self._view_depth[v]
+        for v in [v for v in self._view_pose if v < oldest]:
+            del self._view_pose[v]
         for t in list(self.tracks.values()):
             t.pieces = [p for p in t.pieces if p.view >= oldest]
             if not t.pieces:
@@ -417,14 +461,16 @@ class FusionWindow:
         vote = self.config.mask_vote
         voting = vote.enabled and self.config.views > 1 and depth_m is not None
         voting = voting and intrinsics is not None and masks is not None
-        if voting:
-            if len(masks) != n:
-                raise ValueError(f"add_view: {len(masks)} masks for {n} clouds")
+        if voting and len(masks) != n:
+            raise ValueError(f"add_view: {len(masks)} masks for {n} clouds")
+        if depth_m is not None and intrinsics is not None:
             # a copy: a driver may hand the same buffer to the next frame
             self._view_depth[self._view] = (np.array(depth_m, dtype=np.float32), intrinsics)
         icp = self.config.icp
         if icp.enabled and icp.scope == "view" and self.config.views > 1:
             T_world_camera = self._register_view(patches_camera, patch_colors, T_world_camera)
+        if self._view in self._view_depth:
+            self._view_pose[self._view] = np.asarray(T_world_camera, dtype=np.float64)
         world = [to_world(c, T_world_camera) for c in clouds_camera]
         owners = self.associate(world) if self.config.views > 1 else [None] * n
         ids = []
@@ -531,3 +577,10 @@ class FusionWindow:
 
     def track(self, track_id: int) -> Track:
         return self.tracks[track_id]
+
+    def seen_through(self, points_world: np.ndarray, tol_m: float, radius_px: int = 1) -> np.ndarray:
+        """``(N,)`` int: how many of the window's views saw through each world point
+        (:func:`seen_through`; the views that came with their depth image and
+        intrinsics, each with the pose its points went into the world with)."""
+        views = [(d, K, self._view_pose[v]) for v, (d, K) in self._view_depth.items() if v in self._view_pose]
+        return seen_through(points_world, views, tol_m, radius_px)

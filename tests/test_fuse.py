@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from drivers.types import Intrinsics
 from pipeline.config import ColorSegmenterConfig, FuseConfig, IcpConfig, PipelineConfig
 from pipeline.core import Pipeline
-from pipeline.fuse import FusionWindow, refine_patch, to_camera, to_world
+from pipeline.fuse import FusionWindow, refine_patch, seen_through, to_camera, to_world
 from pipeline.metrics import angle_error_deg
 
 
@@ -426,3 +426,56 @@ def test_the_vote_decides_auto_by_the_segmenter():
     color = Pipeline(PipelineConfig(segmenter=ColorSegmenterConfig(), fuse=views)).window.config
     yolo = Pipeline(PipelineConfig(segmenter=YoloSegmenterConfig(), fuse=views)).window.config
     assert color.mask_vote.enabled is False and yolo.mask_vote.enabled is True
+
+
+# --- seen through: the free space the views' depth shows -------------------------------
+
+
+def test_seen_through_counts_the_views_whose_depth_lies_behind_a_point():
+    window, _ = vote_window({v: (lambda s: s) for v in range(3)})
+    tol = 0.003
+    pts = np.array(
+        [
+            [0.012, 0.0, 0.31],  # beside the shoot, between the cameras and the canopy
+            [0.0, 0.0, 0.31],  # under the shoot's plate: hidden in every view
+            [0.0, 0.0, SHOOT_Z],  # on the shoot: seen, not seen through
+            [0.012, 0.0, CANOPY_Z - 0.002],  # on the canopy within the tolerance
+            [0.012, 0.0, 0.33],  # behind the canopy
+            [0.5, 0.0, 0.31],  # outside every image
+        ]
+    )
+    np.testing.assert_array_equal(window.seen_through(pts, tol), [3, 0, 0, 0, 0, 0])
+    window.reset()
+    np.testing.assert_array_equal(window.seen_through(pts, tol), np.zeros(6))
+
+
+def test_seen_through_ignores_pixels_without_depth_and_keeps_a_thin_stem_by_its_neighbours():
+    T = pose()
+    depth, _ = render(T)
+    X = np.array([[0.012, 0.0, 0.31]])
+    u = int(round(K_VOTE.fx * X[0, 0] / X[0, 2] + K_VOTE.cx))
+    v = int(round(K_VOTE.fy * X[0, 1] / X[0, 2] + K_VOTE.cy))
+    assert seen_through(X, [(depth, K_VOTE, T)], 0.003)[0] == 1
+    holes = depth.copy()
+    holes[v - 1 : v + 2, u - 1 : u + 2] = np.nan  # no depth round it: nothing observed
+    assert seen_through(X, [(holes, K_VOTE, T)], 0.003)[0] == 0
+    one = depth.copy()
+    one[v, u] = np.nan  # one pixel without depth: its neighbours still saw past
+    assert seen_through(X, [(one, K_VOTE, T)], 0.003)[0] == 1
+    stem = depth.copy()
+    stem[:, u + 1] = X[0, 2]  # a stem one pixel beside, at the point's depth
+    assert seen_through(X, [(stem, K_VOTE, T)], 0.003, radius_px=1)[0] == 0
+    assert seen_through(X, [(stem, K_VOTE, T)], 0.003, radius_px=0)[0] == 1
+
+
+def test_the_window_tests_against_its_own_views_only():
+    window = FusionWindow(FuseConfig(views=2, max_centroid_m=0.05))
+    X = np.array([[0.012, 0.0, 0.31]])
+    for view, x in enumerate((0.0, 0.015, -0.015)):
+        T = pose((0, 0, 0), (x, 0.0, 0.0))
+        depth, shoot = render(T)
+        pts, _, _ = view_cloud(depth, shoot)
+        window.add_view([pts], T, depth_m=depth, intrinsics=K_VOTE)
+        assert window.seen_through(X, 0.003)[0] == min(view + 1, 2)  # the last two views
+    window.add_view([pts], T)  # a view without its depth image counts for nothing
+    assert window.seen_through(X, 0.003)[0] == 1
