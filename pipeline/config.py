@@ -199,6 +199,21 @@ class MaskVoteConfig(_Strict):
         return self.model_copy(update={"enabled": segmenter_type != "color"})
 
 
+class SeeThroughConfig(_Strict):
+    """harvestd: where a stem no view saw may go (``pipeline.fuse.seen_through``,
+    docs/tea-pose.md step 9). A stem continued down its bud's axis, or put under a
+    hanging leaf, is a prior; a view whose depth lies behind that line saw through it,
+    so the stem is not there, and the line turns (by the least, up to ``max_turn_deg``)
+    into the space the views did not see -- where the stem hid."""
+
+    #: a point is seen through when a view's depth at its pixel, and at every pixel with
+    #: depth within ``radius_px``, lies more than this behind it; 0: off (the prior as is)
+    tol_m: float = Field(0.003, ge=0)
+    radius_px: int = Field(1, ge=0, le=5)
+    #: the most the hidden stem turns from its prior, degrees
+    max_turn_deg: float = Field(40.0, ge=0, le=90)
+
+
 class FuseConfig(_Strict):
     """Multi-view fusion (``pipeline/fuse.py``): a window of the last ``views`` frames."""
 
@@ -248,6 +263,7 @@ class PipelineConfig(_Strict):
     #: tea pose method: ``pca`` (principal axis), or a pipeline.tea method (docs/tea-pose.md)
     estimator: Literal["pca", "lsq", "pso-wls", "harvestd"] = "harvestd"
     harvestd: HarvestdConfig = HarvestdConfig()
+    see_through: SeeThroughConfig = SeeThroughConfig()
     fuse: FuseConfig = FuseConfig()
     #: picking point: this far up the stem from its lowest point, metres
     pick_offset_m: float = Field(0.005, ge=0)

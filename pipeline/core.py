@@ -13,7 +13,9 @@ optical frame.
 
 from __future__ import annotations
 
+import functools
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +23,7 @@ import numpy as np
 from drivers.types import RGBDFrame
 from pipeline.clean import clean, voxel_down
 from pipeline.config import PipelineConfig
-from pipeline.fuse import FusionWindow, ViewPiece, patch_points, to_camera
+from pipeline.fuse import FusionWindow, ViewPiece, patch_points, seen_through, to_camera, to_world
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import angle_error_deg
@@ -47,28 +49,50 @@ def estimate_pose(
     pick_offset_m: float,
     surroundings_camera: np.ndarray | None = None,
     harvestd: dict | None = None,
+    seen_through: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[TeaPose, dict]:
     """A shoot's :class:`TeaPose` in the camera frame by ``method`` (``pca`` or a
     :data:`pipeline.tea.METHODS` name), and the method's details. ``harvestd`` also
-    reads ``surroundings_camera`` (the depth points round the shoot, not its own) and
-    its parameters ``harvestd`` (``HarvestdConfig.model_dump()``; None: its defaults)."""
+    reads ``surroundings_camera`` (the depth points round the shoot, not its own),
+    ``seen_through`` (camera-frame points -> how many views saw through each; None: no
+    such test) and its parameters ``harvestd`` (:func:`harvestd_params`; None: its
+    defaults)."""
     if method == "pca":
         return estimate_pca(points_camera, down_camera, pick_offset_m), {"method": "pca"}
-    extra = {"canopy": surroundings_camera, **(harvestd or {})} if method == "harvestd" else {}
+    extra = (
+        {"canopy": surroundings_camera, "seen_through": seen_through, **(harvestd or {})}
+        if method == "harvestd"
+        else {}
+    )
     line = estimate(method, points_camera, -np.asarray(down_camera), **extra)
     return to_tea_pose(line, pick_offset_m), {"method": method, **line.info}
+
+
+def harvestd_params(cfg: PipelineConfig) -> dict:
+    """The keyword parameters ``pipeline.tea.fit_harvestd`` takes from a pipeline config:
+    the crop's priors (``cfg.harvestd``) and how far a hidden stem may turn out of the
+    space the views saw through (``cfg.see_through.max_turn_deg``)."""
+    return {**cfg.harvestd.model_dump(), "hidden_turn_max_deg": cfg.see_through.max_turn_deg}
 
 
 #: world "down" (the frames' poses put z up)
 DOWN_WORLD = np.array([0.0, 0.0, -1.0])
 
 
-def _own_axes(pieces: list[ViewPiece], cfg: PipelineConfig) -> list[np.ndarray]:
+#: world points -> how many of the window's views saw through each point
+#: (:meth:`pipeline.fuse.FusionWindow.seen_through` with the config's tolerance)
+SeenThrough = Callable[[np.ndarray], np.ndarray]
+
+
+def _own_axes(
+    pieces: list[ViewPiece], cfg: PipelineConfig, seen: SeenThrough | None = None
+) -> list[np.ndarray]:
     """The own pose's axis (world) of each piece with at least
     ``cfg.fuse.view_spread_min_points`` points: cleaned and posed on its own with the
     configured estimator and its surroundings, as a single-view pipeline would pose it,
-    once (kept on the piece while the window holds it). Pieces that cleaning leaves too
-    small, or the estimator cannot pose, have none."""
+    and (``seen``) the free space of every view the window holds then, once (kept on
+    the piece while the window holds it). Pieces that cleaning leaves too small, or the
+    estimator cannot pose, have none."""
     floor = cfg.fuse.view_spread_min_points
     axes = []
     for piece in pieces:
@@ -78,10 +102,10 @@ def _own_axes(pieces: list[ViewPiece], cfg: PipelineConfig) -> list[np.ndarray]:
             piece.own_posed = True
             own = clean(piece.points, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio)
             if len(own) >= max(cfg.min_points, 10):
-                harvestd = cfg.harvestd.model_dump()
+                harvestd = harvestd_params(cfg)
                 try:
                     pose, _ = estimate_pose(
-                        cfg.estimator, own, DOWN_WORLD, cfg.pick_offset_m, piece.surroundings, harvestd
+                        cfg.estimator, own, DOWN_WORLD, cfg.pick_offset_m, piece.surroundings, harvestd, seen
                     )
                     piece.own_axis = pose.axis
                 except ValueError:  # a piece the estimator cannot pose (too flat, too few apices)
@@ -92,7 +116,11 @@ def _own_axes(pieces: list[ViewPiece], cfg: PipelineConfig) -> list[np.ndarray]:
 
 
 def view_check(
-    pieces: list[ViewPiece], axis_world: np.ndarray, cfg: PipelineConfig
+    pieces: list[ViewPiece],
+    axis_world: np.ndarray,
+    cfg: PipelineConfig,
+    seen: SeenThrough | None = None,
+    line: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray | None, float | None]:
     """What a fused shoot's views say alone about its pose (world frame):
     ``(axis, spread)``. Each view's piece with enough points is posed on its own
@@ -101,14 +129,18 @@ def view_check(
     ``view_consensus_min_deg`` (median) from them, ``axis`` is their mean, for the
     target to take; else None. ``spread`` is the median angle (degrees) between the
     views' own axes and the axis the target keeps (``quality.view_spread_deg``); None
-    with fewer than two views posed.
+    with fewer than two views posed. ``seen``: the window's see-through test (world
+    points), which each view's own pose reads too; with it and ``line``, the fused
+    pose's ``(D, C)`` (world), a consensus whose line puts C (C projected onto it, as
+    :func:`pipeline.tea.with_axis` does) where a view saw through is refused: the
+    views' own poses can agree on a C that is not there.
 
     A fused pose that its views' own poses leave by tens of degrees is a gross error:
     of the 18 tuning shoots the arm took on the bundled model's masks (three views) with
     a spread over 30 deg, 11 were posed more than 7.5 deg off and 9 more than 30 deg; and
     where the views agree closely among themselves and not with the fused pose, they
     are the better pose (docs/tea-pose.md, "The views' own poses")."""
-    own = _own_axes(pieces, cfg)
+    own = _own_axes(pieces, cfg, seen)
     if len(own) < 2:
         return None, None
     axis = np.asarray(axis_world, dtype=np.float64)
@@ -119,6 +151,10 @@ def view_check(
         if max(pairs) <= f.view_consensus_agree_deg:
             mean = np.sum(own, axis=0)
             mean /= np.linalg.norm(mean)
+            if seen is not None and line is not None:
+                D, C = (np.asarray(x, dtype=np.float64) for x in line)
+                if np.asarray(seen((D + float((C - D) @ mean) * mean)[None]))[0] > 0:
+                    return None, spread  # the views agree on a C some view saw through
             return mean, float(np.median(angle_error_deg(np.array(own), mean)))
     return None, spread
 
@@ -126,7 +162,7 @@ def view_check(
 @dataclass
 class _Posed:
     """One instance posed in :meth:`Pipeline.process`, before its target is made:
-    ``views`` (the track's pieces and the rotation world <- frame) for a fused shoot,
+    ``views`` (the track's pieces and the pose world <- frame) for a fused shoot,
     ``checked`` (view spread, axis taken from the views) once :func:`view_check` ran."""
 
     inst: Instance
@@ -149,9 +185,9 @@ class Pipeline:
 
     def _fused(self, frame: RGBDFrame, depth_m: np.ndarray, clouds: list) -> list:
         """``(inst, fused raw cloud in the camera frame, n_views, surroundings (camera),
-        mask agreement, (the track's pieces, world; the rotation world <- this frame) or
-        None with one view)`` of every instance, its points from the window's views
-        moved into this frame."""
+        mask agreement, (the track's pieces, world; the pose world <- this frame) or
+        None with one view, the pose world <- this frame its points went with)`` of
+        every instance, its points from the window's views moved into this frame."""
         cfg = self.config
         T = frame.T_world_camera
         patches = colors = None
@@ -191,9 +227,33 @@ class Pipeline:
             around = track.surroundings()
             around = None if around is None else to_camera(around, here)
             points, agreement = self.window.voted_points(tid)
-            views = (track.pieces, here[:3, :3]) if len(track.pieces) > 1 else None
-            out.append((inst, to_camera(points, here), track.n_views, around, agreement, views))
+            views = (track.pieces, here) if len(track.pieces) > 1 else None
+            out.append((inst, to_camera(points, here), track.n_views, around, agreement, views, here))
         return out
+
+    def _seen_through(
+        self, depth_m: np.ndarray, frame: RGBDFrame, T_world_camera: np.ndarray | None
+    ) -> Callable[[np.ndarray], np.ndarray] | None:
+        """For harvestd: camera-frame points -> how many views saw through each
+        (``pipeline.fuse.seen_through``): the fusion window's views for a fused shoot
+        (``T_world_camera`` its pose), this frame's depth alone for one view (None); None
+        when the test is off."""
+        st = self.config.see_through
+        window = self._window_seen()
+        if window is None:
+            return None
+        if T_world_camera is None:
+            views = [(depth_m, frame.intrinsics, np.eye(4))]
+            return lambda x: seen_through(x, views, st.tol_m, st.radius_px)
+        return lambda x: window(to_world(x, T_world_camera))
+
+    def _window_seen(self) -> SeenThrough | None:
+        """The fusion window's see-through test with the config's tolerance (world
+        points), or None when harvestd does not use it."""
+        st = self.config.see_through
+        if self.config.estimator != "harvestd" or st.tol_m <= 0 or st.max_turn_deg <= 0:
+            return None
+        return functools.partial(self.window.seen_through, tol_m=st.tol_m, radius_px=st.radius_px)
 
     def _target(self, p: _Posed) -> Target:
         """The published target of one posed instance, from its final pose."""
@@ -271,7 +331,7 @@ class Pipeline:
         else:
             with timer.stage("isolate"):  # the surroundings are isolated too
                 fused = [
-                    (inst, pts, 1, self._surroundings(depth_m, frame, inst, pts), None, None)
+                    (inst, pts, 1, self._surroundings(depth_m, frame, inst, pts), None, None, None)
                     for inst, pts in clouds
                 ]
         with timer.stage("clean"):
@@ -281,19 +341,24 @@ class Pipeline:
             ]
         posed: list[_Posed] = []
         with timer.stage("estimate"):
-            harvestd = cfg.harvestd.model_dump()
-            for inst, pts, n_views, around, agreement, views in fused:
+            harvestd = harvestd_params(cfg)
+            for inst, pts, n_views, around, agreement, views, T_wc in fused:
                 if len(pts) < max(cfg.min_points, 10) or len(posed) >= cfg.max_targets:
                     continue
-                pose, info = estimate_pose(cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd)
+                free = self._seen_through(depth_m, frame, T_wc)
+                pose, info = estimate_pose(
+                    cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd, free
+                )
                 posed.append(_Posed(inst, pts, n_views, agreement, views, pose, info))
         if any(p.views is not None for p in posed):
             with timer.stage("views"):  # each view's own pose of the fused shoots
                 for p in posed:
                     if p.views is None:
                         continue
-                    pieces, R_wc = p.views
-                    axis, spread = view_check(pieces, R_wc @ p.pose.axis, cfg)
+                    pieces, T_wc = p.views
+                    R_wc = T_wc[:3, :3]
+                    line = tuple(to_world(np.stack([p.pose.axis_point, p.pose.stem_point]), T_wc))
+                    axis, spread = view_check(pieces, R_wc @ p.pose.axis, cfg, self._window_seen(), line)
                     if axis is not None:  # the views agree, and not with the fused cloud
                         p.pose = with_axis(p.pose, R_wc.T @ axis, p.pts, cfg.pick_offset_m)
                     p.checked = (spread, axis is not None)

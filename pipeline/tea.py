@@ -760,6 +760,52 @@ def _on_path(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float) -> np.nd
     return (g_c >= 0) & (g_1 >= 0) & (g_c + g_1 - g_c[t1] <= 3.0 * spacing)
 
 
+def _hidden_direction(
+    start: np.ndarray,
+    direction: np.ndarray,
+    length: float,
+    seen_through: Callable[[np.ndarray], np.ndarray] | None,
+    max_turn_deg: float,
+    info: dict,
+    n_samples: int = 8,
+    step_deg: float = 5.0,
+    n_azimuths: int = 16,
+) -> np.ndarray:
+    """The direction of a stem no view saw, from ``start`` for ``length``: the prior
+    ``direction`` (down the bud's axis, or straight down) unless a view saw through the
+    segment (``seen_through(points)`` > 0 at one of ``n_samples`` points along it: that
+    view's depth lies behind it, so nothing stands there). Then the stem hid elsewhere,
+    in the space no view saw into: of the directions within ``max_turn_deg`` of the prior
+    (rings ``step_deg`` apart, ``n_azimuths`` round each), those whose segments no view
+    saw through, and their mean is taken (``info["hidden_turned_deg"]``: its angle from
+    the prior; ``info["hidden_start"]``: ``start``). The mean, not the nearest: the
+    prior was wrong, and the middle of the hidden cone is the better guess than its edge
+    (tuning scenes, 3 views, gt masks). No direction clear: the prior
+    (``info["hidden_seen_through"]`` says so either way)."""
+    d = _unit(direction)
+    if seen_through is None or max_turn_deg <= 0 or length <= 0:
+        return d
+    ts = np.linspace(1.0 / n_samples, 1.0, n_samples) * length
+    if not np.any(np.asarray(seen_through(start + ts[:, None] * d)) > 0):
+        return d
+    info["hidden_seen_through"] = True
+    e1 = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    phi = np.linspace(0.0, 2.0 * math.pi, n_azimuths, endpoint=False)
+    ring = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
+    turns = np.radians(np.arange(step_deg, max_turn_deg + 1e-9, step_deg))
+    cand = (np.cos(turns)[:, None, None] * d + np.sin(turns)[:, None, None] * ring).reshape(-1, 3)
+    free = np.asarray(seen_through((start + ts[None, :, None] * cand[:, None, :]).reshape(-1, 3)))
+    clear = ~np.any(free.reshape(len(cand), n_samples) > 0, axis=1)
+    if not clear.any():
+        return d
+    m = _unit(cand[clear].sum(axis=0))
+    info["hidden_turned_deg"] = float(np.degrees(np.arccos(np.clip(m @ d, -1.0, 1.0))))
+    info["hidden_start"] = np.array(start, dtype=np.float64)  # where the turned stretch begins
+    return m
+
+
 def _neck(g_c: np.ndarray, g_1: np.ndarray, t1: int, spacing: float, bin_m: float = 0.002) -> int:
     """The node of the path from C to ``T1`` where the cloud is narrowest, between 30 %
     and 90 % of the way: with C on a hanging leaf's apex and ``T1`` the bud's, the
@@ -986,6 +1032,9 @@ def fit_harvestd(
     bud_start_rise_m: float = 0.010,
     bud_start_min_nodes: int = 40,
     trace_bud_max_deg: float = 35.0,
+    seen_through: Callable[[np.ndarray], np.ndarray] | None = None,
+    hidden_turn_max_deg: float = 40.0,
+    grow_seen_max: float = 0.5,
 ) -> PoseLine:
     """Our estimate: the keypoints A, B, C from the cloud's shape, and D->C from them.
 
@@ -1061,7 +1110,10 @@ def fit_harvestd(
        distance moved counts as seen stem (``info["stem_grown_m"]``, added to
        ``stem_length_m``). A dense streak of flying pixels below the stem looks the
        same to it: with a sensor whose flying pixels survive the image-space filter
-       (``pipeline.isolate.flying_pixels``) set ``stem_grow_m=0``.
+       (``pipeline.isolate.flying_pixels``) set ``stem_grow_m=0``. With
+       ``seen_through``, a trail more than ``grow_seen_max`` of whose points a view saw
+       past is such a streak (a stem is opaque), and is refused
+       (``info["stem_grow_seen_through"]``).
     6b. Stem through the surroundings (with ``canopy``; when the cloud holds less than
        ``trace_max_stem_m`` of stem and 6 found nothing): a mask that missed a thin
        stem leaves its depth among the surroundings. :func:`_trace_stem` follows a rod
@@ -1097,6 +1149,12 @@ def fit_harvestd(
        ``bud_start_tube_m`` of that line and at most ``bud_start_rise_m`` above the old
        C, the stem's top under the bud (``info["stem_start_moved_m"]``);
        ``bud_start_max_m=0`` turns it off.
+       Where it goes (with ``seen_through``, a callable giving for ``(K, 3)`` points in
+       the cloud's frame how many views saw through each; the pipeline's
+       :meth:`pipeline.fuse.FusionWindow.seen_through`): a continuation that a view saw
+       through is not where the stem hid, and turns into the space no view saw into
+       (:func:`_hidden_direction`, at most ``hidden_turn_max_deg``); so does the hidden
+       stem under a hanging leaf (10).
     7. With ``canopy`` (``(M, 3)``: the depth points round the shoot that are not its
        own, in the same frame), and the hidden-stem branch of 10 not having fired (after
        6c, from the continued C): the stem grows
@@ -1138,6 +1196,10 @@ def fit_harvestd(
             extreme nodes themselves.
         min_stem_points, min_bud_points: the labels' stem (5) and bud (6c).
         hidden_stem_m: the hidden stem under a hanging leaf (10).
+        seen_through, hidden_turn_max_deg: where a stem no view saw may go (6c, 10);
+            None (the default) or ``hidden_turn_max_deg=0`` keeps the priors as they are.
+        grow_seen_max: with ``seen_through``, a sparse foot's trail (6) more of whose
+            points than this share a view saw through is refused: flying pixels.
         bud_stem_m, bud_axis_frac, bud_max_tilt_deg: the stem continued (6c).
         bud_start_max_m, bud_start_off_m, bud_start_tube_m, bud_start_rise_m,
             bud_start_min_nodes: where the continuation starts (6c).
@@ -1224,7 +1286,10 @@ def fit_harvestd(
             stem = apex2 if c_radius_m <= 0 else q[g_2 <= c_radius_m].mean(axis=0)
             info["stem_length_m"] = float(arm)
         else:
-            stem = q[_neck(g_c, g_1, t1, spacing)] - hidden_stem_m * u
+            neck = q[_neck(g_c, g_1, t1, spacing)]
+            stem = neck + hidden_stem_m * _hidden_direction(
+                neck, -u, hidden_stem_m, seen_through, hidden_turn_max_deg, info
+            )
             info["stem_length_m"] = 0.0
             info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
         apex1, apex2 = a_leaf, apex1
@@ -1332,6 +1397,10 @@ def fit_harvestd(
             stem_grow_cluster_m,
             stem_grow_min_cluster,
         )
+        if grown is not None and len(grown) >= stem_grow_min and seen_through is not None:
+            if np.mean(np.asarray(seen_through(grown)) > 0) > grow_seen_max:
+                grown = None  # a view saw past most of the trail: flying pixels, not a stem
+                info["stem_grow_seen_through"] = True
         if grown is not None and len(grown) >= stem_grow_min:
             low = grown[(grown @ u).argmin()]
             stem = _mean_near(grown, low, c_radius_m)
@@ -1390,7 +1459,8 @@ def fit_harvestd(
                     info["stem_start_moved_m"] = float(np.linalg.norm(q[k] - stem))
                     stem = _mean_near(q, q[k], c_radius_m)
             info["stem_continued_m"] = bud_stem_m - info["stem_length_m"]
-            stem = stem - info["stem_continued_m"] * a
+            a = _hidden_direction(stem, -a, info["stem_continued_m"], seen_through, hidden_turn_max_deg, info)
+            stem = stem + info["stem_continued_m"] * a
     if around is not None and not info["stem_hidden"]:
         rel = around - stem
         h = rel @ u

@@ -44,10 +44,12 @@ were chosen on seeds 0-17; the tests use 31-32 and the method benchmark 100-111)
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -55,7 +57,7 @@ import numpy as np
 
 from pipeline.clean import clean, voxel_down
 from pipeline.config import FuseConfig, PipelineConfig
-from pipeline.core import view_check
+from pipeline.core import harvestd_params, view_check
 from pipeline.fuse import FusionWindow, ViewPiece, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
@@ -134,6 +136,9 @@ class FusedShoot:
     #: the track's pieces (each view's points and surroundings, world), which the pipeline
     #: poses one by one for ``quality.view_spread_deg``; None with one view
     pieces: list[ViewPiece] | None = None
+    #: world points -> how many of the scene's views saw through each (the pipeline's
+    #: ``see_through`` test, with its config); None: off
+    seen_through: Callable[[np.ndarray], np.ndarray] | None = None
 
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
@@ -309,6 +314,10 @@ def scene_shoots(
         n = sum(len(p.points) for p in track.pieces)
         if k not in best or n > best[k][0]:
             best[k] = (n, track)
+    st = pcfg.see_through
+    free = None
+    if st.tol_m > 0 and st.max_turn_deg > 0:
+        free = functools.partial(window.seen_through, tol_m=st.tol_m, radius_px=st.radius_px)
     out = []
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
@@ -334,6 +343,7 @@ def scene_shoots(
                 agreement(keep),
                 None if keep is None else raw[~keep],
                 track.pieces if len(track.pieces) > 1 else None,
+                free,
             )
         )
     return out, len(shoots)
@@ -343,7 +353,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     """Per method: per-shoot angle (deg), distance (mm) and time (ms) arrays on the
     same cleaned clouds; and how many shoots had a cloud to pose."""
     up = np.array([0.0, 0.0, 1.0])
-    harvestd = pcfg.harvestd.model_dump()
+    harvestd = harvestd_params(pcfg)
     own = pcfg.model_copy(update={"estimator": "harvestd"})
     clouds = []
     for s in fused:
@@ -353,17 +363,24 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     seen = np.array([s.stem_seen for s, _ in clouds], dtype=bool)
     out = {}
     for method in METHODS:
-        ang, dist, ms, stem, c_to_b, spread, turned = [], [], [], [], [], [], []
+        ang, dist, ms, stem, c_to_b, spread, turned, hidden = [], [], [], [], [], [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
-            extra = {"canopy": s.surroundings, **harvestd} if method == "harvestd" else {}
+            extra = (
+                {"canopy": s.surroundings, "seen_through": s.seen_through, **harvestd}
+                if method == "harvestd"
+                else {}
+            )
             line = estimate(method, pts, up, **extra)
             ms.append(1e3 * (time.perf_counter() - t0))
             direction, views, axis = line.direction, None, None
             if method == "harvestd" and s.pieces is not None:  # the pipeline's view check
-                axis, views = view_check(s.pieces, line.direction, own)
+                axis, views = view_check(
+                    s.pieces, line.direction, own, s.seen_through, (line.point, line.stem_point)
+                )
                 direction = direction if axis is None else axis
             turned.append(axis is not None)
+            hidden.append("hidden_turned_deg" in line.info)
             spread.append(views)
             ang.append(float(angle_error_deg(direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, direction, s.D, s.direction)))
@@ -384,6 +401,8 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             "view_spread_deg": np.array([np.nan if x is None else x for x in spread], dtype=np.float64),
             # the views' own poses agreed, and not with the fused one: their axis was taken
             "axis_from_views": np.array(turned, dtype=bool),
+            # a hidden stem's prior that a view saw through, turned out of that space
+            "hidden_turned": np.array(hidden, dtype=bool),
         }
     return out, len(clouds)
 
@@ -436,6 +455,8 @@ def _method_report(
         # the shoots whose axis the views' consensus gave (multi-view): their errors are in
         # the figures above, as the pipeline publishes them
         flagged["axis_from_views"] = _subset(r, r["axis_from_views"])
+    if n and r["hidden_turned"].any():
+        flagged["hidden_turned"] = _subset(r, r["hidden_turned"])
     return {
         "n": n,
         "recall": recall,
@@ -630,6 +651,13 @@ def format_tables(report: dict[str, Any]) -> str:
             lines.append(
                 f"{n} took the axis of its views' agreeing own poses on {turned['n']} shoots: "
                 f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {turned['n_angle_over_7.5_deg']} over 7.5 deg"
+            )
+        hid = methods[n].get("hidden_turned")
+        if hid and hid["n"]:
+            a = hid["angle_deg"]
+            lines.append(
+                f"{n} turned a hidden stem out of space a view saw through on {hid['n']} shoots: "
+                f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {hid['n_angle_over_7.5_deg']} over 7.5 deg"
             )
     lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
     return "\n".join(lines)

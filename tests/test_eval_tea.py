@@ -285,3 +285,29 @@ def test_the_shoots_the_views_consensus_turned_are_counted_and_scored_as_publish
     np.testing.assert_array_equal(per["angle_deg"][~turned], before[~turned])
     assert not r["_per_shoot"]["lsq"]["axis_from_views"].any()  # the check is harvestd's
     assert "axis_from_views" not in r["methods"]["lsq"]
+
+
+def test_a_hidden_stem_a_view_saw_through_is_turned_counted_and_scored_as_published(tmp_path):
+    """Scene 401 (a tuning scene), three views: one shoot's stem is continued down its
+    bud's axis through space a view saw the canopy behind; the stem turns into the
+    space no view saw into, and its pose improves (8.0 -> 3.7 deg on this VM). With the
+    test off (``see_through.tol_m: 0``) nothing turns and the rest is the same."""
+    off = tmp_path / "no-see-through.yaml"
+    off.write_text("pipeline:\n  see_through: {tol_m: 0}\n")
+    r = run(Benchmark(seed=401, scenes=1, views=3))
+    plain = run(Benchmark(seed=401, scenes=1, views=3, config=str(off)))
+    per, h = r["_per_shoot"]["harvestd"], r["methods"]["harvestd"]
+    turned = per["hidden_turned"]
+    assert turned.sum() >= 1 and h["hidden_turned"]["n"] == turned.sum()
+    assert (
+        not plain["_per_shoot"]["harvestd"]["hidden_turned"].any()
+        and "hidden_turned" not in plain["methods"]["harvestd"]
+    )
+    assert "turned a hidden stem out of space a view saw through" in format_tables(r)
+    before = plain["_per_shoot"]["harvestd"]["angle_deg"]
+    assert (per["angle_deg"][turned] < before[turned] - 2.0).all()
+    np.testing.assert_array_equal(per["angle_deg"][~turned], before[~turned])
+    for other in ("lsq", "pso-wls"):  # the test is harvestd's
+        np.testing.assert_array_equal(
+            r["_per_shoot"][other]["angle_deg"], plain["_per_shoot"][other]["angle_deg"]
+        )

@@ -1026,6 +1026,19 @@ def test_the_view_check_measures_the_views_spread_and_takes_their_axis_where_the
     )
     axis, spread = view_check(pieces, off, tight)
     assert axis is not None and angle_error_deg(axis, own.sum(axis=0)) < 1e-6 and spread <= pair
+    # the consensus's line puts C (projected onto it, as with_axis does) where a view saw
+    # through: the views agree on a C that is not there, and the fused axis stays
+    line = estimate("harvestd", pts, UP)
+    m = unit(own.sum(axis=0))
+    c_new = line.point + ((line.stem_point - line.point) @ m) * m
+
+    def seen_at(p):
+        return lambda x: (np.linalg.norm(x - p, axis=1) < 1e-9).astype(int)
+
+    ends = (line.point, line.stem_point)
+    assert view_check(pieces, off, tight, seen_at(line.stem_point), ends)[0] is not None
+    axis, refused = view_check(pieces, off, tight, seen_at(c_new), ends)
+    assert axis is None and 32.0 < refused < 48.0  # the spread about the fused axis
     loose = cfg.model_copy(
         update={"fuse": cfg.fuse.model_copy(update={"view_consensus_agree_deg": pair - 0.1})}
     )
@@ -1066,3 +1079,100 @@ def test_a_pose_turned_onto_another_axis_keeps_d_and_moves_c_onto_the_new_line()
     np.testing.assert_allclose(new.pick_point, new.stem_point - 0.005 * new.axis, atol=1e-12)
     assert abs(new.approach @ new.axis) < 1e-9
     assert new.residual_m == pytest.approx(line_residual_rms(pts + [0.0, 0.0, 0.3], new.axis_point, new.axis))
+
+
+def _looking_down(x_split: float, xy: np.ndarray, z_cam: float, z_canopy: float, z_leaf: float):
+    """A camera straight above ``xy`` at height ``z_cam`` (world z up), its depth
+    image a canopy at height ``z_canopy`` seen past an old leaf at ``z_leaf`` that covers
+    every ray reaching its height at world x < ``x_split``: ``(depth, intrinsics,
+    T_world_camera)`` as :func:`pipeline.fuse.seen_through` reads a view."""
+    from drivers.types import Intrinsics
+
+    K = Intrinsics(width=320, height=320, fx=300.0, fy=300.0, cx=160.0, cy=160.0)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # optical z down, x along world x
+    T[:3, 3] = [xy[0], xy[1], z_cam]
+    u = np.arange(K.width)
+    d_leaf, d_canopy = z_cam - z_leaf, z_cam - z_canopy
+    x_at_leaf = xy[0] + (u - K.cx) * d_leaf / K.fx
+    row = np.where(x_at_leaf < x_split, d_leaf, d_canopy).astype(np.float32)
+    return np.tile(row, (K.height, 1)), K, T
+
+
+def test_a_continuation_a_view_saw_through_turns_into_the_space_it_did_not():
+    """The stem under bud and leaf hidden from a camera above by an old leaf that covers
+    only the side away from where the bud's axis points (-x): the continuation down that
+    axis (+x) crosses rays that reached the canopy behind it, so the stem is not there;
+    it turns into the leaf's shadow, by no more than the limit, and every point of the
+    turned stem is hidden. A leaf covering everything hides the prior: nothing moves."""
+    from pipeline.fuse import seen_through
+
+    pts, parts, A, B, C = shoot(
+        np.random.default_rng(9), tilt_deg=20.0, azimuth_deg=180.0, splay_deg=40.0, stem_m=0.024
+    )
+    seen = parts != STEM
+    prior = estimate("harvestd", pts[seen], UP)
+    start = estimate("harvestd", pts[seen], UP, bud_stem_m=0.0).stem_point  # the seen bottom
+    assert prior.info["stem_continued_m"] > 0.014 and "hidden_seen_through" not in prior.info
+    assert prior.stem_point[0] > start[0] + 0.002  # the prior leaves towards +x
+    z_top = float(pts[:, 2].max())
+    half = _looking_down(start[0] + 0.001, start[:2], z_top + 0.25, C[2] - 0.03, z_top + 0.01)
+    whole = _looking_down(np.inf, start[:2], z_top + 0.25, C[2] - 0.03, z_top + 0.01)
+    seg = np.linspace(0.125, 1.0, 8)[:, None]
+
+    def free(view):
+        return lambda x: seen_through(x, [view], 0.003, 1)
+
+    assert free(half)(start + seg * (prior.stem_point - start)).max() == 1  # the prior is seen through
+    covered = estimate("harvestd", pts[seen], UP, seen_through=free(whole))
+    np.testing.assert_array_equal(covered.stem_point, prior.stem_point)
+    assert "hidden_seen_through" not in covered.info
+    turned = estimate("harvestd", pts[seen], UP, seen_through=free(half))
+    assert turned.info["hidden_seen_through"]
+    assert 5.0 <= turned.info["hidden_turned_deg"] <= 40.0
+    length = turned.info["stem_continued_m"]
+    assert length == prior.info["stem_continued_m"]  # the same length, another way
+    np.testing.assert_allclose(np.linalg.norm(turned.stem_point - start), length, atol=1e-9)
+    assert turned.stem_point[0] < start[0] + 0.001  # into the shadow
+    assert free(half)(start + seg * (turned.stem_point - start)).max() == 0
+    off = estimate("harvestd", pts[seen], UP, seen_through=free(half), hidden_turn_max_deg=0.0)
+    np.testing.assert_array_equal(off.stem_point, prior.stem_point)
+
+
+def test_a_hidden_stem_under_a_hanging_leaf_turns_out_of_seen_space_too():
+    pts, parts, A, B, C = shoot(np.random.default_rng(10), 0.0, splay_deg=140.0, leaf_w=0.045, leaf_m=0.05)
+    hidden = parts != STEM
+    prior = estimate("harvestd", pts[hidden], UP)
+    assert prior.info["stem_hidden"]
+    neck = prior.stem_point + 0.022 * UP  # 22 mm straight below the neck
+    # every point on the +x side of the neck's vertical was seen through
+    turned = estimate(
+        "harvestd", pts[hidden], UP, seen_through=lambda x: (x[:, 0] > neck[0] - 1e-4).astype(int)
+    )
+    assert turned.info["stem_hidden"] and 5.0 <= turned.info["hidden_turned_deg"] <= 40.0
+    np.testing.assert_allclose(np.linalg.norm(turned.stem_point - neck), 0.022, atol=1e-9)
+    assert turned.stem_point[0] < neck[0]
+
+
+def test_a_sparse_foot_s_trail_a_view_saw_through_is_refused_as_flying_pixels():
+    """The trail of :func:`test_harvestd_follows_a_sparse_stem_foot_across_a_gap`,
+    with a view that saw past most of it (flying pixels, not an opaque stem): it is not
+    followed, and the stem is continued from the top of the gap instead. Seen past on a
+    few of its points only (under ``grow_seen_max``), or not at all, it is followed."""
+    pts, _, A, B, C = sparse_foot_shoot(np.random.default_rng(40))
+    top = C + 0.010 * tilted(10.0, 30.0)  # the trail is the stem's lowest 10 mm
+
+    def past(share):  # a view saw past the trail's lowest ``share`` of its height
+        return lambda x: (((x - C) @ UP) < share * ((top - C) @ UP) + 1e-4).astype(int)
+
+    followed = estimate("harvestd", pts, UP)
+    for share in (0.0, 0.3):
+        line = estimate("harvestd", pts, UP, seen_through=past(share))
+        np.testing.assert_array_equal(line.stem_point, followed.stem_point)
+        assert "stem_grow_seen_through" not in line.info
+    refused = estimate("harvestd", pts, UP, seen_through=past(1.0))
+    assert refused.info["stem_grow_seen_through"] and "stem_grown_m" not in refused.info
+    assert refused.info["stem_continued_m"] > 0.005  # the stem goes on from the gap's top
+    assert np.linalg.norm(refused.stem_point - C) > 0.004
+    kept = estimate("harvestd", pts, UP, seen_through=past(1.0), grow_seen_max=1.0)
+    np.testing.assert_array_equal(kept.stem_point, followed.stem_point)

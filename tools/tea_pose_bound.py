@@ -39,6 +39,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pipeline.clean import clean
+from pipeline.core import harvestd_params
 from pipeline.metrics import angle_error_deg
 from pipeline.tea import estimate
 from service.config import load as load_config
@@ -109,7 +110,7 @@ def run(b: Benchmark, prior_m: float, log=None) -> dict:
     cfg = load_config(b.config)
     pcfg = cfg.pipeline
     pcfg = pcfg.model_copy(update={"fuse": pcfg.fuse.for_segmenter(None)})
-    harvestd = pcfg.harvestd.model_dump()
+    harvestd = harvestd_params(pcfg)
     rows = []
     t0 = time.perf_counter()
     for seed in range(b.seed, b.seed + b.scenes):
@@ -120,7 +121,9 @@ def run(b: Benchmark, prior_m: float, log=None) -> dict:
             if len(pts) < max(pcfg.min_points, 10):
                 continue
             g = scene.targets[s.shoot - 1]
-            line = estimate("harvestd", pts, UP, canopy=s.surroundings, **harvestd)
+            line = estimate(
+                "harvestd", pts, UP, canopy=s.surroundings, seen_through=s.seen_through, **harvestd
+            )
             bottom = seen_stem_bottom(pts, g)
             c_hat = bound_stem_point(g, bottom, prior_m)
             k = g.keypoints
