@@ -358,6 +358,8 @@ class Pipeline:
                     pieces, T_wc = p.views
                     R_wc = T_wc[:3, :3]
                     line = tuple(to_world(np.stack([p.pose.axis_point, p.pose.stem_point]), T_wc))
+                    # a consensus may not undo a hidden stem's turn out of seen space
+                    line = line if "hidden_turned_deg" in p.info else None
                     axis, spread = view_check(pieces, R_wc @ p.pose.axis, cfg, self._window_seen(), line)
                     if axis is not None:  # the views agree, and not with the fused cloud
                         p.pose = with_axis(p.pose, R_wc.T @ axis, p.pts, cfg.pick_offset_m)

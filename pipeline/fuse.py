@@ -259,9 +259,10 @@ def seen_through(
     """``(N,)`` int: for each world point, how many of ``views`` (``(depth_m (H, W),
     intrinsics, T_world_camera)``) saw through it: the point projects into the image in
     front of the camera, and the view's depth at that pixel and at every pixel within
-    ``radius_px`` (a square) that has depth is more than ``tol_m`` behind the point --
-    the ray went past it to something farther, so nothing opaque stands there. A nearer
-    surface (the point is hidden), a square with no depth at all, or a point outside the
+    ``radius_px`` (a square) is more than ``tol_m`` behind the point -- the ray went past
+    it to something farther, so nothing opaque stands there. A nearer surface (the point
+    is hidden), a pixel without depth in the square (a hole: a thin stem the sensor
+    missed, a flying pixel filtered out, is not free space), or a point outside the
     image counts as not seen through: only free space the view observed counts.
     ``radius_px`` keeps a stem one or two pixels wide, or a pose a pixel off, from
     reading as free space."""
@@ -283,8 +284,8 @@ def seen_through(
         for dy in range(-r, r + 1):
             for dx in range(-r, r + 1):
                 d = depth[iv + dy, iu + dx].astype(np.float64)
-                nearest = np.fmin(nearest, np.where(d > 0, d, np.nan))  # NaN, 0: no depth
-        count[np.flatnonzero(ok)] += np.isfinite(nearest) & (nearest > z[ok] + tol_m)
+                nearest = np.minimum(nearest, np.where(d > 0, d, -np.inf))  # NaN, 0: no depth
+        count[np.flatnonzero(ok)] += nearest > z[ok] + tol_m
     return count
 
 

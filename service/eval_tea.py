@@ -375,9 +375,8 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             ms.append(1e3 * (time.perf_counter() - t0))
             direction, views, axis = line.direction, None, None
             if method == "harvestd" and s.pieces is not None:  # the pipeline's view check
-                axis, views = view_check(
-                    s.pieces, line.direction, own, s.seen_through, (line.point, line.stem_point)
-                )
+                ends = (line.point, line.stem_point) if "hidden_turned_deg" in line.info else None
+                axis, views = view_check(s.pieces, line.direction, own, s.seen_through, ends)
                 direction = direction if axis is None else axis
             turned.append(axis is not None)
             hidden.append("hidden_turned_deg" in line.info)

@@ -449,7 +449,7 @@ def test_seen_through_counts_the_views_whose_depth_lies_behind_a_point():
     np.testing.assert_array_equal(window.seen_through(pts, tol), np.zeros(6))
 
 
-def test_seen_through_ignores_pixels_without_depth_and_keeps_a_thin_stem_by_its_neighbours():
+def test_seen_through_needs_depth_round_the_pixel_and_keeps_a_thin_stem_by_its_neighbours():
     T = pose()
     depth, _ = render(T)
     X = np.array([[0.012, 0.0, 0.31]])
@@ -460,8 +460,9 @@ def test_seen_through_ignores_pixels_without_depth_and_keeps_a_thin_stem_by_its_
     holes[v - 1 : v + 2, u - 1 : u + 2] = np.nan  # no depth round it: nothing observed
     assert seen_through(X, [(holes, K_VOTE, T)], 0.003)[0] == 0
     one = depth.copy()
-    one[v, u] = np.nan  # one pixel without depth: its neighbours still saw past
-    assert seen_through(X, [(one, K_VOTE, T)], 0.003)[0] == 1
+    one[v + 1, u - 1] = np.nan  # one pixel of the square without depth: a hole, not free space
+    assert seen_through(X, [(one, K_VOTE, T)], 0.003)[0] == 0
+    assert seen_through(X, [(one, K_VOTE, T)], 0.003, radius_px=0)[0] == 1  # the pixel itself saw past
     stem = depth.copy()
     stem[:, u + 1] = X[0, 2]  # a stem one pixel beside, at the point's depth
     assert seen_through(X, [(stem, K_VOTE, T)], 0.003, radius_px=1)[0] == 0
