@@ -5,6 +5,7 @@ like the tea seed's Figure 13, into ``docs/img/tea-pose-fused.png``.
     python tools/make_pose_figure.py --vote [--seed 3] [--out docs/img/tea-mask-vote.png]
     python tools/make_pose_figure.py --continued [--shoots 1/11,14/3,7/18,7/17] [--out PATH]
     python tools/make_pose_figure.py --views-own [--shoots 513/4,537/1,422/4,426/5] [--out PATH]
+    python tools/make_pose_figure.py --see-through [--shoots 401/17,747/2,639/16,312/2] [--out PATH]
 
 Each panel is one shoot of a simulated scene as ``harvestd eval tea`` builds it
 (D405 views on an arc, ground-truth masks, flying-pixel rejection, fusion in the world
@@ -27,6 +28,14 @@ axis through the fused D, grey the fused line, blue the line the target takes (t
 views' mean axis); ``--shoots`` takes ``seed/shoot`` pairs (the default: three it
 mends and one it does not, 426/5, where the views agree on the wrong line).
 
+``--see-through`` draws a hidden stem turned out of space a view saw through
+(``fit_harvestd``'s ``seen_through``, ``pipeline.see_through``): orange the prior's
+hidden stretch (down the bud's axis, or straight down under a hanging leaf) that a view
+saw the canopy behind, light blue the stretch turned into the space no view saw into,
+grey the line with the prior, blue with the turn; ``--shoots`` takes ``seed/shoot``
+pairs (the default: three it mends and one it spoils, 312/2, whose start was a trail
+of flying pixels).
+
 ``--continued`` draws the stem continued down the bud's axis (``fit_harvestd``'s step
 6c, ``bud_stem_m``) on shoots of the tuning scenes whose stem no view saw: grey the
 line harvestd fits without the continuation (``bud_stem_m=0``), blue with it, light
@@ -44,6 +53,7 @@ import numpy as np
 
 from pipeline.clean import clean
 from pipeline.config import PipelineConfig
+from pipeline.core import harvestd_params
 from pipeline.metrics import angle_error_deg, line_distance
 from pipeline.tea import estimate
 from service.eval_tea import Benchmark, scene_shoots
@@ -121,14 +131,26 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--out",
         help="default: docs/img/tea-pose-fused.png, tea-mask-vote.png with --vote, "
-        "tea-stem-continued.png with --continued, tea-views-own.png with --views-own",
+        "tea-stem-continued.png with --continued, tea-views-own.png with --views-own, "
+        "tea-see-through.png with --see-through",
     )
     ap.add_argument(
         "--views-own",
         action="store_true",
         help="the views' own poses turning a fused one (seed/shoot pairs)",
     )
+    ap.add_argument(
+        "--see-through",
+        action="store_true",
+        help="a hidden stem turned out of space a view saw through (seed/shoot pairs)",
+    )
     args = ap.parse_args(argv)
+    if args.see_through:
+        picks = [
+            tuple(int(x) for x in p.split("/"))
+            for p in (args.shoots or "401/17,747/2,639/16,312/2").split(",")
+        ]
+        return see_through_figure(picks, args.views, args.out or "docs/img/tea-see-through.png")
     if args.views_own:
         picks = [
             tuple(int(x) for x in p.split("/")) for p in (args.shoots or "513/4,537/1,422/4,426/5").split(",")
@@ -248,6 +270,36 @@ def _picked_shoots(picks: list[tuple[int, int]], views: int):
             if k not in by_id:
                 raise SystemExit(f"make_pose_figure: no shoot {k} fused in scene {seed}")
             yield picks.index((sd, k)), seed, k, by_id[k]
+
+
+def see_through_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:
+    """The shoots ``(seed, shoot)`` (ground-truth masks): the true line red, harvestd's
+    with the hidden stem's prior grey and with the stem turned out of the space a view
+    saw through blue; the prior's hidden stretch orange, the turned one light blue."""
+    pcfg = PipelineConfig()
+    params = harvestd_params(pcfg)
+    up = np.array([0.0, 0.0, 1.0])
+    tiles = []
+    for i, seed, k, s in _picked_shoots(picks, views):
+        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+        prior = estimate("harvestd", pts, up, canopy=s.surroundings, **params)
+        turned = estimate("harvestd", pts, up, canopy=s.surroundings, seen_through=s.seen_through, **params)
+        if "hidden_turned_deg" not in turned.info:
+            raise SystemExit(f"make_pose_figure: no hidden stem of {seed}/{k} was turned")
+        start = turned.info["hidden_start"]
+        errs = [float(angle_error_deg(x.direction, s.direction)) for x in (prior, turned)]
+        lines = [
+            (start, prior.stem_point, ORANGE),
+            (start, turned.stem_point, LIGHT_BLUE),
+            (*segment(s.D, s.C), RED),
+            (*segment(prior.point, prior.stem_point), GREY),
+            (*segment(turned.point, turned.stem_point), BLUE),
+        ]
+        turn = turned.info["hidden_turned_deg"]
+        caption = f"{seed}/{k}: turned {turn:.0f} deg, {errs[0]:.1f} -> {errs[1]:.1f} deg"
+        tiles.append((i, panel(pts, lines, caption)))
+    write_grid([t for _, t in sorted(tiles, key=lambda t: t[0])], path)
+    print(f"wrote {path} ({len(tiles)} shoots: {', '.join(f'{a}/{b}' for a, b in picks)})")
 
 
 def views_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:

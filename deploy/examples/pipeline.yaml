@@ -31,6 +31,11 @@ pipeline:
     bud_max_tilt_deg: 55   #   a branch leaning further from vertical is not the bud
     trace_bud_max_deg: 35  #   a stem traced round the shoot that turns further from the
                            #   bud's axis is refused (0: no check)
+  see_through:             # harvestd: a hidden stem (continued, or under a hanging leaf)
+    tol_m: 0.003           #   that a view saw past -- its depth this far behind -- turns into
+    radius_px: 1           #   the space no view saw into (every pixel with depth this near
+    max_turn_deg: 40       #   must lie behind), by at most this; tol_m 0: off. Raise tol_m
+                           #   for a noisier depth camera than the D405
   fuse:                    # multi-view: each shoot from its points of the last N frames
     views: 1               #   (1: single view, the default; needs each frame's pose, camera.yaml)
     icp:                   # register the views when the reported poses are off by more
