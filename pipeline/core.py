@@ -79,9 +79,10 @@ def harvestd_params(cfg: PipelineConfig) -> dict:
 DOWN_WORLD = np.array([0.0, 0.0, -1.0])
 
 
-#: world points -> how many of the window's views saw through each point
-#: (:meth:`pipeline.fuse.FusionWindow.seen_through` with the config's tolerance)
-SeenThrough = Callable[[np.ndarray], np.ndarray]
+#: world points (and ``view=``: that view alone) -> how many of the window's views saw
+#: through each point (:meth:`pipeline.fuse.FusionWindow.seen_through`, the config's
+#: tolerance)
+SeenThrough = Callable[..., np.ndarray]
 
 
 def _own_axes(
@@ -89,10 +90,10 @@ def _own_axes(
 ) -> list[np.ndarray]:
     """The own pose's axis (world) of each piece with at least
     ``cfg.fuse.view_spread_min_points`` points: cleaned and posed on its own with the
-    configured estimator and its surroundings, as a single-view pipeline would pose it,
-    and (``seen``) the free space of every view the window holds then, once (kept on
-    the piece while the window holds it). Pieces that cleaning leaves too small, or the
-    estimator cannot pose, have none."""
+    configured estimator, its surroundings and (``seen``) its own view's free space, as
+    a single-view pipeline would pose it, once (kept on the piece while the window holds
+    it). Pieces that cleaning leaves too small, or the estimator cannot pose, have
+    none."""
     floor = cfg.fuse.view_spread_min_points
     axes = []
     for piece in pieces:
@@ -103,9 +104,10 @@ def _own_axes(
             own = clean(piece.points, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio)
             if len(own) >= max(cfg.min_points, 10):
                 harvestd = harvestd_params(cfg)
+                mine = None if seen is None else functools.partial(seen, view=piece.view)
                 try:
                     pose, _ = estimate_pose(
-                        cfg.estimator, own, DOWN_WORLD, cfg.pick_offset_m, piece.surroundings, harvestd, seen
+                        cfg.estimator, own, DOWN_WORLD, cfg.pick_offset_m, piece.surroundings, harvestd, mine
                     )
                     piece.own_axis = pose.axis
                 except ValueError:  # a piece the estimator cannot pose (too flat, too few apices)
@@ -130,7 +132,7 @@ def view_check(
     target to take; else None. ``spread`` is the median angle (degrees) between the
     views' own axes and the axis the target keeps (``quality.view_spread_deg``); None
     with fewer than two views posed. ``seen``: the window's see-through test (world
-    points), which each view's own pose reads too; with it and ``line``, the fused
+    points), which each view's own pose reads for its own view; with it and ``line``, the fused
     pose's ``(D, C)`` (world), a consensus whose line puts C (C projected onto it, as
     :func:`pipeline.tea.with_axis` does) where a view saw through is refused: the
     views' own poses can agree on a C that is not there.

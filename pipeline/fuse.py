@@ -579,9 +579,16 @@ class FusionWindow:
     def track(self, track_id: int) -> Track:
         return self.tracks[track_id]
 
-    def seen_through(self, points_world: np.ndarray, tol_m: float, radius_px: int = 1) -> np.ndarray:
-        """``(N,)`` int: how many of the window's views saw through each world point
-        (:func:`seen_through`; the views that came with their depth image and
-        intrinsics, each with the pose its points went into the world with)."""
-        views = [(d, K, self._view_pose[v]) for v, (d, K) in self._view_depth.items() if v in self._view_pose]
+    def seen_through(
+        self, points_world: np.ndarray, tol_m: float, radius_px: int = 1, view: int | None = None
+    ) -> np.ndarray:
+        """``(N,)`` int: how many of the window's views (``view``: that one alone, as
+        ``ViewPiece.view``) saw through each world point (:func:`seen_through`; the
+        views that came with their depth image and intrinsics, each with the pose its
+        points went into the world with)."""
+        views = [
+            (d, K, self._view_pose[v])
+            for v, (d, K) in self._view_depth.items()
+            if v in self._view_pose and (view is None or v == view)
+        ]
         return seen_through(points_world, views, tol_m, radius_px)
