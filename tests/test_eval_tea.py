@@ -290,7 +290,7 @@ def test_the_shoots_the_views_consensus_turned_are_counted_and_scored_as_publish
 def test_a_hidden_stem_a_view_saw_through_is_turned_counted_and_scored_as_published(tmp_path):
     """Scene 401 (a tuning scene), three views: one shoot's stem is continued down its
     bud's axis through space a view saw the canopy behind; the stem turns into the
-    space no view saw into, and its pose improves (8.0 -> 3.7 deg on this VM). With the
+    space no view saw into, and its pose improves (8.0 -> 3.2 deg on this VM). With the
     test off (``see_through.tol_m: 0``) nothing turns and the rest is the same."""
     off = tmp_path / "no-see-through.yaml"
     off.write_text("pipeline:\n  see_through: {tol_m: 0}\n")

@@ -5,7 +5,7 @@ like the tea seed's Figure 13, into ``docs/img/tea-pose-fused.png``.
     python tools/make_pose_figure.py --vote [--seed 3] [--out docs/img/tea-mask-vote.png]
     python tools/make_pose_figure.py --continued [--shoots 1/11,14/3,7/18,7/17] [--out PATH]
     python tools/make_pose_figure.py --views-own [--shoots 513/4,537/1,422/4,426/5] [--out PATH]
-    python tools/make_pose_figure.py --see-through [--shoots 401/17,747/2,639/16,312/2] [--out PATH]
+    python tools/make_pose_figure.py --see-through [--shoots 401/17,747/2,639/16,726/17] [--out PATH]
 
 Each panel is one shoot of a simulated scene as ``harvestd eval tea`` builds it
 (D405 views on an arc, ground-truth masks, flying-pixel rejection, fusion in the world
@@ -33,8 +33,7 @@ mends and one it does not, 426/5, where the views agree on the wrong line).
 hidden stretch (down the bud's axis, or straight down under a hanging leaf) that a view
 saw the canopy behind, light blue the stretch turned into the space no view saw into,
 grey the line with the prior, blue with the turn; ``--shoots`` takes ``seed/shoot``
-pairs (the default: three it mends and one it spoils, 312/2, whose start was a trail
-of flying pixels).
+pairs (the default: three it mends and one it helps little, 726/17).
 
 ``--continued`` draws the stem continued down the bud's axis (``fit_harvestd``'s step
 6c, ``bud_stem_m``) on shoots of the tuning scenes whose stem no view saw: grey the
@@ -148,7 +147,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.see_through:
         picks = [
             tuple(int(x) for x in p.split("/"))
-            for p in (args.shoots or "401/17,747/2,639/16,312/2").split(",")
+            for p in (args.shoots or "401/17,747/2,639/16,726/17").split(",")
         ]
         return see_through_figure(picks, args.views, args.out or "docs/img/tea-see-through.png")
     if args.views_own:
