@@ -644,20 +644,17 @@ def format_tables(report: dict[str, Any]) -> str:
                 f"  refused for the views' own poses (view spread > {spread:g} deg): {out['n']} shoots, "
                 f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {out['n_angle_over_7.5_deg']} over 7.5 deg"
             )
-        turned = methods[n].get("axis_from_views")
-        if turned and turned["n"]:
-            a = turned["angle_deg"]
-            lines.append(
-                f"{n} took the axis of its views' agreeing own poses on {turned['n']} shoots: "
-                f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {turned['n_angle_over_7.5_deg']} over 7.5 deg"
-            )
-        hid = methods[n].get("hidden_turned")
-        if hid and hid["n"]:
-            a = hid["angle_deg"]
-            lines.append(
-                f"{n} turned a hidden stem out of space a view saw through on {hid['n']} shoots: "
-                f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {hid['n_angle_over_7.5_deg']} over 7.5 deg"
-            )
+        for key, what in (
+            ("axis_from_views", "took the axis of its views' agreeing own poses"),
+            ("hidden_turned", "turned a hidden stem out of space a view saw through"),
+        ):
+            sub = methods[n].get(key)
+            if sub and sub["n"]:
+                a = sub["angle_deg"]
+                lines.append(
+                    f"{n} {what} on {sub['n']} shoots: mean {a['mean']:.2f}, max {a['max']:.1f} deg, "
+                    f"{sub['n_angle_over_7.5_deg']} over 7.5 deg"
+                )
     lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
     return "\n".join(lines)
 
