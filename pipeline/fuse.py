@@ -366,7 +366,8 @@ class FusionWindow:
         #: view -> (depth image, intrinsics) for the mask vote and :meth:`seen_through`,
         #: the window's views only
         self._view_depth: dict[int, tuple[np.ndarray, Intrinsics]] = {}
-        #: view -> its pose as its points went into the world (registration's, if any)
+        #: view -> its pose: the reported one, or as ``icp.scope: view`` corrected it (a
+        #: shoot's patch correction, ``scope: patch``, stays on its piece)
         self._view_pose: dict[int, np.ndarray] = {}
         #: the mask vote's running count: points it looked at and points it dropped
         self.vote_counts: dict[str, int] = {"points": 0, "dropped": 0}
@@ -584,8 +585,8 @@ class FusionWindow:
     ) -> np.ndarray:
         """``(N,)`` int: how many of the window's views (``view``: that one alone, as
         ``ViewPiece.view``) saw through each world point (:func:`seen_through`; the
-        views that came with their depth image and intrinsics, each with the pose its
-        points went into the world with)."""
+        views that came with their depth image and intrinsics, each with its view pose:
+        the reported one, or as ``icp.scope: view`` corrected it)."""
         views = [
             (d, K, self._view_pose[v])
             for v, (d, K) in self._view_depth.items()

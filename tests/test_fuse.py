@@ -478,5 +478,7 @@ def test_the_window_tests_against_its_own_views_only():
         pts, _, _ = view_cloud(depth, shoot)
         window.add_view([pts], T, depth_m=depth, intrinsics=K_VOTE)
         assert window.seen_through(X, 0.003)[0] == min(view + 1, 2)  # the last two views
+    # one view alone (a view's own pose reads only its own): the newest, and an expired one
+    assert window.seen_through(X, 0.003, view=2)[0] == 1 and window.seen_through(X, 0.003, view=0)[0] == 0
     window.add_view([pts], T)  # a view without its depth image counts for nothing
     assert window.seen_through(X, 0.003)[0] == 1
