@@ -203,11 +203,11 @@ class SeeThroughConfig(_Strict):
     """harvestd: where a stem no view saw may go (``pipeline.fuse.seen_through``,
     docs/tea-pose.md step 9). A stem continued down its bud's axis, or put under a
     hanging leaf, is a prior; a view whose depth lies behind that line saw through it,
-    so the stem is not there, and the line turns (by the least, up to ``max_turn_deg``)
-    into the space the views did not see -- where the stem hid."""
+    so the stem is not there, and the line turns into the space the views did not see
+    -- where the stem hid (the mean of the clear directions within ``max_turn_deg``)."""
 
-    #: a point is seen through when a view's depth at its pixel, and at every pixel with
-    #: depth within ``radius_px``, lies more than this behind it; 0: off (the prior as is)
+    #: a point is seen through when a view's depth at its pixel, and at every pixel within
+    #: ``radius_px`` (each must have depth), lies more than this behind it; 0: off
     tol_m: float = Field(0.003, ge=0)
     radius_px: int = Field(1, ge=0, le=5)
     #: the most the hidden stem turns from its prior, degrees

@@ -85,6 +85,15 @@ DOWN_WORLD = np.array([0.0, 0.0, -1.0])
 SeenThrough = Callable[..., np.ndarray]
 
 
+def window_seen_through(window: FusionWindow, cfg: PipelineConfig) -> SeenThrough | None:
+    """The window's see-through test with ``cfg.see_through``'s tolerance (world points;
+    ``view=``: that view alone), or None when the test is off."""
+    st = cfg.see_through
+    if st.tol_m <= 0 or st.max_turn_deg <= 0:
+        return None
+    return functools.partial(window.seen_through, tol_m=st.tol_m, radius_px=st.radius_px)
+
+
 def _own_axes(
     pieces: list[ViewPiece], cfg: PipelineConfig, seen: SeenThrough | None = None
 ) -> list[np.ndarray]:
@@ -123,6 +132,7 @@ def view_check(
     cfg: PipelineConfig,
     seen: SeenThrough | None = None,
     line: tuple[np.ndarray, np.ndarray] | None = None,
+    info: dict | None = None,
 ) -> tuple[np.ndarray | None, float | None]:
     """What a fused shoot's views say alone about its pose (world frame):
     ``(axis, spread)``. Each view's piece with enough points is posed on its own
@@ -132,10 +142,11 @@ def view_check(
     target to take; else None. ``spread`` is the median angle (degrees) between the
     views' own axes and the axis the target keeps (``quality.view_spread_deg``); None
     with fewer than two views posed. ``seen``: the window's see-through test (world
-    points), which each view's own pose reads for its own view; with it and ``line``, the fused
-    pose's ``(D, C)`` (world), a consensus whose line puts C (C projected onto it, as
-    :func:`pipeline.tea.with_axis` does) where a view saw through is refused: the
-    views' own poses can agree on a C that is not there.
+    points), which each view's own pose reads for its own view. With it, ``line`` (the
+    fused pose's ``(D, C)``, world) and ``info`` (the fused pose's details) saying its
+    hidden stem was turned out of seen space, a consensus whose line puts C back (C
+    projected onto it, as :func:`pipeline.tea.with_axis` does) where a view saw through
+    is refused: the consensus may not undo that turn.
 
     A fused pose that its views' own poses leave by tens of degrees is a gross error:
     of the 18 tuning shoots the arm took on the bundled model's masks (three views) with
@@ -153,7 +164,7 @@ def view_check(
         if max(pairs) <= f.view_consensus_agree_deg:
             mean = np.sum(own, axis=0)
             mean /= np.linalg.norm(mean)
-            if seen is not None and line is not None:
+            if seen is not None and line is not None and "hidden_turned_deg" in (info or {}):
                 D, C = (np.asarray(x, dtype=np.float64) for x in line)
                 if np.asarray(seen((D + float((C - D) @ mean) * mean)[None]))[0] > 0:
                     return None, spread  # the views agree on a C some view saw through
@@ -164,14 +175,16 @@ def view_check(
 @dataclass
 class _Posed:
     """One instance posed in :meth:`Pipeline.process`, before its target is made:
-    ``views`` (the track's pieces and the pose world <- frame) for a fused shoot,
-    ``checked`` (view spread, axis taken from the views) once :func:`view_check` ran."""
+    ``pieces`` (the track's) and ``T_wc`` (the pose world <- frame it came back with) for
+    a fused shoot of two views or more, ``checked`` (view spread, axis taken from the
+    views) once :func:`view_check` ran."""
 
     inst: Instance
     pts: np.ndarray
     n_views: int
     agreement: float | None
-    views: tuple[list[ViewPiece], np.ndarray] | None
+    pieces: list[ViewPiece] | None
+    T_wc: np.ndarray | None
     pose: TeaPose
     info: dict
     checked: tuple[float | None, bool] | None = None
@@ -187,9 +200,9 @@ class Pipeline:
 
     def _fused(self, frame: RGBDFrame, depth_m: np.ndarray, clouds: list) -> list:
         """``(inst, fused raw cloud in the camera frame, n_views, surroundings (camera),
-        mask agreement, (the track's pieces, world; the pose world <- this frame) or
-        None with one view, the pose world <- this frame its points went with)`` of
-        every instance, its points from the window's views moved into this frame."""
+        mask agreement, the track's pieces (world) or None with one view, the pose world
+        <- this frame its points went with)`` of every instance, its points from the
+        window's views moved into this frame."""
         cfg = self.config
         T = frame.T_world_camera
         patches = colors = None
@@ -229,33 +242,28 @@ class Pipeline:
             around = track.surroundings()
             around = None if around is None else to_camera(around, here)
             points, agreement = self.window.voted_points(tid)
-            views = (track.pieces, here) if len(track.pieces) > 1 else None
-            out.append((inst, to_camera(points, here), track.n_views, around, agreement, views, here))
+            pieces = track.pieces if len(track.pieces) > 1 else None
+            out.append((inst, to_camera(points, here), track.n_views, around, agreement, pieces, here))
         return out
 
     def _seen_through(
-        self, depth_m: np.ndarray, frame: RGBDFrame, T_world_camera: np.ndarray | None
+        self,
+        window_seen: SeenThrough | None,
+        depth_m: np.ndarray,
+        frame: RGBDFrame,
+        T_world_camera: np.ndarray | None,
     ) -> Callable[[np.ndarray], np.ndarray] | None:
-        """For harvestd: camera-frame points -> how many views saw through each
-        (``pipeline.fuse.seen_through``): the fusion window's views for a fused shoot
-        (``T_world_camera`` its pose), this frame's depth alone for one view (None); None
-        when the test is off."""
-        st = self.config.see_through
-        window = self._window_seen()
-        if window is None:
+        """For harvestd: camera-frame points -> how many views saw through each: the
+        window's views (``window_seen``) for a fused shoot (``T_world_camera`` its
+        pose), this frame's depth alone for one view (None); None when the test is off
+        (``window_seen`` None)."""
+        if window_seen is None:
             return None
         if T_world_camera is None:
+            st = self.config.see_through
             views = [(depth_m, frame.intrinsics, np.eye(4))]
             return lambda x: seen_through(x, views, st.tol_m, st.radius_px)
-        return lambda x: window(to_world(x, T_world_camera))
-
-    def _window_seen(self) -> SeenThrough | None:
-        """The fusion window's see-through test with the config's tolerance (world
-        points), or None when harvestd does not use it."""
-        st = self.config.see_through
-        if self.config.estimator != "harvestd" or st.tol_m <= 0 or st.max_turn_deg <= 0:
-            return None
-        return functools.partial(self.window.seen_through, tol_m=st.tol_m, radius_px=st.radius_px)
+        return lambda x: window_seen(to_world(x, T_world_camera))
 
     def _target(self, p: _Posed) -> Target:
         """The published target of one posed instance, from its final pose."""
@@ -344,25 +352,23 @@ class Pipeline:
         posed: list[_Posed] = []
         with timer.stage("estimate"):
             harvestd = harvestd_params(cfg)
-            for inst, pts, n_views, around, agreement, views, T_wc in fused:
+            window_seen = window_seen_through(self.window, cfg) if cfg.estimator == "harvestd" else None
+            for inst, pts, n_views, around, agreement, pieces, T_wc in fused:
                 if len(pts) < max(cfg.min_points, 10) or len(posed) >= cfg.max_targets:
                     continue
-                free = self._seen_through(depth_m, frame, T_wc)
+                free = self._seen_through(window_seen, depth_m, frame, T_wc)
                 pose, info = estimate_pose(
                     cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd, free
                 )
-                posed.append(_Posed(inst, pts, n_views, agreement, views, pose, info))
-        if any(p.views is not None for p in posed):
+                posed.append(_Posed(inst, pts, n_views, agreement, pieces, T_wc, pose, info))
+        if any(p.pieces is not None for p in posed):
             with timer.stage("views"):  # each view's own pose of the fused shoots
                 for p in posed:
-                    if p.views is None:
+                    if p.pieces is None:
                         continue
-                    pieces, T_wc = p.views
-                    R_wc = T_wc[:3, :3]
-                    line = tuple(to_world(np.stack([p.pose.axis_point, p.pose.stem_point]), T_wc))
-                    # a consensus may not undo a hidden stem's turn out of seen space
-                    line = line if "hidden_turned_deg" in p.info else None
-                    axis, spread = view_check(pieces, R_wc @ p.pose.axis, cfg, self._window_seen(), line)
+                    R_wc = p.T_wc[:3, :3]
+                    line = tuple(to_world(np.stack([p.pose.axis_point, p.pose.stem_point]), p.T_wc))
+                    axis, spread = view_check(p.pieces, R_wc @ p.pose.axis, cfg, window_seen, line, p.info)
                     if axis is not None:  # the views agree, and not with the fused cloud
                         p.pose = with_axis(p.pose, R_wc.T @ axis, p.pts, cfg.pick_offset_m)
                     p.checked = (spread, axis is not None)

@@ -204,6 +204,27 @@ def grow_mask(
     return (x0 - px, y0 - px, x1 + px, y1 + px), grown
 
 
+def _pixels(
+    points_world: np.ndarray,
+    T_world_camera: np.ndarray,
+    K: Intrinsics,
+    shape: tuple[int, int],
+    margin: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Where ``(N, 3)`` world points land in a view's image of ``shape`` ``(H, W)``:
+    ``ok`` ``(N,)`` (in front of the camera and at least ``margin`` pixels inside the
+    image), the pixel columns and rows ``iu``, ``iv`` of those points, and every point's
+    camera-frame depth ``z`` ``(N,)``."""
+    c = to_camera(points_world, T_world_camera)
+    z = c[:, 2]
+    H, W = shape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.rint(c[:, 0] * K.fx / z + K.cx)
+        v = np.rint(c[:, 1] * K.fy / z + K.cy)
+        ok = (z > 0) & (u >= margin) & (u < W - margin) & (v >= margin) & (v < H - margin)
+    return ok, u[ok].astype(np.intp), v[ok].astype(np.intp), z
+
+
 def mask_vote(
     pieces: list[ViewPiece], views: dict[int, tuple[np.ndarray, Intrinsics]], depth_tol_m: float
 ) -> list[np.ndarray]:
@@ -228,14 +249,7 @@ def mask_vote(
             if pj.view == pi.view or pj.vote_mask is None or pj.view not in views:
                 continue
             depth, K = views[pj.view]
-            c = to_camera(pts, pj.T_world_camera)
-            z = c[:, 2]
-            H, W = depth.shape
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = np.rint(c[:, 0] * K.fx / z + K.cx)
-                v = np.rint(c[:, 1] * K.fy / z + K.cy)
-                ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            iu, iv = u[ok].astype(np.intp), v[ok].astype(np.intp)
+            ok, iu, iv, z = _pixels(pts, pj.T_world_camera, K, depth.shape)
             with np.errstate(invalid="ignore"):
                 seen = np.abs(depth[iv, iu] - z[ok]) < depth_tol_m  # NaN depth: False
             x0, y0, x1, y1 = pj.vote_box
@@ -270,16 +284,9 @@ def seen_through(
     count = np.zeros(len(pts), dtype=np.int32)
     r = int(radius_px)
     for depth, K, T in views:
-        c = to_camera(pts, T)
-        z = c[:, 2]
-        H, W = depth.shape
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.rint(c[:, 0] * K.fx / z + K.cx)
-            v = np.rint(c[:, 1] * K.fy / z + K.cy)
-            ok = (z > 0) & (u >= r) & (u < W - r) & (v >= r) & (v < H - r)
+        ok, iu, iv, z = _pixels(pts, T, K, depth.shape, r)
         if not ok.any():
             continue
-        iu, iv = u[ok].astype(np.intp), v[ok].astype(np.intp)
         nearest = np.full(len(iu), np.inf, dtype=np.float64)
         for dy in range(-r, r + 1):
             for dx in range(-r, r + 1):

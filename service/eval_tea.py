@@ -44,7 +44,6 @@ were chosen on seeds 0-17; the tests use 31-32 and the method benchmark 100-111)
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import sys
 import time
@@ -57,7 +56,7 @@ import numpy as np
 
 from pipeline.clean import clean, voxel_down
 from pipeline.config import FuseConfig, PipelineConfig
-from pipeline.core import harvestd_params, view_check
+from pipeline.core import harvestd_params, view_check, window_seen_through
 from pipeline.fuse import FusionWindow, ViewPiece, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
@@ -314,10 +313,7 @@ def scene_shoots(
         n = sum(len(p.points) for p in track.pieces)
         if k not in best or n > best[k][0]:
             best[k] = (n, track)
-    st = pcfg.see_through
-    free = None
-    if st.tol_m > 0 and st.max_turn_deg > 0:
-        free = functools.partial(window.seen_through, tol_m=st.tol_m, radius_px=st.radius_px)
+    free = window_seen_through(window, pcfg)
     out = []
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
@@ -375,8 +371,8 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             ms.append(1e3 * (time.perf_counter() - t0))
             direction, views, axis = line.direction, None, None
             if method == "harvestd" and s.pieces is not None:  # the pipeline's view check
-                ends = (line.point, line.stem_point) if "hidden_turned_deg" in line.info else None
-                axis, views = view_check(s.pieces, line.direction, own, s.seen_through, ends)
+                ends = (line.point, line.stem_point)
+                axis, views = view_check(s.pieces, line.direction, own, s.seen_through, ends, line.info)
                 direction = direction if axis is None else axis
             turned.append(axis is not None)
             hidden.append("hidden_turned_deg" in line.info)

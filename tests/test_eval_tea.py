@@ -122,10 +122,22 @@ def test_harvestd_s_own_verdict_on_the_stem_splits_its_shoots(report):
     # the shoots whose axis came from their views' agreeing own poses are counted
     turned = per["axis_from_views"]
     h = report["methods"]["harvestd"]
-    assert turned.dtype == bool and len(turned) == h["n"]
     assert h.get("axis_from_views", {"n": 0})["n"] == turned.sum()  # reported where there are any
     assert not (turned & ~np.isfinite(spread)).any()  # only where two views or more were posed
     assert "the arm takes" in format_tables(report)
+
+
+def test_shoots_that_take_their_views_axis_report_the_spread_about_it(tmp_path):
+    # a loose consensus (views within 10 deg of each other, fused pose 1 deg off them) so
+    # that seed 31's two views turn some shoots; the default turns none of its 18
+    path = tmp_path / "loose.yaml"
+    path.write_text("pipeline: {fuse: {view_consensus_min_deg: 1.0, view_consensus_agree_deg: 10.0}}\n")
+    r = run(Benchmark(seed=31, scenes=1, views=2, config=str(path)))
+    per = r["_per_shoot"]["harvestd"]
+    turned, spread = per["axis_from_views"], per["view_spread_deg"]
+    assert turned.sum() > 0 and r["methods"]["harvestd"]["axis_from_views"]["n"] == turned.sum()
+    # the published spread is about the axis taken, the views' mean: within their agreement
+    assert (spread[turned] <= 10.0).all() and (spread[turned] > 0).all()
 
 
 def test_tilt_moves_the_views_and_lands_in_the_report():

@@ -171,7 +171,9 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     assert np.median(spread) < 10.0
     assert all(t.to_dict(0)["quality"].get("view_spread_deg") == t.view_spread_deg for t in fused)
     assert all(t.view_spread_deg is None for t in results[0].targets)
-    assert all(isinstance(t.extras["axis_from_views"], bool) for t in fused)
+    # the views' consensus is the fused targets' only: one view has nothing to agree with
+    assert results[0].targets and all("axis_from_views" not in t.extras for t in results[0].targets)
+    assert all("axis_from_views" in t.extras for t in fused if t.view_spread_deg is not None)
 
 
 def test_a_fused_target_takes_its_views_axis_in_its_own_frame():

@@ -1026,8 +1026,9 @@ def test_the_view_check_measures_the_views_spread_and_takes_their_axis_where_the
     )
     axis, spread = view_check(pieces, off, tight)
     assert axis is not None and angle_error_deg(axis, own.sum(axis=0)) < 1e-6 and spread <= pair
-    # the consensus's line puts C (projected onto it, as with_axis does) where a view saw
-    # through: the views agree on a C that is not there, and the fused axis stays
+    # the fused pose's hidden stem was turned out of seen space, and the consensus's line
+    # puts C back (projected onto it, as with_axis does) where a view saw through: the
+    # fused axis stays; with no turn to undo the consensus is taken as before
     line = estimate("harvestd", pts, UP)
     m = unit(own.sum(axis=0))
     c_new = line.point + ((line.stem_point - line.point) @ m) * m
@@ -1036,8 +1037,10 @@ def test_the_view_check_measures_the_views_spread_and_takes_their_axis_where_the
         return lambda x: (np.linalg.norm(x - p, axis=1) < 1e-9).astype(int)
 
     ends = (line.point, line.stem_point)
-    assert view_check(pieces, off, tight, seen_at(line.stem_point), ends)[0] is not None
-    axis, refused = view_check(pieces, off, tight, seen_at(c_new), ends)
+    turned = {"hidden_turned_deg": 20.0}
+    assert view_check(pieces, off, tight, seen_at(line.stem_point), ends, turned)[0] is not None
+    assert view_check(pieces, off, tight, seen_at(c_new), ends, {})[0] is not None
+    axis, refused = view_check(pieces, off, tight, seen_at(c_new), ends, turned)
     assert axis is None and 32.0 < refused < 48.0  # the spread about the fused axis
     loose = cfg.model_copy(
         update={"fuse": cfg.fuse.model_copy(update={"view_consensus_agree_deg": pair - 0.1})}
