@@ -1,0 +1,85 @@
+"""The one-view pose risk (pipeline/pose_risk.py) and its fit (tools/fit_pose_risk.py):
+the AUC, the regression, a pose's figures, the file, and that the fit's shoots are the
+benchmark's."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import pose_risk
+from pipeline.config import PipelineConfig
+from pipeline.tea import estimate
+from service.eval_tea import Benchmark, run
+
+REPO = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("fit_pose_risk", REPO / "tools" / "fit_pose_risk.py")
+fit_tool = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(fit_tool)
+
+
+def test_auc_on_hand_computed_cases():
+    bad = np.array([True, True, False, False])
+    assert pose_risk.auc(bad, [4, 3, 2, 1]) == 1.0  # every bad one above every good one
+    assert pose_risk.auc(bad, [1, 2, 3, 4]) == 0.0
+    assert pose_risk.auc(bad, [1, 1, 1, 1]) == 0.5  # ties count half
+    # pairs (bad, good): (3,2) yes, (3,4) no, (1,2) no, (1,4) no -> 1 of 4
+    assert pose_risk.auc(bad, [3, 1, 2, 4]) == 0.25
+    assert pose_risk.auc(bad, [3, np.nan, 2, 4]) == 0.5  # NaN left out: (3,2) yes, (3,4) no
+    assert np.isnan(pose_risk.auc(np.array([True, True]), [1, 2]))  # one kind only
+
+
+def test_the_regression_finds_the_figure_that_tells_bad_from_good():
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(400, 3))
+    y = X[:, 1] + 0.3 * rng.normal(size=400) > 0.8  # the middle figure decides
+    w = pose_risk.fit_logistic(X, y)
+    assert abs(w[1]) > 3 * max(abs(w[0]), abs(w[2])) and w[1] > 0 and w[-1] < 0
+    assert pose_risk.auc(y, X @ w[:-1]) > 0.95
+
+
+def test_a_pose_s_figures_on_an_analytic_shoot():
+    # a vertical rod of points from z = 0 (C) to 40 mm, with two apices spread at the top
+    rng = np.random.default_rng(1)
+    z = rng.uniform(0.0, 0.04, 600)
+    pts = np.column_stack([0.0005 * rng.normal(size=600), 0.0005 * rng.normal(size=600), z])
+    pts = np.vstack([pts, [[0.012, 0.0, 0.05]] * 20, [[-0.01, 0.0, 0.048]] * 20])
+    line = estimate("harvestd", pts, np.array([0.0, 0.0, 1.0]))
+    f = dict(
+        zip(pose_risk.FIGURES, pose_risk.pose_figures(line, pts, np.array([0.0, 0.0, 1.0])), strict=True)
+    )
+    assert f["residual_mm"] == pytest.approx(1e3 * line.residual_m)
+    assert f["d_to_c_mm"] == pytest.approx(1e3 * np.linalg.norm(line.stem_point - line.point))
+    assert f["tilt_deg"] == pytest.approx(
+        np.degrees(np.arccos(-line.direction[2])), abs=1e-9
+    )  # the line points down the shoot
+    assert f["log_points"] == pytest.approx(np.log(len(pts)))
+    assert 40.0 < f["extent_mm"] < 60.0  # the cloud's span along the line
+    assert f["stem_continued"] in (0.0, 1.0) and f["stem_continued"] == float("stem_continued_m" in line.info)
+
+
+def test_the_line_angle_with_a_true_end():
+    down = np.array([0.0, 0.0, -1.0])
+    assert fit_tool._line_angle(np.zeros(3), np.array([0.0, 0.0, -0.03]), down) == pytest.approx(0.0)
+    assert fit_tool._line_angle(np.zeros(3), np.array([0.03, 0.0, 0.0]), down) == pytest.approx(90.0)
+    assert fit_tool._line_angle(np.zeros(3), np.array([0.0, 0.0, 0.03]), down) == pytest.approx(180.0)
+    assert fit_tool._line_angle(np.zeros(3), np.zeros(3), down) == 180.0  # no line: the worst
+
+
+def test_the_study_s_shoots_and_angles_are_the_benchmark_s():
+    rows = fit_tool.shoot_rows(31, 1, 1, "gt")
+    per = run(Benchmark(seed=31, scenes=1, views=1))["_per_shoot"]["harvestd"]
+    np.testing.assert_allclose(rows["angle_deg"], per["angle_deg"])  # one view: no view check
+    assert rows["X"].shape == (len(per["angle_deg"]), len(pose_risk.FIGURES))
+    cfg = PipelineConfig()
+    trusted = (per["stem_length_m"] >= cfg.min_stem_length_m) & (per["c_to_b_m"] >= cfg.min_c_to_b_m)
+    assert 0 < trusted.sum() < len(trusted)
+    np.testing.assert_array_equal(rows["trusted"], trusted)
+    assert np.isfinite(rows["angle_true_c_deg"]).all() and np.isfinite(rows["angle_true_d_deg"]).all()
+    r = fit_tool.study({"a": rows, "b": rows})
+    assert r["trusted"] == 2 * trusted.sum() and r["sets"]["a"]["trusted"] == trusted.sum()
+    assert set(r["single_auc"]) == set(pose_risk.FIGURES)
+    assert "set a:" in fit_tool.format_report(r)

@@ -1,0 +1,246 @@
+"""Can a one-view pose say it is wrong? Study the figures a harvestd pose carries, and
+fit the score the pipeline publishes as ``quality.pose_risk``.
+
+    python tools/fit_pose_risk.py [--seeds 300,400,600] [--scenes 48] [--views 1]
+                                  [--masks model] [--max-risk 0.5] [--json]
+                                  [--write pipeline/models/harvestd-pose-risk.json]
+
+With several views the arm has the views' own poses to check a fused pose against
+(``quality.view_spread_deg``); with one view -- the embedded default -- it has only the
+stem verdict (``quality.stem_seen``). For every shoot of each set of scenes
+(``harvestd eval tea``'s shoots, as its ``--seed S --scenes N`` builds them; one view:
+no view check) that the stem verdict trusts, this takes the pose's own figures
+(:data:`pipeline.pose_risk.FIGURES`) and scores how well they tell the shoots posed
+more than 7.5 deg off from the rest:
+
+* each figure alone: the area under the ROC curve (0.5: no information, 1: perfect;
+  below 0.5 the figure is smaller on the bad shoots);
+* all of them in a logistic regression (:class:`pipeline.pose_risk.PoseRisk`), fitted
+  on the other sets and scored on each set in turn (leave one set out), and what
+  refusing above ``--max-risk`` (the arm client's default) and refusing the top 5 % and
+  10 % would do: the gross errors (> 30 deg) and the bad shoots caught, the good lost,
+  the mean and max of the rest;
+* where the error comes from: the line with the true C instead of the estimated one
+  (D kept), and with the true D (C kept).
+
+``--write PATH`` then fits the score on every set together and writes it (the bundled
+``pipeline/models/harvestd-pose-risk.json`` is this command's output with its
+defaults). The score learns the failures of the segmenter it is fitted with: refit it
+when the model changes. Progress goes to stderr; three sets of 48 scenes on the
+bundled model's masks take about 2 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.clean import clean
+from pipeline.core import harvestd_params
+from pipeline.metrics import angle_error_deg
+from pipeline.pose_risk import FIGURES, PoseRisk, auc, pose_figures
+from pipeline.tea import estimate
+from service.config import load as load_config
+from service.eval_tea import Benchmark, scene_shoots
+
+UP = np.array([0.0, 0.0, 1.0])
+BAD_DEG, GROSS_DEG = 7.5, 30.0
+
+
+def _line_angle(D: np.ndarray, C: np.ndarray, truth: np.ndarray) -> float:
+    """The angle (deg) of the line D -> C from ``truth``; 180 where D is C."""
+    d = C - D
+    n = float(np.linalg.norm(d))
+    return float(angle_error_deg(d / n, truth)) if n > 0 else 180.0
+
+
+def shoot_rows(seed: int, scenes: int, views: int, masks: str, log: Any = None) -> dict[str, np.ndarray]:
+    """Every posed shoot of scenes ``seed .. seed + scenes - 1`` as ``harvestd eval
+    tea`` builds and poses them (the views' own check not applied): ``X`` ``(N,
+    len(FIGURES))``, ``angle_deg``, ``trusted`` (the stem verdict), and the angle with
+    the true C (``angle_true_c_deg``) and with the true D (``angle_true_d_deg``)."""
+    b = Benchmark(seed=seed, scenes=scenes, views=views, masks=masks)
+    pcfg = load_config(None).pipeline
+    segmenter = None
+    if masks == "model":
+        from pipeline.segment import make_segmenter
+
+        segmenter = make_segmenter(pcfg.segmenter)
+    fuse = pcfg.fuse.for_segmenter(pcfg.segmenter.type if masks == "model" else None)
+    pcfg = pcfg.model_copy(update={"fuse": fuse})
+    params = harvestd_params(pcfg)
+    X, ang, trusted, true_c, true_d = [], [], [], [], []
+    t0 = time.perf_counter()
+    for s in range(seed, seed + scenes):
+        shoots, _ = scene_shoots(b, s, pcfg, segmenter)
+        for f in shoots:
+            pts = clean(f.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+            if len(pts) < max(pcfg.min_points, 10):
+                continue
+            line = estimate("harvestd", pts, UP, canopy=f.surroundings, seen_through=f.seen_through, **params)
+            X.append(pose_figures(line, pts, UP))
+            ang.append(float(angle_error_deg(line.direction, f.direction)))
+            info = line.info
+            trusted.append(
+                info.get("stem_length_m", 0.0) >= pcfg.min_stem_length_m
+                and info.get("c_to_b_m", 0.0) >= pcfg.min_c_to_b_m
+            )
+            true_c.append(_line_angle(line.point, f.C, f.direction))
+            true_d.append(_line_angle(f.D, line.stem_point, f.direction))
+        if log:
+            log(f"scene {s}: {len(ang)} shoots posed ({time.perf_counter() - t0:.1f} s)")
+    return {
+        "X": np.array(X, dtype=np.float64).reshape(-1, len(FIGURES)),
+        "angle_deg": np.array(ang),
+        "trusted": np.array(trusted, dtype=bool),
+        "angle_true_c_deg": np.array(true_c),
+        "angle_true_d_deg": np.array(true_d),
+    }
+
+
+def _refusal(a: np.ndarray, cut: np.ndarray) -> dict[str, Any]:
+    kept = a[~cut]
+    return {
+        "refused": int(cut.sum()),
+        "gross_caught": int((a[cut] > GROSS_DEG).sum()),
+        "bad_caught": int((a[cut] > BAD_DEG).sum()),
+        "good_lost": int((a[cut] <= BAD_DEG).sum()),
+        "kept_mean_deg": float(kept.mean()) if len(kept) else float("nan"),
+        "kept_max_deg": float(kept.max()) if len(kept) else float("nan"),
+    }
+
+
+def study(
+    sets: dict[str, dict[str, np.ndarray]], max_risk: float = 0.5, refuse: tuple[float, ...] = (0.05, 0.1)
+) -> dict[str, Any]:
+    """The report on the trusted shoots of ``sets`` (name -> :func:`shoot_rows`)."""
+    trusted = {k: {f: v[f][v["trusted"]] for f in v} for k, v in sets.items()}
+    pooled = {f: np.concatenate([v[f] for v in trusted.values()]) for f in next(iter(trusted.values()))}
+    bad = pooled["angle_deg"] > BAD_DEG
+    out: dict[str, Any] = {
+        "shoots": int(sum(len(v["angle_deg"]) for v in sets.values())),
+        "trusted": int(len(bad)),
+        "bad": int(bad.sum()),
+        "max_risk": max_risk,
+        "single_auc": {f: auc(bad, pooled["X"][:, j]) for j, f in enumerate(FIGURES)},
+        "sets": {},
+    }
+    for name, v in trusted.items():
+        a = v["angle_deg"]
+        row: dict[str, Any] = {
+            "trusted": int(len(a)),
+            "bad": int((a > BAD_DEG).sum()),
+            "gross": int((a > GROSS_DEG).sum()),
+            "mean_deg": float(a.mean()) if len(a) else float("nan"),
+            "mean_true_c_deg": float(v["angle_true_c_deg"].mean()) if len(a) else float("nan"),
+            "mean_true_d_deg": float(v["angle_true_d_deg"].mean()) if len(a) else float("nan"),
+        }
+        others = [o for o in trusted if o != name]
+        if others and len(a):
+            Xtr = np.vstack([trusted[o]["X"] for o in others])
+            ytr = np.concatenate([trusted[o]["angle_deg"] for o in others]) > BAD_DEG
+            p = np.atleast_1d(PoseRisk.fit(Xtr, ytr).risk(v["X"]))
+            row["auc"] = auc(a > BAD_DEG, p)
+            row["above_max_risk"] = _refusal(a, p > max_risk)
+            row["refuse"] = {f"{q:g}": _refusal(a, p >= np.quantile(p, 1.0 - q)) for q in refuse}
+        out["sets"][name] = row
+    return out
+
+
+def _refusal_line(what: str, c: dict[str, Any], s: dict[str, Any]) -> str:
+    return (
+        f"  {what} ({c['refused']}): gross {c['gross_caught']} of {s['gross']}, bad {c['bad_caught']} "
+        f"of {s['bad']}, good lost {c['good_lost']} of {s['trusted'] - s['bad']}; the rest mean "
+        f"{c['kept_mean_deg']:.2f}, max {c['kept_max_deg']:.1f} deg"
+    )
+
+
+def format_report(r: dict[str, Any]) -> str:
+    lines = [
+        f"{r['shoots']} shoots posed, {r['trusted']} trusted by the stem verdict, {r['bad']} of them "
+        f"over {BAD_DEG} deg",
+        "each figure alone (AUC, bad against good; < 0.5: smaller on the bad):",
+        "  " + ", ".join(f"{f} {v:.2f}" for f, v in r["single_auc"].items()),
+    ]
+    for name, s in r["sets"].items():
+        lines.append(
+            f"set {name}: {s['trusted']} trusted, {s['bad']} bad, {s['gross']} gross (> {GROSS_DEG:g} deg); "
+            f"mean {s['mean_deg']:.2f} deg, with the true C {s['mean_true_c_deg']:.2f}, "
+            f"with the true D {s['mean_true_d_deg']:.2f}"
+        )
+        if "auc" in s:
+            lines.append(f"  the score fitted on the other sets: AUC {s['auc']:.3f}")
+            lines.append(_refusal_line(f"refusing above {r['max_risk']:g}", s["above_max_risk"], s))
+            for q, c in s["refuse"].items():
+                lines.append(_refusal_line(f"refusing the top {float(q):.0%}", c, s))
+    return "\n".join(lines)
+
+
+def _commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parents[1],
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", default="300,400,600", help="first scene of each set, comma-separated")
+    p.add_argument("--scenes", type=int, default=48, help="scenes per set")
+    p.add_argument("--views", type=int, default=1)
+    p.add_argument("--masks", choices=("gt", "model"), default="model")
+    p.add_argument("--max-risk", type=float, default=0.5, help="the refusal the study scores")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--write", metavar="PATH", help="fit on every set and write the score there")
+    a = p.parse_args(argv)
+    try:
+        seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--seeds: expected comma-separated integers, got {a.seeds!r}")
+    if not seeds or a.scenes < 1 or a.views < 1:
+        p.error("--seeds needs one set or more, --scenes and --views must be >= 1")
+    if not 0.0 < a.max_risk < 1.0:
+        p.error(f"--max-risk: expected a chance between 0 and 1, got {a.max_risk}")
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    sets = {f"{s}-{s + a.scenes - 1}": shoot_rows(s, a.scenes, a.views, a.masks, log) for s in seeds}
+    r = study(sets, a.max_risk)
+    print(json.dumps(r, indent=1) if a.json else format_report(r))
+    if a.write:
+        X = np.vstack([v["X"][v["trusted"]] for v in sets.values()])
+        bad = np.concatenate([v["angle_deg"][v["trusted"]] for v in sets.values()]) > BAD_DEG
+        fitted_on = {
+            "tool": "tools/fit_pose_risk.py",
+            "commit": _commit(),
+            "seeds": seeds,
+            "scenes": a.scenes,
+            "views": a.views,
+            "masks": a.masks,
+            "segmenter": "the configured default" if a.masks == "model" else "ground truth",
+            "shoots": int(len(bad)),
+            "bad_over_deg": BAD_DEG,
+            "bad": int(bad.sum()),
+        }
+        PoseRisk.fit(X, bad, fitted_on).save(a.write)
+        log(f"wrote {a.write} (fitted on {len(bad)} trusted shoots, {int(bad.sum())} over {BAD_DEG} deg)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
