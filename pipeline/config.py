@@ -277,6 +277,11 @@ class PipelineConfig(_Strict):
     #: ``min_stem_length_m``): the mask stopped short of the stem and C is on the bud.
     #: Set it from the crop (smaller shoots: lower); 0: never
     min_c_to_b_m: float = Field(0.022, ge=0)
+    #: harvestd, one view: the score that gives a target's ``quality.pose_risk`` (the
+    #: chance it is more than 7.5 deg off, from the pose's own figures;
+    #: ``pipeline/pose_risk.py``): ``bundled`` (``pipeline/models/harvestd-pose-risk.json``,
+    #: fitted for the bundled model by ``tools/fit_pose_risk.py``), a path, or null: off
+    pose_risk: str | None = "bundled"
 
     @model_validator(mode="after")
     def _check_range(self) -> PipelineConfig:

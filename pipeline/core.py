@@ -27,6 +27,7 @@ from pipeline.fuse import FusionWindow, ViewPiece, patch_points, seen_through, t
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import angle_error_deg
+from pipeline.pose_risk import PoseRisk, PoseRiskError, pose_figures, risk_path
 from pipeline.segment import make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
 from pipeline.tea import TeaPose, estimate, estimate_pca, stem_seen, to_tea_pose, with_axis
@@ -50,13 +51,15 @@ def estimate_pose(
     surroundings_camera: np.ndarray | None = None,
     harvestd: dict | None = None,
     seen_through: Callable[[np.ndarray], np.ndarray] | None = None,
+    risk: PoseRisk | None = None,
 ) -> tuple[TeaPose, dict]:
     """A shoot's :class:`TeaPose` in the camera frame by ``method`` (``pca`` or a
     :data:`pipeline.tea.METHODS` name), and the method's details. ``harvestd`` also
     reads ``surroundings_camera`` (the depth points round the shoot, not its own),
     ``seen_through`` (camera-frame points -> how many views saw through each; None: no
     such test) and its parameters ``harvestd`` (:func:`harvestd_params`; None: its
-    defaults)."""
+    defaults); with ``risk`` its details carry ``pose_risk``, the score of the pose's
+    own figures (:mod:`pipeline.pose_risk`)."""
     if method == "pca":
         return estimate_pca(points_camera, down_camera, pick_offset_m), {"method": "pca"}
     extra = (
@@ -64,8 +67,12 @@ def estimate_pose(
         if method == "harvestd"
         else {}
     )
-    line = estimate(method, points_camera, -np.asarray(down_camera), **extra)
-    return to_tea_pose(line, pick_offset_m), {"method": method, **line.info}
+    up = -np.asarray(down_camera, dtype=np.float64)
+    line = estimate(method, points_camera, up, **extra)
+    info = {"method": method, **line.info}
+    if risk is not None and method == "harvestd":
+        info["pose_risk"] = risk.risk(pose_figures(line, points_camera, up))
+    return to_tea_pose(line, pick_offset_m), info
 
 
 def harvestd_params(cfg: PipelineConfig) -> dict:
@@ -197,6 +204,12 @@ class Pipeline:
         self.config = config or PipelineConfig()
         self.segmenter = make_segmenter(self.config.segmenter)
         self.window = FusionWindow(self.config.fuse.for_segmenter(self.config.segmenter.type))
+        self.risk = None  # the one-view score of quality.pose_risk (harvestd only)
+        if self.config.estimator == "harvestd" and self.config.pose_risk:
+            try:
+                self.risk = PoseRisk.load(risk_path(self.config.pose_risk))
+            except PoseRiskError as e:
+                raise PoseRiskError(f"pipeline.pose_risk: {e}") from None
 
     def _fused(self, frame: RGBDFrame, depth_m: np.ndarray, clouds: list) -> list:
         """``(inst, fused raw cloud in the camera frame, n_views, surroundings (camera),
@@ -293,6 +306,7 @@ class Pipeline:
             stem_continued_mm=None if stem_m is None else 1e3 * info.get("stem_continued_m", 0.0),
             mask_agreement=p.agreement,
             view_spread_deg=None if p.checked is None else p.checked[0],
+            pose_risk=info.get("pose_risk"),
             extras=extras,
         )
 
@@ -357,8 +371,9 @@ class Pipeline:
                 if len(pts) < max(cfg.min_points, 10) or len(posed) >= cfg.max_targets:
                     continue
                 free = self._seen_through(window_seen, depth_m, frame, T_wc)
+                risk = self.risk if n_views == 1 else None  # a fused pose has its views' check
                 pose, info = estimate_pose(
-                    cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd, free
+                    cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd, free, risk
                 )
                 posed.append(_Posed(inst, pts, n_views, agreement, pieces, T_wc, pose, info))
         if any(p.pieces is not None for p in posed):

@@ -71,6 +71,10 @@ class Target:
     #: own pose of the shoot (``pipeline.core.view_check``); None with fewer than two
     #: views to pose
     view_spread_deg: float | None = None
+    #: tea ``harvestd``, one view: the chance (0-1) that the pose is more than 7.5 deg
+    #: off, from its own figures (``pipeline.pose_risk``); None for a fused target (it has
+    #: ``view_spread_deg``) or with ``pipeline.pose_risk: null``
+    pose_risk: float | None = None
     extras: dict = field(default_factory=dict)
 
     def to_dict(self, index: int, quaternion_xyzw: np.ndarray | None = None) -> dict:
@@ -109,6 +113,7 @@ class Target:
                 **({} if self.c_to_b_mm is None else {"c_to_b_mm": float(max(self.c_to_b_mm, 0.0))}),
                 **({} if self.mask_agreement is None else {"mask_agreement": float(self.mask_agreement)}),
                 **({} if self.view_spread_deg is None else {"view_spread_deg": float(self.view_spread_deg)}),
+                **({} if self.pose_risk is None else {"pose_risk": float(np.clip(self.pose_risk, 0.0, 1.0))}),
             },
         }
 

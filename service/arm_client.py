@@ -66,6 +66,7 @@ MESSAGE_OUTCOMES = (
     planning.STEM_CONTINUED,  # every other target's C was continued past its stem seen further than allowed
     planning.MASKS_DISAGREE,  # every other target's views disagreed on its mask
     planning.VIEWS_DISAGREE,  # every other target's fused pose is far from its views' own
+    planning.POSE_RISK,  # every other target is a one-view pose its own figures say is likely wrong
     planning.INVALID_TARGET,  # every target has broken geometry (zero approach, NaN)
     planning.ARM_OUTSIDE_WORKSPACE,  # the arm itself is outside the box: no move is safe
     "arm_error",  # the arm's state could not be read
@@ -375,6 +376,7 @@ class ArmClient:
             s.min_mask_agreement,
             s.max_stem_continued_mm,
             s.max_view_spread_deg,
+            s.max_pose_risk,
         )
         if plan is None:
             reason = planning.summarise_refusals(refused)

@@ -61,6 +61,7 @@ from pipeline.fuse import FusionWindow, ViewPiece, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
+from pipeline.pose_risk import PoseRisk, pose_figures, risk_path
 from pipeline.tea import METHODS, estimate, stem_seen
 from service.config import load as load_config
 
@@ -351,6 +352,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     up = np.array([0.0, 0.0, 1.0])
     harvestd = harvestd_params(pcfg)
     own = pcfg.model_copy(update={"estimator": "harvestd"})
+    risk = None if not pcfg.pose_risk else PoseRisk.load(risk_path(pcfg.pose_risk))
     clouds = []
     for s in fused:
         pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
@@ -359,7 +361,7 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
     seen = np.array([s.stem_seen for s, _ in clouds], dtype=bool)
     out = {}
     for method in METHODS:
-        ang, dist, ms, stem, c_to_b, spread, turned, hidden = [], [], [], [], [], [], [], []
+        ang, dist, ms, stem, c_to_b, spread, turned, hidden, risky = [], [], [], [], [], [], [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
             extra = (
@@ -376,6 +378,9 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
                 direction = direction if axis is None else axis
             turned.append(axis is not None)
             hidden.append("hidden_turned_deg" in line.info)
+            # the pipeline's quality.pose_risk: harvestd's one-view poses (a fused one has its views)
+            one_view = method == "harvestd" and risk is not None and s.n_views == 1
+            risky.append(risk.risk(pose_figures(line, pts, up)) if one_view else np.nan)
             spread.append(views)
             ang.append(float(angle_error_deg(direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, direction, s.D, s.direction)))
@@ -398,6 +403,8 @@ def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, di
             "axis_from_views": np.array(turned, dtype=bool),
             # a hidden stem's prior that a view saw through, turned out of that space
             "hidden_turned": np.array(hidden, dtype=bool),
+            # quality.pose_risk (one-view harvestd); NaN: none
+            "pose_risk": np.array(risky, dtype=np.float64),
         }
     return out, len(clouds)
 
@@ -413,6 +420,7 @@ def _method_report(
     min_agreement: float,
     min_c_to_b_m: float = 0.0,
     max_view_spread_deg: float | None = None,
+    max_pose_risk: float | None = None,
 ) -> dict[str, Any]:
     """One method's entry of the JSON; with no shoot posed (a segmenter that found
     nothing) the statistics are None and ``n`` is 0, so the report still comes out.
@@ -421,9 +429,11 @@ def _method_report(
     ``arm_takes``: the trusted shoots whose mask agreement (``quality.mask_agreement``,
     multi-view) reaches ``min_agreement`` (the arm client's ``min_mask_agreement``) and
     whose view spread (``quality.view_spread_deg``, multi-view) is at most
-    ``max_view_spread_deg`` (the arm client's; None: no limit) — what the arm would act
-    on; ``views_disagree``: the trusted shoots of good agreement that the spread alone
-    refuses."""
+    ``max_view_spread_deg`` (the arm client's; None: no limit) and whose pose risk
+    (``quality.pose_risk``, one view) is at most ``max_pose_risk`` (likewise) — what the
+    arm would act on; ``views_disagree``: the trusted shoots of good agreement that the
+    spread alone refuses; ``pose_risky``: those of good agreement and spread that the
+    pose risk refuses."""
     n = len(r["angle_deg"])
     empty = {"max": None, "mean": None, "median": None, "mad": None, "mean_ci95": None}
     t = r["time_ms"]
@@ -433,6 +443,8 @@ def _method_report(
         agreed = trusted & ~(r["mask_agreement"] < min_agreement)
         spread = r.get("view_spread_deg", np.full(n, np.nan))
         spread_over = np.zeros(n, bool) if max_view_spread_deg is None else spread > max_view_spread_deg
+        risk = r.get("pose_risk", np.full(n, np.nan))
+        risk_over = np.zeros(n, bool) if max_pose_risk is None else risk > max_pose_risk
         flagged = {
             "flagged": {
                 "min_stem_length_mm": 1e3 * min_stem_m,
@@ -441,9 +453,12 @@ def _method_report(
                 "stem_unseen": _subset(r, ~trusted),
                 "min_mask_agreement": min_agreement,
                 "max_view_spread_deg": max_view_spread_deg,
-                # NaN (no vote, no views posed: one view) passes, as the arm client lets it
-                "arm_takes": _subset(r, agreed & ~spread_over),
+                "max_pose_risk": max_pose_risk,
+                # NaN (no vote, no views posed: one view; no risk: fused) passes, as the arm
+                # client lets it
+                "arm_takes": _subset(r, agreed & ~spread_over & ~risk_over),
                 "views_disagree": _subset(r, agreed & spread_over),
+                "pose_risky": _subset(r, agreed & ~spread_over & risk_over),
             }
         }
     if n and r["axis_from_views"].any():
@@ -495,7 +510,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         TeaSceneParams.from_dict(camera_config(b, b.seed)["scene"], "--scene")
     cfg = load_config(b.config)
     pcfg, min_agreement = cfg.pipeline, cfg.arm_client.min_mask_agreement
-    max_spread = cfg.arm_client.max_view_spread_deg
+    max_spread, max_risk = cfg.arm_client.max_view_spread_deg, cfg.arm_client.max_pose_risk
     segmenter, seg_name = None, "ground truth"
     if b.masks == "model":
         from pipeline.config import ColorSegmenterConfig, YoloSegmenterConfig
@@ -528,6 +543,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
             min_agreement,
             pcfg.min_c_to_b_m,
             max_spread,
+            max_risk,
         )
     return {
         "benchmark": {
@@ -628,8 +644,9 @@ def format_tables(report: dict[str, Any]) -> str:
         x, out = f["arm_takes"], f.get("views_disagree")
         a = x["angle_deg"]
         stats = f"mean {a['mean']:.2f}, max {a['max']:.1f} deg" if a else "-"
-        spread = f.get("max_view_spread_deg")
+        spread, max_risk = f.get("max_view_spread_deg"), f.get("max_pose_risk")
         limit = "" if spread is None else f", view spread <= {spread:g} deg"
+        limit += "" if max_risk is None else f", pose risk <= {max_risk:g}"
         lines.append(
             f"the arm takes (stem seen, mask agreement >= {f['min_mask_agreement']:g}{limit}): "
             f"{x['n']} shoots, {stats}, {x['n_angle_over_7.5_deg']} over 7.5 deg"
@@ -639,6 +656,13 @@ def format_tables(report: dict[str, Any]) -> str:
             lines.append(
                 f"  refused for the views' own poses (view spread > {spread:g} deg): {out['n']} shoots, "
                 f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {out['n_angle_over_7.5_deg']} over 7.5 deg"
+            )
+        risky = f.get("pose_risky")
+        if risky and risky["n"]:
+            a = risky["angle_deg"]
+            lines.append(
+                f"  refused for their own figures (one view, pose risk > {max_risk:g}): {risky['n']} shoots, "
+                f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {risky['n_angle_over_7.5_deg']} over 7.5 deg"
             )
         for key, what in (
             ("axis_from_views", "took the axis of its views' agreeing own poses"),

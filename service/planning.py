@@ -37,6 +37,9 @@ MASKS_DISAGREE = "masks_disagree"
 #: a fused target whose views' own poses leave its pose by more than the arm client allows
 #: (``quality.view_spread_deg``)
 VIEWS_DISAGREE = "views_disagree"
+#: a one-view tea target whose own figures say it is likely wrong (``quality.pose_risk``
+#: above the arm client's limit)
+POSE_RISK = "pose_risk"
 #: a tea target whose C (and picking point) was continued past the stem seen by more
 #: than the arm client allows (``quality.stem_continued_mm``)
 STEM_CONTINUED = "stem_continued"
@@ -275,6 +278,7 @@ def plan_message(
     min_mask_agreement: float = 0.0,
     max_stem_continued_mm: float | None = None,
     max_view_spread_deg: float | None = None,
+    max_pose_risk: float | None = None,
 ) -> tuple[Plan | None, dict[int, str]]:
     """Plan every target of ``msg`` and choose one.
 
@@ -287,7 +291,9 @@ def plan_message(
     refused (``stem_continued``); None: no limit. With ``max_view_spread_deg``, a target
     whose ``quality.view_spread_deg`` (the median angle between its pose and each view's
     own) exceeds it is refused (``views_disagree``); one without it, or None, is
-    not.
+    not. With ``max_pose_risk``, a target whose ``quality.pose_risk`` (a one-view pose's
+    chance of being more than 7.5 deg off, from its own figures) exceeds it is refused
+    (``pose_risk``); one without it, or None, is not.
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.
     """
@@ -304,6 +310,10 @@ def plan_message(
         spread = target.get("quality", {}).get("view_spread_deg")
         if max_view_spread_deg is not None and spread is not None and spread > max_view_spread_deg:
             refused[int(target["id"])] = VIEWS_DISAGREE
+            continue
+        risk = target.get("quality", {}).get("pose_risk")
+        if max_pose_risk is not None and risk is not None and risk > max_pose_risk:
+            refused[int(target["id"])] = POSE_RISK
             continue
         continued = target.get("quality", {}).get("stem_continued_mm")
         if max_stem_continued_mm is not None and continued is not None and continued > max_stem_continued_mm:
@@ -337,6 +347,7 @@ def summarise_refusals(refused: dict[int, str]) -> str:
         STEM_CONTINUED,
         MASKS_DISAGREE,
         VIEWS_DISAGREE,
+        POSE_RISK,
         INVALID_TARGET,
     )
     return next((r for r in priority if r in reasons), INVALID_TARGET)

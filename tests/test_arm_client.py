@@ -293,6 +293,31 @@ def test_a_target_at_the_view_spread_limit_is_taken(rig):
     assert wait_until(lambda: r.events_of("executed")), r.events
 
 
+def _risky(t: dict, risk: float) -> dict:
+    t["quality"].update(n_views=1, pose_risk=risk)
+    return t
+
+
+def test_a_one_view_target_its_own_figures_doubt_is_refused(rig):
+    r = rig()  # max_pose_risk 0.5 by default
+    doubted = _risky(target(id=0, score=0.99), 0.8)
+    trusted = _risky(target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5), 0.1)
+    _refused_beside_a_good_one(r, doubted, trusted, "pose_risk")
+
+
+def test_max_pose_risk_off_takes_the_doubted_target(rig):
+    r = rig({"max_pose_risk": None})
+    r.send(targets=[_risky(target(id=0), 0.99)])
+    assert wait_until(lambda: r.events_of("executed")), r.events
+    assert r.client.counters["pose_risk"] == 0
+
+
+def test_a_target_at_the_pose_risk_limit_is_taken(rig):
+    r = rig({"max_pose_risk": 0.3})
+    r.send(targets=[_risky(target(id=0), 0.3)])
+    assert wait_until(lambda: r.events_of("executed")), r.events
+
+
 def test_arm_state_is_published_with_the_tcp_pose(rig):
     r = rig()
     state = validate(r.states[-1], "harvestd.arm_state/1")

@@ -140,6 +140,39 @@ def test_shoots_that_take_their_views_axis_report_the_spread_about_it(tmp_path):
     assert (spread[turned] <= 10.0).all() and (spread[turned] > 0).all()
 
 
+def test_the_arm_refuses_one_view_poses_its_score_doubts(tmp_path):
+    # the bundled model's masks, one view: every trusted shoot gets the pipeline's
+    # quality.pose_risk, and the arm takes those at most max_pose_risk
+    r = run(Benchmark(seed=31, scenes=1, views=1, masks="model"))
+    per = r["_per_shoot"]["harvestd"]
+    risk, f = per["pose_risk"], r["methods"]["harvestd"]["flagged"]
+    assert np.isfinite(risk).all() and ((risk >= 0) & (risk <= 1)).all() and f["max_pose_risk"] == 0.5
+    assert np.isnan(r["_per_shoot"]["lsq"]["pose_risk"]).all()  # harvestd's figures only
+    trusted = (per["stem_length_m"] >= f["min_stem_length_mm"] / 1e3) & (
+        per["c_to_b_m"] >= f["min_c_to_b_mm"] / 1e3
+    )
+    assert f["arm_takes"]["n"] == (trusted & (risk <= 0.5)).sum()
+    assert f["pose_risky"]["n"] == (trusted & (risk > 0.5)).sum()
+    # a score that doubts everything: the arm takes nothing, the report says why
+    from pipeline.pose_risk import FIGURES, PoseRisk
+
+    k = len(FIGURES)
+    doubt = tmp_path / "doubt.json"
+    PoseRisk(list(FIGURES), [0.0] * k, [1.0] * k, [0.0] * k, [0.0] * k, 3.0).save(doubt)
+    cfg = tmp_path / "doubt.yaml"
+    cfg.write_text(f"pipeline: {{pose_risk: {doubt}}}\n")
+    d = run(Benchmark(seed=31, scenes=1, views=1, masks="model", config=str(cfg)))
+    fd = d["methods"]["harvestd"]["flagged"]
+    assert fd["arm_takes"]["n"] == 0 and fd["pose_risky"]["n"] == trusted.sum()
+    assert "refused for their own figures (one view, pose risk > 0.5)" in format_tables(d)
+    # both off: no score, nothing refused for it
+    off = tmp_path / "off.yaml"
+    off.write_text("pipeline: {pose_risk: null}\narm_client: {max_pose_risk: null}\n")
+    o = run(Benchmark(seed=31, scenes=1, views=1, masks="model", config=str(off)))
+    assert np.isnan(o["_per_shoot"]["harvestd"]["pose_risk"]).all()
+    assert o["methods"]["harvestd"]["flagged"]["arm_takes"]["n"] == trusted.sum()
+
+
 def test_tilt_moves_the_views_and_lands_in_the_report():
     from service.eval_tea import camera_config
 

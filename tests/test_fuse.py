@@ -174,6 +174,10 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     # the views' consensus is the fused targets' only: one view has nothing to agree with
     assert results[0].targets and all("axis_from_views" not in t.extras for t in results[0].targets)
     assert all("axis_from_views" in t.extras for t in fused if t.view_spread_deg is not None)
+    # the one-view score is the one-view targets' only: a fused target has its views' check
+    assert all(t.pose_risk is not None for t in results[0].targets)
+    assert all(t.pose_risk is None and "pose_risk" not in t.to_dict(0)["quality"] for t in fused)
+    assert all(t.pose_risk is not None for t in last if t.n_views == 1)
 
 
 def test_a_fused_target_takes_its_views_axis_in_its_own_frame():

@@ -224,6 +224,39 @@ def test_targets_say_how_far_their_stem_was_continued():
     assert len(off.targets) == len(result.targets)
 
 
+def test_one_view_targets_carry_the_configured_pose_risk(tmp_path):
+    """Every one-view harvestd target of a simulated frame says how likely its pose is
+    wrong (``quality.pose_risk``, the bundled score by default); the score is the
+    configured file's, and it changes no pose."""
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(realtime=False, seed=31)
+    with cam:
+        frame = cam.read()
+    result = Pipeline(PipelineConfig()).process(frame)
+    msg = validate(result.to_message("robot1", "d405", 30))
+    risks = [t["quality"]["pose_risk"] for t in msg["targets"]]
+    assert len(risks) >= 8 and all(0.0 <= r <= 1.0 for r in risks) and len(set(risks)) > 1
+    assert [t.pose_risk for t in result.targets] == [t.extras["pose_risk"] for t in result.targets]
+    off = Pipeline(PipelineConfig(pose_risk=None)).process(frame)
+    assert all("pose_risk" not in t.to_dict(0)["quality"] for t in off.targets)
+    for a, b in zip(result.targets, off.targets, strict=True):
+        np.testing.assert_array_equal(a.axis, b.axis)
+    # a score that reads the residual alone ranks the targets by their residual
+    from pipeline.pose_risk import FIGURES, PoseRisk
+
+    k = len(FIGURES)
+    weights = [1.0 if f == "residual_mm" else 0.0 for f in FIGURES]
+    path = tmp_path / "residual.json"
+    PoseRisk(list(FIGURES), [0.0] * k, [1.0] * k, [0.0] * k, weights, -5.0).save(path)
+    by_residual = Pipeline(PipelineConfig(pose_risk=str(path))).process(frame).targets
+    expected = [1 / (1 + np.exp(-(t.residual_mm - 5.0))) for t in by_residual]
+    np.testing.assert_allclose([t.pose_risk for t in by_residual], expected, rtol=1e-9)
+    with pytest.raises(ValueError, match=r"pipeline\.pose_risk: .*nope\.json: no such file"):
+        Pipeline(PipelineConfig(pose_risk=str(tmp_path / "nope.json")))
+    Pipeline(PipelineConfig(pose_risk=str(tmp_path / "nope.json"), estimator="pca"))  # harvestd's only
+
+
 def test_the_harvestd_config_defaults_are_the_estimators():
     import inspect
 

@@ -242,6 +242,10 @@ def test_summarise_refusals_ranks_the_arm_then_the_workspace_then_geometry():
     continued = planning.STEM_CONTINUED  # between the unseen stem and the masks
     assert planning.summarise_refusals({0: masks, 1: continued}) == continued
     assert planning.summarise_refusals({0: continued, 1: stem}) == stem
+    risk, views = planning.POSE_RISK, planning.VIEWS_DISAGREE  # the pose's own doubt: last of the untrusted
+    assert planning.summarise_refusals({0: risk, 1: inv}) == risk
+    assert planning.summarise_refusals({0: risk, 1: views}) == views
+    assert planning.summarise_refusals({0: risk, 1: masks}) == masks
 
 
 # -- arm pose at capture time ----------------------------------------------------------

@@ -5,6 +5,8 @@ benchmark's."""
 from __future__ import annotations
 
 import importlib.util
+import json
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -83,3 +85,72 @@ def test_the_study_s_shoots_and_angles_are_the_benchmark_s():
     assert r["trusted"] == 2 * trusted.sum() and r["sets"]["a"]["trusted"] == trusted.sum()
     assert set(r["single_auc"]) == set(pose_risk.FIGURES)
     assert "set a:" in fit_tool.format_report(r)
+
+
+def test_a_score_fits_saves_loads_and_reads_a_missing_figure_as_the_median(tmp_path):
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(300, len(pose_risk.FIGURES))) * 5 + 20
+    bad = X[:, 0] > 24  # the residual decides
+    X[:3, 4] = np.nan  # poses without apices
+    score = pose_risk.PoseRisk.fit(X, bad, {"note": "test"})
+    assert score.median[4] == pytest.approx(np.nanmedian(X[:, 4]))
+    p = score.risk(X)
+    assert p.shape == (300,) and ((p >= 0) & (p <= 1)).all() and pose_risk.auc(bad, p) > 0.95
+    x = X[10].copy()
+    x[4] = np.nan
+    filled = x.copy()
+    filled[4] = score.median[4]
+    assert score.risk(x) == pytest.approx(score.risk(filled))
+    path = tmp_path / "risk.json"
+    score.save(path)
+    again = pose_risk.PoseRisk.load(path)
+    assert again == score and again.risk(X[5]) == score.risk(X[5])
+    with pytest.raises(ValueError, match="expected X"):
+        pose_risk.PoseRisk.fit(X[:, :3], bad)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (None, "no such file"),
+        ("{not json", "not a pose-risk file"),
+        ('{"figures": []}', "needs the keys"),
+        ("FIGURES_REORDERED", "refit it with tools/fit_pose_risk.py"),
+        ("SHORT", "need 10 numbers each"),
+        ("NAN", "finite and the scales positive"),
+        ("ZERO_SCALE", "finite and the scales positive"),
+        ("WORDS", "numbers expected"),
+    ],
+)
+def test_a_broken_score_file_is_refused_with_what_is_wrong(tmp_path, text, message):
+    k = len(pose_risk.FIGURES)
+    good = pose_risk.PoseRisk(list(pose_risk.FIGURES), [0.0] * k, [1.0] * k, [0.0] * k, [0.1] * k, 0.0)
+    d = json.loads(json.dumps(asdict(good)))
+    if text == "FIGURES_REORDERED":
+        d["figures"] = d["figures"][::-1]
+    elif text == "SHORT":
+        d["weights"] = d["weights"][:-1]
+    elif text == "NAN":
+        d["mean"][0] = float("nan")
+    elif text == "ZERO_SCALE":
+        d["scale"][2] = 0.0
+    elif text == "WORDS":
+        d["median"][1] = "ten"
+    path = tmp_path / "risk.json"
+    if text is not None:
+        path.write_text(text if text.startswith("{") else json.dumps(d))
+    with pytest.raises(pose_risk.PoseRiskError, match=message) as e:
+        pose_risk.PoseRisk.load(path)
+    assert str(path) in str(e.value)
+
+
+def test_the_bundled_score_is_the_fit_tool_s_output_with_its_defaults():
+    score = pose_risk.PoseRisk.load(pose_risk.risk_path("bundled"))
+    made = score.fitted_on
+    assert made["tool"] == "tools/fit_pose_risk.py" and made["masks"] == "model" and made["views"] == 1
+    assert tuple(made["seeds"]) == fit_tool.DEFAULT_SEEDS and made["scenes"] == fit_tool.DEFAULT_SCENES
+    assert 0 < made["bad"] < made["shoots"]
+    # it reads the pose's doubts the way the study found them: a longer residual, a
+    # shorter line D -> C and a shorter cloud along it raise the risk
+    w = dict(zip(pose_risk.FIGURES, score.weights, strict=True))
+    assert w["residual_mm"] > 0 and w["d_to_c_mm"] < 0 and w["extent_mm"] < 0

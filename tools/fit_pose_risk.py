@@ -52,6 +52,8 @@ from service.eval_tea import Benchmark, scene_shoots
 
 UP = np.array([0.0, 0.0, 1.0])
 BAD_DEG, GROSS_DEG = 7.5, 30.0
+#: the tuning sets the bundled score was fitted on (first scene of each, scenes per set)
+DEFAULT_SEEDS, DEFAULT_SCENES = (300, 400, 600), 48
 
 
 def _line_angle(D: np.ndarray, C: np.ndarray, truth: np.ndarray) -> float:
@@ -199,8 +201,10 @@ def _commit() -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", default="300,400,600", help="first scene of each set, comma-separated")
-    p.add_argument("--scenes", type=int, default=48, help="scenes per set")
+    p.add_argument(
+        "--seeds", default=",".join(map(str, DEFAULT_SEEDS)), help="first scene of each set, comma-separated"
+    )
+    p.add_argument("--scenes", type=int, default=DEFAULT_SCENES, help="scenes per set")
     p.add_argument("--views", type=int, default=1)
     p.add_argument("--masks", choices=("gt", "model"), default="model")
     p.add_argument("--max-risk", type=float, default=0.5, help="the refusal the study scores")

@@ -25,6 +25,8 @@ pipeline:
   min_stem_length_m: 0.010 # harvestd: less stem seen than this -> quality.stem_seen false
   min_c_to_b_m: 0.022      # harvestd: C nearer the bud's apex than this -> stem_seen false too
                            #   (docs/tea-pose.md, 'Set harvestd for your crop': set these from it)
+  pose_risk: bundled       # harvestd, one view: the score of quality.pose_risk (bundled, a path
+                           #   from tools/fit_pose_risk.py, or null: off)
   harvestd:                # the tea estimator's priors (docs/tea-pose.md, step 9)
     bud_stem_m: 0.018      #   a stem seen shorter than this is continued down the bud's axis
                            #   to this length: set it to the cultivar's stem (0: off)
