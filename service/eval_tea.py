@@ -61,7 +61,7 @@ from pipeline.fuse import FusionWindow, ViewPiece, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
-from pipeline.pose_risk import PoseRisk, pose_figures, risk_path
+from pipeline.pose_risk import PoseRisk, PoseRiskError, pose_figures, risk_path
 from pipeline.tea import METHODS, estimate, stem_seen
 from service.config import load as load_config
 
@@ -346,13 +346,15 @@ def scene_shoots(
     return out, len(shoots)
 
 
-def measure(fused: list[FusedShoot], pcfg: PipelineConfig) -> tuple[dict[str, dict], int]:
+def measure(
+    fused: list[FusedShoot], pcfg: PipelineConfig, risk: PoseRisk | None = None
+) -> tuple[dict[str, dict], int]:
     """Per method: per-shoot angle (deg), distance (mm) and time (ms) arrays on the
-    same cleaned clouds; and how many shoots had a cloud to pose."""
+    same cleaned clouds; and how many shoots had a cloud to pose. ``risk``: the score of
+    the pipeline's ``quality.pose_risk`` for harvestd's one-view shoots (None: none)."""
     up = np.array([0.0, 0.0, 1.0])
     harvestd = harvestd_params(pcfg)
     own = pcfg.model_copy(update={"estimator": "harvestd"})
-    risk = None if not pcfg.pose_risk else PoseRisk.load(risk_path(pcfg.pose_risk))
     clouds = []
     for s in fused:
         pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
@@ -524,6 +526,12 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         seg_name = seg_cfg.type + (f" ({seg_cfg.model})" if hasattr(seg_cfg, "model") else "")
     fuse = pcfg.fuse.for_segmenter(seg_cfg.type if b.masks == "model" else None)
     pcfg = pcfg.model_copy(update={"fuse": fuse})
+    risk = None  # as the pipeline: read before the first frame, errors name the field
+    if pcfg.pose_risk:
+        try:
+            risk = PoseRisk.load(risk_path(pcfg.pose_risk))
+        except PoseRiskError as e:
+            raise PoseRiskError(f"pipeline.pose_risk: {e}") from None
     t0 = time.perf_counter()
     fused: list[FusedShoot] = []
     n_shoots = 0
@@ -533,7 +541,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         n_shoots += n
         if log:
             log(f"scene {seed}: {len(shoots)} of {n} shoots tracked ({time.perf_counter() - t0:.1f} s)")
-    results, n_posed = measure(fused, pcfg)
+    results, n_posed = measure(fused, pcfg, risk)
     methods = {}
     for name, r in results.items():
         methods[name] = _method_report(

@@ -140,7 +140,7 @@ def test_shoots_that_take_their_views_axis_report_the_spread_about_it(tmp_path):
     assert (spread[turned] <= 10.0).all() and (spread[turned] > 0).all()
 
 
-def test_the_arm_refuses_one_view_poses_its_score_doubts(tmp_path):
+def test_the_arm_refuses_one_view_poses_its_score_doubts(tmp_path, capsys):
     # the bundled model's masks, one view: every trusted shoot gets the pipeline's
     # quality.pose_risk, and the arm takes those at most max_pose_risk
     r = run(Benchmark(seed=31, scenes=1, views=1, masks="model"))
@@ -171,6 +171,13 @@ def test_the_arm_refuses_one_view_poses_its_score_doubts(tmp_path):
     o = run(Benchmark(seed=31, scenes=1, views=1, masks="model", config=str(off)))
     assert np.isnan(o["_per_shoot"]["harvestd"]["pose_risk"]).all()
     assert o["methods"]["harvestd"]["flagged"]["arm_takes"]["n"] == trusted.sum()
+    # a score file that is not there: refused before the first scene, naming the field
+    missing = tmp_path / "missing.yaml"
+    missing.write_text(f"pipeline: {{pose_risk: {tmp_path / 'nope.json'}}}\n")
+    capsys.readouterr()
+    assert main(["eval", "tea", "--scenes", "1", "--config", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert "pipeline.pose_risk:" in err and "nope.json: no such file" in err and "scene 2000" not in err
 
 
 def test_tilt_moves_the_views_and_lands_in_the_report():

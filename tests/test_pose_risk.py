@@ -71,7 +71,7 @@ def test_the_line_angle_with_a_true_end():
     assert fit_tool._line_angle(np.zeros(3), np.zeros(3), down) == 180.0  # no line: the worst
 
 
-def test_the_study_s_shoots_and_angles_are_the_benchmark_s():
+def test_the_study_s_shoots_and_angles_are_the_benchmark_s(tmp_path):
     rows = fit_tool.shoot_rows(31, 1, 1, "gt")
     per = run(Benchmark(seed=31, scenes=1, views=1))["_per_shoot"]["harvestd"]
     np.testing.assert_allclose(rows["angle_deg"], per["angle_deg"])  # one view: no view check
@@ -85,6 +85,13 @@ def test_the_study_s_shoots_and_angles_are_the_benchmark_s():
     assert r["trusted"] == 2 * trusted.sum() and r["sets"]["a"]["trusted"] == trusted.sum()
     assert set(r["single_auc"]) == set(pose_risk.FIGURES)
     assert "set a:" in fit_tool.format_report(r)
+    # each set scored by the fit on the others: one dot per trusted shoot
+    assert len(r["_per_shoot"]) == 2 * trusted.sum()
+    assert all(0 <= p <= 1 for p, _ in r["_per_shoot"])
+    fit_tool.draw_figure(r, str(tmp_path / "risk.png"))
+    import cv2
+
+    assert cv2.imread(str(tmp_path / "risk.png")).shape == (420, 640, 3)
 
 
 def test_a_score_fits_saves_loads_and_reads_a_missing_figure_as_the_median(tmp_path):

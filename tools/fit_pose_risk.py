@@ -4,6 +4,7 @@ fit the score the pipeline publishes as ``quality.pose_risk``.
     python tools/fit_pose_risk.py [--seeds 300,400,600] [--scenes 48] [--views 1]
                                   [--masks model] [--max-risk 0.5] [--json]
                                   [--write pipeline/models/harvestd-pose-risk.json]
+                                  [--figure docs/img/tea-pose-risk.png]
 
 With several views the arm has the views' own poses to check a fused pose against
 (``quality.view_spread_deg``); with one view -- the embedded default -- it has only the
@@ -152,6 +153,7 @@ def study(
             row["auc"] = auc(a > BAD_DEG, p)
             row["above_max_risk"] = _refusal(a, p > max_risk)
             row["refuse"] = {f"{q:g}": _refusal(a, p >= np.quantile(p, 1.0 - q)) for q in refuse}
+            out.setdefault("_per_shoot", []).extend(zip(p.tolist(), a.tolist(), strict=True))
         out["sets"][name] = row
     return out
 
@@ -185,6 +187,47 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def draw_figure(r: dict[str, Any], path: str, width: int = 640, height: int = 420) -> None:
+    """Each trusted shoot as a dot: its risk (fitted on the other sets) across, its
+    angle error up (log, 0.1-180 deg); red over 7.5 deg; the lines at ``max_risk`` and
+    7.5 deg. Right of the vertical line: what the arm client refuses."""
+    import cv2
+
+    pad_l, pad_r, pad_t, pad_b = 60, 20, 40, 50
+    lo, hi = np.log10(0.1), np.log10(180.0)
+    img = np.full((height, width, 3), 255, np.uint8)
+
+    def xy(risk: float, deg: float) -> tuple[int, int]:
+        fy = (np.log10(min(max(deg, 0.1), 180.0)) - lo) / (hi - lo)
+        x = pad_l + risk * (width - pad_l - pad_r)
+        return int(x), int(height - pad_b - fy * (height - pad_t - pad_b))
+
+    grey, dark, font = (210, 210, 210), (40, 40, 40), cv2.FONT_HERSHEY_SIMPLEX
+    for v in (0.1, 1.0, 10.0, 100.0):
+        _, y = xy(0.0, v)
+        cv2.line(img, (pad_l, y), (width - pad_r, y), grey, 1)
+        cv2.putText(img, f"{v:g}", (pad_l - 40, y + 5), font, 0.45, dark, 1, cv2.LINE_AA)
+    for v in (0.0, 0.25, 0.5, 0.75, 1.0):
+        x, _ = xy(v, 0.1)
+        cv2.line(img, (x, pad_t), (x, height - pad_b), grey, 1)
+        cv2.putText(img, f"{v:g}", (x - 10, height - pad_b + 18), font, 0.45, dark, 1, cv2.LINE_AA)
+    for risk, deg in r.get("_per_shoot", []):
+        colour = (40, 40, 200) if deg > BAD_DEG else (180, 110, 30)
+        cv2.circle(img, xy(risk, deg), 2, colour, -1, cv2.LINE_AA)
+    x, _ = xy(r["max_risk"], 0.1)
+    cv2.line(img, (x, pad_t), (x, height - pad_b), (60, 60, 60), 1, cv2.LINE_AA)
+    _, y = xy(0.0, BAD_DEG)
+    cv2.line(img, (pad_l, y), (width - pad_r, y), (80, 80, 220), 1, cv2.LINE_AA)
+    n = len(r.get("_per_shoot", []))
+    title = f"{n} trusted one-view poses, each scored by a fit on the other sets"
+    cv2.putText(img, title, (pad_l, 18), font, 0.5, dark, 1, cv2.LINE_AA)
+    cv2.putText(img, "angle error (deg)", (8, pad_t - 6), font, 0.45, dark, 1, cv2.LINE_AA)
+    label = f"pose risk (the arm client refuses above {r['max_risk']:g})"
+    cv2.putText(img, label, (pad_l, height - 12), font, 0.45, dark, 1, cv2.LINE_AA)
+    if not cv2.imwrite(path, img):
+        raise OSError(f"could not write {path}")
+
+
 def _commit() -> str | None:
     try:
         out = subprocess.run(
@@ -210,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-risk", type=float, default=0.5, help="the refusal the study scores")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--write", metavar="PATH", help="fit on every set and write the score there")
+    p.add_argument("--figure", metavar="PNG", help="draw each shoot's risk against its error")
     a = p.parse_args(argv)
     try:
         seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
@@ -225,7 +269,10 @@ def main(argv: list[str] | None = None) -> int:
 
     sets = {f"{s}-{s + a.scenes - 1}": shoot_rows(s, a.scenes, a.views, a.masks, log) for s in seeds}
     r = study(sets, a.max_risk)
-    print(json.dumps(r, indent=1) if a.json else format_report(r))
+    if a.figure:
+        draw_figure(r, a.figure)
+    shown = {k: v for k, v in r.items() if not k.startswith("_")}
+    print(json.dumps(shown, indent=1) if a.json else format_report(shown))
     if a.write:
         X = np.vstack([v["X"][v["trusted"]] for v in sets.values()])
         bad = np.concatenate([v["angle_deg"][v["trusted"]] for v in sets.values()]) > BAD_DEG
