@@ -5,15 +5,15 @@ a pose from one view -- the embedded default -- has only the stem verdict
 (``quality.stem_seen``). On the bundled model's masks that verdict still trusts poses
 70-105 deg off (the mask held no point of the stem, and what passed for one was
 something else). No single figure of such a pose gives it away, but together they say
-much (docs/tea-pose.md, "What one view's pose can say of itself"): a logistic
+much (docs/tea-pose.md, "What one view's pose says of itself"): a logistic
 regression on :data:`FIGURES`, fitted on simulated tuning scenes by
 ``tools/fit_pose_risk.py`` and shipped as ``pipeline/models/harvestd-pose-risk.json``,
 gives the chance that a pose is more than 7.5 deg off (``quality.pose_risk``), and the
 arm client refuses a target above ``arm_client.max_pose_risk``.
 
-The score learns the failures of the segmenter it was fitted with: refit it
-(``tools/fit_pose_risk.py``) when the model changes, and judge it with
-``tools/tea_verdict_study.py``.
+The score learns the failures of the segmenter it was fitted with: refit it when the
+model changes (``tools/fit_pose_risk.py --write``; the same tool's study says how well
+the new fit separates, set by set).
 """
 
 from __future__ import annotations

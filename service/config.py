@@ -139,7 +139,7 @@ class ArmClientSection(_Strict):
     #: being more than 7.5 deg off, from its own figures: ``pipeline.pose_risk``) is above
     #: this: at 0.5, on fresh simulated scenes with the bundled model, it refuses some 5 %
     #: of the trusted one-view targets, most of the gross errors among them, and about 1 %
-    #: of the good ones (docs/tea-pose.md, "What one view's pose can say of itself"); None: off
+    #: of the good ones (docs/tea-pose.md, "What one view's pose says of itself"); None: off
     max_pose_risk: float | None = Field(0.5, gt=0, le=1)
     #: static pose of the camera in base (fixed mount); used when a message has none
     T_base_camera: list[float] | None = None
