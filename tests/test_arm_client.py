@@ -13,6 +13,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -268,53 +269,53 @@ def test_min_mask_agreement_zero_takes_the_doubtful_target(rig):
     assert wait_until(lambda: r.events_of("executed")), r.events
 
 
-def _spread(t: dict, deg: float) -> dict:
-    t["quality"].update(n_views=3, view_spread_deg=deg)
-    return t
+@dataclass(frozen=True)
+class PoseLimit:
+    """One of the arm client's limits on a pose's own doubt: the quality figure, what
+    comes with it, the limit's config key, a value over the default limit and one under
+    it, a limit other than the default, and the refusal's reason."""
+
+    key: str
+    extra: dict
+    limit: str
+    over: float
+    under: float
+    other_limit: float
+    reason: str
+
+    def on(self, t: dict, value: float) -> dict:
+        t["quality"].update(self.extra, **{self.key: value})
+        return t
 
 
-def test_a_target_whose_views_own_poses_leave_its_pose_is_refused(rig):
-    r = rig()  # max_view_spread_deg 30 by default
-    off = _spread(target(id=0, score=0.99), 40.0)
-    supported = _spread(target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5), 3.0)
-    _refused_beside_a_good_one(r, off, supported, "views_disagree")
+POSE_LIMITS = [
+    # the fused pose against the views' own poses (max_view_spread_deg 30 by default)
+    PoseLimit("view_spread_deg", {"n_views": 3}, "max_view_spread_deg", 40.0, 3.0, 25.0, "views_disagree"),
+    # a one-view pose's own figures (max_pose_risk 0.5 by default)
+    PoseLimit("pose_risk", {"n_views": 1}, "max_pose_risk", 0.8, 0.1, 0.3, "pose_risk"),
+]
 
 
-def test_max_view_spread_off_takes_the_target_its_views_disagree_with(rig):
-    r = rig({"max_view_spread_deg": None})
-    r.send(targets=[_spread(target(id=0), 90.0)])
+@pytest.mark.parametrize("case", POSE_LIMITS, ids=lambda c: c.key)
+def test_a_target_over_a_pose_limit_is_refused_beside_one_under_it(rig, case):
+    r = rig()
+    doubted = case.on(target(id=0, score=0.99), case.over)
+    trusted = case.on(target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5), case.under)
+    _refused_beside_a_good_one(r, doubted, trusted, case.reason)
+
+
+@pytest.mark.parametrize("case", POSE_LIMITS, ids=lambda c: c.key)
+def test_a_pose_limit_off_takes_the_doubted_target(rig, case):
+    r = rig({case.limit: None})
+    r.send(targets=[case.on(target(id=0), case.over)])
     assert wait_until(lambda: r.events_of("executed")), r.events
-    assert r.client.counters["views_disagree"] == 0
+    assert r.client.counters[case.reason] == 0
 
 
-def test_a_target_at_the_view_spread_limit_is_taken(rig):
-    r = rig({"max_view_spread_deg": 25.0})
-    r.send(targets=[_spread(target(id=0), 25.0)])
-    assert wait_until(lambda: r.events_of("executed")), r.events
-
-
-def _risky(t: dict, risk: float) -> dict:
-    t["quality"].update(n_views=1, pose_risk=risk)
-    return t
-
-
-def test_a_one_view_target_its_own_figures_doubt_is_refused(rig):
-    r = rig()  # max_pose_risk 0.5 by default
-    doubted = _risky(target(id=0, score=0.99), 0.8)
-    trusted = _risky(target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5), 0.1)
-    _refused_beside_a_good_one(r, doubted, trusted, "pose_risk")
-
-
-def test_max_pose_risk_off_takes_the_doubted_target(rig):
-    r = rig({"max_pose_risk": None})
-    r.send(targets=[_risky(target(id=0), 0.99)])
-    assert wait_until(lambda: r.events_of("executed")), r.events
-    assert r.client.counters["pose_risk"] == 0
-
-
-def test_a_target_at_the_pose_risk_limit_is_taken(rig):
-    r = rig({"max_pose_risk": 0.3})
-    r.send(targets=[_risky(target(id=0), 0.3)])
+@pytest.mark.parametrize("case", POSE_LIMITS, ids=lambda c: c.key)
+def test_a_target_at_a_pose_limit_is_taken(rig, case):
+    r = rig({case.limit: case.other_limit})
+    r.send(targets=[case.on(target(id=0), case.other_limit)])
     assert wait_until(lambda: r.events_of("executed")), r.events
 
 
