@@ -161,3 +161,11 @@ def test_the_bundled_score_is_the_fit_tool_s_output_with_its_defaults():
     # shorter line D -> C and a shorter cloud along it raise the risk
     w = dict(zip(pose_risk.FIGURES, score.weights, strict=True))
     assert w["residual_mm"] > 0 and w["d_to_c_mm"] < 0 and w["extent_mm"] < 0
+
+
+def test_the_fit_takes_eval_tea_s_crops_and_scenarios(tmp_path, capsys):
+    far = fit_tool.shoot_rows(31, 1, 1, "gt", scenario="far")
+    per = run(Benchmark(seed=31, scenes=1, views=1, scenario="far"))["_per_shoot"]["harvestd"]
+    np.testing.assert_allclose(far["angle_deg"], per["angle_deg"])
+    assert fit_tool.main(["--seeds", "31", "--scenes", "1", "--scene", str(tmp_path / "none.yaml")]) == 2
+    assert "--scene" in capsys.readouterr().err

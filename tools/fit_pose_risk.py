@@ -2,7 +2,8 @@
 fit the score the pipeline publishes as ``quality.pose_risk``.
 
     python tools/fit_pose_risk.py [--seeds 300,400,600] [--scenes 48] [--views 1]
-                                  [--masks model] [--max-risk 0.5] [--json]
+                                  [--masks model] [--config FILE] [--scene FILE]
+                                  [--scenario NAME] [--max-risk 0.5] [--json]
                                   [--write pipeline/models/harvestd-pose-risk.json]
                                   [--figure docs/img/tea-pose-risk.png]
 
@@ -26,9 +27,12 @@ more than 7.5 deg off from the rest:
 
 ``--write PATH`` then fits the score on every set together and writes it (the bundled
 ``pipeline/models/harvestd-pose-risk.json`` is this command's output with its
-defaults). The score learns the failures of the segmenter it is fitted with: refit it
-when the model changes. Progress goes to stderr; three sets of 48 scenes on the
-bundled model's masks take about 2 minutes on 2 cores.
+defaults). The score learns the failures of the segmenter it is fitted with, on the
+shoots it is fitted on: refit it when the model changes, and for a crop unlike the
+simulator's default (``--scene FILE``, ``--config FILE`` with the crop's priors, as
+``harvestd eval tea`` takes them; then ``pipeline.pose_risk: PATH``). Progress goes to
+stderr; three sets of 48 scenes on the bundled model's masks take about 2 minutes on 2
+cores.
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ from pipeline.metrics import angle_error_deg
 from pipeline.pose_risk import FIGURES, PoseRisk, auc, pose_figures
 from pipeline.tea import estimate
 from service.config import load as load_config
-from service.eval_tea import Benchmark, scene_shoots
+from service.eval_tea import SCENARIOS, Benchmark, scene_shoots
 
 UP = np.array([0.0, 0.0, 1.0])
 BAD_DEG, GROSS_DEG = 7.5, 30.0
@@ -64,13 +68,32 @@ def _line_angle(D: np.ndarray, C: np.ndarray, truth: np.ndarray) -> float:
     return float(angle_error_deg(d / n, truth)) if n > 0 else 180.0
 
 
-def shoot_rows(seed: int, scenes: int, views: int, masks: str, log: Any = None) -> dict[str, np.ndarray]:
+def shoot_rows(
+    seed: int,
+    scenes: int,
+    views: int,
+    masks: str,
+    log: Any = None,
+    config: str | None = None,
+    scene: dict | None = None,
+    scenario: str = "none",
+) -> dict[str, np.ndarray]:
     """Every posed shoot of scenes ``seed .. seed + scenes - 1`` as ``harvestd eval
-    tea`` builds and poses them (the views' own check not applied): ``X`` ``(N,
-    len(FIGURES))``, ``angle_deg``, ``trusted`` (the stem verdict), and the angle with
-    the true C (``angle_true_c_deg``) and with the true D (``angle_true_d_deg``)."""
-    b = Benchmark(seed=seed, scenes=scenes, views=views, masks=masks)
-    pcfg = load_config(None).pipeline
+    tea`` builds and poses them (the views' own check not applied; ``config``: a service
+    config whose pipeline section poses them, ``scene``: another crop's scene
+    parameters, ``scenario``: one of eval tea's): ``X`` ``(N, len(FIGURES))``,
+    ``angle_deg``, ``trusted`` (the stem verdict), and the angle with the true C
+    (``angle_true_c_deg``) and with the true D (``angle_true_d_deg``)."""
+    b = Benchmark(
+        seed=seed,
+        scenes=scenes,
+        views=views,
+        masks=masks,
+        scene=scene or {},
+        scenario=scenario,
+        config=config,
+    )
+    pcfg = load_config(config).pipeline
     segmenter = None
     if masks == "model":
         from pipeline.segment import make_segmenter
@@ -250,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", type=int, default=DEFAULT_SCENES, help="scenes per set")
     p.add_argument("--views", type=int, default=1)
     p.add_argument("--masks", choices=("gt", "model"), default="model")
+    p.add_argument("--config", metavar="FILE", help="a service config whose pipeline poses the shoots")
+    p.add_argument("--scene", metavar="FILE", help="another crop's scene parameters (as eval tea's)")
+    p.add_argument("--scenario", default="none", choices=SCENARIOS, help="one of eval tea's scenarios")
     p.add_argument("--max-risk", type=float, default=0.5, help="the refusal the study scores")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--write", metavar="PATH", help="fit on every set and write the score there")
@@ -267,7 +293,20 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    sets = {f"{s}-{s + a.scenes - 1}": shoot_rows(s, a.scenes, a.views, a.masks, log) for s in seeds}
+    from drivers.errors import ConfigError
+    from sim_drivers.scene import load_scene_file
+
+    try:
+        scene = load_scene_file(a.scene) if a.scene else {}
+        sets = {
+            f"{s}-{s + a.scenes - 1}": shoot_rows(
+                s, a.scenes, a.views, a.masks, log, a.config, scene, a.scenario
+            )
+            for s in seeds
+        }
+    except (ValueError, OSError, ConfigError) as e:
+        print(f"fit_pose_risk: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
     r = study(sets, a.max_risk)
     if a.figure:
         draw_figure(r, a.figure)
@@ -283,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
             "scenes": a.scenes,
             "views": a.views,
             "masks": a.masks,
+            "config": a.config,
+            "scene": a.scene,
+            "scenario": a.scenario,
             "segmenter": "the configured default" if a.masks == "model" else "ground truth",
             "shoots": int(len(bad)),
             "bad_over_deg": BAD_DEG,
