@@ -27,7 +27,7 @@ from pipeline.fuse import FusionWindow, ViewPiece, patch_points, seen_through, t
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import angle_error_deg
-from pipeline.pose_risk import PoseRisk, PoseRiskError, pose_figures, risk_path
+from pipeline.pose_risk import PoseRisk, load_configured, pose_figures
 from pipeline.segment import make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
 from pipeline.tea import TeaPose, estimate, estimate_pca, stem_seen, to_tea_pose, with_axis
@@ -204,12 +204,8 @@ class Pipeline:
         self.config = config or PipelineConfig()
         self.segmenter = make_segmenter(self.config.segmenter)
         self.window = FusionWindow(self.config.fuse.for_segmenter(self.config.segmenter.type))
-        self.risk = None  # the one-view score of quality.pose_risk (harvestd only)
-        if self.config.estimator == "harvestd" and self.config.pose_risk:
-            try:
-                self.risk = PoseRisk.load(risk_path(self.config.pose_risk))
-            except PoseRiskError as e:
-                raise PoseRiskError(f"pipeline.pose_risk: {e}") from None
+        # the one-view score of quality.pose_risk (harvestd only)
+        self.risk = load_configured(self.config.pose_risk) if self.config.estimator == "harvestd" else None
 
     def _fused(self, frame: RGBDFrame, depth_m: np.ndarray, clouds: list) -> list:
         """``(inst, fused raw cloud in the camera frame, n_views, surroundings (camera),

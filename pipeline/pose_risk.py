@@ -184,3 +184,14 @@ class PoseRisk:
 def risk_path(name: str) -> Path:
     """The file a config's ``pose_risk`` names (``bundled``: the shipped score)."""
     return BUNDLED_RISK_PATH if name == "bundled" else Path(name).expanduser()
+
+
+def load_configured(name: str | None) -> PoseRisk | None:
+    """The score ``pipeline.pose_risk`` names (None: off); a :class:`PoseRiskError`
+    that names the field otherwise."""
+    if not name:
+        return None
+    try:
+        return PoseRisk.load(risk_path(name))
+    except PoseRiskError as e:
+        raise PoseRiskError(f"pipeline.pose_risk: {e}") from None

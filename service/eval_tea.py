@@ -61,7 +61,7 @@ from pipeline.fuse import FusionWindow, ViewPiece, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
-from pipeline.pose_risk import PoseRisk, PoseRiskError, pose_figures, risk_path
+from pipeline.pose_risk import PoseRisk, load_configured, pose_figures
 from pipeline.tea import METHODS, estimate, stem_seen
 from service.config import load as load_config
 
@@ -526,12 +526,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         seg_name = seg_cfg.type + (f" ({seg_cfg.model})" if hasattr(seg_cfg, "model") else "")
     fuse = pcfg.fuse.for_segmenter(seg_cfg.type if b.masks == "model" else None)
     pcfg = pcfg.model_copy(update={"fuse": fuse})
-    risk = None  # as the pipeline: read before the first frame, errors name the field
-    if pcfg.pose_risk:
-        try:
-            risk = PoseRisk.load(risk_path(pcfg.pose_risk))
-        except PoseRiskError as e:
-            raise PoseRiskError(f"pipeline.pose_risk: {e}") from None
+    risk = load_configured(pcfg.pose_risk)  # as the pipeline: read before the first frame
     t0 = time.perf_counter()
     fused: list[FusedShoot] = []
     n_shoots = 0

@@ -51,7 +51,7 @@ from pipeline.clean import clean
 from pipeline.core import harvestd_params
 from pipeline.metrics import angle_error_deg
 from pipeline.pose_risk import FIGURES, PoseRisk, auc, pose_figures
-from pipeline.tea import estimate
+from pipeline.tea import estimate, stem_seen
 from service.config import load as load_config
 from service.eval_tea import SCENARIOS, Benchmark, scene_shoots
 
@@ -114,10 +114,9 @@ def shoot_rows(
             X.append(pose_figures(line, pts, UP))
             ang.append(float(angle_error_deg(line.direction, f.direction)))
             info = line.info
-            trusted.append(
-                info.get("stem_length_m", 0.0) >= pcfg.min_stem_length_m
-                and info.get("c_to_b_m", 0.0) >= pcfg.min_c_to_b_m
-            )
+            length, c_to_b = info["stem_length_m"], info.get("c_to_b_m")
+            seen = stem_seen(length, pcfg.min_stem_length_m, c_to_b, pcfg.min_c_to_b_m)
+            trusted.append(bool(seen))
             true_c.append(_line_angle(line.point, f.C, f.direction))
             true_d.append(_line_angle(f.D, line.stem_point, f.direction))
         if log:
