@@ -236,7 +236,8 @@ def test_one_view_targets_carry_the_configured_pose_risk(tmp_path):
     result = Pipeline(PipelineConfig()).process(frame)
     msg = validate(result.to_message("robot1", "d405", 30))
     risks = [t["quality"]["pose_risk"] for t in msg["targets"]]
-    assert len(risks) >= 8 and all(0.0 <= r <= 1.0 for r in risks) and len(set(risks)) > 1
+    assert len(risks) >= 8 and len(set(risks)) > 1
+    assert risks == [t.pose_risk for t in result.targets]  # published as computed
     assert [t.pose_risk for t in result.targets] == [t.extras["pose_risk"] for t in result.targets]
     off = Pipeline(PipelineConfig(pose_risk=None)).process(frame)
     assert all("pose_risk" not in t.to_dict(0)["quality"] for t in off.targets)

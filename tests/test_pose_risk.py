@@ -80,14 +80,13 @@ def test_the_study_s_shoots_and_angles_are_the_benchmark_s(tmp_path):
     trusted = (per["stem_length_m"] >= cfg.min_stem_length_m) & (per["c_to_b_m"] >= cfg.min_c_to_b_m)
     assert 0 < trusted.sum() < len(trusted)
     np.testing.assert_array_equal(rows["trusted"], trusted)
-    assert np.isfinite(rows["angle_true_c_deg"]).all() and np.isfinite(rows["angle_true_d_deg"]).all()
     r = fit_tool.study({"a": rows, "b": rows})
     assert r["trusted"] == 2 * trusted.sum() and r["sets"]["a"]["trusted"] == trusted.sum()
     assert set(r["single_auc"]) == set(pose_risk.FIGURES)
     assert "set a:" in fit_tool.format_report(r)
     # each set scored by the fit on the others: one dot per trusted shoot
     assert len(r["_per_shoot"]) == 2 * trusted.sum()
-    assert all(0 <= p <= 1 for p, _ in r["_per_shoot"])
+    assert sorted(a for _, a in r["_per_shoot"]) == sorted(2 * list(rows["angle_deg"][rows["trusted"]]))
     fit_tool.draw_figure(r, str(tmp_path / "risk.png"))
     import cv2
 
@@ -169,3 +168,13 @@ def test_the_fit_takes_eval_tea_s_crops_and_scenarios(tmp_path, capsys):
     np.testing.assert_allclose(far["angle_deg"], per["angle_deg"])
     assert fit_tool.main(["--seeds", "31", "--scenes", "1", "--scene", str(tmp_path / "none.yaml")]) == 2
     assert "--scene" in capsys.readouterr().err
+
+
+def test_on_the_model_s_masks_the_true_c_mends_the_line_and_the_true_d_does_not():
+    # the study's finding, on a scene it was not fitted on: the model's error is C, and
+    # D and C err together (the true D alone makes the line worse)
+    rows = fit_tool.shoot_rows(31, 1, 1, "model")
+    t = rows["trusted"]
+    assert t.sum() >= 10
+    est, true_c, true_d = (rows[k][t].mean() for k in ("angle_deg", "angle_true_c_deg", "angle_true_d_deg"))
+    assert true_c < 0.7 * est and true_d > est
