@@ -15,11 +15,11 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class ColorSegmenterConfig(_Strict):
-    """Weight-free segmenter: young-tissue colour + valid depth + connected components."""
+class ShootColour(_Strict):
+    """The colour of young shoot tissue in HSV (OpenCV ranges: H 0-179, S and V 0-255),
+    and the depth jump that separates two surfaces: what the colour segmenter finds
+    shoots by, and what a model's mask may grow into (``YoloSegmenterConfig.grow``)."""
 
-    type: Literal["color"] = "color"
-    #: HSV window of young shoots (OpenCV ranges: H 0-179, S and V 0-255)
     hue: tuple[int, int] = (30, 50)
     min_saturation: int = Field(50, ge=0, le=255)
     min_value: int = Field(80, ge=0, le=255)
@@ -33,9 +33,29 @@ class ColorSegmenterConfig(_Strict):
     weak_min_value: int = Field(50, ge=0, le=255)
     #: depth jump (metres) between neighbouring pixels that separates two instances
     depth_edge_m: float = Field(0.006, gt=0)
+
+
+class ColorSegmenterConfig(ShootColour):
+    """Weight-free segmenter: young-tissue colour + valid depth + connected components."""
+
+    type: Literal["color"] = "color"
     #: smallest instance kept, in pixels at 848x480 (scaled with image area)
     min_area_px: int = Field(80, ge=1)
     morph_kernel_px: int = Field(3, ge=1, le=15)
+
+
+class MaskGrowConfig(ShootColour):
+    """A model's mask grown into the shoot-coloured pixels round it
+    (``pipeline.isolate.grow_into``): the masks are decoded at a quarter of the model's
+    input, and the thin stems they miss are young tissue beside them. A pixel joins
+    when it is surely shoot-coloured (``min_saturation``, ``min_value``), not next to
+    a depth jump, no other mask's, and within ``px`` steps of the mask through such
+    pixels."""
+
+    #: steps (8-connected pixels) the mask may grow; 0: masks as the model made them
+    px: int = Field(3, ge=0, le=20)
+    #: the classes grown (pipeline names): the colour above is tea's young tissue
+    classes: tuple[str, ...] = ("tea_Y", "tea_I", "tea_V", "tea_shoot")
 
 
 #: ``model: bundled`` names the model shipped in ``pipeline/models`` (docs/models.md)
@@ -84,6 +104,8 @@ class YoloSegmenterConfig(DetectorConfig):
     #: nothing outside shares is the shoot's own part behind a nearer one (a stem under
     #: the bud) and stays; 0 drops every pixel behind
     trim_shared_m: float = Field(0.002, ge=0)
+    #: then (with depth) each mask grown into the shoot-coloured pixels round it
+    grow: MaskGrowConfig = MaskGrowConfig()
 
 
 class GrabCutSegmenterConfig(_Strict):

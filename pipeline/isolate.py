@@ -160,3 +160,52 @@ def shared_outside(
     out = np.zeros(pixels.shape, dtype=bool)
     out[ys, xs] = near.any(axis=(1, 2))
     return out
+
+
+def grow_into(
+    instances: list[Instance], allowed: np.ndarray, steps: int, classes: set[str] | None = None
+) -> list[Instance]:
+    """Each instance's mask grown by up to ``steps`` 8-connected pixels into ``allowed``.
+
+    A segmenter's mask misses what is thinner than its decoding grid (YOLO-seg decodes
+    at a quarter of its input): a tea shoot's stem, 2-4 px wide, is often left out but
+    for its top, and the pose then ends at the foot of bud and leaf. ``allowed``
+    (``(H, W)`` bool) says which pixels may be the object's — for the YOLO segmenter the
+    pixels surely of young tissue's colour, off any depth jump
+    (:class:`pipeline.config.MaskGrowConfig`) — and a mask takes those it reaches
+    through such pixels within ``steps`` (a geodesic dilation), never a pixel another
+    instance's mask holds (as the masks came in: two neighbours may both reach one
+    free pixel). Instances whose class is not in ``classes`` (None: all) are returned
+    as they are; so is every instance with ``steps <= 0``.
+    """
+    if steps <= 0 or not instances:
+        return instances
+    H, W = allowed.shape
+    claims = np.zeros((H, W), dtype=np.uint8)
+    for inst in instances:
+        x0, y0, x1, y1 = inst.box
+        claims[y0:y1, x0:x1] += inst.mask
+    kernel = np.ones((3, 3), np.uint8)
+    out = []
+    for inst in instances:
+        if classes is not None and inst.class_name not in classes:
+            out.append(inst)
+            continue
+        x0, y0, x1, y1 = inst.box
+        X0, Y0, X1, Y1 = max(0, x0 - steps), max(0, y0 - steps), min(W, x1 + steps), min(H, y1 + steps)
+        own = np.zeros((Y1 - Y0, X1 - X0), dtype=bool)
+        own[y0 - Y0 : y1 - Y0, x0 - X0 : x1 - X0] = inst.mask
+        free = (allowed[Y0:Y1, X0:X1] & (claims[Y0:Y1, X0:X1] == own)) | own
+        cur = own
+        for _ in range(steps):
+            nxt = (cv2.dilate(cur.view(np.uint8), kernel) > 0) & free
+            if np.array_equal(nxt, cur):
+                break
+            cur = nxt
+        if cur is own or np.array_equal(cur, own):
+            out.append(inst)
+            continue
+        ys, xs = np.nonzero(cur.any(axis=1))[0], np.nonzero(cur.any(axis=0))[0]
+        box = (X0 + int(xs[0]), Y0 + int(ys[0]), X0 + int(xs[-1]) + 1, Y0 + int(ys[-1]) + 1)
+        out.append(Instance(inst.class_name, inst.score, box, cur[ys[0] : ys[-1] + 1, xs[0] : xs[-1] + 1]))
+    return out

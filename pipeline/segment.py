@@ -24,11 +24,12 @@ from pipeline.config import (
     DetectorConfig,
     GrabCutSegmenterConfig,
     SamSegmenterConfig,
+    ShootColour,
     YoloSegmenterConfig,
 )
 from pipeline.grabcut import GrabCutParams, GrabCutSegmenter
 from pipeline.instances import Instance
-from pipeline.isolate import trim_behind
+from pipeline.isolate import grow_into, trim_behind
 from pipeline.onnx_runtime import ModelError
 
 #: the model ``model: bundled`` loads (pipeline/models, package data; docs/models.md)
@@ -39,6 +40,27 @@ BUNDLED_MODELS = {
     BUNDLED_MODEL: BUNDLED_MODEL_PATH,
     f"{BUNDLED_MODEL}-int8": BUNDLED_MODEL_PATH.with_name("harvestd-seg-n-int8.onnx"),
 }
+
+
+def shoot_pixels(c: ShootColour, color: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(strong, weak)``, each ``(H, W)`` bool: pixels of ``color`` (``(H, W, 3)`` uint8
+    RGB) whose colour is surely / possibly young tissue by ``c`` and whose depth is
+    valid (``strong`` is a subset of ``weak``)."""
+    hsv = cv2.cvtColor(color, cv2.COLOR_RGB2HSV)
+    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    rise = c.value_slope * np.maximum(h.astype(np.float32) - c.value_knee_hue, 0)
+    hue_ok = (h >= c.hue[0]) & (h <= c.hue[1]) & np.isfinite(depth_m)
+    weak = hue_ok & (s >= c.weak_min_saturation) & (v >= c.weak_min_value + rise)
+    strong = weak & (s >= c.min_saturation) & (v >= c.min_value + rise)
+    return strong, weak
+
+
+def depth_edges(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
+    """``(H, W)`` bool: pixels next to a depth jump larger than ``jump_m``."""
+    d = np.nan_to_num(depth_m, nan=0.0)
+    gx = np.abs(np.diff(d, axis=1, append=d[:, -1:]))
+    gy = np.abs(np.diff(d, axis=0, append=d[-1:, :]))
+    return (gx > jump_m) | (gy > jump_m)
 
 
 class ColorSegmenter:
@@ -54,23 +76,12 @@ class ColorSegmenter:
         self.config = config or ColorSegmenterConfig()
 
     def shoot_pixels(self, color: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(strong, weak)``, each ``(H, W)`` bool: pixels whose colour is surely / possibly
-        young tissue and whose depth is valid (``strong`` is a subset of ``weak``)."""
-        c = self.config
-        hsv = cv2.cvtColor(color, cv2.COLOR_RGB2HSV)
-        h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-        rise = c.value_slope * np.maximum(h.astype(np.float32) - c.value_knee_hue, 0)
-        hue_ok = (h >= c.hue[0]) & (h <= c.hue[1]) & np.isfinite(depth_m)
-        weak = hue_ok & (s >= c.weak_min_saturation) & (v >= c.weak_min_value + rise)
-        strong = weak & (s >= c.min_saturation) & (v >= c.min_value + rise)
-        return strong, weak
+        """:func:`shoot_pixels` with this segmenter's colour window."""
+        return shoot_pixels(self.config, color, depth_m)
 
     def depth_edges(self, depth_m: np.ndarray) -> np.ndarray:
-        """``(H, W)`` bool: pixels next to a depth jump larger than ``depth_edge_m``."""
-        d = np.nan_to_num(depth_m, nan=0.0)
-        gx = np.abs(np.diff(d, axis=1, append=d[:, -1:]))
-        gy = np.abs(np.diff(d, axis=0, append=d[-1:, :]))
-        return (gx > self.config.depth_edge_m) | (gy > self.config.depth_edge_m)
+        """:func:`depth_edges` at this segmenter's ``depth_edge_m``."""
+        return depth_edges(depth_m, self.config.depth_edge_m)
 
     def segment(self, color: np.ndarray, depth_m: np.ndarray) -> list[Instance]:
         """Instances in ``color`` (``(H, W, 3)`` uint8 RGB) with ``depth_m`` (metres, NaN = none)."""
@@ -158,7 +169,12 @@ class YoloSegmenter:
         if depth_m is None:
             return found
         c = self.config
-        return [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m, c.trim_shared_m) for i in found]
+        found = [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m, c.trim_shared_m) for i in found]
+        g = c.grow
+        if g.px > 0 and any(i.class_name in g.classes for i in found):
+            strong, _ = shoot_pixels(g, color, depth_m)
+            found = grow_into(found, strong & ~depth_edges(depth_m, g.depth_edge_m), g.px, set(g.classes))
+        return found
 
 
 class BoxPromptSegmenter:

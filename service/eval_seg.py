@@ -261,6 +261,14 @@ def add_parser(sub: Any) -> Any:
         help="yolo: trim mask pixels behind the object within PX (0: the model's own masks, the default;"
         " the pipeline runs with 5)",
     )
+    p.add_argument(
+        "--grow",
+        type=int,
+        default=0,
+        metavar="PX",
+        help="yolo: grow tea masks into young-tissue-coloured pixels within PX steps, after the trim"
+        " (0: the model's own masks, the default; the pipeline runs with 3)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     return evsub
 
@@ -269,7 +277,7 @@ def cmd_eval(args: Any) -> int:
     """Run ``harvestd eval seg``; 0, or 2 with a one-line error for a bad argument or model."""
     import sys
 
-    from pipeline.config import DetectorConfig, GrabCutSegmenterConfig, YoloSegmenterConfig
+    from pipeline.config import DetectorConfig, GrabCutSegmenterConfig, MaskGrowConfig, YoloSegmenterConfig
     from pipeline.onnx_runtime import ModelError
     from pipeline.segment import make_segmenter
 
@@ -296,7 +304,8 @@ def cmd_eval(args: Any) -> int:
         det["imgsz"] = parts[0] if len(parts) == 1 else (parts[0], parts[1])
     try:
         if args.segmenter == "yolo":
-            cfg: Any = YoloSegmenterConfig(**det, trim_behind_px=args.trim_behind)
+            grow = MaskGrowConfig(px=args.grow)
+            cfg: Any = YoloSegmenterConfig(**det, trim_behind_px=args.trim_behind, grow=grow)
         else:
             cfg = GrabCutSegmenterConfig(detector=DetectorConfig(**det))
         segmenter = make_segmenter(cfg)

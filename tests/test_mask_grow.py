@@ -1,0 +1,116 @@
+"""A model's mask grown into the shoot-coloured pixels round it: the thin stem the
+coarse mask missed joins, within the steps allowed and through allowed pixels only;
+another mask's pixels, other classes and ``px: 0`` are left alone; on a simulated frame
+with the bundled model the shoots' masks hold more of their stems."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.config import ColorSegmenterConfig, MaskGrowConfig, YoloSegmenterConfig
+from pipeline.instances import Instance
+from pipeline.isolate import grow_into
+
+
+def bud_without_its_stem():
+    """A 40 x 30 frame: a bud mask (rows 0-19, columns 10-19) and below it a 2 px stem
+    (columns 14-15, rows 20-39) that is shoot-coloured but not in the mask; a lone
+    shoot-coloured blob (rows 30-34, columns 25-28) touches nothing."""
+    allowed = np.zeros((40, 30), bool)
+    allowed[20:, 14:16] = True
+    allowed[30:35, 25:29] = True
+    mask = np.zeros((20, 10), bool)
+    mask[:, :] = True
+    return allowed, Instance("tea_Y", 0.8, (10, 0, 20, 20), mask)
+
+
+def test_the_stem_joins_as_far_as_the_steps_reach_and_no_further():
+    allowed, bud = bud_without_its_stem()
+    (out,) = grow_into([bud], allowed, 3)
+    assert out.class_name == "tea_Y" and out.score == 0.8
+    full = out.full_mask(40, 30)
+    assert full[:20, 10:20].all()  # the mask as it was
+    assert full[20:23, 14:16].all() and not full[23:, 14:16].any()  # three rows of stem
+    assert not full[30:35, 25:29].any()  # allowed but not reached through allowed pixels
+    assert full.sum() == bud.area + 3 * 2  # nothing outside the allowed pixels
+    assert out.box == (10, 0, 20, 23)
+    # more steps follow the stem further; the whole stem at 20
+    assert grow_into([bud], allowed, 8)[0].full_mask(40, 30)[20:28, 14:16].all()
+    assert grow_into([bud], allowed, 20)[0].full_mask(40, 30)[20:, 14:16].all()
+
+
+def test_another_masks_pixels_other_classes_and_no_steps_are_left_alone():
+    allowed, bud = bud_without_its_stem()
+    # another shoot's mask holds rows 21-25 of the stem: the bud takes row 20 only
+    other = Instance("tea_I", 0.6, (12, 21, 18, 26), np.ones((5, 6), bool))
+    grown, kept = grow_into([bud, other], allowed, 5)
+    assert grown.full_mask(40, 30)[20, 14:16].all() and not grown.full_mask(40, 30)[21:, :].any()
+    # the other mask grows too, down the stem below it (rows 26-30) and up to the free
+    # row 20 the bud also took (both reach it: the claims are the masks as they came in),
+    # never into the bud
+    k = kept.full_mask(40, 30)
+    assert k[26:31, 14:16].all() and k[20, 14:16].all() and not k[:20].any()
+    flower = Instance("flower_rose", 0.9, bud.box, bud.mask)
+    assert grow_into([flower], allowed, 5, {"tea_Y"})[0] is flower
+    assert grow_into([bud], allowed, 0)[0] is bud
+    assert grow_into([bud], np.zeros_like(allowed), 5)[0] is bud  # nothing allowed: unchanged
+
+
+def test_a_box_at_the_frame_edge_grows_inside_the_frame():
+    allowed = np.ones((10, 10), bool)
+    inst = Instance("tea_V", 0.5, (0, 0, 2, 2), np.ones((2, 2), bool))
+    (out,) = grow_into([inst], allowed, 3)
+    assert out.box == (0, 0, 5, 5) and out.mask.all()
+
+
+def test_the_grow_config():
+    g = YoloSegmenterConfig().grow
+    assert g.px == 3 and "tea_Y" in g.classes and "flower_rose" not in g.classes
+    # the colour window is the colour segmenter's own
+    assert (g.hue, g.min_saturation, g.min_value) == (
+        ColorSegmenterConfig().hue,
+        ColorSegmenterConfig().min_saturation,
+        ColorSegmenterConfig().min_value,
+    )
+    with pytest.raises(ValueError):
+        MaskGrowConfig(px=-1)
+    with pytest.raises(ValueError):
+        YoloSegmenterConfig(grow={"px": 3, "nope": 1})
+
+
+def test_the_bundled_models_masks_hold_more_of_their_stems_grown():
+    from pipeline.segment import YoloSegmenter
+    from service.eval_tea import Benchmark, camera_config, match_instances
+    from sim_drivers.camera import SimCamera
+    from sim_drivers.scene import Part
+
+    grown_seg = YoloSegmenter(YoloSegmenterConfig())
+    plain_seg = YoloSegmenter(YoloSegmenterConfig(grow={"px": 0}))
+    stem_in = {"plain": 0, "grown": 0}
+    gained = {"own": 0, "other shoot": 0, "not a shoot": 0}
+    n_stem = 0
+    for seed in (31, 32):  # scenes the pose risk was not fitted on
+        cam = SimCamera(**camera_config(Benchmark(seed=seed, scenes=1, views=1, masks="model"), seed))
+        frame, truth = cam.frame_at(0), cam.ground_truth(0)
+        depth = frame.depth_m()
+        H, W = depth.shape
+        plain = plain_seg.segment(frame.color, depth)
+        grown = grown_seg.segment(frame.color, depth)
+        assert len(plain) == len(grown)
+        for p, g, k in zip(plain, grown, match_instances(plain, truth), strict=True):
+            pm, gm = p.full_mask(H, W), g.full_mask(H, W)
+            assert (gm >= pm).all()  # growth only adds
+            if k is None:
+                continue
+            stem = (truth.instance_ids == k) & (truth.part_ids == Part.STEM)
+            n_stem += int(stem.sum())
+            stem_in["plain"] += int((pm & stem).sum())
+            stem_in["grown"] += int((gm & stem).sum())
+            new = gm & ~pm
+            gained["own"] += int((new & (truth.instance_ids == k)).sum())
+            gained["other shoot"] += int((new & (truth.instance_ids > 0) & (truth.instance_ids != k)).sum())
+            gained["not a shoot"] += int((new & (truth.instance_ids == 0)).sum())
+    assert n_stem > 500
+    assert stem_in["grown"] >= 1.1 * stem_in["plain"], (stem_in, n_stem)
+    assert gained["own"] > gained["other shoot"] + gained["not a shoot"], gained
