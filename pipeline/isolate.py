@@ -202,7 +202,7 @@ def grow_into(
             if np.array_equal(nxt, cur):
                 break
             cur = nxt
-        if cur is own or np.array_equal(cur, own):
+        if cur is own:  # the first step added nothing (growth only adds: a later step's cur differs)
             out.append(inst)
             continue
         ys, xs = np.nonzero(cur.any(axis=1))[0], np.nonzero(cur.any(axis=0))[0]
