@@ -97,7 +97,13 @@ def test_the_bundled_models_masks_hold_more_of_their_stems_grown():
         H, W = depth.shape
         plain = plain_seg.segment(frame.color, depth)
         grown = grown_seg.segment(frame.color, depth)
-        assert len(plain) == len(grown)
+        # no mask grows further than the 3 steps past its box (the grown box is the
+        # grown mask's own, which may be tighter than the model's)
+        for p, g in zip(plain, grown, strict=True):
+            a0, b0, a1, b1 = p.box
+            c0, d0, c1, d1 = g.box
+            assert c0 >= a0 - 3 and d0 >= b0 - 3 and c1 <= a1 + 3 and d1 <= b1 + 3
+        assert sum(g.area > p.area for p, g in zip(plain, grown, strict=True)) > len(plain) // 2
         for p, g, k in zip(plain, grown, match_instances(plain, truth), strict=True):
             pm, gm = p.full_mask(H, W), g.full_mask(H, W)
             assert (gm >= pm).all()  # growth only adds

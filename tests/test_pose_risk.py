@@ -101,7 +101,13 @@ def test_a_score_fits_saves_loads_and_reads_a_missing_figure_as_the_median(tmp_p
     score = pose_risk.PoseRisk.fit(X, bad, {"note": "test"})
     assert score.median[4] == pytest.approx(np.nanmedian(X[:, 4]))
     p = score.risk(X)
-    assert p.shape == (300,) and ((p >= 0) & (p <= 1)).all() and pose_risk.auc(bad, p) > 0.95
+    assert p.shape == (300,) and pose_risk.auc(bad, p) > 0.95
+    # the chance is the logistic of the standardised figures (NaN as the median), weighted
+    filled_X = np.where(np.isfinite(X), X, np.asarray(score.median))
+    z = ((filled_X - np.asarray(score.mean)) / np.asarray(score.scale)) @ np.asarray(
+        score.weights
+    ) + score.bias
+    np.testing.assert_allclose(p, 1.0 / (1.0 + np.exp(-z)), rtol=1e-6, atol=1e-12)
     x = X[10].copy()
     x[4] = np.nan
     filled = x.copy()
