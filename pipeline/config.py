@@ -27,10 +27,6 @@ class ShootColour(_Strict):
     #: a pixel needs rises by ``value_slope`` per hue step
     value_knee_hue: int = Field(44, ge=0, le=179)
     value_slope: float = Field(15.0, ge=0)
-    #: hysteresis: darker, greyer pixels (stems, shaded buds) join an instance when
-    #: they connect to a strong pixel without crossing a depth edge
-    weak_min_saturation: int = Field(40, ge=0, le=255)
-    weak_min_value: int = Field(50, ge=0, le=255)
     #: depth jump (metres) between neighbouring pixels that separates two instances
     depth_edge_m: float = Field(0.006, gt=0)
 
@@ -39,6 +35,10 @@ class ColorSegmenterConfig(ShootColour):
     """Weight-free segmenter: young-tissue colour + valid depth + connected components."""
 
     type: Literal["color"] = "color"
+    #: hysteresis: darker, greyer pixels (stems, shaded buds) join an instance when
+    #: they connect to a strong pixel without crossing a depth edge
+    weak_min_saturation: int = Field(40, ge=0, le=255)
+    weak_min_value: int = Field(50, ge=0, le=255)
     #: smallest instance kept, in pixels at 848x480 (scaled with image area)
     min_area_px: int = Field(80, ge=1)
     morph_kernel_px: int = Field(3, ge=1, le=15)

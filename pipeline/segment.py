@@ -42,17 +42,17 @@ BUNDLED_MODELS = {
 }
 
 
-def shoot_pixels(c: ShootColour, color: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(strong, weak)``, each ``(H, W)`` bool: pixels of ``color`` (``(H, W, 3)`` uint8
-    RGB) whose colour is surely / possibly young tissue by ``c`` and whose depth is
-    valid (``strong`` is a subset of ``weak``)."""
+def young_tissue(
+    c: ShootColour, color: np.ndarray, depth_m: np.ndarray, *thresholds: tuple[int, int]
+) -> list[np.ndarray]:
+    """Per ``(min_saturation, min_value)`` of ``thresholds`` an ``(H, W)`` bool image:
+    the pixels of ``color`` (``(H, W, 3)`` uint8 RGB) in ``c``'s hue window, at least
+    that saturated and bright (brighter above ``c.value_knee_hue``), with valid depth."""
     hsv = cv2.cvtColor(color, cv2.COLOR_RGB2HSV)
     h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
     rise = c.value_slope * np.maximum(h.astype(np.float32) - c.value_knee_hue, 0)
     hue_ok = (h >= c.hue[0]) & (h <= c.hue[1]) & np.isfinite(depth_m)
-    weak = hue_ok & (s >= c.weak_min_saturation) & (v >= c.weak_min_value + rise)
-    strong = weak & (s >= c.min_saturation) & (v >= c.min_value + rise)
-    return strong, weak
+    return [hue_ok & (s >= min_s) & (v >= min_v + rise) for min_s, min_v in thresholds]
 
 
 def depth_edges(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
@@ -76,8 +76,13 @@ class ColorSegmenter:
         self.config = config or ColorSegmenterConfig()
 
     def shoot_pixels(self, color: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`shoot_pixels` with this segmenter's colour window."""
-        return shoot_pixels(self.config, color, depth_m)
+        """``(strong, weak)``, each ``(H, W)`` bool: pixels whose colour is surely / possibly
+        young tissue and whose depth is valid (``strong`` is a subset of ``weak``)."""
+        c = self.config
+        weak, strong = young_tissue(
+            c, color, depth_m, (c.weak_min_saturation, c.weak_min_value), (c.min_saturation, c.min_value)
+        )
+        return weak & strong, weak
 
     def depth_edges(self, depth_m: np.ndarray) -> np.ndarray:
         """:func:`depth_edges` at this segmenter's ``depth_edge_m``."""
@@ -172,7 +177,7 @@ class YoloSegmenter:
         found = [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m, c.trim_shared_m) for i in found]
         g = c.grow
         if g.px > 0 and any(i.class_name in g.classes for i in found):
-            strong, _ = shoot_pixels(g, color, depth_m)
+            (strong,) = young_tissue(g, color, depth_m, (g.min_saturation, g.min_value))
             found = grow_into(found, strong & ~depth_edges(depth_m, g.depth_edge_m), g.px, set(g.classes))
         return found
 
