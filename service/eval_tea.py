@@ -76,6 +76,59 @@ SEED_TABLES = {
     "distance_mm": {"pso-wls": (8.60, 2.83, 2.57, 0.81), "lsq": (19.75, 7.15, 6.69, 1.99)},
 }
 STEM, BUD, LEAF = 1, 2, 3
+#: a model mask "holds a neighbour" when more than this share of its pixels are not its
+#: shoot's and most of those are another shoot's (summed over the shoot's views)
+MERGED_FOREIGN_SHARE = 0.10
+
+
+@dataclass
+class MaskPixels:
+    """How a segmenter's masks of one true shoot cover it, summed over the views where a
+    mask was matched to it (``--masks model``): pixel counts against the simulator's
+    instance and part images."""
+
+    views: int = 0
+    area: int = 0  # mask pixels
+    shoot: int = 0  # the shoot's own pixels in view (any part)
+    shoot_found: int = 0  # ... inside the mask
+    stem: int = 0  # the shoot's stem pixels in view
+    stem_found: int = 0  # ... inside the mask
+    other_shoots: int = 0  # mask pixels on another shoot
+    rest: int = 0  # mask pixels on anything else (canopy, branches, soil, nothing)
+
+    def add(self, other: MaskPixels) -> None:
+        for k, v in asdict(other).items():
+            setattr(self, k, getattr(self, k) + v)
+
+    @property
+    def foreign(self) -> int:
+        return self.other_shoots + self.rest
+
+    @property
+    def merged(self) -> bool:
+        """The mask holds part of a neighbouring shoot: more than
+        :data:`MERGED_FOREIGN_SHARE` of it foreign, most of that another shoot's."""
+        return self.foreign > MERGED_FOREIGN_SHARE * self.area and self.other_shoots > self.rest
+
+
+def mask_pixels(inst: Instance, shoot: int, ids: np.ndarray, parts: np.ndarray) -> MaskPixels:
+    """:class:`MaskPixels` of one instance mask matched to true shoot ``shoot`` (one view);
+    ``ids`` and ``parts`` the view's instance-id and part-id images (0: no shoot)."""
+    own = ids == shoot
+    stem = own & (parts == STEM)
+    x0, y0, x1, y1 = inst.box
+    m = inst.mask
+    i, own_in = ids[y0:y1, x0:x1][m], own[y0:y1, x0:x1][m]
+    return MaskPixels(
+        views=1,
+        area=int(m.sum()),
+        shoot=int(own.sum()),
+        shoot_found=int(own_in.sum()),
+        stem=int(stem.sum()),
+        stem_found=int(stem[y0:y1, x0:x1][m].sum()),
+        other_shoots=int(np.count_nonzero((i > 0) & ~own_in)),
+        rest=int(np.count_nonzero(i == 0)),
+    )
 
 
 @dataclass(frozen=True)
@@ -139,6 +192,8 @@ class FusedShoot:
     #: world points -> how many of the scene's views saw through each (the pipeline's
     #: ``see_through`` test, with its config); None: off
     seen_through: Callable[[np.ndarray], np.ndarray] | None = None
+    #: how the segmenter's masks covered it (``--masks model``); None: ground-truth masks
+    mask_pixels: MaskPixels | None = None
 
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
@@ -247,6 +302,7 @@ def scene_shoots(
     shoots: set[int] = set()
     stem_seen: set[int] = set()
     true_pose: dict[int, np.ndarray] = {}  # the window's view number (= seq) -> true pose
+    pixels: dict[int, MaskPixels] = {}  # shoot -> its model masks' coverage, over the views
     for seq in range(b.views):
         frame = cam.frame_at(seq)
         truth = cam.ground_truth(seq)
@@ -260,6 +316,11 @@ def scene_shoots(
         else:
             found = segmenter.segment(frame.color, depth_m)
             pairs = list(zip(found, match_instances(found, truth), strict=True))
+            for inst, key in pairs:
+                if key is not None:
+                    pixels.setdefault(key, MaskPixels()).add(
+                        mask_pixels(inst, key, truth.instance_ids, truth.part_ids)
+                    )
         fp = pcfg.flying_pixels
         if fp.min_support > 0:  # as Pipeline.process: after segmentation, before isolation
             depth_m[flying_pixels(depth_m, fp.tol_m, fp.tol_rel, fp.min_support)] = np.nan
@@ -341,6 +402,7 @@ def scene_shoots(
                 None if keep is None else raw[~keep],
                 track.pieces if len(track.pieces) > 1 else None,
                 free,
+                pixels.get(k, MaskPixels()) if b.masks == "model" else None,
             )
         )
     return out, len(shoots)
@@ -407,8 +469,33 @@ def measure(
             "hidden_turned": np.array(hidden, dtype=bool),
             # quality.pose_risk (one-view harvestd); NaN: none
             "pose_risk": np.array(risky, dtype=np.float64),
+            # its model masks held part of a neighbouring shoot (MaskPixels.merged); gt: False
+            "merged": np.array([s.mask_pixels is not None and s.mask_pixels.merged for s, _ in clouds], bool),
         }
     return out, len(clouds)
+
+
+def mask_report(fused: list[FusedShoot], r: dict[str, np.ndarray], arm: np.ndarray) -> dict[str, Any]:
+    """``masks`` of the JSON (``--masks model``): how the segmenter's masks of the tracked
+    shoots covered them (pixels summed over shoots and views), and harvestd's error on the
+    posed shoots whose masks held part of a neighbour (``r`` harvestd's per-shoot arrays,
+    ``arm`` those the arm takes) and on the rest."""
+    px = MaskPixels()
+    for s in fused:
+        px.add(s.mask_pixels or MaskPixels())
+    merged = r["merged"]
+    share = lambda a, b: a / b if b else None  # noqa: E731
+    return {
+        "views": px.views,
+        "shoot_px_found": share(px.shoot_found, px.shoot),
+        "stem_px_found": share(px.stem_found, px.stem),
+        "foreign_px": share(px.foreign, px.area),
+        "foreign_px_other_shoots": share(px.other_shoots, px.foreign),
+        "merged_foreign_share": MERGED_FOREIGN_SHARE,
+        "merged": _subset(r, merged),
+        "not_merged": _subset(r, ~merged),
+        "merged_arm_takes": _subset(r, merged & arm),
+    }
 
 
 def _stats(e: ErrorSummary) -> dict[str, Any]:
@@ -441,12 +528,9 @@ def _method_report(
     t = r["time_ms"]
     flagged = {}
     if n and np.isfinite(r["stem_length_m"]).all():
-        trusted = stem_seen(r["stem_length_m"], min_stem_m, r.get("c_to_b_m"), min_c_to_b_m)
-        agreed = trusted & ~(r["mask_agreement"] < min_agreement)
-        spread = r.get("view_spread_deg", np.full(n, np.nan))
-        spread_over = np.zeros(n, bool) if max_view_spread_deg is None else spread > max_view_spread_deg
-        risk = r.get("pose_risk", np.full(n, np.nan))
-        risk_over = np.zeros(n, bool) if max_pose_risk is None else risk > max_pose_risk
+        trusted, agreed, spread_over, risk_over = _verdicts(
+            r, min_stem_m, min_agreement, min_c_to_b_m, max_view_spread_deg, max_pose_risk
+        )
         flagged = {
             "flagged": {
                 "min_stem_length_mm": 1e3 * min_stem_m,
@@ -481,6 +565,28 @@ def _method_report(
         },
         **flagged,
     }
+
+
+def _verdicts(
+    r: dict[str, np.ndarray],
+    min_stem_m: float,
+    min_agreement: float,
+    min_c_to_b_m: float,
+    max_view_spread_deg: float | None,
+    max_pose_risk: float | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per shoot, as the pipeline and the arm client judge it: trusted (the stem
+    verdict), trusted with good mask agreement, view spread over its limit, pose risk over
+    its limit. NaN (no vote, no views posed: one view; no risk: fused) passes, as the arm
+    client lets it. The arm takes ``agreed & ~spread_over & ~risk_over``."""
+    n = len(r["angle_deg"])
+    trusted = stem_seen(r["stem_length_m"], min_stem_m, r.get("c_to_b_m"), min_c_to_b_m)
+    agreed = trusted & ~(r["mask_agreement"] < min_agreement)
+    spread = r.get("view_spread_deg", np.full(n, np.nan))
+    spread_over = np.zeros(n, bool) if max_view_spread_deg is None else spread > max_view_spread_deg
+    risk = r.get("pose_risk", np.full(n, np.nan))
+    risk_over = np.zeros(n, bool) if max_pose_risk is None else risk > max_pose_risk
+    return trusted, agreed, spread_over, risk_over
 
 
 def _subset(r: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, Any]:
@@ -548,6 +654,13 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
             max_spread,
             max_risk,
         )
+    masks = None
+    h = results.get("harvestd")
+    if b.masks == "model" and h is not None and len(h["angle_deg"]):
+        _, agreed, spread_over, risk_over = _verdicts(
+            h, pcfg.min_stem_length_m, min_agreement, pcfg.min_c_to_b_m, max_spread, max_risk
+        )
+        masks = mask_report(fused, h, agreed & ~spread_over & ~risk_over)
     return {
         "benchmark": {
             **asdict(b),
@@ -563,6 +676,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
             "mean_views_per_shoot": float(np.mean([s.n_views for s in fused])) if fused else 0.0,
             "seconds": round(time.perf_counter() - t0, 2),
         },
+        **({"masks": masks} if masks is not None else {}),
         "_per_shoot": results,
     }
 
@@ -678,6 +792,26 @@ def format_tables(report: dict[str, Any]) -> str:
                     f"{n} {what} on {sub['n']} shoots: mean {a['mean']:.2f}, max {a['max']:.1f} deg, "
                     f"{sub['n_angle_over_7.5_deg']} over 7.5 deg"
                 )
+    m = report.get("masks")
+    if m:
+        pct = lambda x: "-" if x is None else f"{100 * x:.1f} %"  # noqa: E731
+        lines.append(
+            f"model masks ({m['views']} over the views): shoot pixels found {pct(m['shoot_px_found'])}, "
+            f"stem pixels {pct(m['stem_px_found'])}; {pct(m['foreign_px'])} of mask pixels not the shoot's "
+            f"({pct(m['foreign_px_other_shoots'])} of them another shoot's)"
+        )
+        cells = []
+        for key in ("merged", "merged_arm_takes", "not_merged"):
+            x = m[key]
+            a = x["angle_deg"]
+            over = x["n_angle_over_7.5_deg"]
+            stats = f", mean {a['mean']:.2f}, max {a['max']:.1f} deg, {over} over 7.5" if a else ""
+            cells.append(f"{x['n']} shoots{stats}")
+        limit = 100 * m["merged_foreign_share"]
+        lines.append(
+            f"harvestd on masks holding part of a neighbour (> {limit:g} % foreign, mostly another "
+            f"shoot's): {cells[0]}; the arm takes {cells[1]}; the rest: {cells[2]}"
+        )
     lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
     return "\n".join(lines)
 

@@ -11,7 +11,16 @@ import pytest
 
 from pipeline.instances import Instance
 from service.cli import main
-from service.eval_tea import SCENARIOS, Benchmark, apply_scenario, format_tables, match_instances, run
+from service.eval_tea import (
+    SCENARIOS,
+    Benchmark,
+    MaskPixels,
+    apply_scenario,
+    format_tables,
+    mask_pixels,
+    match_instances,
+    run,
+)
 
 METHODS = ("lsq", "pso-wls", "harvestd")
 STATS = ("max", "mean", "median", "mad", "mean_ci95")
@@ -140,10 +149,15 @@ def test_shoots_that_take_their_views_axis_report_the_spread_about_it(tmp_path):
     assert (spread[turned] <= 10.0).all() and (spread[turned] > 0).all()
 
 
-def test_the_arm_refuses_one_view_poses_its_score_doubts(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def model_report():
+    return run(Benchmark(seed=31, scenes=1, views=1, masks="model"))
+
+
+def test_the_arm_refuses_one_view_poses_its_score_doubts(tmp_path, capsys, model_report):
     # the bundled model's masks, one view: every trusted shoot gets the pipeline's
     # quality.pose_risk, and the arm takes those at most max_pose_risk
-    r = run(Benchmark(seed=31, scenes=1, views=1, masks="model"))
+    r = model_report
     per = r["_per_shoot"]["harvestd"]
     risk, f = per["pose_risk"], r["methods"]["harvestd"]["flagged"]
     assert np.isfinite(risk).all() and f["max_pose_risk"] == 0.5
@@ -178,6 +192,75 @@ def test_the_arm_refuses_one_view_poses_its_score_doubts(tmp_path, capsys):
     assert main(["eval", "tea", "--scenes", "1", "--config", str(missing)]) == 2
     err = capsys.readouterr().err
     assert "pipeline.pose_risk:" in err and "nope.json: no such file" in err and "scene 2000" not in err
+
+
+def test_mask_pixels_count_the_shoot_its_stem_and_what_is_not_its_own():
+    truth = two_shoots()  # shoot 1: rows 5-14, cols 5-14, its stem rows 5-7; shoot 2: rows 20-29
+    ids, parts = truth.instance_ids, truth.part_ids
+    # rows 6-24, cols 5-14: shoot 1 but its top row (20 px of its 30 stem px), 50 px of
+    # nothing (rows 15-19), 0 of shoot 2 (cols 30-49)
+    a = mask_pixels(Instance("tea_Y", 0.9, (5, 6, 15, 25), np.ones((19, 10), bool)), 1, ids, parts)
+    assert (a.views, a.area, a.shoot, a.shoot_found, a.stem, a.stem_found) == (1, 190, 100, 90, 30, 20)
+    assert (a.other_shoots, a.rest, a.foreign) == (0, 100, 100)
+    assert not a.merged  # 53 % foreign, none of it another shoot's
+    # rows 10-29, cols 10-34: 25 px of shoot 1, 50 of shoot 2, the rest nothing; as shoot 2
+    b = mask_pixels(Instance("tea_Y", 0.9, (10, 10, 35, 30), np.ones((20, 25), bool)), 2, ids, parts)
+    assert (b.area, b.shoot, b.shoot_found, b.stem, b.other_shoots, b.rest) == (500, 200, 50, 0, 25, 425)
+    # the mask only where shoot 1 and 2 are: mostly shoot 2 with 25 % of shoot 1's
+    m = ids[10:30, 10:35] > 0
+    c = mask_pixels(Instance("tea_Y", 0.9, (10, 10, 35, 30), m), 2, ids, parts)
+    assert (c.area, c.shoot_found, c.other_shoots, c.rest) == (75, 50, 25, 0) and c.merged
+    # a tenth foreign or less is not merged: shoot 2 whole, with 20 px of shoot 1 (9 %)
+    d = ids == 2
+    d[5:7, 5:15] = True
+    sl = mask_pixels(Instance("tea_Y", 0.9, (0, 0, 60, 40), d), 2, ids, parts)
+    assert (sl.area, sl.other_shoots, sl.rest) == (220, 20, 0) and not sl.merged
+    total = MaskPixels()
+    for x in (a, b, c):
+        total.add(x)
+    assert (total.views, total.area, total.other_shoots, total.stem_found) == (3, 765, 50, 20)
+
+
+def test_model_masks_are_described_and_split_by_a_neighbour_s_share(report, model_report):
+    from pipeline.segment import make_segmenter
+    from service.config import load as load_config
+    from service.eval_tea import camera_config
+    from sim_drivers.camera import SimCamera
+
+    m = model_report["masks"]
+    per = model_report["_per_shoot"]["harvestd"]
+    assert m["merged"]["n"] == int(per["merged"].sum()) and m["merged"]["n"] + m["not_merged"]["n"] == len(
+        per["merged"]
+    )
+    taken = model_report["methods"]["harvestd"]["flagged"]["arm_takes"]["n"]
+    assert m["merged_arm_takes"]["n"] <= min(m["merged"]["n"], taken)
+    # the shares, recounted here from the segmenter's masks of the scene's one view
+    b = Benchmark(seed=31, scenes=1, views=1, masks="model")
+    cam = SimCamera(**camera_config(b, 31))
+    frame, truth = cam.frame_at(0), cam.ground_truth(0)
+    found = make_segmenter(load_config(None).pipeline.segmenter).segment(frame.color, frame.depth_m())
+    keys = match_instances(found, truth)
+    H, W = truth.instance_ids.shape
+    stem_in = stem = own_in = own = foreign = area = 0
+    for inst, k in zip(found, keys, strict=True):
+        if k is None:
+            continue
+        full = inst.full_mask(H, W)
+        mine = truth.instance_ids == k
+        s = mine & (truth.part_ids == 1)
+        stem_in, stem = stem_in + (full & s).sum(), stem + s.sum()
+        own_in, own = own_in + (full & mine).sum(), own + mine.sum()
+        foreign, area = foreign + (full & ~mine).sum(), area + full.sum()
+    assert m["views"] == sum(k is not None for k in keys)
+    assert m["stem_px_found"] == pytest.approx(stem_in / stem)
+    assert m["shoot_px_found"] == pytest.approx(own_in / own)
+    assert m["foreign_px"] == pytest.approx(foreign / area)
+    assert 0.3 < m["stem_px_found"] < m["shoot_px_found"] < 1.0  # the model misses stems most
+    assert "model masks (" in format_tables(model_report) and "holding part of a neighbour" in format_tables(
+        model_report
+    )
+    # ground-truth masks: no such section, nothing merged
+    assert "masks" not in report and not report["_per_shoot"]["harvestd"]["merged"].any()
 
 
 def test_tilt_moves_the_views_and_lands_in_the_report():
