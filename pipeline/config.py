@@ -149,8 +149,8 @@ class SORConfig(_Strict):
 
 class HarvestdConfig(_Strict):
     """The ``harvestd`` tea estimator's priors a user may set from the crop
-    (``pipeline.tea.fit_harvestd`` step 6c, docs/tea-pose.md step 9); the defaults are
-    the simulator's and the estimator's own."""
+    (``pipeline.tea.fit_harvestd`` steps 1 and 6c, docs/tea-pose.md steps 1 and 9); the
+    defaults are the simulator's and the estimator's own."""
 
     #: a stem seen over less than this is continued down the bud's axis to this length
     #: (the cultivar's typical stem, from the canopy to where bud and leaf part); 0: off
@@ -160,6 +160,11 @@ class HarvestdConfig(_Strict):
     #: a stem traced through the surroundings that leaves the bud's axis by more than
     #: this is refused (a twig, another shoot's stem); 0: no check
     trace_bud_max_deg: float = Field(35.0, ge=0, le=180)
+    #: a piece of the shoot's cloud cut off from its largest piece (by an occluder, or a
+    #: stretch no view saw) is joined to it when its gap is at most this; a farther piece
+    #: is dropped: on the model's masks it is a neighbour's leaf or the canopy the mask
+    #: spilled onto, and no piece of a shoot's own lay farther (docs/tea-pose.md step 1)
+    link_max_m: float = Field(0.03, gt=0, le=0.2)
 
 
 class FlyingPixelConfig(_Strict):

@@ -397,7 +397,7 @@ def shoot_graph(
     density_factor: float = 2.0,
     edge_factor: float = 2.5,
     min_fragment: int = 6,
-    link_max_m: float = 0.04,
+    link_max_m: float = 0.03,
     line_ratio: float = 0.0,
     line_radius_factor: float = 4.0,
 ) -> tuple[np.ndarray, csr_matrix, float, np.ndarray]:
@@ -983,7 +983,7 @@ def fit_harvestd(
     density_factor: float = 2.0,
     edge_factor: float = 3.0,
     min_fragment: int = 6,
-    link_max_m: float = 0.04,
+    link_max_m: float = 0.03,
     hidden_stem_m: float = 0.022,
     min_stem_points: int = 10,
     min_bud_points: int = 5,

@@ -224,6 +224,31 @@ def test_targets_say_how_far_their_stem_was_continued():
     assert len(off.targets) == len(result.targets)
 
 
+
+def test_the_pieces_harvestd_joins_are_the_configured_reach(monkeypatch):
+    """``pipeline.harvestd.link_max_m`` (30 mm by default) is the gap up to which a piece
+    cut off from a shoot's cloud is joined to it, in the pipeline's own poses."""
+    import pipeline.tea as tea
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(realtime=False, seed=31)
+    with cam:
+        frame = cam.read()
+    seen = []
+    graph = tea.shoot_graph
+
+    def spy(points, *args, **kw):
+        seen.append(args[5] if len(args) > 5 else kw["link_max_m"])
+        return graph(points, *args, **kw)
+
+    monkeypatch.setattr(tea, "shoot_graph", spy)
+    n = len(Pipeline(PipelineConfig()).process(frame).targets)
+    assert n >= 8 and len(seen) >= n and set(seen) == {0.03}
+    seen.clear()
+    Pipeline(PipelineConfig(harvestd={"link_max_m": 0.05})).process(frame)
+    assert seen and set(seen) == {0.05}
+
+
 def test_one_view_targets_carry_the_configured_pose_risk(tmp_path):
     """Every one-view harvestd target of a simulated frame says how likely its pose is
     wrong (``quality.pose_risk``, the bundled score by default); the score is the

@@ -526,10 +526,11 @@ def _plain_graph(pts: np.ndarray, spacing: float):
 
 def test_the_shoot_graph_keeps_the_main_piece_and_links_a_fragment_by_its_shortest_gap():
     """A sheet, a 3 x 3 patch of the same shoot seen past a gap, and a 5-point clump
-    (dense, but smaller than ``min_fragment``): the clump goes; the patch 10 mm away is
-    joined to the sheet by one edge, its shortest gap; 60 mm away (beyond
-    ``link_max_m``) it goes too. Either way the graph is the plain construction's on
-    the nodes kept, to the bit."""
+    (dense, but smaller than ``min_fragment``): the clump goes; the patch 10 or 25 mm
+    away is joined to the sheet by one edge, its shortest gap; 35 mm away (beyond the
+    default ``link_max_m``, 30 mm) it goes too, unless the limit is raised, and 60 mm
+    away it goes. Either way the graph is the plain construction's on the nodes kept,
+    to the bit."""
     from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(5)
@@ -538,10 +539,11 @@ def test_the_shoot_graph_keeps_the_main_piece_and_links_a_fragment_by_its_shorte
     px, py = np.meshgrid(np.arange(3) * 0.001, np.arange(3) * 0.001)
     patch = np.stack([px.ravel(), py.ravel(), np.zeros(9)], axis=1)
     clump = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]) * 0.001 + [0.015, -0.03, 0.0]
-    for gap, linked in ((0.010, True), (0.060, False)):
+    cases = ((0.010, {}, True), (0.025, {}, True), (0.035, {}, False), (0.035, {"link_max_m": 0.04}, True))
+    for gap, limit, linked in (*cases, (0.060, {"link_max_m": 0.04}, False)):
         frag = patch + [0.029 + gap, 0.008, 0.0]
         pts = np.concatenate([clump, sheet, frag])  # the clump first: the nodes after it renumbered
-        used, graph, spacing, piece = shoot_graph(pts, neighbors=8, edge_factor=3.0)
+        used, graph, spacing, piece = shoot_graph(pts, neighbors=8, edge_factor=3.0, **limit)
         n_clump, n_sheet, n_frag = len(clump), len(sheet), len(frag)
         want = n_clump + np.arange(n_sheet + (n_frag if linked else 0))
         assert np.array_equal(np.sort(used), want)
