@@ -161,10 +161,13 @@ class HarvestdConfig(_Strict):
     #: this is refused (a twig, another shoot's stem); 0: no check
     trace_bud_max_deg: float = Field(35.0, ge=0, le=180)
     #: a piece of the shoot's cloud cut off from its largest piece (by an occluder, or a
-    #: stretch no view saw) is joined to it when its gap is at most this; a farther piece
-    #: is dropped: on the model's masks it is a neighbour's leaf or the canopy the mask
-    #: spilled onto, and no piece of a shoot's own lay farther (docs/tea-pose.md step 1)
+    #: stretch no view saw) is joined to it when its gap is at most this, or at most
+    #: ``link_foot_max_m`` when it lies wholly below the rest (the stem's foot past a
+    #: hidden stretch); a farther piece, or one as far beside or above, is dropped: on the
+    #: model's masks it is a neighbour's leaf or bud, or the canopy the mask spilled onto
+    #: (docs/tea-pose.md step 1)
     link_max_m: float = Field(0.03, gt=0, le=0.2)
+    link_foot_max_m: float = Field(0.04, ge=0, le=0.2)
 
 
 class FlyingPixelConfig(_Strict):

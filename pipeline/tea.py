@@ -400,6 +400,8 @@ def shoot_graph(
     link_max_m: float = 0.03,
     line_ratio: float = 0.0,
     line_radius_factor: float = 4.0,
+    up: np.ndarray | None = None,
+    link_foot_max_m: float = 0.0,
 ) -> tuple[np.ndarray, csr_matrix, float, np.ndarray]:
     """The neighbourhood graph of a shoot cloud, cleaned of sparse points and connected.
 
@@ -416,7 +418,11 @@ def shoot_graph(
     occluder falls apart into pieces: the largest is kept, and every other piece of at
     least ``min_fragment`` points is joined to it by its shortest gap if that gap is at
     most ``link_max_m`` (smaller pieces are dropped: a few surviving stray points are
-    the likeliest of them).
+    the likeliest of them) — or, with ``up``, at most ``link_foot_max_m`` if the piece
+    lies wholly below the largest (its highest node under the largest's lowest): a
+    stem's foot seen past a hidden stretch of the stem. A farther piece, or one as far
+    beside or above the shoot, is dropped: on a segmenter's masks, a neighbour's leaf
+    or bud, or the canopy the mask spilled onto.
 
     Returns ``(used, graph, s, piece)``: indices ``(M,)`` into ``points`` of the
     nodes, the symmetric ``(M, M)`` sparse graph of edge lengths in metres (connected),
@@ -492,7 +498,13 @@ def shoot_graph(
         order = np.lexsort((gap, comp[frag]))
         _, first = np.unique(comp[frag][order], return_index=True)
         best = order[first]
-        link = best[gap[best] <= link_max_m]
+        ok = gap[best] <= link_max_m
+        if up is not None and link_foot_max_m > link_max_m:
+            h = points[kept] @ np.asarray(up, dtype=np.float64)
+            top = np.full(n_comp, -np.inf)
+            np.maximum.at(top, comp, h)
+            ok |= (gap[best] <= link_foot_max_m) & (top[comp[frag[best]]] < h[in_main].min())
+        link = best[ok]
         if len(link):
             linked = True
             keep |= np.isin(comp, comp[frag[link]])
@@ -984,6 +996,7 @@ def fit_harvestd(
     edge_factor: float = 3.0,
     min_fragment: int = 6,
     link_max_m: float = 0.03,
+    link_foot_max_m: float = 0.04,
     hidden_stem_m: float = 0.022,
     min_stem_points: int = 10,
     min_bud_points: int = 5,
@@ -1189,8 +1202,8 @@ def fit_harvestd(
         up: ``(3,)`` the direction opposite gravity in that frame.
         parts: optional ``(N,)`` int part labels.
         neighbors, density_k, density_factor, edge_factor, min_fragment, link_max_m,
-            line_ratio, line_radius_factor:
-            see :func:`shoot_graph`.
+            link_foot_max_m, line_ratio, line_radius_factor:
+            see :func:`shoot_graph` (``up`` is the graph's too).
         min_branch_m: shortest second branch (3).
         c_radius_m, apex_radius_m: keypoint averaging radii (4), metres; 0 takes the
             extreme nodes themselves.
@@ -1231,6 +1244,8 @@ def fit_harvestd(
         link_max_m,
         line_ratio,
         line_radius_factor,
+        u,
+        link_foot_max_m,
     )
     q = pts[used]
     h = q @ u

@@ -224,10 +224,10 @@ def test_targets_say_how_far_their_stem_was_continued():
     assert len(off.targets) == len(result.targets)
 
 
-
 def test_the_pieces_harvestd_joins_are_the_configured_reach(monkeypatch):
     """``pipeline.harvestd.link_max_m`` (30 mm by default) is the gap up to which a piece
-    cut off from a shoot's cloud is joined to it, in the pipeline's own poses."""
+    cut off from a shoot's cloud is joined to it, ``link_foot_max_m`` (40 mm) that of a
+    piece wholly below the rest, in the pipeline's own poses."""
     import pipeline.tea as tea
     from sim_drivers.camera import SimCamera
 
@@ -238,15 +238,15 @@ def test_the_pieces_harvestd_joins_are_the_configured_reach(monkeypatch):
     graph = tea.shoot_graph
 
     def spy(points, *args, **kw):
-        seen.append(args[5] if len(args) > 5 else kw["link_max_m"])
+        seen.append((args[5], args[9]))  # link_max_m, link_foot_max_m, as fit_harvestd passes them
         return graph(points, *args, **kw)
 
     monkeypatch.setattr(tea, "shoot_graph", spy)
     n = len(Pipeline(PipelineConfig()).process(frame).targets)
-    assert n >= 8 and len(seen) >= n and set(seen) == {0.03}
+    assert n >= 8 and len(seen) >= n and set(seen) == {(0.03, 0.04)}
     seen.clear()
-    Pipeline(PipelineConfig(harvestd={"link_max_m": 0.05})).process(frame)
-    assert seen and set(seen) == {0.05}
+    Pipeline(PipelineConfig(harvestd={"link_max_m": 0.05, "link_foot_max_m": 0.0})).process(frame)
+    assert seen and set(seen) == {(0.05, 0.0)}
 
 
 def test_one_view_targets_carry_the_configured_pose_risk(tmp_path):

@@ -562,6 +562,33 @@ def test_the_shoot_graph_keeps_the_main_piece_and_links_a_fragment_by_its_shorte
         assert abs(graph - graph.T).max() == 0.0
 
 
+def test_a_piece_wholly_below_the_shoot_is_joined_from_farther_its_stem_s_foot():
+    """With ``up``, a piece beyond ``link_max_m`` (30 mm) but within ``link_foot_max_m``
+    (40 mm) is joined when all of it lies under the largest piece's lowest point (a
+    stem's foot seen past a hidden stretch), not when it reaches as high (a neighbour's
+    leaf beside or above); ``link_foot_max_m`` at or under ``link_max_m`` turns it off."""
+    rng = np.random.default_rng(6)
+    gx, gy = np.meshgrid(np.arange(0, 0.03, 0.001), np.arange(0, 0.02, 0.001))
+    sheet = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1) + rng.normal(0, 1e-4, (gx.size, 3))
+    zs, xs, ys = np.meshgrid(np.arange(10), np.arange(2), np.arange(2), indexing="ij")  # a 2 x 2 mm rod
+    # 35 mm under the sheet, 10 mm long
+    rod = np.stack([xs.ravel(), ys.ravel(), -zs.ravel()], axis=1) * 0.001 + [0.015, 0.01, -0.035]
+    beside = rod + [0.049, 0.0, 0.039]  # 35 mm off the sheet's edge, from 4 mm above its plane to 5 below
+    up = np.array([0.0, 0.0, 1.0])
+    for piece, kw, linked in (
+        (rod, {"up": up, "link_foot_max_m": 0.04}, True),
+        (rod, {"up": up, "link_foot_max_m": 0.03}, False),
+        (rod, {"link_foot_max_m": 0.04}, False),  # no up: no below
+        (rod, {"up": up, "link_foot_max_m": 0.04, "link_max_m": 0.02}, True),
+        (rod + [0, 0, -0.01], {"up": up, "link_foot_max_m": 0.04}, False),  # 45 mm: too far
+        (beside, {"up": up, "link_foot_max_m": 0.04}, False),
+        (beside + [0, 0, -0.006], {"up": up, "link_foot_max_m": 0.04}, True),  # as far, but wholly lower
+    ):
+        pts = np.concatenate([sheet, piece])
+        used, _, _, _ = shoot_graph(pts, neighbors=8, edge_factor=3.0, **kw)
+        assert (len(used) == len(pts)) is linked, kw
+
+
 def test_harvestd_takes_the_rods_end_not_a_patch_beside_the_foot():
     """Flying pixels along a leaning stem's silhouette that took the canopy's depth land
     on the canopy just under it: a small patch level with the foot and 6 mm beside it,
