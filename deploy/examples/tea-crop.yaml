@@ -1,6 +1,6 @@
 # harvestd set for a crop: a long-stemmed cultivar (stems 30-60 mm from the canopy to
 # where bud and leaf part, buds 20-30 mm, young leaves 35-55 mm). Measure 20-30 shoots
-# of your own with calipers and set the four priors below from them
+# of your own with calipers and set the priors below from them
 # (docs/tea-pose.md, "Set harvestd for your crop", says how and what each one is worth).
 #
 # The camera section is the same crop simulated, for rehearsal and for the benchmark:
@@ -22,4 +22,6 @@ pipeline:
   harvestd:
     bud_stem_m: 0.033        # the short end of the stems: shortest + a tenth of the range
                              #   (18 mm for 15-40 mm)
+    link_max_m: 0.045        # a piece of the cloud joined up to 0.030 x the longest stem / 40 mm
+    link_foot_max_m: 0.060   #   and, wholly below the rest (the stem foot), 0.040 x it / 40 mm
     bud_max_tilt_deg: 55     # the stems' largest lean from vertical + 20 deg (35 + 20)
