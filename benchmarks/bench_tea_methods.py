@@ -24,7 +24,7 @@ and 95th percentile over shoots. A fixed reference workload is timed before and 
 (:func:`reference_ms`): the VM's speed drifts by 1.5-2x within a day, and times in
 references compare across runs. The last block checks the 3-view targets, accuracy
 and per-shoot time.
-Scenes 0-17 were used to choose harvestd's defaults and 31-32 are in the tests; the
+Scenes 0-17 were used to choose harvestd's defaults and 31-34 are in the tests; the
 default seeds are neither.
 """
 

@@ -38,7 +38,7 @@ see what harvestd's priors, set from that crop or left at the defaults, make of 
 (docs/tea-pose.md, "Set harvestd for your crop").
 
 Scene seeds :data:`EVAL_SEED` up are used by nothing else (harvestd's parameters
-were chosen on seeds 0-17; the tests use 31-32 and the method benchmark 100-111).
+were chosen on seeds 0-17; the tests use 31-34 and the method benchmark 100-111).
 """
 
 from __future__ import annotations

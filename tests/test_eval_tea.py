@@ -221,28 +221,27 @@ def test_mask_pixels_count_the_shoot_its_stem_and_what_is_not_its_own():
     assert (total.views, total.area, total.other_shoots, total.stem_found) == (3, 765, 50, 20)
 
 
-def test_model_masks_are_described_and_split_by_a_neighbour_s_share(report, model_report):
+def _view_masks(seed: int):
+    """The bundled model's masks of a scene's one view, each with the true shoot it
+    matched (None: none), and the view's truth."""
     from pipeline.segment import make_segmenter
     from service.config import load as load_config
     from service.eval_tea import camera_config
     from sim_drivers.camera import SimCamera
 
-    m = model_report["masks"]
-    per = model_report["_per_shoot"]["harvestd"]
-    assert m["merged"]["n"] == int(per["merged"].sum()) and m["merged"]["n"] + m["not_merged"]["n"] == len(
-        per["merged"]
-    )
-    taken = model_report["methods"]["harvestd"]["flagged"]["arm_takes"]["n"]
-    assert m["merged_arm_takes"]["n"] <= min(m["merged"]["n"], taken)
-    # the shares, recounted here from the segmenter's masks of the scene's one view
-    b = Benchmark(seed=31, scenes=1, views=1, masks="model")
-    cam = SimCamera(**camera_config(b, 31))
+    cam = SimCamera(**camera_config(Benchmark(seed=seed, scenes=1, views=1, masks="model"), seed))
     frame, truth = cam.frame_at(0), cam.ground_truth(0)
     found = make_segmenter(load_config(None).pipeline.segmenter).segment(frame.color, frame.depth_m())
-    keys = match_instances(found, truth)
+    return list(zip(found, match_instances(found, truth), strict=True)), truth
+
+
+def test_model_masks_are_described_and_split_by_a_neighbour_s_share(report, model_report):
+    m = model_report["masks"]
+    # the shares, recounted here from the segmenter's masks of the scene's one view
+    pairs, truth = _view_masks(31)
     H, W = truth.instance_ids.shape
     stem_in = stem = own_in = own = foreign = area = 0
-    for inst, k in zip(found, keys, strict=True):
+    for inst, k in pairs:
         if k is None:
             continue
         full = inst.full_mask(H, W)
@@ -251,7 +250,7 @@ def test_model_masks_are_described_and_split_by_a_neighbour_s_share(report, mode
         stem_in, stem = stem_in + (full & s).sum(), stem + s.sum()
         own_in, own = own_in + (full & mine).sum(), own + mine.sum()
         foreign, area = foreign + (full & ~mine).sum(), area + full.sum()
-    assert m["views"] == sum(k is not None for k in keys)
+    assert m["views"] == sum(k is not None for _, k in pairs)
     assert m["stem_px_found"] == pytest.approx(stem_in / stem)
     assert m["shoot_px_found"] == pytest.approx(own_in / own)
     assert m["foreign_px"] == pytest.approx(foreign / area)
@@ -261,6 +260,34 @@ def test_model_masks_are_described_and_split_by_a_neighbour_s_share(report, mode
     )
     # ground-truth masks: no such section, nothing merged
     assert "masks" not in report and not report["_per_shoot"]["harvestd"]["merged"].any()
+
+
+def test_masks_that_hold_part_of_a_neighbour_are_counted_and_scored():
+    """Seed 34 (one view, every shoot posed): the masks more than 10 % foreign and mostly
+    another shoot's, recounted from the segmenter's masks here, are the report's merged
+    shoots; the arm takes those of them its verdicts pass, counted from the per-shoot
+    arrays; and they are posed worse than the rest."""
+    r = run(Benchmark(seed=34, scenes=1, views=1, masks="model"))
+    m, per = r["masks"], r["_per_shoot"]["harvestd"]
+    pairs, truth = _view_masks(34)
+    assert r["counts"]["posed"] == sum(k is not None for _, k in pairs)  # each matched mask posed
+    ids, (H, W) = truth.instance_ids, truth.instance_ids.shape
+    merged = 0
+    for inst, k in pairs:
+        if k is None:
+            continue
+        full = inst.full_mask(H, W)
+        other, rest = (full & (ids > 0) & (ids != k)).sum(), (full & (ids == 0)).sum()
+        merged += bool(other + rest > 0.1 * full.sum() and other > rest)
+    assert m["merged"]["n"] == merged >= 2
+    f = r["methods"]["harvestd"]["flagged"]
+    trusted = (per["stem_length_m"] >= f["min_stem_length_mm"] / 1e3) & (
+        per["c_to_b_m"] >= f["min_c_to_b_mm"] / 1e3
+    )
+    takes = per["merged"] & trusted & (per["pose_risk"] <= f["max_pose_risk"])
+    assert 0 < m["merged_arm_takes"]["n"] == takes.sum() < merged
+    assert m["merged"]["angle_deg"]["mean"] == pytest.approx(per["angle_deg"][per["merged"]].mean())
+    assert m["merged"]["angle_deg"]["mean"] > m["not_merged"]["angle_deg"]["mean"]
 
 
 def test_tilt_moves_the_views_and_lands_in_the_report():
