@@ -220,6 +220,12 @@ class MaskVoteConfig(_Strict):
     enabled: bool | Literal["auto"] = "auto"
     depth_tol_m: float = Field(0.002, gt=0)
     dilate_px: int = Field(3, ge=0, le=20)
+    #: a view's whole piece of a shoot dropped when the vote takes more than this share
+    #: of its points and the shoot has at least ``piece_drop_min_pieces`` pieces (a mask
+    #: that took in a neighbour's leaf is wrong along the rest of the shoot too, where no
+    #: other view can tell); 0: off, the vote point by point alone
+    piece_drop_share: float = Field(0.10, ge=0, lt=1)
+    piece_drop_min_pieces: int = Field(2, ge=2)
 
     def resolved(self, segmenter_type: str | None) -> MaskVoteConfig:
         """This config with ``auto`` decided for masks from ``segmenter_type`` (None:

@@ -264,6 +264,22 @@ def mask_vote(
     return keep
 
 
+def drop_pieces(keep: list[np.ndarray], share: float, min_pieces: int = 2) -> list[np.ndarray]:
+    """The point vote's keep-arrays (:func:`mask_vote`, one per piece) with every piece
+    the vote took more than ``share`` of dropped whole, where there are at least
+    ``min_pieces`` pieces: a mask that took in a neighbour's leaf, or the canopy past the
+    shoot's edge, in one view is wrong about the rest of its points too -- those along
+    the shoot, where no other view's mask can tell -- and the other views hold the shoot
+    without it. Never every piece: where each would go, the point vote stands.
+    ``share`` 0: the keep-arrays as they are."""
+    if share <= 0 or len(keep) < min_pieces:
+        return keep
+    whole = [len(k) > 0 and float((~k).mean()) > share for k in keep]
+    if all(whole):
+        return keep
+    return [np.zeros_like(k) if w else k for k, w in zip(keep, whole, strict=True)]
+
+
 def seen_through(
     points_world: np.ndarray,
     views: list[tuple[np.ndarray, Intrinsics, np.ndarray]],
@@ -566,23 +582,36 @@ class FusionWindow:
 
     def vote(self, track_id: int) -> np.ndarray | None:
         """``(N,)`` bool over ``track(track_id).points()``: the points the views' masks
-        keep (:func:`mask_vote`); None where nothing is voted on (one view, the vote
-        off, or no view came with its depth and masks)."""
+        keep (:func:`mask_vote`, then :func:`drop_pieces` with ``mask_vote.piece_drop_share``);
+        None where nothing is voted on (one view, the vote off, or no view came with its
+        depth and masks)."""
+        votes = self.votes(track_id)
+        return None if votes is None else votes[1]
+
+    def votes(self, track_id: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Both ``(N,)`` keep-arrays over ``track(track_id).points()``: the point vote's
+        (:func:`mask_vote`, whose mean is the agreement) and :meth:`vote`'s (pieces
+        dropped); None where nothing is voted on."""
         track = self.tracks[track_id]
         voters = [p for p in track.pieces if p.vote_mask is not None and p.view in self._view_depth]
-        if not self.config.mask_vote.enabled or len(track.pieces) < 2 or not voters:
+        v = self.config.mask_vote
+        if not v.enabled or len(track.pieces) < 2 or not voters:
             return None
-        keep = np.concatenate(mask_vote(track.pieces, self._view_depth, self.config.mask_vote.depth_tol_m))
+        point = mask_vote(track.pieces, self._view_depth, v.depth_tol_m)
+        keep = np.concatenate(drop_pieces(point, v.piece_drop_share, v.piece_drop_min_pieces))
         self.vote_counts["points"] += len(keep)
         self.vote_counts["dropped"] += int((~keep).sum())
-        return keep
+        return np.concatenate(point), keep
 
     def voted_points(self, track_id: int) -> tuple[np.ndarray, float | None]:
-        """:meth:`points` and the share of the fused points the vote kept (its
-        *agreement*: 1.0 when the views' masks agree on every point), or None where
-        nothing was voted on (one view, or the vote off)."""
-        points, keep = self.tracks[track_id].points(), self.vote(track_id)
-        return (points if keep is None else points[keep]), agreement(keep)
+        """:meth:`points` and the share of the fused points the point vote kept (its
+        *agreement*: 1.0 when the views' masks agree on every point; a piece dropped
+        whole does not lower it further), or None where nothing was voted on (one view,
+        or the vote off)."""
+        points, votes = self.tracks[track_id].points(), self.votes(track_id)
+        if votes is None:
+            return points, None
+        return points[votes[1]], agreement(votes[0])
 
     def track(self, track_id: int) -> Track:
         return self.tracks[track_id]

@@ -379,7 +379,8 @@ def scene_shoots(
     out = []
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
-        raw, keep = track.points(), window.vote(track.track_id)
+        raw, votes = track.points(), window.votes(track.track_id)
+        keep = None if votes is None else votes[1]
         points = raw if keep is None else raw[keep]
         # the truth in the world the fused cloud is in: as is, or (frame camera) as the
         # track's last view saw it, moved out with the pose that view's points went with
@@ -398,7 +399,7 @@ def scene_shoots(
                 M[:3, :3] @ kp.C + M[:3, 3],
                 track.surroundings(),
                 k in stem_seen,
-                agreement(keep),
+                None if votes is None else agreement(votes[0]),
                 None if keep is None else raw[~keep],
                 track.pieces if len(track.pieces) > 1 else None,
                 free,

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from drivers.types import Intrinsics
 from pipeline.config import ColorSegmenterConfig, FuseConfig, IcpConfig, PipelineConfig
 from pipeline.core import Pipeline
-from pipeline.fuse import FusionWindow, refine_patch, seen_through, to_camera, to_world
+from pipeline.fuse import FusionWindow, drop_pieces, refine_patch, seen_through, to_camera, to_world
 from pipeline.metrics import angle_error_deg
 
 
@@ -316,9 +316,11 @@ def view_cloud(depth: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, tuple, 
     return pts, box, crop
 
 
-def vote_window(masks_of: dict[int, callable], enabled: bool = True, occluders=()):
-    """Views 0, 1, 2 at x = 0, +15, -15 mm; ``masks_of[view](shoot_pixels)`` its mask."""
-    window = FusionWindow(FuseConfig(views=3, mask_vote={"enabled": enabled}, max_centroid_m=0.05))
+def vote_window(masks_of: dict[int, callable], enabled: bool = True, occluders=(), **vote):
+    """Views 0, 1, 2 at x = 0, +15, -15 mm; ``masks_of[view](shoot_pixels)`` its mask;
+    ``vote``: more ``mask_vote`` keys."""
+    config = FuseConfig(views=3, mask_vote={"enabled": enabled, **vote}, max_centroid_m=0.05)
+    window = FusionWindow(config)
     ids = []
     for view, mask_of in masks_of.items():
         T = pose((0, 0, 0), ((0.0, 0.015, -0.015)[view], 0.0, 0.0))
@@ -343,7 +345,9 @@ def outside_mm(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_mask_vote_drops_the_canopy_a_mask_took_past_the_shoot_s_edge():
-    window, tid = vote_window({0: spill(8), 1: lambda s: s, 2: lambda s: s})  # view 0 spills 8 px
+    """Point by point (the whole-piece drop off): the spill goes, the shoot stays."""
+    masks = {0: spill(8), 1: lambda s: s, 2: lambda s: s}  # view 0 spills 8 px
+    window, tid = vote_window(masks, piece_drop_share=0)
     raw, fused = window.track(tid).points(), window.points(tid)
     px_mm = CANOPY_Z / K_VOTE.fx * 1e3  # 0.8 mm
     l2, l1 = outside_mm(raw)
@@ -355,8 +359,57 @@ def test_mask_vote_drops_the_canopy_a_mask_took_past_the_shoot_s_edge():
     assert kept[near].all()  # within the masks' 3 px growth: the edge's benefit of the doubt
     assert kept[~canopy].all()  # every point of the shoot
     assert window.vote_counts["dropped"] == (~kept).sum()
-    off, tid_off = vote_window({0: spill(8), 1: lambda s: s, 2: lambda s: s}, enabled=False)
+    off, tid_off = vote_window(masks, enabled=False)
     assert len(off.points(tid_off)) == len(off.track(tid_off).points())
+
+
+def test_a_view_whose_mask_spilled_is_dropped_whole_and_the_agreement_is_the_point_vote_s():
+    """By default a piece the vote takes more than 10 % of goes whole: view 0's mask
+    spilled 8 px, so its points along the shoot go with its canopy; views 1 and 2 hold
+    the shoot. The agreement published stays the point vote's share."""
+    masks = {0: spill(8), 1: lambda s: s, 2: lambda s: s}
+    window, tid = vote_window(masks)
+    assert window.config.mask_vote.piece_drop_share == 0.10
+    pieces = window.track(tid).pieces
+    raw, (fused, agreed) = window.track(tid).points(), window.voted_points(tid)
+    point, keep = window.votes(tid)
+    n0 = len(pieces[0].points)
+    assert 1 - point[:n0].mean() > 0.10  # the point vote took more than a tenth of view 0
+    assert not keep[:n0].any() and keep[n0:].all()  # view 0 gone whole, views 1 and 2 whole
+    np.testing.assert_array_equal(fused, raw[n0:])
+    assert agreed == pytest.approx(point.mean()) and agreed > len(fused) / len(raw)
+    l2, _ = outside_mm(fused)
+    assert l2.max() < 3 * CANOPY_Z / K_VOTE.fx * 1e3  # nothing of the spill is left
+    # view 0's shoot points went with it; the point vote alone keeps them
+    point_only, tid_p = vote_window(masks, piece_drop_share=0)
+    assert len(point_only.points(tid_p)) == len(fused) + point[:n0].sum()
+    shoot0 = ~np.isclose(pieces[0].points[:, 2], CANOPY_Z, atol=1e-4)
+    assert shoot0.sum() > 100 and point[:n0][shoot0].all()
+    # a looser share keeps view 0 (its spill only, point by point)
+    loose, tid_l = vote_window(masks, piece_drop_share=0.95)
+    assert len(loose.points(tid_l)) == int(loose.votes(tid_l)[0].sum())
+
+
+def test_drop_pieces_drops_only_the_pieces_voted_against_and_never_all():
+    k = [
+        np.r_[np.ones(85, bool), np.zeros(15, bool)],
+        np.r_[np.ones(95, bool), np.zeros(5, bool)],
+        np.ones(40, bool),
+    ]
+    out = drop_pieces(k, 0.10)
+    assert not out[0].any()  # 15 % taken: whole
+    np.testing.assert_array_equal(out[1], k[1])  # 5 %: point by point
+    np.testing.assert_array_equal(out[2], k[2])
+    assert drop_pieces(k, 0.15)[0].sum() == 85  # over the share, not at it
+    assert drop_pieces(k, 0.0) is k  # off
+    two = k[:2]
+    assert drop_pieces(two, 0.10, min_pieces=3) is two  # too few pieces
+    assert not drop_pieces(two, 0.10)[0].any()
+    both = [k[0], np.r_[np.ones(50, bool), np.zeros(50, bool)]]
+    assert drop_pieces(both, 0.10) is both  # each would go: the point vote stands
+    empty = [np.zeros(0, bool), k[0]]
+    out = drop_pieces(empty, 0.10)  # an empty piece is not voted against: it keeps k[0] company
+    assert len(out[0]) == 0 and not out[1].any()
 
 
 def test_mask_vote_keeps_what_only_one_of_two_other_views_misses():
@@ -370,10 +423,15 @@ def test_mask_vote_keeps_what_only_one_of_two_other_views_misses():
 
     three, tid = vote_window({0: lambda s: s, 1: half, 2: lambda s: s})
     assert len(three.points(tid)) == len(three.track(tid).points())
-    two, tid2 = vote_window({0: lambda s: s, 1: half})
+    two, tid2 = vote_window({0: lambda s: s, 1: half}, piece_drop_share=0)
     raw, fused = two.track(tid2).points(), two.points(tid2)
     assert 0.2 * len(raw) < len(raw) - len(fused) < 0.5 * len(raw)
     assert fused[:, 1].min() > -0.010 + 0.002  # view 0's half the other mask lacks: gone
+    # with two views the vote cannot tell which mask is wrong: by default the piece it
+    # took more than a tenth of goes whole (view 0, the right one here), the other stays
+    dropped, tid3 = vote_window({0: lambda s: s, 1: half})
+    n0 = len(dropped.track(tid3).pieces[0].points)
+    np.testing.assert_array_equal(dropped.points(tid3), dropped.track(tid3).points()[n0:])
 
 
 def test_mask_vote_leaves_points_the_other_views_cannot_see():
