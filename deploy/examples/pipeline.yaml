@@ -52,6 +52,8 @@ pipeline:
                            #   force it); a point the other views "see": their depth
       depth_tol_m: 0.002   #   there within this of the point's
       dilate_px: 3         # their masks grown by this first
+      piece_drop_share: 0.10   # a view's piece of a shoot the vote takes more than this of
+      piece_drop_min_pieces: 2 #   is dropped whole, on shoots with this many pieces (0: off)
     view_spread_min_points: 250   # each view's piece of a fused shoot with this many points
                                   #   is posed on its own too (quality.view_spread_deg; 0: off)
     view_consensus_min_deg: 7.0   # where those poses agree within view_consensus_agree_deg and
