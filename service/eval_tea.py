@@ -186,6 +186,9 @@ class FusedShoot:
     mask_agreement: float | None = None
     #: (K, 3) world: the fused points the mask vote took out (None: no vote)
     voted_out: np.ndarray | None = None
+    #: (J, 3) world: those of ``voted_out`` the point vote kept, gone with their view's
+    #: whole piece (``mask_vote.piece_drop_share``; None: no vote)
+    piece_dropped: np.ndarray | None = None
     #: the track's pieces (each view's points and surroundings, world), which the pipeline
     #: poses one by one for ``quality.view_spread_deg``; None with one view
     pieces: list[ViewPiece] | None = None
@@ -401,6 +404,7 @@ def scene_shoots(
                 k in stem_seen,
                 None if votes is None else agreement(votes[0]),
                 None if keep is None else raw[~keep],
+                None if votes is None else raw[votes[0] & ~keep],
                 track.pieces if len(track.pieces) > 1 else None,
                 free,
                 pixels.get(k, MaskPixels()) if b.masks == "model" else None,

@@ -473,3 +473,34 @@ def test_a_hidden_stem_a_view_saw_through_is_turned_counted_and_scored_as_publis
         np.testing.assert_array_equal(
             r["_per_shoot"][other]["angle_deg"], plain["_per_shoot"][other]["angle_deg"]
         )
+
+
+def test_a_view_s_piece_dropped_whole_is_reported_apart_from_the_point_vote():
+    """Seed 34, three views, the bundled model's masks: two shoots lose a view's whole
+    piece. What went only with the piece (``piece_dropped``) is among the points taken
+    out, the point vote kept it (the agreement counts only the point vote's), and with
+    it every point of at least one piece is out."""
+    from pipeline.config import PipelineConfig
+    from pipeline.segment import make_segmenter
+    from service.eval_tea import scene_shoots
+
+    pcfg = PipelineConfig()
+    shoots, _ = scene_shoots(Benchmark(views=3, masks="model"), 34, pcfg, make_segmenter(pcfg.segmenter))
+
+    def rows(a):
+        return {tuple(p) for p in np.asarray(a)}
+
+    dropped = [s for s in shoots if s.piece_dropped is not None and len(s.piece_dropped)]
+    assert len(dropped) >= 2
+    for s in dropped:
+        out, whole = rows(s.voted_out), rows(s.piece_dropped)
+        assert whole <= out and len(whole) < len(out)  # the point vote took some of it too
+        n_raw = len(s.points) + len(s.voted_out)
+        assert s.mask_agreement == pytest.approx(1 - (len(s.voted_out) - len(s.piece_dropped)) / n_raw)
+        assert any(rows(p.points) <= out for p in s.pieces)  # a view's piece, gone whole
+        assert not rows(s.points) & out
+    # shoots that lost no whole piece: everything the vote took, the point vote took
+    for s in shoots:
+        if s.voted_out is not None and (s.piece_dropped is None or not len(s.piece_dropped)):
+            n_raw = len(s.points) + len(s.voted_out)
+            assert s.mask_agreement == pytest.approx(len(s.points) / n_raw)

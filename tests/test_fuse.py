@@ -390,6 +390,23 @@ def test_a_view_whose_mask_spilled_is_dropped_whole_and_the_agreement_is_the_poi
     assert len(loose.points(tid_l)) == int(loose.votes(tid_l)[0].sum())
 
 
+def test_the_window_hands_drop_pieces_its_config(monkeypatch):
+    import pipeline.fuse as fuse
+
+    seen = []
+    real = fuse.drop_pieces
+
+    def spy(keep, share, min_pieces):
+        seen.append((share, min_pieces, [len(k) for k in keep]))
+        return real(keep, share, min_pieces)
+
+    monkeypatch.setattr(fuse, "drop_pieces", spy)
+    masks = {0: spill(8), 1: lambda s: s, 2: lambda s: s}
+    window, tid = vote_window(masks, piece_drop_share=0.2, piece_drop_min_pieces=3)
+    window.votes(tid)
+    assert seen == [(0.2, 3, [len(p.points) for p in window.track(tid).pieces])]
+
+
 def test_drop_pieces_drops_only_the_pieces_voted_against_and_never_all():
     k = [
         np.r_[np.ones(85, bool), np.zeros(15, bool)],

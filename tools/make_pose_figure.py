@@ -3,6 +3,7 @@ like the tea seed's Figure 13, into ``docs/img/tea-pose-fused.png``.
 
     python tools/make_pose_figure.py [--seed 3] [--views 3] [--shoots 4,9,12,15] [--out PATH]
     python tools/make_pose_figure.py --vote [--seed 3] [--out docs/img/tea-mask-vote.png]
+    python tools/make_pose_figure.py --piece-drop [--shoots 5/1,7/1,10/7,3/10] [--out PATH]
     python tools/make_pose_figure.py --continued [--shoots 1/11,14/3,7/18,7/17] [--out PATH]
     python tools/make_pose_figure.py --views-own [--shoots 513/4,537/1,422/4,426/5] [--out PATH]
     python tools/make_pose_figure.py --see-through [--shoots 401/17,747/2,639/16,726/17] [--out PATH]
@@ -19,8 +20,16 @@ that this project's machines lack, so this is plain numpy + OpenCV drawing.
 
 ``--vote`` draws the mask vote at work instead (``pipeline.fuse.mask_vote``): the
 bundled model's masks, the four shoots of the scene that lost the largest share of
-their fused points to it, the points it took out in red; grey the line harvestd fits
+their fused points to it, the points it took out in red, and in orange those that went
+only with their view's whole piece (``piece_drop_share``); grey the line harvestd fits
 without the vote, blue with it.
+
+``--piece-drop`` draws the shoots (``--shoots`` ``seed/shoot`` pairs, the bundled
+model's masks) where a view's whole piece went (``mask_vote.piece_drop_share``): red
+the points the point vote took, orange those that went only with their piece; grey
+the line harvestd fits with the point vote alone, blue with the piece dropped (the
+default: three it mends and one it spoils, 3/10, where the dropped view held the
+stem's foot).
 
 ``--views-own`` draws the views' own poses (``pipeline.core.view_check``) on shoots
 whose views agree with each other and not with the fused pose: orange each view's own
@@ -80,12 +89,15 @@ def panel(
     lines: list[tuple[np.ndarray, np.ndarray, tuple]],
     caption: str,
     marked: np.ndarray | None = None,
+    marked2: np.ndarray | None = None,
 ) -> np.ndarray:
     """One ``(PANEL, PANEL, 3)`` BGR image: the cloud, the ``marked`` points (red
-    crosses, drawn over it) and the lines ``(start, end, colour)``."""
+    crosses, drawn over it), the ``marked2`` points (orange crosses) and the lines
+    ``(start, end, colour)``."""
     right, up, towards = side_view(points)
     marked = np.zeros((0, 3)) if marked is None else marked
-    every = np.vstack([points, marked] + [np.stack([a, b]) for a, b, _ in lines])
+    marked2 = np.zeros((0, 3)) if marked2 is None else marked2
+    every = np.vstack([points, marked, marked2] + [np.stack([a, b]) for a, b, _ in lines])
     uv = np.stack([every @ right, -(every @ up)], axis=1)
     lo, hi = uv.min(axis=0), uv.max(axis=0)
     scale = 0.82 * PANEL / max(float((hi - lo).max()), 1e-6)
@@ -102,8 +114,9 @@ def panel(
     colours = np.stack([60 + 60 * shade, 120 + 100 * shade, 40 + 60 * shade], axis=1).astype(np.uint8)
     for (u, v), c in zip(px(points[order]), colours, strict=True):
         cv2.circle(img, (int(u), int(v)), 2, tuple(int(x) for x in c), -1, cv2.LINE_AA)
-    for u, v in px(marked):
-        cv2.drawMarker(img, (int(u), int(v)), RED, cv2.MARKER_TILTED_CROSS, 5, 1, cv2.LINE_AA)
+    for pts, colour in ((marked2, ORANGE), (marked, RED)):
+        for u, v in px(pts):
+            cv2.drawMarker(img, (int(u), int(v)), colour, cv2.MARKER_TILTED_CROSS, 5, 1, cv2.LINE_AA)
     for a, b, colour in lines:
         (u0, v0), (u1, v1) = px(np.stack([a, b]))
         cv2.line(img, (int(u0), int(v0)), (int(u1), int(v1)), colour, 2, cv2.LINE_AA)
@@ -139,6 +152,11 @@ def main(argv: list[str] | None = None) -> None:
         help="the views' own poses turning a fused one (seed/shoot pairs)",
     )
     ap.add_argument(
+        "--piece-drop",
+        action="store_true",
+        help="a view's whole piece dropped by the mask vote (seed/shoot pairs, model masks)",
+    )
+    ap.add_argument(
         "--see-through",
         action="store_true",
         help="a hidden stem turned out of space a view saw through (seed/shoot pairs)",
@@ -155,6 +173,9 @@ def main(argv: list[str] | None = None) -> None:
             tuple(int(x) for x in p.split("/")) for p in (args.shoots or "513/4,537/1,422/4,426/5").split(",")
         ]
         return views_figure(picks, args.views, args.out or "docs/img/tea-views-own.png")
+    if args.piece_drop:
+        picks = [tuple(int(x) for x in p.split("/")) for p in (args.shoots or "5/1,7/1,10/7,3/10").split(",")]
+        return piece_drop_figure(picks, args.views, args.out or "docs/img/tea-piece-drop.png")
     if args.vote:
         return vote_figure(args.seed, args.views, args.out or "docs/img/tea-mask-vote.png")
     if args.continued:
@@ -202,8 +223,9 @@ def write_grid(tiles: list[np.ndarray], path: str) -> None:
 
 def vote_figure(seed: int, views: int, path: str) -> None:
     """The four shoots of scene ``seed`` (bundled model's masks) whose fused points the
-    mask vote thinned most: kept points shaded, voted-out ones red, the true line red,
-    harvestd's without the vote grey and with it blue."""
+    mask vote thinned most: kept points shaded, voted-out ones red (orange: gone with
+    their view's whole piece), the true line red, harvestd's without the vote grey and
+    with it blue."""
     from pipeline.segment import make_segmenter
 
     pcfg = PipelineConfig()
@@ -223,11 +245,22 @@ def vote_figure(seed: int, views: int, path: str) -> None:
             errs.append(float(angle_error_deg(line.direction, s.direction)))
         share = 100 * len(s.voted_out) / (len(s.voted_out) + len(s.points))
         caption = f"shoot {s.shoot}: {share:.0f} % voted out, {errs[0]:.1f} -> {errs[1]:.1f} deg"
-        tiles.append(panel(s.points, lines, caption, s.voted_out))
+        whole = s.piece_dropped if s.piece_dropped is not None else np.zeros((0, 3))
+        point_only = s.voted_out[~_rows_in(s.voted_out, whole)]
+        tiles.append(panel(s.points, lines, caption, point_only, whole))
     if not tiles:
         raise SystemExit(f"make_pose_figure: the vote took nothing out in scene {seed}")
     write_grid(tiles, path)
     print(f"wrote {path} ({len(tiles)} shoots of scene {seed}, bundled model's masks)")
+
+
+def _rows_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(len(a),)`` bool: which rows of ``a`` are rows of ``b`` (exact)."""
+    if not len(b):
+        return np.zeros(len(a), dtype=bool)
+    v = [("", a.dtype)] * a.shape[1]
+    rows_a = np.ascontiguousarray(a).view(v).ravel()
+    return np.isin(rows_a, np.ascontiguousarray(b, dtype=a.dtype).view(v).ravel())
 
 
 def continued_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:
@@ -256,12 +289,18 @@ def continued_figure(picks: list[tuple[int, int]], views: int, path: str) -> Non
     print(f"wrote {path} ({len(tiles)} shoots: {', '.join(f'{a}/{b}' for a, b in picks)})")
 
 
-def _picked_shoots(picks: list[tuple[int, int]], views: int):
+def _picked_shoots(picks: list[tuple[int, int]], views: int, masks: str = "gt"):
     """``(index in picks, seed, shoot id, FusedShoot)`` of each ``(seed, shoot)`` pick
-    (ground-truth masks), each scene fused once."""
+    (ground-truth masks, or ``masks="model"``: the bundled model's), each scene fused
+    once."""
     pcfg = PipelineConfig()
+    segmenter = None
+    if masks == "model":
+        from pipeline.segment import make_segmenter
+
+        segmenter = make_segmenter(pcfg.segmenter)
     for seed in sorted({sd for sd, _ in picks}):
-        shoots, _ = scene_shoots(Benchmark(views=views), seed, pcfg, None)
+        shoots, _ = scene_shoots(Benchmark(views=views, masks=masks), seed, pcfg, segmenter)
         by_id = {s.shoot: s for s in shoots}
         for sd, k in picks:
             if sd != seed:
@@ -269,6 +308,29 @@ def _picked_shoots(picks: list[tuple[int, int]], views: int):
             if k not in by_id:
                 raise SystemExit(f"make_pose_figure: no shoot {k} fused in scene {seed}")
             yield picks.index((sd, k)), seed, k, by_id[k]
+
+
+def piece_drop_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:
+    """The shoots ``(seed, shoot)`` (bundled model's masks) with a view's piece dropped
+    whole: kept points shaded, the point vote's red, the dropped piece's orange; the
+    true line red, harvestd's with the point vote alone grey and with the drop blue."""
+    pcfg = PipelineConfig()
+    up = np.array([0.0, 0.0, 1.0])
+    tiles = []
+    for i, seed, k, s in _picked_shoots(picks, views, masks="model"):
+        if s.piece_dropped is None or not len(s.piece_dropped):
+            raise SystemExit(f"make_pose_figure: shoot {seed}/{k} lost no whole piece")
+        lines, errs = [(*segment(s.D, s.C), RED)], []
+        for cloud, colour in ((np.vstack([s.points, s.piece_dropped]), GREY), (s.points, BLUE)):
+            pts = clean(cloud, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+            line = estimate("harvestd", pts, up, canopy=s.surroundings)
+            lines.append((*segment(line.point, line.stem_point), colour))
+            errs.append(float(angle_error_deg(line.direction, s.direction)))
+        point_only = s.voted_out[~_rows_in(s.voted_out, s.piece_dropped)]
+        caption = f"shoot {seed}/{k}: {s.n_views} views, {errs[0]:.1f} -> {errs[1]:.1f} deg"
+        tiles.append((i, panel(s.points, lines, caption, point_only, s.piece_dropped)))
+    write_grid([t for _, t in sorted(tiles, key=lambda t: t[0])], path)
+    print(f"wrote {path} ({len(tiles)} shoots, bundled model's masks)")
 
 
 def see_through_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:
