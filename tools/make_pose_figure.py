@@ -232,17 +232,11 @@ def vote_figure(seed: int, views: int, path: str) -> None:
     shoots, _ = scene_shoots(
         Benchmark(views=views, masks="model"), seed, pcfg, make_segmenter(pcfg.segmenter)
     )
-    up = np.array([0.0, 0.0, 1.0])
     voted = [s for s in shoots if s.voted_out is not None and len(s.voted_out)]
     voted.sort(key=lambda s: -len(s.voted_out) / (len(s.voted_out) + len(s.points)))
     tiles = []
     for s in voted[:4]:
-        lines, errs = [(*segment(s.D, s.C), RED)], []
-        for cloud, colour in ((np.vstack([s.points, s.voted_out]), GREY), (s.points, BLUE)):
-            pts = clean(cloud, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
-            line = estimate("harvestd", pts, up, canopy=s.surroundings)
-            lines.append((*segment(line.point, line.stem_point), colour))
-            errs.append(float(angle_error_deg(line.direction, s.direction)))
+        lines, errs = _before_after(s, np.vstack([s.points, s.voted_out]), pcfg)
         share = 100 * len(s.voted_out) / (len(s.voted_out) + len(s.points))
         caption = f"shoot {s.shoot}: {share:.0f} % voted out, {errs[0]:.1f} -> {errs[1]:.1f} deg"
         whole = s.piece_dropped if s.piece_dropped is not None else np.zeros((0, 3))
@@ -252,6 +246,22 @@ def vote_figure(seed: int, views: int, path: str) -> None:
         raise SystemExit(f"make_pose_figure: the vote took nothing out in scene {seed}")
     write_grid(tiles, path)
     print(f"wrote {path} ({len(tiles)} shoots of scene {seed}, bundled model's masks)")
+
+
+def _before_after(s, before: np.ndarray, pcfg: PipelineConfig) -> tuple[list, list[float]]:
+    """The lines of a before / after panel of the fused shoot ``s``: the truth red,
+    harvestd's on the ``before`` cloud grey and on ``s.points`` blue, posed as ``eval
+    tea`` poses them (cleaned, the surroundings, the views' free space, the pipeline's
+    harvestd parameters); and the two angle errors (deg)."""
+    up = np.array([0.0, 0.0, 1.0])
+    lines, errs = [(*segment(s.D, s.C), RED)], []
+    for cloud, colour in ((before, GREY), (s.points, BLUE)):
+        pts = clean(cloud, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+        kw = {"canopy": s.surroundings, "seen_through": s.seen_through, **harvestd_params(pcfg)}
+        line = estimate("harvestd", pts, up, **kw)
+        lines.append((*segment(line.point, line.stem_point), colour))
+        errs.append(float(angle_error_deg(line.direction, s.direction)))
+    return lines, errs
 
 
 def _rows_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -315,17 +325,11 @@ def piece_drop_figure(picks: list[tuple[int, int]], views: int, path: str) -> No
     whole: kept points shaded, the point vote's red, the dropped piece's orange; the
     true line red, harvestd's with the point vote alone grey and with the drop blue."""
     pcfg = PipelineConfig()
-    up = np.array([0.0, 0.0, 1.0])
     tiles = []
     for i, seed, k, s in _picked_shoots(picks, views, masks="model"):
         if s.piece_dropped is None or not len(s.piece_dropped):
             raise SystemExit(f"make_pose_figure: shoot {seed}/{k} lost no whole piece")
-        lines, errs = [(*segment(s.D, s.C), RED)], []
-        for cloud, colour in ((np.vstack([s.points, s.piece_dropped]), GREY), (s.points, BLUE)):
-            pts = clean(cloud, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
-            line = estimate("harvestd", pts, up, canopy=s.surroundings)
-            lines.append((*segment(line.point, line.stem_point), colour))
-            errs.append(float(angle_error_deg(line.direction, s.direction)))
+        lines, errs = _before_after(s, np.vstack([s.points, s.piece_dropped]), pcfg)
         point_only = s.voted_out[~_rows_in(s.voted_out, s.piece_dropped)]
         caption = f"shoot {seed}/{k}: {s.n_views} views, {errs[0]:.1f} -> {errs[1]:.1f} deg"
         tiles.append((i, panel(s.points, lines, caption, point_only, s.piece_dropped)))
