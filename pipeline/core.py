@@ -52,6 +52,7 @@ def estimate_pose(
     harvestd: dict | None = None,
     seen_through: Callable[[np.ndarray], np.ndarray] | None = None,
     risk: PoseRisk | None = None,
+    det_score: float | None = None,
 ) -> tuple[TeaPose, dict]:
     """A shoot's :class:`TeaPose` in the camera frame by ``method`` (``pca`` or a
     :data:`pipeline.tea.METHODS` name), and the method's details. ``harvestd`` also
@@ -59,7 +60,8 @@ def estimate_pose(
     ``seen_through`` (camera-frame points -> how many views saw through each; None: no
     such test) and its parameters ``harvestd`` (:func:`harvestd_params`; None: its
     defaults); with ``risk`` its details carry ``pose_risk``, the score of the pose's
-    own figures (:mod:`pipeline.pose_risk`)."""
+    own figures and of ``det_score``, the segmenter's confidence in the shoot's instance
+    (:mod:`pipeline.pose_risk`)."""
     if method == "pca":
         return estimate_pca(points_camera, down_camera, pick_offset_m), {"method": "pca"}
     extra = (
@@ -71,7 +73,7 @@ def estimate_pose(
     line = estimate(method, points_camera, up, **extra)
     info = {"method": method, **line.info}
     if risk is not None and method == "harvestd":
-        info["pose_risk"] = risk.risk(pose_figures(line, points_camera, up))
+        info["pose_risk"] = risk.risk(pose_figures(line, points_camera, up, det_score))
     return to_tea_pose(line, pick_offset_m), info
 
 
@@ -369,7 +371,7 @@ class Pipeline:
                 free = self._seen_through(window_seen, depth_m, frame, T_wc)
                 risk = self.risk if n_views == 1 else None  # a fused pose has its views' check
                 pose, info = estimate_pose(
-                    cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd, free, risk
+                    cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd, free, risk, inst.score
                 )
                 posed.append(_Posed(inst, pts, n_views, agreement, pieces, T_wc, pose, info))
         if any(p.pieces is not None for p in posed):

@@ -329,7 +329,8 @@ class ViewPiece:
     mask grown by ``mask_vote.dilate_px`` and its box, for :func:`mask_vote`;
     ``own_axis``: the piece's own pose's axis (world), set the first time the pipeline
     needs it (:func:`pipeline.core.view_check`; None: not posed yet, or, with
-    ``own_posed``, it could not be)."""
+    ``own_posed``, it could not be); ``score``: the segmenter's confidence in the
+    instance, where the caller gave it."""
 
     view: int
     points: np.ndarray
@@ -342,6 +343,7 @@ class ViewPiece:
     vote_mask: np.ndarray | None = None
     own_axis: np.ndarray | None = None
     own_posed: bool = False
+    score: float | None = None
 
 
 @dataclass
@@ -464,6 +466,7 @@ class FusionWindow:
         depth_m: np.ndarray | None = None,
         intrinsics: Intrinsics | None = None,
         masks: list[tuple[tuple[int, int, int, int], np.ndarray]] | None = None,
+        scores: list[float | None] | None = None,
     ) -> list[int]:
         """Add one view: ``clouds_camera`` the ``(N_i, 3)`` instance clouds in its
         optical frame, ``T_world_camera`` its ``(4, 4)`` pose; optional ``keys`` (one
@@ -475,7 +478,8 @@ class FusionWindow:
         with (``ViewPiece.T_world_camera``). With ``mask_vote.enabled``, the view's
         ``depth_m`` (the image the clouds came from), its ``intrinsics`` and each
         instance's ``(box, box-cropped mask)`` in ``masks`` let the views vote on each
-        other's points (:meth:`points`). Returns the track id of every cloud."""
+        other's points (:meth:`points`). ``scores``: each instance's detection score, kept
+        on its piece. Returns the track id of every cloud."""
         self._view += 1
         self._expire()
         n = len(clouds_camera)
@@ -483,6 +487,7 @@ class FusionWindow:
         patches_camera = patches_camera or [None] * n
         patch_colors = patch_colors or [None] * n
         surroundings_camera = surroundings_camera or [None] * n
+        scores = scores or [None] * n
         vote = self.config.mask_vote
         voting = vote.enabled and self.config.views > 1 and depth_m is not None
         voting = voting and intrinsics is not None and masks is not None
@@ -524,9 +529,9 @@ class FusionWindow:
                 self._next_track += 1
                 self.tracks[owner] = Track(owner)
             box, grown = grow_mask(*masks[i], vote.dilate_px) if voting else (None, None)
-            self.tracks[owner].pieces.append(
-                ViewPiece(self._view, pts, keys[i], patch, patch_colors[i], around, T_piece, box, grown)
-            )
+            piece = ViewPiece(self._view, pts, keys[i], patch, patch_colors[i], around, T_piece, box, grown)
+            piece.score = scores[i]
+            self.tracks[owner].pieces.append(piece)
             ids.append(owner)
         return ids
 

@@ -40,6 +40,7 @@ FIGURES = (
     "tilt_deg",
     "stem_continued",
     "canopy_drop",
+    "det_score",
 )
 #: ``pose_risk: bundled`` names the score shipped in ``pipeline/models``
 BUNDLED_RISK_PATH = Path(__file__).resolve().parent / "models" / "harvestd-pose-risk.json"
@@ -49,10 +50,12 @@ class PoseRiskError(ValueError):
     """A pose-risk file that cannot be used (missing, unreadable, or not this version's)."""
 
 
-def pose_figures(line: Any, points: np.ndarray, up: np.ndarray) -> np.ndarray:
+def pose_figures(line: Any, points: np.ndarray, up: np.ndarray, det_score: float | None = None) -> np.ndarray:
     """The :data:`FIGURES` of one harvestd pose line (``line``, a
     :class:`pipeline.tea.PoseLine`) of the cleaned cloud ``points`` (same frame, metres;
-    ``up`` the direction opposite gravity there). A figure the pose lacks is NaN."""
+    ``up`` the direction opposite gravity there) whose instance the segmenter found with
+    ``det_score`` (its confidence; a mask that took in part of a neighbour scores lower:
+    median 0.60 against 0.79 on the bundled model). A figure the pose lacks is NaN."""
     info, kp = line.info, line.keypoints
     up = np.asarray(up, dtype=np.float64)
     up = up / np.linalg.norm(up)
@@ -70,6 +73,7 @@ def pose_figures(line: Any, points: np.ndarray, up: np.ndarray) -> np.ndarray:
             tilt,
             float("stem_continued_m" in info),
             float("canopy_drop_m" in info),
+            float("nan") if det_score is None else float(det_score),
         ]
     )
 

@@ -197,6 +197,9 @@ class FusedShoot:
     seen_through: Callable[[np.ndarray], np.ndarray] | None = None
     #: how the segmenter's masks covered it (``--masks model``); None: ground-truth masks
     mask_pixels: MaskPixels | None = None
+    #: the segmenter's confidence in its instance where one view saw it (ground-truth
+    #: masks: 1.0), for ``quality.pose_risk``; None with several views
+    det_score: float | None = None
 
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
@@ -368,6 +371,7 @@ def scene_shoots(
             depth_m,
             frame.intrinsics,
             [(i.box, i.mask) for i, _ in clouds],
+            [i.score for i, _ in clouds],
         )
     best: dict[int, tuple[int, Any]] = {}
     for track in window.tracks.values():
@@ -408,6 +412,7 @@ def scene_shoots(
                 track.pieces if len(track.pieces) > 1 else None,
                 free,
                 pixels.get(k, MaskPixels()) if b.masks == "model" else None,
+                track.pieces[0].score if len(track.pieces) == 1 else None,
             )
         )
     return out, len(shoots)
@@ -449,7 +454,7 @@ def measure(
             hidden.append("hidden_turned_deg" in line.info)
             # the pipeline's quality.pose_risk: harvestd's one-view poses (a fused one has its views)
             one_view = method == "harvestd" and risk is not None and s.n_views == 1
-            risky.append(risk.risk(pose_figures(line, pts, up)) if one_view else np.nan)
+            risky.append(risk.risk(pose_figures(line, pts, up, s.det_score)) if one_view else np.nan)
             spread.append(views)
             ang.append(float(angle_error_deg(direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, direction, s.D, s.direction)))

@@ -504,3 +504,27 @@ def test_a_view_s_piece_dropped_whole_is_reported_apart_from_the_point_vote():
         if s.voted_out is not None and (s.piece_dropped is None or not len(s.piece_dropped)):
             n_raw = len(s.points) + len(s.voted_out)
             assert s.mask_agreement == pytest.approx(len(s.points) / n_raw)
+
+
+def test_one_view_shoots_carry_their_instance_s_detection_score():
+    """The pose risk's ``det_score``: with one view each shoot carries the score of the
+    instance it came from (the segmenter's own, run again here on the same frame);
+    ground-truth masks score 1.0; a shoot several views fused carries none."""
+    from pipeline.config import PipelineConfig
+    from pipeline.segment import make_segmenter
+    from service.eval_tea import camera_config, scene_shoots
+    from sim_drivers.camera import SimCamera
+
+    pcfg = PipelineConfig()
+    seg = make_segmenter(pcfg.segmenter)
+    b = Benchmark(views=1, masks="model")
+    shoots, _ = scene_shoots(b, 31, pcfg, seg)
+    cam = SimCamera(**camera_config(b, 31))
+    frame = cam.frame_at(0)
+    found = seg.segment(frame.color, frame.depth_m())
+    scores = [s.det_score for s in shoots]
+    assert len(shoots) > 5 and all(x is not None for x in scores) and len(set(scores)) > 3
+    assert set(scores) <= {i.score for i in found}
+    assert {s.det_score for s in scene_shoots(Benchmark(views=1), 31, pcfg, None)[0]} == {1.0}
+    fused, _ = scene_shoots(Benchmark(views=3), 31, pcfg, None)
+    assert all((s.det_score is None) == (len(s.pieces or [None]) > 1) for s in fused)

@@ -278,6 +278,15 @@ def test_one_view_targets_carry_the_configured_pose_risk(tmp_path):
     by_residual = Pipeline(PipelineConfig(pose_risk=str(path))).process(frame).targets
     expected = [1 / (1 + np.exp(-(t.residual_mm - 5.0))) for t in by_residual]
     np.testing.assert_allclose([t.pose_risk for t in by_residual], expected, rtol=1e-9)
+    # one that reads the segmenter's confidence alone: each target's own detection score
+    weights = [1.0 if f == "det_score" else 0.0 for f in FIGURES]
+    mean = [0.7 if f == "det_score" else 0.0 for f in FIGURES]
+    scale = [0.1 if f == "det_score" else 1.0 for f in FIGURES]
+    PoseRisk(list(FIGURES), mean, scale, [0.0] * k, weights, 0.0).save(path)
+    by_score = Pipeline(PipelineConfig(pose_risk=str(path))).process(frame).targets
+    assert len({t.score for t in by_score}) > 1
+    expected = [1 / (1 + np.exp(-(t.score - 0.7) / 0.1)) for t in by_score]
+    np.testing.assert_allclose([t.pose_risk for t in by_score], expected, rtol=1e-9)
     with pytest.raises(ValueError, match=r"pipeline\.pose_risk: .*nope\.json: no such file"):
         Pipeline(PipelineConfig(pose_risk=str(tmp_path / "nope.json")))
     Pipeline(PipelineConfig(pose_risk=str(tmp_path / "nope.json"), estimator="pca"))  # harvestd's only

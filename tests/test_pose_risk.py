@@ -61,6 +61,9 @@ def test_a_pose_s_figures_on_an_analytic_shoot():
     assert f["log_points"] == pytest.approx(np.log(len(pts)))
     assert 40.0 < f["extent_mm"] < 60.0  # the cloud's span along the line
     assert f["stem_continued"] in (0.0, 1.0) and f["stem_continued"] == float("stem_continued_m" in line.info)
+    assert np.isnan(f["det_score"])  # no instance given: the fit's median stands in
+    scored = pose_risk.pose_figures(line, pts, np.array([0.0, 0.0, 1.0]), 0.62)
+    assert scored[pose_risk.FIGURES.index("det_score")] == 0.62
 
 
 def test_the_line_angle_with_a_true_end():
@@ -128,7 +131,7 @@ def test_a_score_fits_saves_loads_and_reads_a_missing_figure_as_the_median(tmp_p
         ("{not json", "not a pose-risk file"),
         ('{"figures": []}', "needs the keys"),
         ("FIGURES_REORDERED", "refit it with tools/fit_pose_risk.py"),
-        ("SHORT", "need 10 numbers each"),
+        ("SHORT", f"need {len(pose_risk.FIGURES)} numbers each"),
         ("NAN", "finite and the scales positive"),
         ("ZERO_SCALE", "finite and the scales positive"),
         ("WORDS", "numbers expected"),

@@ -111,7 +111,7 @@ def shoot_rows(
             if len(pts) < max(pcfg.min_points, 10):
                 continue
             line = estimate("harvestd", pts, UP, canopy=f.surroundings, seen_through=f.seen_through, **params)
-            X.append(pose_figures(line, pts, UP))
+            X.append(pose_figures(line, pts, UP, f.det_score))
             ang.append(float(angle_error_deg(line.direction, f.direction)))
             info = line.info
             length, c_to_b = info["stem_length_m"], info.get("c_to_b_m")
