@@ -563,3 +563,12 @@ def test_the_window_tests_against_its_own_views_only():
     assert window.seen_through(X, 0.003, view=2)[0] == 1 and window.seen_through(X, 0.003, view=0)[0] == 0
     window.add_view([pts], T)  # a view without its depth image counts for nothing
     assert window.seen_through(X, 0.003)[0] == 1
+
+
+def test_the_piece_drop_s_config_is_checked():
+    from pipeline.config import MaskVoteConfig
+
+    assert MaskVoteConfig(piece_drop_share=0).piece_drop_share == 0  # off
+    for bad in ({"piece_drop_share": -0.1}, {"piece_drop_share": 1.0}, {"piece_drop_min_pieces": 1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            MaskVoteConfig(**bad)
