@@ -313,7 +313,7 @@ def seen_through(
 
 
 def agreement(keep: np.ndarray | None) -> float | None:
-    """The share of the points a mask vote kept (``keep`` from :meth:`FusionWindow.vote`),
+    """The share of the points a mask vote kept (``keep``: the point vote's, from :meth:`FusionWindow.votes`),
     or None where nothing was voted on."""
     return float(keep.mean()) if keep is not None and len(keep) else None
 
@@ -585,18 +585,11 @@ class FusionWindow:
         their depth and masks; else ``track(track_id).points()``."""
         return self.voted_points(track_id)[0]
 
-    def vote(self, track_id: int) -> np.ndarray | None:
-        """``(N,)`` bool over ``track(track_id).points()``: the points the views' masks
-        keep (:func:`mask_vote`, then :func:`drop_pieces` with ``mask_vote.piece_drop_share``);
-        None where nothing is voted on (one view, the vote off, or no view came with its
-        depth and masks)."""
-        votes = self.votes(track_id)
-        return None if votes is None else votes[1]
-
     def votes(self, track_id: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Both ``(N,)`` keep-arrays over ``track(track_id).points()``: the point vote's
-        (:func:`mask_vote`, whose mean is the agreement) and :meth:`vote`'s (pieces
-        dropped); None where nothing is voted on."""
+        (:func:`mask_vote`, whose mean is the agreement) and the points kept (then
+        :func:`drop_pieces` with ``mask_vote.piece_drop_share``); None where nothing is
+        voted on (one view, the vote off, or no view came with its depth and masks)."""
         track = self.tracks[track_id]
         voters = [p for p in track.pieces if p.vote_mask is not None and p.view in self._view_depth]
         v = self.config.mask_vote

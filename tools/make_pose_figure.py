@@ -254,10 +254,10 @@ def _before_after(s, before: np.ndarray, pcfg: PipelineConfig) -> tuple[list, li
     tea`` poses them (cleaned, the surroundings, the views' free space, the pipeline's
     harvestd parameters); and the two angle errors (deg)."""
     up = np.array([0.0, 0.0, 1.0])
+    kw = {"canopy": s.surroundings, "seen_through": s.seen_through, **harvestd_params(pcfg)}
     lines, errs = [(*segment(s.D, s.C), RED)], []
     for cloud, colour in ((before, GREY), (s.points, BLUE)):
         pts = clean(cloud, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
-        kw = {"canopy": s.surroundings, "seen_through": s.seen_through, **harvestd_params(pcfg)}
         line = estimate("harvestd", pts, up, **kw)
         lines.append((*segment(line.point, line.stem_point), colour))
         errs.append(float(angle_error_deg(line.direction, s.direction)))
