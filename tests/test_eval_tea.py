@@ -272,13 +272,14 @@ def test_masks_that_hold_part_of_a_neighbour_are_counted_and_scored():
     pairs, truth = _view_masks(34)
     assert r["counts"]["posed"] == sum(k is not None for _, k in pairs)  # each matched mask posed
     ids, (H, W) = truth.instance_ids, truth.instance_ids.shape
-    merged = 0
+    flags = {}
     for inst, k in pairs:
         if k is None:
             continue
         full = inst.full_mask(H, W)
         other, rest = (full & (ids > 0) & (ids != k)).sum(), (full & (ids == 0)).sum()
-        merged += bool(other + rest > 0.1 * full.sum() and other > rest)
+        flags[k] = bool(other + rest > 0.1 * full.sum() and other > rest)
+    merged = sum(flags.values())
     assert m["merged"]["n"] == merged >= 2
     f = r["methods"]["harvestd"]["flagged"]
     trusted = (per["stem_length_m"] >= f["min_stem_length_mm"] / 1e3) & (
@@ -286,7 +287,8 @@ def test_masks_that_hold_part_of_a_neighbour_are_counted_and_scored():
     )
     takes = per["merged"] & trusted & (per["pose_risk"] <= f["max_pose_risk"])
     assert 0 < m["merged_arm_takes"]["n"] == takes.sum() < merged
-    assert m["merged"]["angle_deg"]["mean"] == pytest.approx(per["angle_deg"][per["merged"]].mean())
+    # shoot by shoot (posed in the order of their true ids): the recount's verdicts
+    assert per["merged"].tolist() == [flag for _, flag in sorted(flags.items())]
     assert m["merged"]["angle_deg"]["mean"] > m["not_merged"]["angle_deg"]["mean"]
 
 
@@ -477,9 +479,9 @@ def test_a_hidden_stem_a_view_saw_through_is_turned_counted_and_scored_as_publis
 
 def test_a_view_s_piece_dropped_whole_is_reported_apart_from_the_point_vote():
     """Seed 34, three views, the bundled model's masks: two shoots lose a view's whole
-    piece. What went only with the piece (``piece_dropped``) is among the points taken
-    out, the point vote kept it (the agreement counts only the point vote's), and with
-    it every point of at least one piece is out."""
+    piece. The point vote took more than a tenth of each piece that went whole and at
+    most a tenth of each that stayed, the agreement counts only the point vote's, and
+    with what went only with its piece (``piece_dropped``) every point of a piece is out."""
     from pipeline.config import PipelineConfig
     from pipeline.segment import make_segmenter
     from service.eval_tea import scene_shoots
@@ -494,11 +496,13 @@ def test_a_view_s_piece_dropped_whole_is_reported_apart_from_the_point_vote():
     assert len(dropped) >= 2
     for s in dropped:
         out, whole = rows(s.voted_out), rows(s.piece_dropped)
-        assert whole <= out and len(whole) < len(out)  # the point vote took some of it too
         n_raw = len(s.points) + len(s.voted_out)
         assert s.mask_agreement == pytest.approx(1 - (len(s.voted_out) - len(s.piece_dropped)) / n_raw)
-        assert any(rows(p.points) <= out for p in s.pieces)  # a view's piece, gone whole
-        assert not rows(s.points) & out
+        gone = [p for p in s.pieces if rows(p.points) <= out]
+        assert gone  # a view's piece, gone whole
+        for p in s.pieces:
+            taken = len(rows(p.points) & (out - whole))  # by the point vote
+            assert (taken > 0.10 * len(p.points)) == any(p is g for g in gone), (taken, len(p.points))
     # shoots that lost no whole piece: everything the vote took, the point vote took
     for s in shoots:
         if s.voted_out is not None and (s.piece_dropped is None or not len(s.piece_dropped)):
