@@ -853,6 +853,50 @@ def _far_apex(
     return int(cand[x]) if perp2[x] >= far_m**2 else None
 
 
+def _part_rise(
+    h: np.ndarray, g_c: np.ndarray, g_1: np.ndarray, t1: int, on_path: np.ndarray, i
+) -> tuple[np.ndarray, np.ndarray]:
+    """Node(s) ``i``: where their branch leaves the path C->``T1`` (geodesic distance from
+    C, clipped to the path) and how far they stand above that point of the path (``h``:
+    the nodes' heights; ``on_path``: :func:`_on_path`, at least two nodes)."""
+    band = on_path.nonzero()[0]
+    o = np.argsort(g_c[band])
+    part = np.clip((g_c[i] + g_c[t1] - g_1[i]) / 2.0, 0.0, g_c[t1])
+    return part, h[i] - np.interp(part, g_c[band][o], h[band][o])
+
+
+def _standing_apex(
+    h: np.ndarray,
+    g_c: np.ndarray,
+    g_1: np.ndarray,
+    t1: int,
+    t2: int,
+    branch: np.ndarray,
+    score: np.ndarray,
+    on_path: np.ndarray,
+    stand_m: float,
+    min_branch_m: float,
+    score_frac: float = 0.75,
+) -> int | None:
+    """When ``T2`` is in doubt (one apex, an apex off the line, or a moved one) and does
+    not stand ``stand_m`` above where its branch leaves the path C->``T1``: the node that
+    stands highest so, if it stands ``stand_m`` or more on a branch excess of at least
+    ``min_branch_m`` — a bud lying against its leaf, whose tip the graph reaches by a
+    short detour from the leaf's path but which stands up from it; else None."""
+    if on_path.sum() < 2:
+        return None
+    _, rise = _part_rise(h, g_c, g_1, t1, on_path, slice(None))
+    if t2 != t1 and rise[t2] >= stand_m:
+        return None
+    ok = (g_c >= 0) & np.isfinite(g_1) & (branch >= min_branch_m)
+    if not ok.any():
+        return None
+    best = int(np.where(ok, rise, -np.inf).argmax())
+    if rise[best] < stand_m or (t2 != t1 and score[best] < score_frac * score[t2]):
+        return None
+    return best
+
+
 def _second_apex(
     q: np.ndarray,
     h: np.ndarray,
@@ -891,16 +935,11 @@ def _second_apex(
     tip; such a branch is a fold of the blade (its far half seen past a gap, joined near
     the tip). The second apex is then the best-scoring node that neither hangs, nor
     makes a short branch, nor is such a fold; if there is none, ``T2``."""
-    band = on_path.nonzero()[0]
-    if len(band) < 2:
+    if on_path.sum() < 2:
         return t2
-    o = np.argsort(g_c[band])
-    path_g, path_h = g_c[band][o], h[band][o]
 
-    def part_rise(i):  # node(s) i: where the path leaves C->T1 (geodesic distance from C,
-        # clipped to the path), and how far the end stands above that point
-        part = np.clip((g_c[i] + g_c[t1] - g_1[i]) / 2.0, 0.0, g_c[t1])
-        return part, h[i] - np.interp(part, path_g, path_h)
+    def part_rise(i):
+        return _part_rise(h, g_c, g_1, t1, on_path, i)
 
     part_2, rise_2 = part_rise(t2)
     if branch[t2] >= 2.0 * short_m and not (part_2 > fold_frac * g_c[t1] and rise_2 < -fold_m):
@@ -1036,6 +1075,7 @@ def fit_harvestd(
     apex_fold_m: float = 0.006,
     apex_far_m: float = 0.010,
     apex_far_up: float = 0.5,
+    apex_stand_m: float = 0.007,
     bud_stem_m: float = 0.018,
     bud_axis_frac: float = 0.7,
     bud_max_tilt_deg: float = 55.0,
@@ -1092,6 +1132,17 @@ def fit_harvestd(
        ends more than ``apex_fold_m`` below that point (bud and leaf part at the stem's
        top): a fold of the blade joined near its tip; ``T2`` becomes the best-scoring
        node that is none of these (``apex_fold_frac=1`` turns it off).
+    3c. A bud's tip standing beside the leaf (not after 10's hanging-leaf test has
+       fired): when ``T2`` is in doubt — one apex, an apex off the line, or a moved one
+       — and does not stand ``apex_stand_m`` above where its branch leaves the path
+       C->``T1``, the node that stands highest so becomes ``T2`` if it stands
+       ``apex_stand_m`` or more, on a branch excess of at least ``min_branch_m``, and
+       scores at least 3/4 of ``T2``'s reach excess (:func:`_standing_apex`,
+       ``info["standing_apex_moved_m"]``). A node can stand higher than its branch is
+       long only when its shortest paths to C and to ``T1`` leave it different ways: a
+       bud lying against its leaf, reached up the bud from C and across the leaf from
+       ``T1``, whose short detour from the leaf's path hid it from 3 and 3b.
+       ``apex_stand_m=0`` turns it off.
     4b. Rod's end (not after the hanging-leaf test of 10 has fired; with at least
        ``rod_min_stem_m`` of stem): when C lies more than ``rod_off_m`` from the stem's
        line (the nodes along the path to ``T1`` between 40 and 80 % of the stem's
@@ -1232,6 +1283,7 @@ def fit_harvestd(
             apex that hangs, is low, or is a fold of the blade (3b); ``apex_short_m=0``
             turns all three off.
         apex_far_m, apex_far_up: a second apex off the line when the graph saw one (3).
+        apex_stand_m: a bud's tip standing beside the leaf's path (3c); 0 turns it off.
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -1350,6 +1402,15 @@ def fit_harvestd(
         if t2n != t2:  # T2 was a short branch hanging below where it leaves the path, or low: not an apex
             info["second_apex_moved_m"] = float(np.linalg.norm(q[t2n] - q[t2]))
             t2 = lone_apex() if t2n == t1 else t2n  # none stands up: one apex, or one off the line
+            info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
+            apex2 = _mean_near(q, q[t2], apex_radius_m)
+    in_doubt = info["one_apex"] or info.get("apex_far") or "second_apex_moved_m" in info
+    if apex_stand_m > 0 and in_doubt and not info.get("stem_surface"):
+        t2s = _standing_apex(h, g_c, g_1, t1, t2, branch, score, on_path, apex_stand_m, min_branch_m)
+        if t2s is not None:  # (3c) the bud's tip, standing up beside the leaf's path
+            info["standing_apex_moved_m"] = float(np.linalg.norm(q[t2s] - q[t2]))
+            info["one_apex"] = False
+            t2 = t2s
             info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
             apex2 = _mean_near(q, q[t2], apex_radius_m)
     c_node = s

@@ -29,6 +29,7 @@ from pipeline.tea import (
     METHODS,
     STEM,
     PoseLine,
+    _standing_apex,
     carry_labels,
     estimate,
     fit_pso_wls,
@@ -764,6 +765,71 @@ def test_harvestd_finds_a_second_apex_the_path_to_the_first_runs_through():
     pts, parts, *_ = shoot(np.random.default_rng(0), tilt_deg=10.0, splay_deg=35.0)
     rod = estimate("harvestd", pts[parts != LEAF], UP)
     assert rod.info["one_apex"] and "apex_far" not in rod.info
+
+
+def test_standing_apex_on_hand_made_arrays():
+    """:func:`_standing_apex` on six nodes: a path C->T1 (nodes 0-3, rising 25 mm over
+    50 mm of graph), a bud's tip (4) that the graph reaches from C up the bud (40 mm) and
+    from T1 across the leaf it touches (20 mm) — its branch leaves the path 35 mm from C,
+    where the path is 17.5 mm up, and it stands 12.5 mm above that — and a leaf edge (5)
+    that stands below the path. The tip replaces a second apex in doubt that does not
+    stand, unless it scores under 3/4 of it, stands less than ``stand_m`` or is on a
+    branch shorter than ``min_branch_m``; a second apex that stands itself stays."""
+    mm = 1e-3
+    g_c = np.array([0.0, 20.0, 35.0, 50.0, 40.0, 45.0]) * mm
+    g_1 = np.array([50.0, 30.0, 15.0, 0.0, 20.0, 10.0]) * mm
+    h = np.array([0.0, 10.0, 17.5, 25.0, 30.0, 20.0]) * mm
+    on_path = np.array([True, True, True, True, False, False])
+    branch = g_c + g_1 - g_c[3]  # 0 on the path, 10 mm for the tip, 5 mm for the edge
+    score = np.array([0.0, 0.0, 0.0, 0.0, 7.0, 8.0]) * mm
+
+    def stand(t2, sc=score, stand_m=0.007, min_branch_m=0.005, br=branch):
+        return _standing_apex(h, g_c, g_1, 3, t2, br, sc, on_path, stand_m, min_branch_m)
+
+    assert stand(3) == 4  # one apex: the tip becomes the second
+    assert stand(5) == 4  # the edge does not stand (1.25 mm below its part of the path)
+    assert stand(5, sc=score * np.array([1, 1, 1, 1, 0.7, 1])) is None  # 4.9 < 0.75 x 8
+    assert stand(3, stand_m=0.013) is None  # 12.5 mm is not 13
+    assert stand(3, min_branch_m=0.011) is None  # a 10 mm branch excess is too short
+    h_edge = h.copy()
+    h_edge[5] = 0.030  # the edge stands 8.75 mm above its part: it stays
+    assert _standing_apex(h_edge, g_c, g_1, 3, 5, branch, score, on_path, 0.007, 0.005) is None
+
+
+def test_harvestd_takes_a_bud_tip_standing_beside_the_leaf_on_a_simulated_shoot():
+    """Scene 1202's shoot 7 (three views, ground-truth masks; a tuning scene): its bud
+    lies against its leaf, so the graph reaches the bud's tip by a detour of 5 mm from
+    the path to the leaf's apex, and the second apex hung below that path and was moved
+    to the middle of the blade, 17 mm from the bud's tip (12 deg off). The tip stands
+    7 mm above where its branch leaves the path: the standing rule takes it, and the
+    pose is within 2 deg. Scene 1119's shoot 15, whose moved second apex is the bud's tip
+    and a node of the blade stands higher but scores under 3/4 of it, keeps it."""
+    from pipeline.core import harvestd_params
+    from service.eval_tea import Benchmark, scene_shoots
+    from sim_drivers.tea import build_tea_scene
+
+    pcfg = PipelineConfig()
+    pcfg = pcfg.model_copy(update={"fuse": pcfg.fuse.for_segmenter(None)})
+    hp = harvestd_params(pcfg)
+    for seed, sh, fixed in ((1202, 7, True), (1119, 15, False)):
+        shoots, _ = scene_shoots(Benchmark(views=3), seed, pcfg, None)
+        s = next(x for x in shoots if x.shoot == sh)
+        B = build_tea_scene(seed).targets[sh - 1].keypoints.B
+        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+        kw = dict(canopy=s.surroundings, seen_through=s.seen_through, **hp)
+        plain = estimate("harvestd", pts, UP, apex_stand_m=0.0, **kw)
+        line = estimate("harvestd", pts, UP, **kw)
+        to_b = [1e3 * min(np.linalg.norm(x.keypoints[:2] - B, axis=1)) for x in (plain, line)]
+        err = [angle_error_deg(x.direction, s.direction) for x in (plain, line)]
+        assert "second_apex_moved_m" in plain.info
+        if fixed:
+            assert to_b[0] > 12.0 and to_b[1] < 3.0, to_b
+            assert err[0] > 10.0 and err[1] < 2.0, err
+            assert line.info["standing_apex_moved_m"] > 0.012
+        else:
+            assert to_b[0] < 3.0 and to_b == pytest.approx(to_b[:1] * 2)
+            assert "standing_apex_moved_m" not in line.info
+            assert err[1] == err[0]
 
 
 def test_harvestd_finds_the_leaf_apex_past_a_gap_in_the_blade():
