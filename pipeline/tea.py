@@ -866,29 +866,26 @@ def _part_rise(
 
 
 def _standing_apex(
-    h: np.ndarray,
-    g_c: np.ndarray,
-    g_1: np.ndarray,
-    t1: int,
-    t2: int,
+    rise: np.ndarray,
     branch: np.ndarray,
     score: np.ndarray,
-    on_path: np.ndarray,
+    t1: int,
+    t2: int,
     stand_m: float,
-    min_branch_m: float,
+    *,
+    min_branch_m: float = 0.005,
     score_frac: float = 0.75,
 ) -> int | None:
     """When ``T2`` is in doubt (one apex, an apex off the line, or a moved one) and does
-    not stand ``stand_m`` above where its branch leaves the path C->``T1``: the node that
-    stands highest so, if it stands ``stand_m`` or more on a branch excess of at least
-    ``min_branch_m`` — a bud lying against its leaf, whose tip the graph reaches by a
-    short detour from the leaf's path but which stands up from it; else None."""
-    if on_path.sum() < 2:
-        return None
-    _, rise = _part_rise(h, g_c, g_1, t1, on_path, slice(None))
+    not stand ``stand_m`` above where its branch leaves the path C->``T1`` (``rise``:
+    :func:`_part_rise` of every node): the node that stands highest so, if it stands
+    ``stand_m`` or more on a branch excess of at least ``min_branch_m`` and scores at
+    least ``score_frac`` of ``T2`` — a bud lying against its leaf, whose tip the graph
+    reaches by a short detour from the leaf's path but which stands up from it; else
+    None. Unreachable nodes have a negative ``branch``."""
     if t2 != t1 and rise[t2] >= stand_m:
         return None
-    ok = (g_c >= 0) & np.isfinite(g_1) & (branch >= min_branch_m)
+    ok = branch >= min_branch_m
     if not ok.any():
         return None
     best = int(np.where(ok, rise, -np.inf).argmax())
@@ -1405,8 +1402,9 @@ def fit_harvestd(
             info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
             apex2 = _mean_near(q, q[t2], apex_radius_m)
     in_doubt = info["one_apex"] or info.get("apex_far") or "second_apex_moved_m" in info
-    if apex_stand_m > 0 and in_doubt and not info.get("stem_surface"):
-        t2s = _standing_apex(h, g_c, g_1, t1, t2, branch, score, on_path, apex_stand_m, min_branch_m)
+    if apex_stand_m > 0 and in_doubt and not info.get("stem_surface") and on_path.sum() >= 2:
+        _, rise = _part_rise(h, g_c, g_1, t1, on_path, slice(None))
+        t2s = _standing_apex(rise, branch, score, t1, t2, apex_stand_m, min_branch_m=min_branch_m)
         if t2s is not None:  # (3c) the bud's tip, standing up beside the leaf's path
             info["standing_apex_moved_m"] = float(np.linalg.norm(q[t2s] - q[t2]))
             info["one_apex"] = False

@@ -29,6 +29,7 @@ from pipeline.tea import (
     METHODS,
     STEM,
     PoseLine,
+    _part_rise,
     _standing_apex,
     carry_labels,
     estimate,
@@ -768,13 +769,14 @@ def test_harvestd_finds_a_second_apex_the_path_to_the_first_runs_through():
 
 
 def test_standing_apex_on_hand_made_arrays():
-    """:func:`_standing_apex` on six nodes: a path C->T1 (nodes 0-3, rising 25 mm over
-    50 mm of graph), a bud's tip (4) that the graph reaches from C up the bud (40 mm) and
-    from T1 across the leaf it touches (20 mm) — its branch leaves the path 35 mm from C,
-    where the path is 17.5 mm up, and it stands 12.5 mm above that — and a leaf edge (5)
-    that stands below the path. The tip replaces a second apex in doubt that does not
-    stand, unless it scores under 3/4 of it, stands less than ``stand_m`` or is on a
-    branch shorter than ``min_branch_m``; a second apex that stands itself stays."""
+    """:func:`_part_rise` and :func:`_standing_apex` on six nodes: a path C->T1 (nodes
+    0-3, rising 25 mm over 50 mm of graph), a bud's tip (4) that the graph reaches from C
+    up the bud (40 mm) and from T1 across the leaf it touches (20 mm) — its branch leaves
+    the path 35 mm from C, where the path is 17.5 mm up, and it stands 12.5 mm above that
+    — and a leaf edge (5) that stands 1.25 mm below its point of the path. The tip
+    replaces a second apex in doubt that does not stand, unless it scores under 3/4 of
+    it, stands less than ``stand_m`` or is on a branch shorter than ``min_branch_m``; a
+    second apex that stands itself stays."""
     mm = 1e-3
     g_c = np.array([0.0, 20.0, 35.0, 50.0, 40.0, 45.0]) * mm
     g_1 = np.array([50.0, 30.0, 15.0, 0.0, 20.0, 10.0]) * mm
@@ -782,18 +784,25 @@ def test_standing_apex_on_hand_made_arrays():
     on_path = np.array([True, True, True, True, False, False])
     branch = g_c + g_1 - g_c[3]  # 0 on the path, 10 mm for the tip, 5 mm for the edge
     score = np.array([0.0, 0.0, 0.0, 0.0, 7.0, 8.0]) * mm
+    part, rise = _part_rise(h, g_c, g_1, 3, on_path, slice(None))
+    assert part / mm == pytest.approx([0.0, 20.0, 35.0, 50.0, 35.0, 42.5])
+    assert rise / mm == pytest.approx([0.0, 0.0, 0.0, 0.0, 12.5, -1.25])
 
-    def stand(t2, sc=score, stand_m=0.007, min_branch_m=0.005, br=branch):
-        return _standing_apex(h, g_c, g_1, 3, t2, br, sc, on_path, stand_m, min_branch_m)
+    def stand(t2, sc=score, stand_m=0.007, **limits):
+        return _standing_apex(rise, branch, sc, 3, t2, stand_m, **limits)
 
     assert stand(3) == 4  # one apex: the tip becomes the second
-    assert stand(5) == 4  # the edge does not stand (1.25 mm below its part of the path)
+    assert stand(5) == 4  # the edge does not stand
     assert stand(5, sc=score * np.array([1, 1, 1, 1, 0.7, 1])) is None  # 4.9 < 0.75 x 8
+    assert stand(5, sc=score * np.array([1, 1, 1, 1, 0.7, 1]), score_frac=0.6) == 4
     assert stand(3, stand_m=0.013) is None  # 12.5 mm is not 13
     assert stand(3, min_branch_m=0.011) is None  # a 10 mm branch excess is too short
-    h_edge = h.copy()
-    h_edge[5] = 0.030  # the edge stands 8.75 mm above its part: it stays
-    assert _standing_apex(h_edge, g_c, g_1, 3, 5, branch, score, on_path, 0.007, 0.005) is None
+    unreachable = branch.copy()
+    unreachable[4] = -1.0
+    assert _standing_apex(rise, unreachable, score, 3, 3, 0.007) is None
+    standing = rise.copy()
+    standing[5] = 0.00875  # the edge stands 8.75 mm above its point of the path: it stays
+    assert _standing_apex(standing, branch, score, 3, 5, 0.007) is None
 
 
 def test_harvestd_takes_a_bud_tip_standing_beside_the_leaf_on_a_simulated_shoot():
