@@ -1073,8 +1073,6 @@ def fit_harvestd(
     apex_far_m: float = 0.010,
     apex_far_up: float = 0.5,
     apex_stand_m: float = 0.007,
-    foot_piece_nodes: int = 20,
-    foot_piece_rise_m: float = 0.003,
     bud_stem_m: float = 0.018,
     bud_axis_frac: float = 0.7,
     bud_max_tilt_deg: float = 55.0,
@@ -1094,13 +1092,6 @@ def fit_harvestd(
        join the rest to their neighbours.
     2. C is the lowest node along ``up`` (the stem leaves the canopy at the shoot's
        bottom; the density test has removed the flying pixels that hang below it).
-    2b. Unless that node lies on a piece of the graph of fewer than ``foot_piece_nodes``
-       nodes (a piece joined to the rest by :func:`shoot_graph`'s links) and the lowest
-       node of the pieces at least that large lies at most ``foot_piece_rise_m`` higher:
-       then that node is C. A stem's foot seen past a hidden stretch lies well below
-       the rest; a few nodes barely lower, off to the side, are flying pixels under a
-       leaf's edge or a stray scatter, and taking them for C put it 6-12 mm beside a
-       foot the views saw. ``foot_piece_nodes=0`` turns it off.
     3. The geodesic (along-the-graph) distance ``g_C`` from C: its farthest node is one
        apex, ``T1``. With ``g_1`` the distance from ``T1``, the other apex ``T2``
        maximises ``g_C + g_1 - g_C(T1)``, twice the length of the branch that leaves
@@ -1290,11 +1281,9 @@ def fit_harvestd(
             turns all three off.
         apex_far_m, apex_far_up: a second apex off the line when the graph saw one (3).
         apex_stand_m: a bud's tip standing beside the leaf's path (3c); 0 turns it off.
-        foot_piece_nodes, foot_piece_rise_m: C not on a small piece hardly lower than
-            the rest (2b); ``foot_piece_nodes=0`` turns it off.
     """
     pts, u, lab = _check(points, up, parts, 10)
-    used, graph, spacing, piece = shoot_graph(
+    used, graph, spacing, _ = shoot_graph(
         pts,
         neighbors,
         density_k,
@@ -1310,12 +1299,6 @@ def fit_harvestd(
     q = pts[used]
     h = q @ u
     s = int(h.argmin())
-    if foot_piece_nodes > 0 and piece[s] < foot_piece_nodes:
-        big = piece >= foot_piece_nodes
-        if big.any():  # (2b) C on a small piece hardly lower than the rest: a scatter, not the foot
-            sb = int(np.where(big, h, np.inf).argmin())
-            if h[sb] - h[s] <= foot_piece_rise_m:
-                s = sb
     if lab is not None:  # labels say where the stem is: C is its lowest node, not a drooping leaf's
         stem_nodes = (lab[used] == STEM).nonzero()[0]
         if len(stem_nodes) >= min_stem_points:

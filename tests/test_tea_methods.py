@@ -609,15 +609,11 @@ def test_harvestd_takes_the_rods_end_not_a_patch_beside_the_foot():
     patch[:, 2] = C[2] - rng.uniform(0.001, 0.0015, 14)
     cloud = np.concatenate([pts, patch])
     D, d = pose_line_truth(A, B, C)
-    plain = estimate("harvestd", cloud, UP, rod_off_m=0.0, foot_piece_nodes=0)  # 4b and 2b off
-    line = estimate("harvestd", cloud, UP, foot_piece_nodes=0)
+    plain = estimate("harvestd", cloud, UP, rod_off_m=0.0)
+    line = estimate("harvestd", cloud, UP)
     assert np.linalg.norm(plain.stem_point - C) > 0.004  # C in the patch
     assert np.linalg.norm(line.stem_point - C) < 0.0025, line.stem_point - C  # as on the plain shoot
     assert line.info["rod_end_moved_m"] > 0.004
-    # the patch is a piece of its own, 14 nodes, hardly lower than the foot: 2b alone
-    # takes C out of it too, before 4b is asked
-    by_piece = estimate("harvestd", cloud, UP, rod_off_m=0.0)
-    assert np.linalg.norm(by_piece.stem_point - C) < 0.0025
     assert angle_error_deg(line.direction, d) < angle_error_deg(plain.direction, d) - 2.0
     # no patch: C is the foot already and is left alone
     alone = estimate("harvestd", pts, UP)
@@ -843,56 +839,6 @@ def test_harvestd_takes_a_bud_tip_standing_beside_the_leaf_on_a_simulated_shoot(
             assert to_b[0] < 3.0 and to_b == pytest.approx(to_b[:1] * 2)
             assert "standing_apex_moved_m" not in line.info
             assert err[1] == err[0]
-
-
-def test_harvestd_does_not_put_c_on_a_small_piece_hardly_below_the_foot():
-    """A patch of 10 points 8 mm beside the stem's foot and 1.5 mm below it, a piece of
-    its own that the graph joins (the rod's end of 4b off, which would mend it too): the
-    lowest node is on the patch, 10 mm from the foot (10 deg off). Fewer than 20 nodes and
-    the rest's lowest node at most 3 mm higher: C is that node, as if the patch were not
-    there. A patch 6 mm below (a foot seen past a hidden stretch lies well below), or one
-    of 30 points, stays C."""
-    side = np.array([1.0, 0.0, 0.0])
-    for seed in range(4):
-        rng = np.random.default_rng(seed)
-        pts, _, A, B, C = shoot(rng, tilt_deg=10.0)
-        _, d = pose_line_truth(A, B, C)
-        alone = estimate("harvestd", pts, UP, rod_off_m=0.0)
-        for drop, n, moved in ((0.0015, 10, True), (0.006, 10, False), (0.0015, 30, False)):
-            g = np.stack(np.meshgrid(np.arange(5), np.arange(n // 5)), -1).reshape(-1, 2) * 0.0008
-            patch = C + 0.008 * side - np.array([0.0, 0.0, drop]) + np.c_[g, np.zeros(len(g))]
-            cloud = np.concatenate([pts, patch + rng.normal(0, 1e-4, patch.shape)])
-            plain = estimate("harvestd", cloud, UP, foot_piece_nodes=0, rod_off_m=0.0)
-            line = estimate("harvestd", cloud, UP, rod_off_m=0.0)
-            assert np.linalg.norm(plain.stem_point - C) > 0.008
-            assert angle_error_deg(plain.direction, d) > 7.5
-            if moved:
-                np.testing.assert_allclose(line.stem_point, alone.stem_point, atol=1e-9)
-                assert angle_error_deg(line.direction, d) < 1.5
-            else:
-                np.testing.assert_allclose(line.stem_point, plain.stem_point, atol=1e-9)
-
-
-def test_harvestd_does_not_put_c_on_flying_pixels_beside_a_seen_foot_on_a_simulated_shoot():
-    """Scene 1132's shoot 2 (three views, ground-truth masks; a tuning scene): 13 nodes of
-    flying pixels under the leaf's edge, a piece joined to the rest, lie 2.2 mm below the
-    stem's foot and 12 mm beside it, and were taken for C (18 deg off; the rod's end of
-    4b did not fire, the path from there to the leaf's apex missing the stem). The foot
-    the views saw is 2.6 mm higher: C goes there, and the pose is within 2 deg."""
-    from pipeline.core import harvestd_params
-    from service.eval_tea import Benchmark, scene_shoots
-
-    pcfg = PipelineConfig()
-    pcfg = pcfg.model_copy(update={"fuse": pcfg.fuse.for_segmenter(None)})
-    shoots, _ = scene_shoots(Benchmark(views=3), 1132, pcfg, None)
-    s = next(x for x in shoots if x.shoot == 2)
-    pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
-    kw = dict(canopy=s.surroundings, seen_through=s.seen_through, **harvestd_params(pcfg))
-    plain = estimate("harvestd", pts, UP, foot_piece_nodes=0, **kw)
-    line = estimate("harvestd", pts, UP, **kw)
-    assert np.linalg.norm(plain.stem_point - s.C) > 0.010 and np.linalg.norm(line.stem_point - s.C) < 0.003
-    assert angle_error_deg(plain.direction, s.direction) > 15.0
-    assert angle_error_deg(line.direction, s.direction) < 2.0
 
 
 def test_harvestd_finds_the_leaf_apex_past_a_gap_in_the_blade():
