@@ -387,7 +387,7 @@ def scene_shoots(
     for k, (_, track) in sorted(best.items()):
         kp = cam.scene.targets[k - 1].keypoints
         raw, votes = track.points(), window.votes(track.track_id)
-        keep = None if votes is None else votes[1]
+        point, keep = (None, None) if votes is None else votes  # the point vote, what stays
         points = raw if keep is None else raw[keep]
         # the truth in the world the fused cloud is in: as is, or (frame camera) as the
         # track's last view saw it, moved out with the pose that view's points went with
@@ -406,9 +406,9 @@ def scene_shoots(
                 M[:3, :3] @ kp.C + M[:3, 3],
                 track.surroundings(),
                 k in stem_seen,
-                None if votes is None else agreement(votes[0]),
+                agreement(point),
                 None if keep is None else raw[~keep],
-                None if votes is None else raw[votes[0] & ~keep],
+                None if keep is None else raw[point & ~keep],
                 track.pieces if len(track.pieces) > 1 else None,
                 free,
                 pixels.get(k, MaskPixels()) if b.masks == "model" else None,
