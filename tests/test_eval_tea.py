@@ -531,4 +531,4 @@ def test_one_view_shoots_carry_their_instance_s_detection_score():
     assert set(scores) <= {i.score for i in found}
     assert {s.det_score for s in scene_shoots(Benchmark(views=1), 31, pcfg, None)[0]} == {1.0}
     fused, _ = scene_shoots(Benchmark(views=3), 31, pcfg, None)
-    assert all((s.det_score is None) == (len(s.pieces or [None]) > 1) for s in fused)
+    assert len(fused) > 5 and all(s.n_views > 1 and s.det_score is None for s in fused)

@@ -568,7 +568,12 @@ def test_the_window_tests_against_its_own_views_only():
 def test_the_piece_drop_s_config_is_checked():
     from pipeline.config import MaskVoteConfig
 
-    assert MaskVoteConfig(piece_drop_share=0).piece_drop_share == 0  # off
+    masks = {0: spill(8), 1: lambda s: s, 2: lambda s: s}
+    off, tid = vote_window(masks, piece_drop_share=0)  # 0 is allowed, and turns the drop off
+    point, keep = off.votes(tid)
+    np.testing.assert_array_equal(keep, point)
+    on, tid_on = vote_window(masks)
+    assert not np.array_equal(*on.votes(tid_on))  # the default drops view 0 whole here
     for bad in ({"piece_drop_share": -0.1}, {"piece_drop_share": 1.0}, {"piece_drop_min_pieces": 1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             MaskVoteConfig(**bad)

@@ -60,7 +60,11 @@ def test_a_pose_s_figures_on_an_analytic_shoot():
     )  # the line points down the shoot
     assert f["log_points"] == pytest.approx(np.log(len(pts)))
     assert 40.0 < f["extent_mm"] < 60.0  # the cloud's span along the line
-    assert f["stem_continued"] in (0.0, 1.0) and f["stem_continued"] == float("stem_continued_m" in line.info)
+    assert f["stem_continued"] == 0.0  # 43 mm of stem seen: more than the 18 mm prior
+    longer = estimate("harvestd", pts, np.array([0.0, 0.0, 1.0]), bud_stem_m=0.08)  # a prior past it
+    g = pose_risk.pose_figures(longer, pts, np.array([0.0, 0.0, 1.0]))
+    assert g[pose_risk.FIGURES.index("stem_continued")] == 1.0
+    assert longer.info["stem_continued_m"] == pytest.approx(0.08 - longer.info["stem_length_m"])
     assert np.isnan(f["det_score"])  # no instance given: the fit's median stands in
     scored = pose_risk.pose_figures(line, pts, np.array([0.0, 0.0, 1.0]), 0.62)
     assert scored[pose_risk.FIGURES.index("det_score")] == 0.62
