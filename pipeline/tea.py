@@ -894,6 +894,36 @@ def _standing_apex(
     return best
 
 
+def _rival_apex(
+    graph: csr_matrix,
+    rise: np.ndarray,
+    branch: np.ndarray,
+    score: np.ndarray,
+    g_c: np.ndarray,
+    t2: int,
+    rise_m: float,
+    *,
+    score_frac: float = 0.75,
+    min_branch_m: float = 0.005,
+) -> int | None:
+    """A second branch's end that stands up where ``T2`` does not: the best-scoring node
+    that scores at least ``score_frac`` of ``T2``, stands (``rise``: :func:`_part_rise`
+    of every node) at least ``rise_m`` higher above where its branch leaves the path
+    C->``T1`` than ``T2`` does, and ends a branch of its own — a branch excess of at
+    least ``2 * min_branch_m`` from the path C->``T1`` and from the path C->``T2``;
+    else None. Of two near-equal reaches the bud's tip, which stands, is the apex, not
+    a leaf's margin that hangs. The distances from ``T2`` are computed only when some
+    node passes the other tests."""
+    ok = (branch >= 2.0 * min_branch_m) & (score >= score_frac * score[t2]) & (rise >= rise[t2] + rise_m)
+    if not ok.any():
+        return None
+    g_2 = dijkstra(graph, indices=t2, min_only=True)
+    ok &= np.isfinite(g_2) & (g_c >= 0) & (g_c + g_2 - g_c[t2] >= 2.0 * min_branch_m)
+    if not ok.any():
+        return None
+    return int(np.where(ok, score, -np.inf).argmax())
+
+
 def _second_apex(
     q: np.ndarray,
     h: np.ndarray,
@@ -1073,6 +1103,8 @@ def fit_harvestd(
     apex_far_m: float = 0.010,
     apex_far_up: float = 0.5,
     apex_stand_m: float = 0.007,
+    apex_rival_m: float = 0.005,
+    apex_rival_frac: float = 0.75,
     bud_stem_m: float = 0.018,
     bud_axis_frac: float = 0.7,
     bud_max_tilt_deg: float = 55.0,
@@ -1140,6 +1172,15 @@ def fit_harvestd(
        bud lying against its leaf, reached up the bud from C and across the leaf from
        ``T1``, whose short detour from the leaf's path hid it from 3 and 3b.
        ``apex_stand_m=0`` turns it off.
+    3d. Of two near-equal second apices, the one that stands (not in doubt, not after
+       10's hanging-leaf test has fired): the best-scoring node with at least
+       ``apex_rival_frac`` of ``T2``'s reach excess that stands ``apex_rival_m`` or more
+       higher above where its branch leaves the path C->``T1`` than ``T2`` does, and
+       ends a branch of its own (an excess of ``2 * min_branch_m`` from the paths to
+       ``T1`` and to ``T2``), becomes ``T2`` (:func:`_rival_apex`,
+       ``info["rival_apex_moved_m"]``): the bud's tip stands up where it parts from the
+       leaf, a margin of the blade that reaches about as far hangs. ``apex_rival_m=0``
+       turns it off.
     4b. Rod's end (not after the hanging-leaf test of 10 has fired; with at least
        ``rod_min_stem_m`` of stem): when C lies more than ``rod_off_m`` from the stem's
        line (the nodes along the path to ``T1`` between 40 and 80 % of the stem's
@@ -1281,6 +1322,8 @@ def fit_harvestd(
             turns all three off.
         apex_far_m, apex_far_up: a second apex off the line when the graph saw one (3).
         apex_stand_m: a bud's tip standing beside the leaf's path (3c); 0 turns it off.
+        apex_rival_m, apex_rival_frac: of two near-equal second apices, the one that
+            stands (3d); ``apex_rival_m=0`` turns it off.
     """
     pts, u, lab = _check(points, up, parts, 10)
     used, graph, spacing, _ = shoot_graph(
@@ -1409,6 +1452,15 @@ def fit_harvestd(
             info["standing_apex_moved_m"] = float(np.linalg.norm(q[t2s] - q[t2]))
             info["one_apex"] = False
             t2 = t2s
+            info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
+            apex2 = _mean_near(q, q[t2], apex_radius_m)
+    elif apex_rival_m > 0 and not in_doubt and not info.get("stem_surface") and on_path.sum() >= 2:
+        _, rise = _part_rise(h, g_c, g_1, t1, on_path, slice(None))
+        lim = dict(score_frac=apex_rival_frac, min_branch_m=min_branch_m)
+        t2r = _rival_apex(graph, rise, branch, score, g_c, t2, apex_rival_m, **lim)
+        if t2r is not None:  # (3d) of two near-equal second apices, the one that stands up
+            info["rival_apex_moved_m"] = float(np.linalg.norm(q[t2r] - q[t2]))
+            t2 = t2r
             info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
             apex2 = _mean_near(q, q[t2], apex_radius_m)
     c_node = s

@@ -30,6 +30,7 @@ from pipeline.tea import (
     STEM,
     PoseLine,
     _part_rise,
+    _rival_apex,
     _standing_apex,
     carry_labels,
     estimate,
@@ -449,7 +450,8 @@ def test_a_long_branch_hanging_from_near_the_leafs_tip_is_no_apex(seed):
     cloud = np.vstack([pts, flap + rng.normal(0.0, 1.5e-4, flap.shape)])
     _, d = pose_line_truth(A, B, C)
     line = estimate("harvestd", cloud, UP)
-    taken = estimate("harvestd", cloud, UP, apex_fold_frac=1.0)  # the rule off: the flap's end is T2
+    # the rule off (and 3d's rival, which stands up where the flap hangs, on some seeds finds the bud)
+    taken = estimate("harvestd", cloud, UP, apex_fold_frac=1.0, apex_rival_m=0.0)  # the flap's end is T2
     assert np.linalg.norm(taken.keypoints[1] - B) > 0.02 and angle_error_deg(taken.direction, d) > 15.0
     assert "second_apex_moved_m" in line.info
     np.testing.assert_allclose(line.keypoints[1], B, atol=3e-3)
@@ -720,7 +722,8 @@ def test_harvestd_does_not_take_a_blob_hanging_beside_the_stem_for_the_bud():
         bridge = joint + np.outer(np.linspace(0, 1, 8)[1:-1], centre - joint)
         cloud = np.concatenate([pts, bridge, blob + rng.normal(0, 1e-4, blob.shape)])
         _, d = pose_line_truth(A, B, C)
-        plain = estimate("harvestd", cloud, UP, apex_short_m=0.0, bud_stem_m=0.0)  # 3b alone, not 6c
+        # 3b off (and 6c, and 3d's rival, which on some seeds finds the bud standing up as well)
+        plain = estimate("harvestd", cloud, UP, apex_short_m=0.0, bud_stem_m=0.0, apex_rival_m=0.0)
         line = estimate("harvestd", cloud, UP)
         assert min(np.linalg.norm(plain.keypoints[:2] - B, axis=1)) > 0.015  # the blob, not the bud
         assert min(np.linalg.norm(line.keypoints[:2] - B, axis=1)) < 0.004, seed
@@ -839,6 +842,77 @@ def test_harvestd_takes_a_bud_tip_standing_beside_the_leaf_on_a_simulated_shoot(
             assert to_b[0] < 3.0 and to_b == pytest.approx(to_b[:1] * 2)
             assert "standing_apex_moved_m" not in line.info
             assert err[1] == err[0]
+
+
+def test_rival_apex_on_hand_made_arrays():
+    """:func:`_rival_apex` on a seven-node graph: the path C->T1 (nodes 0-3, 50 mm,
+    rising 25 mm), ``T2`` (4) ending a 20 mm branch off node 1 and hanging 5 mm below
+    where it leaves the path, a bud's tip (5) on an 18 mm branch off node 2 standing
+    12.5 mm above it, and node 6 on ``T2``'s own branch. The tip, scoring 0.8 of ``T2``,
+    replaces it; not under the score fraction, the rise or the branch length asked, nor
+    when ``T2`` stands itself. Node 6 scores higher than the tip and stands 11 mm
+    higher than ``T2``, but it is on ``T2``'s branch: never taken."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    mm = 1e-3
+    edges = [(0, 1, 20.0), (1, 2, 15.0), (2, 3, 15.0), (1, 6, 10.0), (6, 4, 10.0), (2, 5, 18.0)]
+    i, j, w = (np.array(x) for x in zip(*edges, strict=True))
+    graph = csr_matrix((np.r_[w, w] * mm, (np.r_[i, j], np.r_[j, i])), shape=(7, 7))
+    g_c = dijkstra(graph, indices=0)
+    g_1 = dijkstra(graph, indices=3)
+    assert g_c / mm == pytest.approx([0.0, 20.0, 35.0, 50.0, 40.0, 53.0, 30.0])
+    h = np.array([0.0, 10.0, 17.5, 25.0, 5.0, 30.0, 16.0]) * mm
+    on_path = np.array([True, True, True, True, False, False, False])
+    branch = g_c + g_1 - g_c[3]
+    _, rise = _part_rise(h, g_c, g_1, 3, on_path, slice(None))
+    assert rise / mm == pytest.approx([0.0, 0.0, 0.0, 0.0, -5.0, 12.5, 6.0])
+    score = np.array([0.0, 0.0, 0.0, 0.0, 20.0, 16.0, 25.0]) * mm
+
+    def rival(sc=score, r=rise, rise_m=0.005, **limits):
+        return _rival_apex(graph, r, branch, sc, g_c, 4, rise_m, **limits)
+
+    assert rival() == 5
+    low = score.copy()
+    low[5] = 14.0 * mm  # under 0.75 x 20
+    assert rival(sc=low) is None
+    assert rival(sc=low, score_frac=0.6) == 5
+    assert rival(rise_m=0.018) is None  # the tip stands 17.5 mm higher than T2, not 18
+    assert rival(min_branch_m=0.019) is None  # its branch excess is 36 mm, under 38
+    standing = rise.copy()
+    standing[4] = 10.0 * mm  # T2 stands 10 mm itself: the tip is 2.5 mm higher
+    assert rival(r=standing) is None
+    alone = score.copy()
+    alone[5] = 0.0  # without the tip, node 6 passes every test but its own branch
+    assert rival(sc=alone) is None
+
+
+def test_harvestd_takes_the_standing_one_of_two_near_equal_apices_on_a_simulated_shoot():
+    """Scene 531's shoot 9 (three views, ground-truth masks; a tuning scene): the second
+    apex, not in doubt, ends a long branch of the leaf's margin that hangs 8 mm below
+    where it leaves the path to the leaf's apex, 25 mm from the bud's tip; the tip ends
+    a branch of its own with about the same reach and stands 9.5 mm up. The rival rule
+    takes the tip: the second apex within 2 mm of it, the pose within 1 deg (4.6 deg
+    without)."""
+    from pipeline.core import harvestd_params
+    from service.eval_tea import Benchmark, scene_shoots
+    from sim_drivers.tea import build_tea_scene
+
+    pcfg = PipelineConfig()
+    pcfg = pcfg.model_copy(update={"fuse": pcfg.fuse.for_segmenter(None)})
+    hp = harvestd_params(pcfg)
+    shoots, _ = scene_shoots(Benchmark(views=3), 531, pcfg, None)
+    s = next(x for x in shoots if x.shoot == 9)
+    B = build_tea_scene(531).targets[8].keypoints.B
+    pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+    kw = dict(canopy=s.surroundings, seen_through=s.seen_through, **hp)
+    plain = estimate("harvestd", pts, UP, apex_rival_m=0.0, **kw)
+    line = estimate("harvestd", pts, UP, **kw)
+    to_b = [1e3 * np.linalg.norm(x.keypoints[1] - B) for x in (plain, line)]  # the second apex
+    err = [angle_error_deg(x.direction, s.direction) for x in (plain, line)]
+    assert to_b[0] > 20.0 and to_b[1] < 2.0, to_b
+    assert err[0] > 4.0 and err[1] < 1.0, err
+    assert "rival_apex_moved_m" not in plain.info and line.info["rival_apex_moved_m"] > 0.02
 
 
 def test_harvestd_finds_the_leaf_apex_past_a_gap_in_the_blade():
