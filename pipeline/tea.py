@@ -1455,9 +1455,12 @@ def fit_harvestd(
             info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
             apex2 = _mean_near(q, q[t2], apex_radius_m)
     elif apex_rival_m > 0 and not in_doubt and not info.get("stem_surface") and on_path.sum() >= 2:
-        _, rise = _part_rise(h, g_c, g_1, t1, on_path, slice(None))
+        # the rise of T2 and of the nodes that reach near it on a branch of their own length
+        near = ((branch >= 2.0 * min_branch_m) & (score >= apex_rival_frac * score[t2])).nonzero()[0]
+        rise = np.full(len(q), -np.inf)
+        rise[np.r_[near, t2]] = _part_rise(h, g_c, g_1, t1, on_path, np.r_[near, t2])[1]
         lim = dict(score_frac=apex_rival_frac, min_branch_m=min_branch_m)
-        t2r = _rival_apex(graph, rise, branch, score, g_c, t2, apex_rival_m, **lim)
+        t2r = _rival_apex(graph, rise, branch, score, g_c, t2, apex_rival_m, **lim) if len(near) else None
         if t2r is not None:  # (3d) of two near-equal second apices, the one that stands up
             info["rival_apex_moved_m"] = float(np.linalg.norm(q[t2r] - q[t2]))
             t2 = t2r
