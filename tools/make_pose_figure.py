@@ -7,6 +7,7 @@ like the tea seed's Figure 13, into ``docs/img/tea-pose-fused.png``.
     python tools/make_pose_figure.py --continued [--shoots 1/11,14/3,7/18,7/17] [--out PATH]
     python tools/make_pose_figure.py --views-own [--shoots 513/4,537/1,422/4,426/5] [--out PATH]
     python tools/make_pose_figure.py --see-through [--shoots 401/17,747/2,639/16,726/17] [--out PATH]
+    python tools/make_pose_figure.py --rival [--shoots 308/12,531/9,738/7,1207/10] [--out PATH]
 
 Each panel is one shoot of a simulated scene as ``harvestd eval tea`` builds it
 (D405 views on an arc, ground-truth masks, flying-pixel rejection, fusion in the world
@@ -43,6 +44,11 @@ hidden stretch (down the bud's axis, or straight down under a hanging leaf) that
 saw the canopy behind, light blue the stretch turned into the space no view saw into,
 grey the line with the prior, blue with the turn; ``--shoots`` takes ``seed/shoot``
 pairs (the default: three it mends and one it helps little, 726/17).
+
+``--rival`` draws the second apex taken from a near-equal rival that stands
+(``fit_harvestd``'s step 3d, ``apex_rival_m``): grey the line with the rule off, blue
+with it, light blue the second apex's move; ``--shoots`` takes ``seed/shoot`` pairs
+(the default: four tuning shoots it mended, ground-truth masks).
 
 ``--continued`` draws the stem continued down the bud's axis (``fit_harvestd``'s step
 6c, ``bud_stem_m``) on shoots of the tuning scenes whose stem no view saw: grey the
@@ -144,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
         "--out",
         help="default: docs/img/tea-pose-fused.png, tea-mask-vote.png with --vote, "
         "tea-stem-continued.png with --continued, tea-views-own.png with --views-own, "
-        "tea-see-through.png with --see-through",
+        "tea-see-through.png with --see-through, tea-rival-apex.png with --rival",
     )
     ap.add_argument(
         "--views-own",
@@ -161,7 +167,18 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="a hidden stem turned out of space a view saw through (seed/shoot pairs)",
     )
+    ap.add_argument(
+        "--rival",
+        action="store_true",
+        help="the second apex taken from a near-equal rival that stands (seed/shoot pairs)",
+    )
     args = ap.parse_args(argv)
+    if args.rival:
+        picks = [
+            tuple(int(x) for x in p.split("/"))
+            for p in (args.shoots or "308/12,531/9,738/7,1207/10").split(",")
+        ]
+        return rival_figure(picks, args.views, args.out or "docs/img/tea-rival-apex.png")
     if args.see_through:
         picks = [
             tuple(int(x) for x in p.split("/"))
@@ -362,6 +379,34 @@ def see_through_figure(picks: list[tuple[int, int]], views: int, path: str) -> N
         ]
         turn = turned.info["hidden_turned_deg"]
         caption = f"{seed}/{k}: turned {turn:.0f} deg, {errs[0]:.1f} -> {errs[1]:.1f} deg"
+        tiles.append((i, panel(pts, lines, caption)))
+    write_grid([t for _, t in sorted(tiles, key=lambda t: t[0])], path)
+    print(f"wrote {path} ({len(tiles)} shoots: {', '.join(f'{a}/{b}' for a, b in picks)})")
+
+
+def rival_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:
+    """The shoots ``(seed, shoot)`` (ground-truth masks): the true line red, harvestd's
+    with the rival rule off grey and on blue, the second apex's move light blue."""
+    pcfg = PipelineConfig()
+    params = harvestd_params(pcfg)
+    up = np.array([0.0, 0.0, 1.0])
+    tiles = []
+    for i, seed, k, s in _picked_shoots(picks, views):
+        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+        kw = dict(canopy=s.surroundings, seen_through=s.seen_through, **params)
+        off = estimate("harvestd", pts, up, **{**kw, "apex_rival_m": 0.0})
+        line = estimate("harvestd", pts, up, **kw)
+        if "rival_apex_moved_m" not in line.info:
+            raise SystemExit(f"make_pose_figure: the rival rule did not move {seed}/{k}'s second apex")
+        errs = [float(angle_error_deg(x.direction, s.direction)) for x in (off, line)]
+        lines = [
+            (off.keypoints[1], line.keypoints[1], LIGHT_BLUE),
+            (*segment(s.D, s.C), RED),
+            (*segment(off.point, off.stem_point), GREY),
+            (*segment(line.point, line.stem_point), BLUE),
+        ]
+        moved = 1e3 * line.info["rival_apex_moved_m"]
+        caption = f"{seed}/{k}: apex moved {moved:.0f} mm, {errs[0]:.1f} -> {errs[1]:.1f} deg"
         tiles.append((i, panel(pts, lines, caption)))
     write_grid([t for _, t in sorted(tiles, key=lambda t: t[0])], path)
     print(f"wrote {path} ({len(tiles)} shoots: {', '.join(f'{a}/{b}' for a, b in picks)})")
