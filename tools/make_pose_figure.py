@@ -354,18 +354,30 @@ def piece_drop_figure(picks: list[tuple[int, int]], views: int, path: str) -> No
     print(f"wrote {path} ({len(tiles)} shoots, bundled model's masks)")
 
 
+def _two_poses(picks: list[tuple[int, int]], views: int, off, on):
+    """For each ``(seed, shoot)`` pick (ground-truth masks): ``(index in picks, seed,
+    shoot id, FusedShoot, cleaned points, pose, pose)``, harvestd's two poses taken with
+    the pipeline's parameters, the surroundings, and the keywords ``off(shoot)`` and
+    ``on(shoot)`` give."""
+    pcfg = PipelineConfig()
+    params = harvestd_params(pcfg)
+    up = np.array([0.0, 0.0, 1.0])
+    for i, seed, k, s in _picked_shoots(picks, views):
+        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+        a, b = (estimate("harvestd", pts, up, canopy=s.surroundings, **params, **kw(s)) for kw in (off, on))
+        yield i, seed, k, s, pts, a, b
+
+
 def see_through_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:
     """The shoots ``(seed, shoot)`` (ground-truth masks): the true line red, harvestd's
     with the hidden stem's prior grey and with the stem turned out of the space a view
     saw through blue; the prior's hidden stretch orange, the turned one light blue."""
-    pcfg = PipelineConfig()
-    params = harvestd_params(pcfg)
-    up = np.array([0.0, 0.0, 1.0])
     tiles = []
-    for i, seed, k, s in _picked_shoots(picks, views):
-        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
-        prior = estimate("harvestd", pts, up, canopy=s.surroundings, **params)
-        turned = estimate("harvestd", pts, up, canopy=s.surroundings, seen_through=s.seen_through, **params)
+
+    def seen(s) -> dict:
+        return {"seen_through": s.seen_through}
+
+    for i, seed, k, s, pts, prior, turned in _two_poses(picks, views, lambda s: {}, seen):
         if "hidden_turned_deg" not in turned.info:
             raise SystemExit(f"make_pose_figure: no hidden stem of {seed}/{k} was turned")
         start = turned.info["hidden_start"]
@@ -387,22 +399,22 @@ def see_through_figure(picks: list[tuple[int, int]], views: int, path: str) -> N
 def rival_figure(picks: list[tuple[int, int]], views: int, path: str) -> None:
     """The shoots ``(seed, shoot)`` (ground-truth masks): the true line red, harvestd's
     with the rival rule off grey and on blue, the second apex's move light blue."""
-    pcfg = PipelineConfig()
-    params = harvestd_params(pcfg)
-    up = np.array([0.0, 0.0, 1.0])
     tiles = []
-    for i, seed, k, s in _picked_shoots(picks, views):
-        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
-        kw = dict(canopy=s.surroundings, seen_through=s.seen_through, **params)
-        off = estimate("harvestd", pts, up, **{**kw, "apex_rival_m": 0.0})
-        line = estimate("harvestd", pts, up, **kw)
+
+    def on(s) -> dict:
+        return {"seen_through": s.seen_through}
+
+    def off(s) -> dict:
+        return {**on(s), "apex_rival_m": 0.0}
+
+    for i, seed, k, s, pts, plain, line in _two_poses(picks, views, off, on):
         if "rival_apex_moved_m" not in line.info:
             raise SystemExit(f"make_pose_figure: the rival rule did not move {seed}/{k}'s second apex")
-        errs = [float(angle_error_deg(x.direction, s.direction)) for x in (off, line)]
+        errs = [float(angle_error_deg(x.direction, s.direction)) for x in (plain, line)]
         lines = [
-            (off.keypoints[1], line.keypoints[1], LIGHT_BLUE),
+            (plain.keypoints[1], line.keypoints[1], LIGHT_BLUE),
             (*segment(s.D, s.C), RED),
-            (*segment(off.point, off.stem_point), GREY),
+            (*segment(plain.point, plain.stem_point), GREY),
             (*segment(line.point, line.stem_point), BLUE),
         ]
         moved = 1e3 * line.info["rival_apex_moved_m"]
