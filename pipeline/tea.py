@@ -908,12 +908,12 @@ def _rival_apex(
 ) -> int | None:
     """A second branch's end that stands up where ``T2`` does not: the best-scoring node
     that scores at least ``score_frac`` of ``T2``, stands (``rise``: :func:`_part_rise`
-    of every node) at least ``rise_m`` higher above where its branch leaves the path
-    C->``T1`` than ``T2`` does, and ends a branch of its own — a branch excess of at
-    least ``2 * min_branch_m`` from the path C->``T1`` and from the path C->``T2``;
-    else None. Of two near-equal reaches the bud's tip, which stands, is the apex, not
-    a leaf's margin that hangs. The distances from ``T2`` are computed only when some
-    node passes the other tests."""
+    of each node, or -inf for those not to be taken) at least ``rise_m`` higher above
+    where its branch leaves the path C->``T1`` than ``T2`` does, and ends a branch of
+    its own — a branch excess of at least ``2 * min_branch_m`` from the path C->``T1``
+    and from the path C->``T2``; else None. Of two near-equal reaches the bud's tip,
+    which stands, is the apex, not a leaf's margin that hangs. The distances from
+    ``T2`` are computed only when some node passes the other tests."""
     ok = (branch >= 2.0 * min_branch_m) & (score >= score_frac * score[t2]) & (rise >= rise[t2] + rise_m)
     if not ok.any():
         return None
