@@ -896,7 +896,7 @@ def _standing_apex(
 
 def _rival_apex(
     graph: csr_matrix,
-    rise: np.ndarray,
+    rise_of: Callable[[np.ndarray], np.ndarray],
     branch: np.ndarray,
     score: np.ndarray,
     g_c: np.ndarray,
@@ -907,21 +907,25 @@ def _rival_apex(
     min_branch_m: float = 0.005,
 ) -> int | None:
     """A second branch's end that stands up where ``T2`` does not: the best-scoring node
-    that scores at least ``score_frac`` of ``T2``, stands (``rise``: :func:`_part_rise`
-    of each node, or -inf for those not to be taken) at least ``rise_m`` higher above
-    where its branch leaves the path C->``T1`` than ``T2`` does, and ends a branch of
-    its own — a branch excess of at least ``2 * min_branch_m`` from the path C->``T1``
-    and from the path C->``T2``; else None. Of two near-equal reaches the bud's tip,
-    which stands, is the apex, not a leaf's margin that hangs. The distances from
-    ``T2`` are computed only when some node passes the other tests."""
-    ok = (branch >= 2.0 * min_branch_m) & (score >= score_frac * score[t2]) & (rise >= rise[t2] + rise_m)
-    if not ok.any():
+    that scores at least ``score_frac`` of ``T2``, stands at least ``rise_m`` higher above
+    where its branch leaves the path C->``T1`` than ``T2`` does (``rise_of(nodes)``: their
+    :func:`_part_rise`), and ends a branch of its own — a branch excess of at least
+    ``2 * min_branch_m`` from the path C->``T1`` and from the path C->``T2``; else None.
+    Of two near-equal reaches the bud's tip, which stands, is the apex, not a leaf's
+    margin that hangs. The rise is asked only of ``T2`` and the nodes that pass the
+    score and branch tests, the distances from ``T2`` computed only when one of them
+    also stands high enough."""
+    near = ((branch >= 2.0 * min_branch_m) & (score >= score_frac * score[t2])).nonzero()[0]
+    if not len(near):
+        return None
+    rise = rise_of(np.r_[near, t2])
+    near = near[rise[:-1] >= rise[-1] + rise_m]
+    if not len(near):
         return None
     g_2 = dijkstra(graph, indices=t2, min_only=True)
-    ok &= np.isfinite(g_2) & (g_c >= 0) & (g_c + g_2 - g_c[t2] >= 2.0 * min_branch_m)
-    if not ok.any():
-        return None
-    return int(np.where(ok, score, -np.inf).argmax())
+    own = g_c[near] + g_2[near] - g_c[t2]  # the excess from the path C->T2 (inf: unreachable)
+    near = near[np.isfinite(own) & (g_c[near] >= 0) & (own >= 2.0 * min_branch_m)]
+    return int(near[score[near].argmax()]) if len(near) else None
 
 
 def _second_apex(
@@ -1455,12 +1459,12 @@ def fit_harvestd(
             info["stem_length_m"] = _stem_length(g_c, g_1, t1, t2)
             apex2 = _mean_near(q, q[t2], apex_radius_m)
     elif apex_rival_m > 0 and not in_doubt and not info.get("stem_surface") and on_path.sum() >= 2:
-        # the rise of T2 and of the nodes that reach near it on a branch of their own length
-        near = ((branch >= 2.0 * min_branch_m) & (score >= apex_rival_frac * score[t2])).nonzero()[0]
-        rise = np.full(len(q), -np.inf)
-        rise[np.r_[near, t2]] = _part_rise(h, g_c, g_1, t1, on_path, np.r_[near, t2])[1]
+
+        def rise_of(i: np.ndarray) -> np.ndarray:
+            return _part_rise(h, g_c, g_1, t1, on_path, i)[1]
+
         lim = dict(score_frac=apex_rival_frac, min_branch_m=min_branch_m)
-        t2r = _rival_apex(graph, rise, branch, score, g_c, t2, apex_rival_m, **lim) if len(near) else None
+        t2r = _rival_apex(graph, rise_of, branch, score, g_c, t2, apex_rival_m, **lim)
         if t2r is not None:  # (3d) of two near-equal second apices, the one that stands up
             info["rival_apex_moved_m"] = float(np.linalg.norm(q[t2r] - q[t2]))
             t2 = t2r

@@ -870,7 +870,7 @@ def test_rival_apex_on_hand_made_arrays():
     score = np.array([0.0, 0.0, 0.0, 0.0, 20.0, 16.0, 25.0]) * mm
 
     def rival(sc=score, r=rise, rise_m=0.005, **limits):
-        return _rival_apex(graph, r, branch, sc, g_c, 4, rise_m, **limits)
+        return _rival_apex(graph, lambda i: r[i], branch, sc, g_c, 4, rise_m, **limits)
 
     assert rival() == 5
     low = score.copy()
