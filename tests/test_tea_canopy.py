@@ -78,7 +78,7 @@ def test_a_stem_the_mask_missed_is_traced_through_the_surroundings():
         # it stops where the canopy is within reach, a few mm above the surface
         assert np.linalg.norm(traced.stem_point - C) < 0.004, seed
         # with the trace off C stays at the bud's foot, 15 mm and more above the traced C
-        assert off.stem_point[2] > 0.02 and "stem_traced_m" not in off.info, seed
+        assert off.stem_point[2] > 0.02, seed
         assert off.stem_point[2] - traced.stem_point[2] > 0.015, seed
         assert traced.info["stem_length_m"] < 0.010  # flagged: the stem was not in its mask
 

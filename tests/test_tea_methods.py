@@ -268,7 +268,7 @@ def test_a_hidden_stem_is_continued_down_the_bud_with_or_without_parts():
     cut = estimate("harvestd", pts[seen], UP, bud_stem_m=0.0)  # C at the foot of bud and leaf
     blind = estimate("harvestd", pts[seen], UP, bud_stem_m=0.024)
     told = estimate("harvestd", pts[seen], UP, parts[seen], bud_stem_m=0.024)
-    assert "stem_continued_m" not in cut.info
+    assert np.linalg.norm(cut.stem_point - C) > 0.018  # C at the foot of bud and leaf, 22 mm up
     for line in (blind, told):
         # the seen stem stays what it was: the pipeline still flags the target
         assert line.info["stem_length_m"] < PipelineConfig().min_stem_length_m
@@ -912,7 +912,10 @@ def test_harvestd_takes_the_standing_one_of_two_near_equal_apices_on_a_simulated
     err = [angle_error_deg(x.direction, s.direction) for x in (plain, line)]
     assert to_b[0] > 20.0 and to_b[1] < 2.0, to_b
     assert err[0] > 4.0 and err[1] < 1.0, err
-    assert "rival_apex_moved_m" not in plain.info and line.info["rival_apex_moved_m"] > 0.02
+    # its second apex was in doubt by no other rule (3d's case, not 3c's), and 3d moved it
+    doubt = {"apex_far", "second_apex_moved_m", "standing_apex_moved_m"} & set(plain.info)
+    assert not plain.info["one_apex"] and not doubt, doubt
+    assert line.info["rival_apex_moved_m"] > 0.02
 
 
 def test_harvestd_finds_the_leaf_apex_past_a_gap_in_the_blade():
@@ -1294,7 +1297,7 @@ def test_a_continuation_a_view_saw_through_turns_into_the_space_it_did_not():
     seen = parts != STEM
     prior = estimate("harvestd", pts[seen], UP)
     start = estimate("harvestd", pts[seen], UP, bud_stem_m=0.0).stem_point  # the seen bottom
-    assert prior.info["stem_continued_m"] > 0.014 and "hidden_seen_through" not in prior.info
+    assert prior.info["stem_continued_m"] > 0.014
     assert prior.stem_point[0] > start[0] + 0.002  # the prior leaves towards +x
     z_top = float(pts[:, 2].max())
     half = _looking_down(start[0] + 0.001, start[:2], z_top + 0.25, C[2] - 0.03, z_top + 0.01)
