@@ -318,6 +318,11 @@ class PipelineConfig(_Strict):
     #: ``pipeline/pose_risk.py``): ``bundled`` (``pipeline/models/harvestd-pose-risk.json``,
     #: fitted for the bundled model by ``tools/fit_pose_risk.py``), a path, or null: off
     pose_risk: str | None = "bundled"
+    #: harvestd, several views fused: the score of a fused target's ``quality.pose_risk``
+    #: (the same figures fitted on fused poses, the detection score the views' mean):
+    #: ``bundled`` (``pipeline/models/harvestd-pose-risk-fused.json``, ``tools/fit_pose_risk.py
+    #: --views 3``), a path, or null: off
+    pose_risk_fused: str | None = None
 
     @model_validator(mode="after")
     def _check_range(self) -> PipelineConfig:

@@ -27,7 +27,7 @@ from pipeline.fuse import FusionWindow, ViewPiece, patch_points, seen_through, t
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import angle_error_deg
-from pipeline.pose_risk import PoseRisk, load_configured, pose_figures
+from pipeline.pose_risk import PoseRisk, load_configured, pose_figures, views_score
 from pipeline.segment import make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
 from pipeline.tea import TeaPose, estimate, estimate_pca, stem_seen, to_tea_pose, with_axis
@@ -206,8 +206,10 @@ class Pipeline:
         self.config = config or PipelineConfig()
         self.segmenter = make_segmenter(self.config.segmenter)
         self.window = FusionWindow(self.config.fuse.for_segmenter(self.config.segmenter.type))
-        # the one-view score of quality.pose_risk (harvestd only)
-        self.risk = load_configured(self.config.pose_risk) if self.config.estimator == "harvestd" else None
+        # the scores of quality.pose_risk, one view and fused (harvestd only)
+        harvestd = self.config.estimator == "harvestd"
+        self.risk = load_configured(self.config.pose_risk) if harvestd else None
+        self.risk_fused = load_configured(self.config.pose_risk_fused, fused=True) if harvestd else None
 
     def _fused(self, frame: RGBDFrame, depth_m: np.ndarray, clouds: list) -> list:
         """``(inst, fused raw cloud in the camera frame, n_views, surroundings (camera),
@@ -242,6 +244,7 @@ class Pipeline:
             depth_m=depth_m,
             intrinsics=frame.intrinsics,
             masks=[(inst.box, inst.mask) for inst, _ in clouds],
+            scores=[inst.score for inst, _ in clouds],
         )
         out = []
         for (inst, _), tid in zip(clouds, ids, strict=True):
@@ -369,9 +372,12 @@ class Pipeline:
                 if len(pts) < max(cfg.min_points, 10) or len(posed) >= cfg.max_targets:
                     continue
                 free = self._seen_through(window_seen, depth_m, frame, T_wc)
-                risk = self.risk if n_views == 1 else None  # a fused pose has its views' check
+                # a fused pose's score reads the mean of its views' detection scores
+                risk, score = (self.risk, inst.score)
+                if pieces is not None:
+                    risk, score = self.risk_fused, views_score(pieces)
                 pose, info = estimate_pose(
-                    cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd, free, risk, inst.score
+                    cfg.estimator, pts, down, cfg.pick_offset_m, around, harvestd, free, risk, score
                 )
                 posed.append(_Posed(inst, pts, n_views, agreement, pieces, T_wc, pose, info))
         if any(p.pieces is not None for p in posed):

@@ -1,7 +1,6 @@
-"""How likely a one-view harvestd pose is to be wrong, from the figures it carries.
+"""How likely a harvestd pose is to be wrong, from the figures it carries.
 
-A fused pose has its views' own poses to be checked against (``quality.view_spread_deg``);
-a pose from one view -- the embedded default -- has only the stem verdict
+A pose from one view -- the embedded default -- has only the stem verdict
 (``quality.stem_seen``). On the bundled model's masks that verdict still trusts poses
 70-105 deg off (the mask held no point of the stem, and what passed for one was
 something else). No single figure of such a pose gives it away, but together they say
@@ -10,6 +9,15 @@ regression on :data:`FIGURES`, fitted on simulated tuning scenes by
 ``tools/fit_pose_risk.py`` and shipped as ``pipeline/models/harvestd-pose-risk.json``,
 gives the chance that a pose is more than 7.5 deg off (``quality.pose_risk``), and the
 arm client refuses a target above ``arm_client.max_pose_risk``.
+
+A fused pose has its views' own poses to be checked against as well
+(``quality.view_spread_deg``), but views that share a wrong mask agree on a wrong pose:
+the arm took 14 poses 30-93 deg off among 2,751 fused ones on the bundled model's masks
+(tuning scenes, three views). The same figures, fitted on fused poses
+(``tools/fit_pose_risk.py --views 3``, shipped as
+``pipeline/models/harvestd-pose-risk-fused.json``; the detection score is the mean of
+the views' scores, :func:`views_score`), give a fused target its ``quality.pose_risk``
+(``pipeline.pose_risk_fused``; docs/tea-pose.md, "What a fused pose says of itself").
 
 The score learns the failures of the segmenter it was fitted with: refit it when the
 model changes (``tools/fit_pose_risk.py --write``; the same tool's study says how well
@@ -20,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,8 +51,10 @@ FIGURES = (
     "canopy_drop",
     "det_score",
 )
-#: ``pose_risk: bundled`` names the score shipped in ``pipeline/models``
+#: ``pose_risk: bundled`` names the one-view score shipped in ``pipeline/models``
 BUNDLED_RISK_PATH = Path(__file__).resolve().parent / "models" / "harvestd-pose-risk.json"
+#: ``pose_risk_fused: bundled`` names the fused targets' score shipped beside it
+BUNDLED_FUSED_RISK_PATH = BUNDLED_RISK_PATH.with_name("harvestd-pose-risk-fused.json")
 
 
 class PoseRiskError(ValueError):
@@ -76,6 +87,13 @@ def pose_figures(line: Any, points: np.ndarray, up: np.ndarray, det_score: float
             float("nan") if det_score is None else float(det_score),
         ]
     )
+
+
+def views_score(pieces: Iterable[Any], fallback: float | None = None) -> float | None:
+    """The detection score of a fused shoot for its :data:`FIGURES`: the mean of its
+    views' pieces' scores (``ViewPiece.score``), or ``fallback`` when none has one."""
+    scores = [float(p.score) for p in pieces if getattr(p, "score", None) is not None]
+    return float(np.mean(scores)) if scores else fallback
 
 
 def auc(bad: np.ndarray, score: np.ndarray) -> float:
@@ -185,17 +203,20 @@ class PoseRisk:
         return cls(list(FIGURES), *(a.tolist() for a in arrays), bias, dict(d.get("fitted_on", {})))
 
 
-def risk_path(name: str) -> Path:
-    """The file a config's ``pose_risk`` names (``bundled``: the shipped score)."""
-    return BUNDLED_RISK_PATH if name == "bundled" else Path(name).expanduser()
+def risk_path(name: str, fused: bool = False) -> Path:
+    """The file a config's ``pose_risk`` (``fused``: ``pose_risk_fused``) names
+    (``bundled``: the shipped score)."""
+    if name == "bundled":
+        return BUNDLED_FUSED_RISK_PATH if fused else BUNDLED_RISK_PATH
+    return Path(name).expanduser()
 
 
-def load_configured(name: str | None) -> PoseRisk | None:
-    """The score ``pipeline.pose_risk`` names (None: off); a :class:`PoseRiskError`
-    that names the field otherwise."""
+def load_configured(name: str | None, fused: bool = False) -> PoseRisk | None:
+    """The score ``pipeline.pose_risk`` (``fused``: ``pipeline.pose_risk_fused``) names
+    (None: off); a :class:`PoseRiskError` that names the field otherwise."""
     if not name:
         return None
     try:
-        return PoseRisk.load(risk_path(name))
+        return PoseRisk.load(risk_path(name, fused))
     except PoseRiskError as e:
-        raise PoseRiskError(f"pipeline.pose_risk: {e}") from None
+        raise PoseRiskError(f"pipeline.pose_risk{'_fused' if fused else ''}: {e}") from None

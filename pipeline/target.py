@@ -71,9 +71,9 @@ class Target:
     #: own pose of the shoot (``pipeline.core.view_check``); None with fewer than two
     #: views to pose
     view_spread_deg: float | None = None
-    #: tea ``harvestd``, one view: the chance (0-1) that the pose is more than 7.5 deg
-    #: off, from its own figures (``pipeline.pose_risk``); None for a fused target (it has
-    #: ``view_spread_deg``) or with ``pipeline.pose_risk: null``
+    #: tea ``harvestd``: the chance (0-1) that the pose is more than 7.5 deg off, from its
+    #: own figures (``pipeline.pose_risk``; a fused target: ``pipeline.pose_risk_fused``);
+    #: None with that score null
     pose_risk: float | None = None
     extras: dict = field(default_factory=dict)
 

@@ -61,7 +61,7 @@ from pipeline.fuse import FusionWindow, ViewPiece, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
-from pipeline.pose_risk import PoseRisk, load_configured, pose_figures
+from pipeline.pose_risk import PoseRisk, load_configured, pose_figures, views_score
 from pipeline.tea import METHODS, estimate, stem_seen
 from service.config import load as load_config
 
@@ -419,11 +419,15 @@ def scene_shoots(
 
 
 def measure(
-    fused: list[FusedShoot], pcfg: PipelineConfig, risk: PoseRisk | None = None
+    fused: list[FusedShoot],
+    pcfg: PipelineConfig,
+    risk: PoseRisk | None = None,
+    risk_fused: PoseRisk | None = None,
 ) -> tuple[dict[str, dict], int]:
     """Per method: per-shoot angle (deg), distance (mm) and time (ms) arrays on the
-    same cleaned clouds; and how many shoots had a cloud to pose. ``risk``: the score of
-    the pipeline's ``quality.pose_risk`` for harvestd's one-view shoots (None: none)."""
+    same cleaned clouds; and how many shoots had a cloud to pose. ``risk``,
+    ``risk_fused``: the scores of the pipeline's ``quality.pose_risk`` for harvestd's
+    one-view and fused shoots (None: none)."""
     up = np.array([0.0, 0.0, 1.0])
     harvestd = harvestd_params(pcfg)
     own = pcfg.model_copy(update={"estimator": "harvestd"})
@@ -452,9 +456,10 @@ def measure(
                 direction = direction if axis is None else axis
             turned.append(axis is not None)
             hidden.append("hidden_turned_deg" in line.info)
-            # the pipeline's quality.pose_risk: harvestd's one-view poses (a fused one has its views)
-            one_view = method == "harvestd" and risk is not None and s.n_views == 1
-            risky.append(risk.risk(pose_figures(line, pts, up, s.det_score)) if one_view else np.nan)
+            # the pipeline's quality.pose_risk: harvestd's poses, one view or fused
+            score, det = (risk, s.det_score) if s.pieces is None else (risk_fused, views_score(s.pieces))
+            posed = method == "harvestd" and score is not None
+            risky.append(score.risk(pose_figures(line, pts, up, det)) if posed else np.nan)
             spread.append(views)
             ang.append(float(angle_error_deg(direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, direction, s.D, s.direction)))
@@ -477,7 +482,7 @@ def measure(
             "axis_from_views": np.array(turned, dtype=bool),
             # a hidden stem's prior that a view saw through, turned out of that space
             "hidden_turned": np.array(hidden, dtype=bool),
-            # quality.pose_risk (one-view harvestd); NaN: none
+            # quality.pose_risk (harvestd); NaN: none
             "pose_risk": np.array(risky, dtype=np.float64),
             # its model masks held part of a neighbouring shoot (MaskPixels.merged); gt: False
             "merged": np.array([s.mask_pixels is not None and s.mask_pixels.merged for s, _ in clouds], bool),
@@ -529,7 +534,7 @@ def _method_report(
     multi-view) reaches ``min_agreement`` (the arm client's ``min_mask_agreement``) and
     whose view spread (``quality.view_spread_deg``, multi-view) is at most
     ``max_view_spread_deg`` (the arm client's; None: no limit) and whose pose risk
-    (``quality.pose_risk``, one view) is at most ``max_pose_risk`` (likewise) — what the
+    (``quality.pose_risk``) is at most ``max_pose_risk`` (likewise) — what the
     arm would act on; ``views_disagree``: the trusted shoots of good agreement that the
     spread alone refuses; ``pose_risky``: those of good agreement and spread that the
     pose risk refuses."""
@@ -550,7 +555,7 @@ def _method_report(
                 "min_mask_agreement": min_agreement,
                 "max_view_spread_deg": max_view_spread_deg,
                 "max_pose_risk": max_pose_risk,
-                # NaN (no vote, no views posed: one view; no risk: fused) passes, as the arm
+                # NaN (no vote, no views posed: one view; no risk: its score off) passes, as the arm
                 # client lets it
                 "arm_takes": _subset(r, agreed & ~spread_over & ~risk_over),
                 "views_disagree": _subset(r, agreed & spread_over),
@@ -587,7 +592,7 @@ def _verdicts(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per shoot, as the pipeline and the arm client judge it: trusted (the stem
     verdict), trusted with good mask agreement, view spread over its limit, pose risk over
-    its limit. NaN (no vote, no views posed: one view; no risk: fused) passes, as the arm
+    its limit. NaN (no vote, no views posed: one view; no risk: its score off) passes, as the arm
     client lets it. The arm takes ``agreed & ~spread_over & ~risk_over``."""
     n = len(r["angle_deg"])
     trusted = stem_seen(r["stem_length_m"], min_stem_m, r.get("c_to_b_m"), min_c_to_b_m)
@@ -642,7 +647,8 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         seg_name = seg_cfg.type + (f" ({seg_cfg.model})" if hasattr(seg_cfg, "model") else "")
     fuse = pcfg.fuse.for_segmenter(seg_cfg.type if b.masks == "model" else None)
     pcfg = pcfg.model_copy(update={"fuse": fuse})
-    risk = load_configured(pcfg.pose_risk)  # as the pipeline: read before the first frame
+    # as the pipeline: read before the first frame
+    risk, risk_fused = load_configured(pcfg.pose_risk), load_configured(pcfg.pose_risk_fused, fused=True)
     t0 = time.perf_counter()
     fused: list[FusedShoot] = []
     n_shoots = 0
@@ -652,7 +658,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         n_shoots += n
         if log:
             log(f"scene {seed}: {len(shoots)} of {n} shoots tracked ({time.perf_counter() - t0:.1f} s)")
-    results, n_posed = measure(fused, pcfg, risk)
+    results, n_posed = measure(fused, pcfg, risk, risk_fused)
     methods = {}
     for name, r in results.items():
         methods[name] = _method_report(

@@ -1,5 +1,5 @@
-"""Can a one-view pose say it is wrong? Study the figures a harvestd pose carries, and
-fit the score the pipeline publishes as ``quality.pose_risk``.
+"""Can a pose say it is wrong? Study the figures a harvestd pose carries, and fit the
+score the pipeline publishes as ``quality.pose_risk``.
 
     python tools/fit_pose_risk.py [--seeds 300,400,600] [--scenes 48] [--views 1]
                                   [--masks model] [--config FILE] [--scene FILE]
@@ -7,13 +7,14 @@ fit the score the pipeline publishes as ``quality.pose_risk``.
                                   [--write pipeline/models/harvestd-pose-risk.json]
                                   [--figure docs/img/tea-pose-risk.png]
 
-With several views the arm has the views' own poses to check a fused pose against
-(``quality.view_spread_deg``); with one view -- the embedded default -- it has only the
-stem verdict (``quality.stem_seen``). For every shoot of each set of scenes
-(``harvestd eval tea``'s shoots, as its ``--seed S --scenes N`` builds them; one view:
-no view check) that the stem verdict trusts, this takes the pose's own figures
-(:data:`pipeline.pose_risk.FIGURES`) and scores how well they tell the shoots posed
-more than 7.5 deg off from the rest:
+With one view -- the embedded default -- the arm has only the stem verdict
+(``quality.stem_seen``) to go by; with several it also has the views' own poses to check
+a fused pose against (``quality.view_spread_deg``), which views that share a wrong mask
+pass. For every shoot of each set of scenes (``harvestd eval tea``'s shoots, as its
+``--seed S --scenes N --views V`` builds them; fused shoots with the pipeline's view
+check, their detection score the mean of their views') that the stem verdict trusts,
+this takes the pose's own figures (:data:`pipeline.pose_risk.FIGURES`) and scores how
+well they tell the shoots posed more than 7.5 deg off from the rest:
 
 * each figure alone: the area under the ROC curve (0.5: no information, 1: perfect;
   below 0.5 the figure is smaller on the bad shoots);
@@ -27,12 +28,14 @@ more than 7.5 deg off from the rest:
 
 ``--write PATH`` then fits the score on every set together and writes it (the bundled
 ``pipeline/models/harvestd-pose-risk.json`` is this command's output with its
-defaults). The score learns the failures of the segmenter it is fitted with, on the
-shoots it is fitted on: refit it when the model changes, and for a crop unlike the
-simulator's default (``--scene FILE``, ``--config FILE`` with the crop's priors, as
-``harvestd eval tea`` takes them; then ``pipeline.pose_risk: PATH``). Progress goes to
-stderr; three sets of 48 scenes on the bundled model's masks take about 2 minutes on 2
-cores.
+defaults, ``pipeline/models/harvestd-pose-risk-fused.json`` with ``--views 3``). The
+score learns the failures of the segmenter it is fitted with, on the shoots it is
+fitted on: refit it when the model changes, and for a crop unlike the simulator's
+default (``--scene FILE``, ``--config FILE`` with the crop's priors, as ``harvestd eval
+tea`` takes them; then ``pipeline.pose_risk: PATH``, or ``pipeline.pose_risk_fused:
+PATH`` for a fit with several views). Progress goes to stderr; three sets of 48 scenes
+on the bundled model's masks take about 2 minutes on 2 cores with one view, 3 with
+three.
 """
 
 from __future__ import annotations
@@ -48,9 +51,9 @@ from typing import Any
 import numpy as np
 
 from pipeline.clean import clean
-from pipeline.core import harvestd_params
+from pipeline.core import harvestd_params, view_check
 from pipeline.metrics import angle_error_deg
-from pipeline.pose_risk import FIGURES, PoseRisk, auc, pose_figures
+from pipeline.pose_risk import FIGURES, PoseRisk, auc, pose_figures, views_score
 from pipeline.tea import estimate, stem_seen
 from service.config import load as load_config
 from service.eval_tea import SCENARIOS, Benchmark, scene_shoots
@@ -79,11 +82,13 @@ def shoot_rows(
     scenario: str = "none",
 ) -> dict[str, np.ndarray]:
     """Every posed shoot of scenes ``seed .. seed + scenes - 1`` as ``harvestd eval
-    tea`` builds and poses them (the views' own check not applied; ``config``: a service
-    config whose pipeline section poses them, ``scene``: another crop's scene
-    parameters, ``scenario``: one of eval tea's): ``X`` ``(N, len(FIGURES))``,
-    ``angle_deg``, ``trusted`` (the stem verdict), and the angle with the true C
-    (``angle_true_c_deg``) and with the true D (``angle_true_d_deg``)."""
+    tea`` builds and poses them (``config``: a service config whose pipeline section
+    poses them, ``scene``: another crop's scene parameters, ``scenario``: one of eval
+    tea's): ``X`` ``(N, len(FIGURES))`` (a fused shoot's detection score the mean of its
+    views', :func:`pipeline.pose_risk.views_score`), ``angle_deg`` (a fused shoot's after
+    the pipeline's view check, as it is published), ``trusted`` (the stem verdict), and
+    the angle of the estimator's line with the true C (``angle_true_c_deg``) and with
+    the true D (``angle_true_d_deg``)."""
     b = Benchmark(
         seed=seed,
         scenes=scenes,
@@ -102,6 +107,7 @@ def shoot_rows(
     fuse = pcfg.fuse.for_segmenter(pcfg.segmenter.type if masks == "model" else None)
     pcfg = pcfg.model_copy(update={"fuse": fuse})
     params = harvestd_params(pcfg)
+    own = pcfg.model_copy(update={"estimator": "harvestd"})
     X, ang, trusted, true_c, true_d = [], [], [], [], []
     t0 = time.perf_counter()
     for s in range(seed, seed + scenes):
@@ -111,8 +117,14 @@ def shoot_rows(
             if len(pts) < max(pcfg.min_points, 10):
                 continue
             line = estimate("harvestd", pts, UP, canopy=f.surroundings, seen_through=f.seen_through, **params)
-            X.append(pose_figures(line, pts, UP, f.det_score))
-            ang.append(float(angle_error_deg(line.direction, f.direction)))
+            direction, det = line.direction, f.det_score
+            if f.pieces is not None:  # fused: as the pipeline publishes it, after the view check
+                ends = (line.point, line.stem_point)
+                axis, _ = view_check(f.pieces, line.direction, own, f.seen_through, ends, line.info)
+                direction = direction if axis is None else axis
+                det = views_score(f.pieces)
+            X.append(pose_figures(line, pts, UP, det))
+            ang.append(float(angle_error_deg(direction, f.direction)))
             info = line.info
             length, c_to_b = info["stem_length_m"], info.get("c_to_b_m")
             seen = stem_seen(length, pcfg.min_stem_length_m, c_to_b, pcfg.min_c_to_b_m)
@@ -241,7 +253,7 @@ def draw_figure(r: dict[str, Any], path: str, width: int = 640, height: int = 42
     _, y = xy(0.0, BAD_DEG)
     cv2.line(img, (pad_l, y), (width - pad_r, y), (80, 80, 220), 1, cv2.LINE_AA)
     n = len(r.get("_per_shoot", []))
-    title = f"{n} trusted one-view poses, each scored by a fit on the other sets"
+    title = f"{n} trusted poses, each scored by a fit on the other sets"
     cv2.putText(img, title, (pad_l, 18), font, 0.5, dark, 1, cv2.LINE_AA)
     cv2.putText(img, "angle error (deg)", (8, pad_t - 6), font, 0.45, dark, 1, cv2.LINE_AA)
     label = f"pose risk (the arm client refuses above {r['max_risk']:g})"
