@@ -322,7 +322,7 @@ class PipelineConfig(_Strict):
     #: (the same figures fitted on fused poses, the detection score the views' mean):
     #: ``bundled`` (``pipeline/models/harvestd-pose-risk-fused.json``, ``tools/fit_pose_risk.py
     #: --views 3``), a path, or null: off
-    pose_risk_fused: str | None = None
+    pose_risk_fused: str | None = "bundled"
 
     @model_validator(mode="after")
     def _check_range(self) -> PipelineConfig:

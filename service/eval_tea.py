@@ -794,7 +794,7 @@ def format_tables(report: dict[str, Any]) -> str:
         if risky and risky["n"]:
             a = risky["angle_deg"]
             lines.append(
-                f"  refused for their own figures (one view, pose risk > {max_risk:g}): {risky['n']} shoots, "
+                f"  refused for their own figures (pose risk > {max_risk:g}): {risky['n']} shoots, "
                 f"mean {a['mean']:.2f}, max {a['max']:.1f} deg, {risky['n_angle_over_7.5_deg']} over 7.5 deg"
             )
         for key, what in (

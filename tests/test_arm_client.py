@@ -293,10 +293,18 @@ POSE_LIMITS = [
     PoseLimit("view_spread_deg", {"n_views": 3}, "max_view_spread_deg", 40.0, 3.0, 25.0, "views_disagree"),
     # a one-view pose's own figures (max_pose_risk 0.5 by default)
     PoseLimit("pose_risk", {"n_views": 1}, "max_pose_risk", 0.8, 0.1, 0.3, "pose_risk"),
+    # a fused pose's own figures: the same limit (views that share a wrong mask agree)
+    PoseLimit(
+        "pose_risk", {"n_views": 3, "view_spread_deg": 2.0}, "max_pose_risk", 0.8, 0.1, 0.3, "pose_risk"
+    ),
 ]
 
 
-@pytest.mark.parametrize("case", POSE_LIMITS, ids=lambda c: c.key)
+def _limit_id(c: PoseLimit) -> str:
+    return f"{c.key}-{c.extra['n_views']}v"
+
+
+@pytest.mark.parametrize("case", POSE_LIMITS, ids=_limit_id)
 def test_a_target_over_a_pose_limit_is_refused_beside_one_under_it(rig, case):
     r = rig()
     doubted = case.on(target(id=0, score=0.99), case.over)
@@ -304,7 +312,7 @@ def test_a_target_over_a_pose_limit_is_refused_beside_one_under_it(rig, case):
     _refused_beside_a_good_one(r, doubted, trusted, case.reason)
 
 
-@pytest.mark.parametrize("case", POSE_LIMITS, ids=lambda c: c.key)
+@pytest.mark.parametrize("case", POSE_LIMITS, ids=_limit_id)
 def test_a_pose_limit_off_takes_the_doubted_target(rig, case):
     r = rig({case.limit: None})
     r.send(targets=[case.on(target(id=0), case.over)])
@@ -312,7 +320,7 @@ def test_a_pose_limit_off_takes_the_doubted_target(rig, case):
     assert r.client.counters[case.reason] == 0
 
 
-@pytest.mark.parametrize("case", POSE_LIMITS, ids=lambda c: c.key)
+@pytest.mark.parametrize("case", POSE_LIMITS, ids=_limit_id)
 def test_a_target_at_a_pose_limit_is_taken(rig, case):
     r = rig({case.limit: case.other_limit})
     r.send(targets=[case.on(target(id=0), case.other_limit)])

@@ -59,6 +59,19 @@ def report():
     return run(Benchmark(seed=31, scenes=1, views=2))
 
 
+def test_fused_shoots_take_the_fused_score_and_one_view_shoots_the_other(report, tmp_path):
+    off = tmp_path / "off.yaml"
+    off.write_text("pipeline: {pose_risk_fused: null}\n")
+    r = run(Benchmark(seed=31, scenes=1, views=2, config=str(off)))["_per_shoot"]["harvestd"]
+    fused = np.isfinite(r["mask_agreement"])  # the vote: a shoot two views saw
+    assert 0 < fused.sum() < len(fused)
+    assert np.isnan(r["pose_risk"][fused]).all() and np.isfinite(r["pose_risk"][~fused]).all()
+    np.testing.assert_array_equal(
+        r["pose_risk"][~fused], report["_per_shoot"]["harvestd"]["pose_risk"][~fused]
+    )
+    assert np.isfinite(report["_per_shoot"]["harvestd"]["pose_risk"][fused]).all()
+
+
 def test_report_has_the_documented_shape(report):
     json.dumps({k: v for k, v in report.items() if k != "_per_shoot"})
     assert report["benchmark"]["views"] == 2 and report["benchmark"]["masks"] == "gt"
@@ -126,8 +139,14 @@ def test_harvestd_s_own_verdict_on_the_stem_splits_its_shoots(report):
     spread = per["view_spread_deg"]
     assert np.isfinite(spread).sum() > 10 and np.nanmedian(spread) < 10.0
     over = spread > f["max_view_spread_deg"]
-    assert f["arm_takes"]["n"] == (agreed & ~over).sum() and f["views_disagree"]["n"] == (agreed & over).sum()
-    assert f["min_mask_agreement"] == 0.95 and f["max_view_spread_deg"] == 30.0
+    # ... and its pose risk at most 0.5: every shoot has one, a fused one from the fused score
+    risk = per["pose_risk"]
+    assert np.isfinite(risk).all() and ((risk > 0) & (risk < 1)).all()
+    risky = risk > f["max_pose_risk"]
+    assert f["arm_takes"]["n"] == (agreed & ~over & ~risky).sum()
+    assert f["views_disagree"]["n"] == (agreed & over).sum()
+    assert f["pose_risky"]["n"] == (agreed & ~over & risky).sum()
+    assert f["min_mask_agreement"] == 0.95 and f["max_view_spread_deg"] == 30.0 and f["max_pose_risk"] == 0.5
     # the shoots whose axis came from their views' agreeing own poses are counted
     turned = per["axis_from_views"]
     h = report["methods"]["harvestd"]
@@ -178,7 +197,7 @@ def test_the_arm_refuses_one_view_poses_its_score_doubts(tmp_path, capsys, model
     d = run(Benchmark(seed=31, scenes=1, views=1, masks="model", config=str(cfg)))
     fd = d["methods"]["harvestd"]["flagged"]
     assert fd["arm_takes"]["n"] == 0 and fd["pose_risky"]["n"] == trusted.sum()
-    assert "refused for their own figures (one view, pose risk > 0.5)" in format_tables(d)
+    assert "refused for their own figures (pose risk > 0.5)" in format_tables(d)
     # both off: no score, nothing refused for it
     off = tmp_path / "off.yaml"
     off.write_text("pipeline: {pose_risk: null}\narm_client: {max_pose_risk: null}\n")

@@ -174,10 +174,60 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     # the views' consensus is the fused targets' only: one view has nothing to agree with
     assert results[0].targets and all("axis_from_views" not in t.extras for t in results[0].targets)
     assert all("axis_from_views" in t.extras for t in fused if t.view_spread_deg is not None)
-    # the one-view score is the one-view targets' only: a fused target has its views' check
+    # every target carries its pose risk: one view's from the one-view score, a fused
+    # one's from the fused score (below)
     assert all(t.pose_risk is not None for t in results[0].targets)
-    assert all(t.pose_risk is None and "pose_risk" not in t.to_dict(0)["quality"] for t in fused)
+    assert all(0.0 < t.to_dict(0)["quality"]["pose_risk"] < 1.0 for t in fused)
     assert all(t.pose_risk is not None for t in last if t.n_views == 1)
+
+
+def test_fused_targets_take_the_fused_score_with_their_views_mean_detection_score(tmp_path):
+    """``pipeline.pose_risk`` scores the one-view targets, ``pose_risk_fused`` the fused
+    ones, reading the mean of the detection scores of the track's views; null turns
+    the fused score off and leaves the one-view one."""
+    from pipeline.pose_risk import FIGURES, PoseRisk
+    from sim_drivers.camera import SimCamera
+
+    k = len(FIGURES)
+    one = tmp_path / "one.json"  # a constant 0.2
+    PoseRisk(list(FIGURES), [0.0] * k, [1.0] * k, [0.0] * k, [0.0] * k, float(np.log(0.2 / 0.8))).save(one)
+    by_score = tmp_path / "fused.json"  # the detection score alone: logistic((s - 0.7) / 0.1)
+    mean = [0.7 if f == "det_score" else 0.0 for f in FIGURES]
+    scale = [0.1 if f == "det_score" else 1.0 for f in FIGURES]
+    weights = [1.0 if f == "det_score" else 0.0 for f in FIGURES]
+    PoseRisk(list(FIGURES), mean, scale, [0.0] * k, weights, 0.0).save(by_score)
+
+    def process(fused_score):
+        cam = SimCamera(seed=31, realtime=False, path={"type": "arc", "n_views": 3, "span_deg": 80.0})
+        cfg = PipelineConfig(
+            segmenter=ColorSegmenterConfig(),
+            fuse=FuseConfig(views=3),
+            pose_risk=str(one),
+            pose_risk_fused=fused_score,
+        )
+        pipe = Pipeline(cfg)
+        return pipe, [pipe.process(cam.frame_at(seq)) for seq in range(3)][-1].targets
+
+    pipe, last = process(str(by_score))
+    singles = [t for t in last if t.n_views == 1]
+    fused = [t for t in last if t.n_views > 1]
+    assert fused and all(t.pose_risk == pytest.approx(0.2) for t in singles)
+    # each fused target's track: the one whose last piece is this view's, with its score
+    latest = max(p.view for tr in pipe.window.tracks.values() for p in tr.pieces)
+    tracks = {tr.pieces[-1].score: tr for tr in pipe.window.tracks.values() if tr.pieces[-1].view == latest}
+    checked = 0
+    for t in fused:
+        tr = tracks[t.score]
+        assert len(tr.pieces) == t.n_views and all(p.score is not None for p in tr.pieces)
+        m = np.mean([p.score for p in tr.pieces])
+        assert t.pose_risk == pytest.approx(1.0 / (1.0 + np.exp(-(m - 0.7) / 0.1)), rel=1e-9)
+        checked += not np.isclose(m, t.score)  # the mean, not this view's score
+    assert checked > 0
+    _, off = process(None)
+    assert all(t.pose_risk is None for t in off if t.n_views > 1)
+    assert all(t.pose_risk == pytest.approx(0.2) for t in off if t.n_views == 1)
+    with pytest.raises(ValueError, match=r"pipeline\.pose_risk_fused: .*nope\.json: no such file"):
+        Pipeline(PipelineConfig(pose_risk_fused=str(tmp_path / "nope.json")))
 
 
 def test_a_fused_target_takes_its_views_axis_in_its_own_frame():

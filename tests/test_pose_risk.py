@@ -1,6 +1,6 @@
-"""The one-view pose risk (pipeline/pose_risk.py) and its fit (tools/fit_pose_risk.py):
-the AUC, the regression, a pose's figures, the file, and that the fit's shoots are the
-benchmark's."""
+"""The pose risk (pipeline/pose_risk.py) and its fit (tools/fit_pose_risk.py): the AUC,
+the regression, a pose's figures, a fused shoot's detection score, the file, and that
+the fit's shoots are the benchmark's."""
 
 from __future__ import annotations
 
@@ -70,6 +70,26 @@ def test_a_pose_s_figures_on_an_analytic_shoot():
     assert scored[pose_risk.FIGURES.index("det_score")] == 0.62
 
 
+def test_a_fused_shoot_s_detection_score_is_its_views_mean():
+    from types import SimpleNamespace as Piece
+
+    assert pose_risk.views_score([Piece(score=0.6), Piece(score=0.9), Piece(score=None)]) == pytest.approx(
+        0.75
+    )
+    assert pose_risk.views_score([Piece(score=None)], 0.4) == 0.4  # none scored: the fallback
+    assert pose_risk.views_score([]) is None
+
+
+def test_the_bundled_scores_are_the_configured_defaults():
+    one, fused = pose_risk.load_configured("bundled"), pose_risk.load_configured("bundled", fused=True)
+    assert one.fitted_on["views"] == 1 and fused.fitted_on["views"] == 3
+    assert pose_risk.risk_path("bundled", fused=True) == pose_risk.BUNDLED_FUSED_RISK_PATH
+    cfg = PipelineConfig()
+    assert cfg.pose_risk == "bundled" and cfg.pose_risk_fused == "bundled"
+    with pytest.raises(pose_risk.PoseRiskError, match=r"^pipeline\.pose_risk_fused: .*nope\.json"):
+        pose_risk.load_configured("/nonexistent/nope.json", fused=True)
+
+
 def test_the_line_angle_with_a_true_end():
     down = np.array([0.0, 0.0, -1.0])
     assert fit_tool._line_angle(np.zeros(3), np.array([0.0, 0.0, -0.03]), down) == pytest.approx(0.0)
@@ -94,6 +114,16 @@ def test_the_study_s_shoots_and_angles_are_the_benchmark_s(tmp_path):
     # each set scored by the fit on the others: one dot per trusted shoot
     assert len(r["_per_shoot"]) == 2 * trusted.sum()
     assert sorted(a for _, a in r["_per_shoot"]) == sorted(2 * list(rows["angle_deg"][rows["trusted"]]))
+    # fused: the angle as the benchmark publishes it, after the view check (a loose
+    # consensus, so that some shoots take their views' axis), the views' mean detection score
+    loose = tmp_path / "loose.yaml"
+    loose.write_text("pipeline: {fuse: {view_consensus_min_deg: 1.0, view_consensus_agree_deg: 10.0}}\n")
+    fused = fit_tool.shoot_rows(31, 1, 2, "gt", config=str(loose))
+    two = run(Benchmark(seed=31, scenes=1, views=2, config=str(loose)))["_per_shoot"]["harvestd"]
+    assert two["axis_from_views"].sum() > 0
+    np.testing.assert_allclose(fused["angle_deg"], two["angle_deg"])
+    det = fused["X"][:, pose_risk.FIGURES.index("det_score")]
+    assert (det == 1.0).all()  # ground-truth masks score 1 in every view
     fit_tool.draw_figure(r, str(tmp_path / "risk.png"))
     import cv2
 
