@@ -135,11 +135,13 @@ class ArmClientSection(_Strict):
     #: a fused pose its views do not support is a gross error (docs/tea-pose.md, "The
     #: views' own poses"); None: off
     max_view_spread_deg: float | None = Field(30.0, ge=0, le=180)
-    #: refuse targets whose ``quality.pose_risk`` (a one-view harvestd pose's chance of
-    #: being more than 7.5 deg off, from its own figures: ``pipeline.pose_risk``) is above
-    #: this: at 0.5, on fresh simulated scenes with the bundled model, it refuses some 5 %
-    #: of the trusted one-view targets, most of the gross errors among them, and about 1 %
-    #: of the good ones (docs/tea-pose.md, "What one view's pose says of itself"); None: off
+    #: refuse targets whose ``quality.pose_risk`` (a harvestd pose's chance of being more
+    #: than 7.5 deg off, from its own figures: ``pipeline.pose_risk`` for one view,
+    #: ``pipeline.pose_risk_fused`` for a fused one) is above this: at 0.5, on fresh
+    #: simulated scenes with the bundled model, it refuses some 5 % of the trusted one-view
+    #: targets and 2-3 % of the fused ones the other checks let through, most of the gross
+    #: errors among them, and about 1 % of the good ones (docs/tea-pose.md, "What one
+    #: view's pose says of itself", "What a fused pose says of itself"); None: off
     max_pose_risk: float | None = Field(0.5, gt=0, le=1)
     #: static pose of the camera in base (fixed mount); used when a message has none
     T_base_camera: list[float] | None = None

@@ -37,8 +37,8 @@ MASKS_DISAGREE = "masks_disagree"
 #: a fused target whose views' own poses leave its pose by more than the arm client allows
 #: (``quality.view_spread_deg``)
 VIEWS_DISAGREE = "views_disagree"
-#: a one-view tea target whose own figures say it is likely wrong (``quality.pose_risk``
-#: above the arm client's limit)
+#: a tea target whose own figures say it is likely wrong (``quality.pose_risk`` above the
+#: arm client's limit)
 POSE_RISK = "pose_risk"
 #: a tea target whose C (and picking point) was continued past the stem seen by more
 #: than the arm client allows (``quality.stem_continued_mm``)
@@ -291,8 +291,8 @@ def plan_message(
     refused (``stem_continued``); None: no limit. With ``max_view_spread_deg``, a target
     whose ``quality.view_spread_deg`` (the median angle between its pose and each view's
     own) exceeds it is refused (``views_disagree``); one without it, or None, is
-    not. With ``max_pose_risk``, a target whose ``quality.pose_risk`` (a one-view pose's
-    chance of being more than 7.5 deg off, from its own figures) exceeds it is refused
+    not. With ``max_pose_risk``, a target whose ``quality.pose_risk`` (a pose's chance of
+    being more than 7.5 deg off, from its own figures) exceeds it is refused
     (``pose_risk``); one without it, or None, is not.
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.

@@ -23,8 +23,9 @@ arm_client:
   max_view_spread_deg: 30     # refuse targets whose fused pose is this far (median, degrees) from
                              #   each view's own pose of the shoot (quality.view_spread_deg;
                              #   multi-view only); null: off
-  max_pose_risk: 0.5         # refuse one-view tea targets whose own figures give them more than
-                             #   this chance of being over 7.5 deg off (quality.pose_risk); null: off
+  max_pose_risk: 0.5         # refuse tea targets whose own figures give them more than this
+                             #   chance of being over 7.5 deg off (quality.pose_risk, one view
+                             #   or fused); null: off
   # max_stem_continued_mm: 3   # refuse tea targets whose picking point was continued down the
                              #   bud's axis past the stem seen by more than this
                              #   (quality.stem_continued_mm); unset: no limit

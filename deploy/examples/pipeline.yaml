@@ -27,6 +27,8 @@ pipeline:
                            #   (docs/tea-pose.md, 'Set harvestd for your crop': set these from it)
   pose_risk: bundled       # harvestd, one view: the score of quality.pose_risk (bundled, a path
                            #   from tools/fit_pose_risk.py, or null: off)
+  pose_risk_fused: bundled # harvestd, a fused target's: the same figures fitted on fused poses
+                           #   (bundled, a path from tools/fit_pose_risk.py --views 3, or null)
   harvestd:                # the tea estimator's priors (docs/tea-pose.md, step 9)
     bud_stem_m: 0.018      #   a stem seen shorter than this is continued down the bud's axis
                            #   to this length: set it to the cultivar's stem (0: off)
