@@ -12,8 +12,8 @@ arm client refuses a target above ``arm_client.max_pose_risk``.
 
 A fused pose has its views' own poses to be checked against as well
 (``quality.view_spread_deg``), but views that share a wrong mask agree on a wrong pose:
-the arm took 14 poses 30-93 deg off among 2,751 fused ones on the bundled model's masks
-(tuning scenes, three views). The same figures, fitted on fused poses
+the arm took 12 poses 32-93 deg off among 2,747 targets on the bundled model's masks
+(four tuning sets of 48 scenes, three views). The same figures, fitted on fused poses
 (``tools/fit_pose_risk.py --views 3``, shipped as
 ``pipeline/models/harvestd-pose-risk-fused.json``; the detection score is the mean of
 the views' scores, :func:`views_score`), give a fused target its ``quality.pose_risk``

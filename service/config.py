@@ -139,7 +139,7 @@ class ArmClientSection(_Strict):
     #: than 7.5 deg off, from its own figures: ``pipeline.pose_risk`` for one view,
     #: ``pipeline.pose_risk_fused`` for a fused one) is above this: at 0.5, on fresh
     #: simulated scenes with the bundled model, it refuses some 5 % of the trusted one-view
-    #: targets and 2-3 % of the fused ones the other checks let through, most of the gross
+    #: targets and about 2 % of the fused ones the other checks let through, most of the gross
     #: errors among them, and about 1 % of the good ones (docs/tea-pose.md, "What one
     #: view's pose says of itself", "What a fused pose says of itself"); None: off
     max_pose_risk: float | None = Field(0.5, gt=0, le=1)

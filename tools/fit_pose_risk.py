@@ -221,10 +221,11 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def draw_figure(r: dict[str, Any], path: str, width: int = 640, height: int = 420) -> None:
+def draw_figure(r: dict[str, Any], path: str, views: int = 1, width: int = 640, height: int = 420) -> None:
     """Each trusted shoot as a dot: its risk (fitted on the other sets) across, its
     angle error up (log, 0.1-180 deg); red over 7.5 deg; the lines at ``max_risk`` and
-    7.5 deg. Right of the vertical line: what the arm client refuses."""
+    7.5 deg. Right of the vertical line: what the arm client refuses. ``views``: the
+    views per scene the shoots were posed from, for the title."""
     import cv2
 
     pad_l, pad_r, pad_t, pad_b = 60, 20, 40, 50
@@ -253,7 +254,8 @@ def draw_figure(r: dict[str, Any], path: str, width: int = 640, height: int = 42
     _, y = xy(0.0, BAD_DEG)
     cv2.line(img, (pad_l, y), (width - pad_r, y), (80, 80, 220), 1, cv2.LINE_AA)
     n = len(r.get("_per_shoot", []))
-    title = f"{n} trusted poses, each scored by a fit on the other sets"
+    kind = "one-view" if views == 1 else f"fused ({views} views)"
+    title = f"{n} trusted {kind} poses, each scored by a fit on the other sets"
     cv2.putText(img, title, (pad_l, 18), font, 0.5, dark, 1, cv2.LINE_AA)
     cv2.putText(img, "angle error (deg)", (8, pad_t - 6), font, 0.45, dark, 1, cv2.LINE_AA)
     label = f"pose risk (the arm client refuses above {r['max_risk']:g})"
@@ -320,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     r = study(sets, a.max_risk)
     if a.figure:
-        draw_figure(r, a.figure)
+        draw_figure(r, a.figure, a.views)
     shown = {k: v for k, v in r.items() if not k.startswith("_")}
     print(json.dumps(shown, indent=1) if a.json else format_report(shown))
     if a.write:
