@@ -201,6 +201,24 @@ class FusedShoot:
     #: masks: 1.0), for ``quality.pose_risk``; None with several views
     det_score: float | None = None
 
+    @property
+    def risk_det_score(self) -> float | None:
+        """The detection score its ``quality.pose_risk`` reads, as the pipeline's: its
+        own with one view, its views' mean when fused."""
+        return self.det_score if self.pieces is None else views_score(self.pieces)
+
+    def view_checked(
+        self, line: Any, cfg: PipelineConfig
+    ) -> tuple[np.ndarray, np.ndarray | None, float | None]:
+        """Its harvestd ``line``'s direction as the pipeline publishes it, after the view
+        check of a fused shoot (``cfg`` poses the views, with harvestd), with the
+        check's ``(axis, spread)`` (None, None: one view)."""
+        if self.pieces is None:
+            return line.direction, None, None
+        ends = (line.point, line.stem_point)
+        axis, spread = view_check(self.pieces, line.direction, cfg, self.seen_through, ends, line.info)
+        return (line.direction if axis is None else axis), axis, spread
+
 
 def camera_config(b: Benchmark, seed: int) -> dict[str, Any]:
     """The ``sim`` camera of one benchmark scene."""
@@ -449,17 +467,16 @@ def measure(
             )
             line = estimate(method, pts, up, **extra)
             ms.append(1e3 * (time.perf_counter() - t0))
-            direction, views, axis = line.direction, None, None
-            if method == "harvestd" and s.pieces is not None:  # the pipeline's view check
-                ends = (line.point, line.stem_point)
-                axis, views = view_check(s.pieces, line.direction, own, s.seen_through, ends, line.info)
-                direction = direction if axis is None else axis
+            direction, axis, views = line.direction, None, None
+            score = None
+            if method == "harvestd":  # the pipeline's view check and quality.pose_risk
+                direction, axis, views = s.view_checked(line, own)
+                score = risk if s.pieces is None else risk_fused
             turned.append(axis is not None)
             hidden.append("hidden_turned_deg" in line.info)
-            # the pipeline's quality.pose_risk: harvestd's poses, one view or fused
-            score, det = (risk, s.det_score) if s.pieces is None else (risk_fused, views_score(s.pieces))
-            posed = method == "harvestd" and score is not None
-            risky.append(score.risk(pose_figures(line, pts, up, det)) if posed else np.nan)
+            risky.append(
+                np.nan if score is None else score.risk(pose_figures(line, pts, up, s.risk_det_score))
+            )
             spread.append(views)
             ang.append(float(angle_error_deg(direction, s.direction)))
             dist.append(1e3 * float(line_distance(line.point, direction, s.D, s.direction)))

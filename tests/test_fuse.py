@@ -178,6 +178,7 @@ def test_pipeline_fuses_an_arc_of_simulated_views():
     # one's from the fused score (below)
     assert all(t.pose_risk is not None for t in results[0].targets)
     assert all(0.0 < t.to_dict(0)["quality"]["pose_risk"] < 1.0 for t in fused)
+    assert any(t.n_views == 1 for t in last)
     assert all(t.pose_risk is not None for t in last if t.n_views == 1)
 
 
@@ -211,7 +212,7 @@ def test_fused_targets_take_the_fused_score_with_their_views_mean_detection_scor
     pipe, last = process(str(by_score))
     singles = [t for t in last if t.n_views == 1]
     fused = [t for t in last if t.n_views > 1]
-    assert fused and all(t.pose_risk == pytest.approx(0.2) for t in singles)
+    assert fused and singles and all(t.pose_risk == pytest.approx(0.2) for t in singles)
     # each fused target's track: the one whose last piece is this view's, with its score
     latest = max(p.view for tr in pipe.window.tracks.values() for p in tr.pieces)
     tracks = {tr.pieces[-1].score: tr for tr in pipe.window.tracks.values() if tr.pieces[-1].view == latest}
@@ -224,6 +225,7 @@ def test_fused_targets_take_the_fused_score_with_their_views_mean_detection_scor
         checked += not np.isclose(m, t.score)  # the mean, not this view's score
     assert checked > 0
     _, off = process(None)
+    assert any(t.n_views > 1 for t in off) and any(t.n_views == 1 for t in off)
     assert all(t.pose_risk is None for t in off if t.n_views > 1)
     assert all(t.pose_risk == pytest.approx(0.2) for t in off if t.n_views == 1)
     with pytest.raises(ValueError, match=r"pipeline\.pose_risk_fused: .*nope\.json: no such file"):

@@ -51,9 +51,9 @@ from typing import Any
 import numpy as np
 
 from pipeline.clean import clean
-from pipeline.core import harvestd_params, view_check
+from pipeline.core import harvestd_params
 from pipeline.metrics import angle_error_deg
-from pipeline.pose_risk import FIGURES, PoseRisk, auc, pose_figures, views_score
+from pipeline.pose_risk import FIGURES, PoseRisk, auc, pose_figures
 from pipeline.tea import estimate, stem_seen
 from service.config import load as load_config
 from service.eval_tea import SCENARIOS, Benchmark, scene_shoots
@@ -117,13 +117,8 @@ def shoot_rows(
             if len(pts) < max(pcfg.min_points, 10):
                 continue
             line = estimate("harvestd", pts, UP, canopy=f.surroundings, seen_through=f.seen_through, **params)
-            direction, det = line.direction, f.det_score
-            if f.pieces is not None:  # fused: as the pipeline publishes it, after the view check
-                ends = (line.point, line.stem_point)
-                axis, _ = view_check(f.pieces, line.direction, own, f.seen_through, ends, line.info)
-                direction = direction if axis is None else axis
-                det = views_score(f.pieces)
-            X.append(pose_figures(line, pts, UP, det))
+            direction, _, _ = f.view_checked(line, own)  # fused: after the view check
+            X.append(pose_figures(line, pts, UP, f.risk_det_score))
             ang.append(float(angle_error_deg(direction, f.direction)))
             info = line.info
             length, c_to_b = info["stem_length_m"], info.get("c_to_b_m")
