@@ -32,11 +32,11 @@ from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
 from sim_drivers import corn, flower, tea
 from sim_drivers.faults import ContentFaults, FaultInjector, faults_from_config
-from sim_drivers.paths import ArcPath, CameraPath, StaticView, SweepPath, look_at, path_from_config
+from sim_drivers.paths import ArcPath, CameraPath, StaticView, SweepPath, look_at, path_from_config, perturb
 from sim_drivers.render import RenderBuffers, Renderer
 from sim_drivers.scene import FrameTruth, Scene, SceneProfile
 from sim_drivers.sensors import SensorModel, sensor_models
-from sim_drivers.streams import STREAM_PATH, STREAM_SENSOR, frame_rng
+from sim_drivers.streams import STREAM_PATH, STREAM_POSE_NOISE, STREAM_SENSOR, frame_rng
 from sim_drivers.validate import check_int as _check_int
 from sim_drivers.validate import check_number as _check_number
 
@@ -423,6 +423,36 @@ class SimCamera(RGBDCamera):
                 truth = self.profile.truth(self.scene, self.renderer, rendered.buffers, seq)
                 rendered.truth = dataclasses.replace(truth, T_world_camera_reported=rendered.reported.copy())
             return rendered.truth
+
+    def look_from(self, T_world_camera: np.ndarray, seq: int) -> tuple[RGBDFrame, FrameTruth]:
+        """A frame and its truth from a pose the path does not hold: where an arm was
+        sent to look again (``pipeline.plan.look_again_pose``). ``T_world_camera`` is
+        where the camera goes (the render's true pose); the frame carries it with the
+        path's pose noise, drawn for ``seq``, as the arm would report it; the sensor's
+        noise is drawn for ``seq`` too, so use a ``seq`` no path frame of the run uses.
+        Content faults are not applied; nothing is cached."""
+        seq = _check_int("seq", seq, 0)
+        T = np.array(T_world_camera, dtype=np.float64).reshape(4, 4)
+        R = T[:3, :3]
+        rigid = np.allclose(T[3], (0.0, 0.0, 0.0, 1.0)) and np.allclose(R.T @ R, np.eye(3), atol=1e-6)
+        if not np.all(np.isfinite(T)) or not rigid or np.linalg.det(R) < 0:
+            raise ValueError("look_from: T_world_camera must be a finite 4x4 rigid transform")
+        with self._lock:
+            self._ensure_scene()
+            assert self._renderer is not None
+            buffers = self._renderer.render(self.intrinsics, T)
+            color, depth = self.sensor.measure(
+                buffers.depth_m, buffers.color, frame_rng(self.seed, seq, STREAM_SENSOR)
+            )
+            reported = T
+            sm, sd = getattr(self._path, "pose_noise_m", 0.0), getattr(self._path, "pose_noise_deg", 0.0)
+            if sm > 0 or sd > 0:
+                rng = frame_rng(getattr(self._path, "seed", 0), seq, STREAM_POSE_NOISE)
+                reported = perturb(T, rng, sm, sd)
+            truth = self.profile.truth(self.scene, self._renderer, buffers, seq)
+        truth = dataclasses.replace(truth, T_world_camera_reported=reported.copy())
+        frame = self._frame(seq, _Rendered(buffers, color, depth, reported, ContentFaults()))
+        return frame, truth
 
     def _render_pose(self, T_true: np.ndarray) -> RenderBuffers:
         """The noise-free render from ``T_true``, cached per distinct pose (read-only arrays)."""

@@ -101,6 +101,36 @@ def test_reported_pose_is_noisy_while_the_frame_is_rendered_from_the_true_pose()
     assert exact.ground_truth(0).T_world_camera_reported.tobytes() == exact.path(0).tobytes()
 
 
+def test_a_frame_from_a_pose_the_path_does_not_hold_is_rendered_there():
+    """look_from: where an arm was sent to look again. From a path pose and seq it is
+    that frame; elsewhere a fresh render, its truth at the commanded pose, the frame
+    carrying it with the path's pose noise."""
+    exact = small_camera(path={"type": "arc", "n_views": 3})
+    f, truth = exact.look_from(exact.path(1), 1)
+    g = exact.frame_at(1)
+    assert f.color.tobytes() == g.color.tobytes() and f.depth.tobytes() == g.depth.tobytes()
+    assert np.array_equal(truth.instance_ids, exact.ground_truth(1).instance_ids)
+    assert np.array_equal(f.T_world_camera, exact.path(1)) and f.seq == 1
+    noisy = small_camera(path={"type": "arc", "n_views": 3, "pose_noise_m": 0.004, "pose_noise_deg": 0.6})
+    T = look_at_from_side(noisy)
+    f, truth = noisy.look_from(T, 7)
+    assert np.array_equal(truth.T_world_camera, T)
+    assert np.array_equal(truth.T_world_camera_reported, f.T_world_camera)
+    assert not np.allclose(f.T_world_camera, T) and is_rigid(f.T_world_camera)
+    assert np.isfinite(f.depth_m()).mean() > 0.5 and truth.labelled()  # it sees the row and shoots
+    assert f.color.tobytes() not in {noisy.frame_at(s).color.tobytes() for s in range(3)}
+    for bad in (np.full((4, 4), np.nan), np.diag([1.0, 1.0, 2.0, 1.0]), np.diag([1.0, 1.0, -1.0, 1.0])):
+        with pytest.raises(ValueError, match="rigid"):
+            noisy.look_from(bad, 8)
+
+
+def look_at_from_side(cam: SimCamera) -> np.ndarray:
+    """A view of the scene's look-at point from its +y side, 45 deg up, 0.3 m off."""
+    target = cam.scene.look_at
+    eye = target + 0.3 * np.array([0.0, math.cos(math.pi / 4), math.sin(math.pi / 4)])
+    return camera_module.look_at(eye, target, right=(-1.0, 0.0, 0.0))
+
+
 def test_pose_noise_has_the_configured_size_and_is_fresh_every_frame():
     arc = ArcPath(TARGET, 0.3, n_views=2, pose_noise_m=0.002, pose_noise_deg=0.5, seed=4)
     d_pos, d_rot = [], []
