@@ -32,6 +32,15 @@ from the shoots in every view: ``stem-missing`` (no depth on any stem),
 ``partial`` (about half of each bud and each leaf gone, cut by a random line),
 ``far`` (shoots 0.6x the size, camera 0.40 m above the row).
 
+``--look-again`` gives each shoot whose harvestd pose wants it
+(:func:`pipeline.plan.wants_look_again`: its stem continued down the bud's axis, or not
+trusted) one more view, where :func:`pipeline.plan.look_again_pose` puts it from the
+pose and the reported poses of the views that saw the shoot (opposite them, at
+``--look-again-elevation``, looking at C): the simulator renders it there
+(:meth:`~sim_drivers.camera.SimCamera.look_from`), and the shoot is fused again from its
+scene's views and that one. Every method poses the new cloud; the other shoots are
+as they were (docs/tea-pose.md, "Looking again").
+
 ``--scene FILE`` renders another crop: tea scene parameters (stem, bud and leaf sizes,
 the stems' lean, ...; :class:`~sim_drivers.tea.TeaSceneParams`) over the profile's, to
 see what harvestd's priors, set from that crop or left at the defaults, make of it
@@ -166,6 +175,11 @@ class Benchmark:
     #: the simulated crop: tea scene parameters (``TeaSceneParams``, docs/simulator.md)
     #: over the profile's (and over ``far``'s sizes); empty: the profile's own
     scene: dict[str, Any] = field(default_factory=dict)
+    #: one more view, planned from the pose (``pipeline.plan.look_again_pose``), for each
+    #: shoot whose stem harvestd continued or does not trust
+    look_again: bool = False
+    #: that view's elevation above C's horizontal plane, degrees
+    look_again_elevation_deg: float = 45.0
 
 
 @dataclass
@@ -200,6 +214,8 @@ class FusedShoot:
     #: the segmenter's confidence in its instance where one view saw it (ground-truth
     #: masks: 1.0), for ``quality.pose_risk``; None with several views
     det_score: float | None = None
+    #: ``--look-again`` gave it one more view, planned from its pose (pipeline.plan)
+    looked_again: bool = False
 
     @property
     def risk_det_score(self) -> float | None:
@@ -314,96 +330,134 @@ def match_instances(instances: list[Instance], truth: Any, min_iou: float = 0.5)
     return out
 
 
-def scene_shoots(
-    b: Benchmark, seed: int, pcfg: PipelineConfig, segmenter: Any
-) -> tuple[list[FusedShoot], int]:
-    """Every true shoot's fused cloud in one scene, and how many shoots it has."""
-    from sim_drivers.camera import SimCamera
+@dataclass
+class _View:
+    """What one view of a scene gives the fusion window: ``add_view``'s arguments, and
+    what the truth says of it."""
 
-    cam = SimCamera(**camera_config(b, seed))
-    icp = pcfg.fuse.icp.model_copy(update={"enabled": b.icp, "scope": b.icp_scope})
-    window = FusionWindow(FuseConfig(**{**pcfg.fuse.model_dump(), "views": b.views, "icp": icp}))
-    shoots: set[int] = set()
-    stem_seen: set[int] = set()
-    true_pose: dict[int, np.ndarray] = {}  # the window's view number (= seq) -> true pose
-    pixels: dict[int, MaskPixels] = {}  # shoot -> its model masks' coverage, over the views
-    for seq in range(b.views):
-        frame = cam.frame_at(seq)
-        truth = cam.ground_truth(seq)
-        true_pose[seq] = truth.T_world_camera
-        depth_m = frame.depth_m()
-        apply_scenario(b.scenario, depth_m, truth, np.random.default_rng([seed, seq, 0x7EA]))
-        shoots |= {t.instance_id for t in truth.labelled()}
-        stem_seen |= {t.instance_id for t in truth.labelled() if t.class_name != "tea_V"}
-        if b.masks == "gt":
-            pairs = truth_instances(truth)
-        else:
-            found = segmenter.segment(frame.color, depth_m)
-            pairs = list(zip(found, match_instances(found, truth), strict=True))
-            for inst, key in pairs:
-                if key is not None:
-                    pixels.setdefault(key, MaskPixels()).add(
-                        mask_pixels(inst, key, truth.instance_ids, truth.part_ids)
-                    )
-        fp = pcfg.flying_pixels
-        if fp.min_support > 0:  # as Pipeline.process: after segmentation, before isolation
-            depth_m[flying_pixels(depth_m, fp.tol_m, fp.tol_rel, fp.min_support)] = np.nan
-        clouds, keys = [], []
+    args: tuple
+    true_pose: np.ndarray
+    shoots: set[int]  # the shoots the simulator labels in it
+    stem_seen: set[int]  # ... and of those, the ones whose stem it shows (not tea_V)
+
+
+def _view(
+    b: Benchmark,
+    seed: int,
+    seq: int,
+    frame: Any,
+    truth: Any,
+    pcfg: PipelineConfig,
+    segmenter: Any,
+    pixels: dict[int, MaskPixels] | None,
+) -> _View:
+    """One view's instance clouds as the pipeline isolates them (ground-truth or
+    segmenter masks), with their surroundings and, with ICP, patches; ``pixels`` (model
+    masks) gathers how the masks cover each shoot."""
+    depth_m = frame.depth_m()
+    apply_scenario(b.scenario, depth_m, truth, np.random.default_rng([seed, seq, 0x7EA]))
+    if b.masks == "gt":
+        pairs = truth_instances(truth)
+    else:
+        found = segmenter.segment(frame.color, depth_m)
+        pairs = list(zip(found, match_instances(found, truth), strict=True))
         for inst, key in pairs:
-            pts, _ = backproject_instance(depth_m, frame.intrinsics, inst, pcfg.depth_range_m)
-            if len(pts) >= pcfg.min_points:
-                clouds.append((inst, pts))
-                keys.append(key)
-        around = [
-            voxel_down(
-                patch_points(
-                    depth_m,
-                    frame.intrinsics,
-                    i.box,
-                    p.mean(axis=0),
-                    pcfg.surroundings_m,
-                    pcfg.depth_range_m,
-                    None,
-                    i.mask,
-                )[0],
-                0.002,
-            )
-            if pcfg.surroundings_m > 0
-            else None
+            if key is not None and pixels is not None:
+                pixels.setdefault(key, MaskPixels()).add(
+                    mask_pixels(inst, key, truth.instance_ids, truth.part_ids)
+                )
+    fp = pcfg.flying_pixels
+    if fp.min_support > 0:  # as Pipeline.process: after segmentation, before isolation
+        depth_m[flying_pixels(depth_m, fp.tol_m, fp.tol_rel, fp.min_support)] = np.nan
+    clouds, keys = [], []
+    for inst, key in pairs:
+        pts, _ = backproject_instance(depth_m, frame.intrinsics, inst, pcfg.depth_range_m)
+        if len(pts) >= pcfg.min_points:
+            clouds.append((inst, pts))
+            keys.append(key)
+    around = [
+        voxel_down(
+            patch_points(
+                depth_m,
+                frame.intrinsics,
+                i.box,
+                p.mean(axis=0),
+                pcfg.surroundings_m,
+                pcfg.depth_range_m,
+                None,
+                i.mask,
+            )[0],
+            0.002,
+        )
+        if pcfg.surroundings_m > 0
+        else None
+        for i, p in clouds
+    ]
+    patches = None
+    if b.icp:
+        radius = pcfg.fuse.icp.patch_radius_m
+        patches = [
+            patch_points(depth_m, frame.intrinsics, i.box, p.mean(axis=0), radius, pcfg.depth_range_m)[0]
             for i, p in clouds
         ]
-        patches = None
-        if b.icp:
-            radius = icp.patch_radius_m
-            patches = [
-                patch_points(depth_m, frame.intrinsics, i.box, p.mean(axis=0), radius, pcfg.depth_range_m)[0]
-                for i, p in clouds
-            ]
-        window.add_view(
-            [p for _, p in clouds],
-            frame.T_world_camera,
-            keys,
-            patches,
-            None,
-            around,
-            depth_m,
-            frame.intrinsics,
-            [(i.box, i.mask) for i, _ in clouds],
-            [i.score for i, _ in clouds],
-        )
+    args = (
+        [p for _, p in clouds],
+        frame.T_world_camera,
+        keys,
+        patches,
+        None,
+        around,
+        depth_m,
+        frame.intrinsics,
+        [(i.box, i.mask) for i, _ in clouds],
+        [i.score for i, _ in clouds],
+    )
+    labelled = truth.labelled()
+    return _View(
+        args,
+        truth.T_world_camera,
+        {t.instance_id for t in labelled},
+        {t.instance_id for t in labelled if t.class_name != "tea_V"},
+    )
+
+
+def _window(b: Benchmark, pcfg: PipelineConfig, views: list[_View]) -> FusionWindow:
+    """A fusion window (the pipeline's, ``b``'s ICP) that took ``views`` in order."""
+    icp = pcfg.fuse.icp.model_copy(update={"enabled": b.icp, "scope": b.icp_scope})
+    window = FusionWindow(FuseConfig(**{**pcfg.fuse.model_dump(), "views": len(views), "icp": icp}))
+    for v in views:
+        window.add_view(*v.args)
+    return window
+
+
+def _fused_shoots(
+    b: Benchmark,
+    seed: int,
+    targets: Any,
+    window: FusionWindow,
+    views: list[_View],
+    pcfg: PipelineConfig,
+    pixels: dict[int, MaskPixels],
+    only: int | None = None,
+) -> list[tuple[FusedShoot, Any]]:
+    """Each true shoot's fused cloud (``only``: that shoot's alone), from the track
+    with the most points among those whose pieces most often matched it; with the track."""
     best: dict[int, tuple[int, Any]] = {}
     for track in window.tracks.values():
         votes = Counter(p.key for p in track.pieces if p.key is not None)
         if not votes:
             continue
         k = votes.most_common(1)[0][0]
+        if only is not None and k != only:
+            continue
         n = sum(len(p.points) for p in track.pieces)
         if k not in best or n > best[k][0]:
             best[k] = (n, track)
     free = window_seen_through(window, pcfg)
+    stem_seen = set().union(*(v.stem_seen for v in views))
     out = []
     for k, (_, track) in sorted(best.items()):
-        kp = cam.scene.targets[k - 1].keypoints
+        kp = targets[k - 1].keypoints
         raw, votes = track.points(), window.votes(track.track_id)
         point, keep = (None, None) if votes is None else votes  # the point vote, what stays
         points = raw if keep is None else raw[keep]
@@ -412,28 +466,95 @@ def scene_shoots(
         M = np.eye(4)
         if b.frame == "camera":
             last = track.pieces[-1]
-            M = last.T_world_camera @ np.linalg.inv(true_pose[last.view])
-        out.append(
-            FusedShoot(
-                seed,
-                k,
-                points,
-                M[:3, :3] @ kp.D + M[:3, 3],
-                M[:3, :3] @ kp.direction,
-                track.n_views,
-                M[:3, :3] @ kp.C + M[:3, 3],
-                track.surroundings(),
-                k in stem_seen,
-                agreement(point),
-                None if keep is None else raw[~keep],
-                None if keep is None else raw[point & ~keep],
-                track.pieces if len(track.pieces) > 1 else None,
-                free,
-                pixels.get(k, MaskPixels()) if b.masks == "model" else None,
-                track.pieces[0].score if len(track.pieces) == 1 else None,
-            )
+            M = last.T_world_camera @ np.linalg.inv(views[last.view].true_pose)
+        fs = FusedShoot(
+            seed,
+            k,
+            points,
+            M[:3, :3] @ kp.D + M[:3, 3],
+            M[:3, :3] @ kp.direction,
+            track.n_views,
+            M[:3, :3] @ kp.C + M[:3, 3],
+            track.surroundings(),
+            k in stem_seen,
+            agreement(point),
+            None if keep is None else raw[~keep],
+            None if keep is None else raw[point & ~keep],
+            track.pieces if len(track.pieces) > 1 else None,
+            free,
+            pixels.get(k, MaskPixels()) if b.masks == "model" else None,
+            track.pieces[0].score if len(track.pieces) == 1 else None,
         )
-    return out, len(shoots)
+        out.append((fs, track))
+    return out
+
+
+def _look_again(
+    b: Benchmark,
+    seed: int,
+    cam: Any,
+    fused: list[tuple[FusedShoot, Any]],
+    views: list[_View],
+    pcfg: PipelineConfig,
+    segmenter: Any,
+    pixels: dict[int, MaskPixels],
+) -> list[FusedShoot]:
+    """``--look-again``: each shoot whose harvestd pose :func:`pipeline.plan.wants_look_again`
+    takes one more view (:func:`pipeline.plan.look_again_pose` from its C and the
+    reported poses of the views that saw it, rendered where the arm was sent), fused
+    with the scene's views; the others as they were."""
+    from pipeline.plan import look_again_pose, wants_look_again
+
+    up = np.array([0.0, 0.0, 1.0])
+    hp = harvestd_params(pcfg)
+    out = []
+    extra = b.views  # the planned views' frame numbers follow the path's
+    for s, track in fused:
+        pts = clean(s.points, pcfg.voxel_m, pcfg.sor.neighbors, pcfg.sor.std_ratio)
+        if len(pts) < max(pcfg.min_points, 10):
+            out.append(s)
+            continue
+        line = estimate("harvestd", pts, up, canopy=s.surroundings, seen_through=s.seen_through, **hp)
+        seen = stem_seen(
+            line.info.get("stem_length_m", 0.0),
+            pcfg.min_stem_length_m,
+            line.info.get("c_to_b_m"),
+            pcfg.min_c_to_b_m,
+        )
+        if not wants_look_again(line.info, bool(seen)):
+            out.append(s)
+            continue
+        eyes = np.array([p.T_world_camera[:3, 3] for p in track.pieces])
+        T = look_again_pose(line.stem_point, eyes, up, b.look_again_elevation_deg)
+        frame, truth = cam.look_from(T, extra)
+        extra += 1
+        more = [*views, _view(b, seed, frame.seq, frame, truth, pcfg, segmenter, None)]
+        again = _fused_shoots(b, seed, cam.scene.targets, _window(b, pcfg, more), more, pcfg, pixels, s.shoot)
+        if again:
+            again[0][0].looked_again = True
+            out.append(again[0][0])
+        else:  # the new view's piece took the track elsewhere: keep what the views gave
+            out.append(s)
+    return out
+
+
+def scene_shoots(
+    b: Benchmark, seed: int, pcfg: PipelineConfig, segmenter: Any
+) -> tuple[list[FusedShoot], int]:
+    """Every true shoot's fused cloud in one scene, and how many shoots it has."""
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(**camera_config(b, seed))
+    pixels: dict[int, MaskPixels] = {}  # shoot -> its model masks' coverage, over the views
+    views = [
+        _view(b, seed, seq, cam.frame_at(seq), cam.ground_truth(seq), pcfg, segmenter, pixels)
+        for seq in range(b.views)
+    ]
+    n_shoots = len(set().union(*(v.shoots for v in views)))
+    fused = _fused_shoots(b, seed, cam.scene.targets, _window(b, pcfg, views), views, pcfg, pixels)
+    if b.look_again:
+        return _look_again(b, seed, cam, fused, views, pcfg, segmenter, pixels), n_shoots
+    return [s for s, _ in fused], n_shoots
 
 
 def measure(
@@ -501,6 +622,8 @@ def measure(
             "hidden_turned": np.array(hidden, dtype=bool),
             # quality.pose_risk (harvestd); NaN: none
             "pose_risk": np.array(risky, dtype=np.float64),
+            # --look-again gave it one more view
+            "looked_again": np.array([s.looked_again for s, _ in clouds], dtype=bool),
             # its model masks held part of a neighbouring shoot (MaskPixels.merged); gt: False
             "merged": np.array([s.mask_pixels is not None and s.mask_pixels.merged for s, _ in clouds], bool),
         }
@@ -642,6 +765,8 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         raise ValueError(f"--views and --scenes must be >= 1, got {b.views} and {b.scenes}")
     if b.frame not in ("world", "camera"):
         raise ValueError(f"--frame: expected world or camera, got {b.frame!r}")
+    if not 0.0 < b.look_again_elevation_deg <= 90.0:
+        raise ValueError(f"--look-again-elevation: expected (0, 90] deg, got {b.look_again_elevation_deg}")
     if b.icp_scope not in ("view", "patch"):
         raise ValueError(f"--icp-scope: expected view or patch, got {b.icp_scope!r}")
     if b.scene:  # checked here so that its errors name --scene (SimCamera's say camera.scene)
@@ -707,6 +832,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
             "tracked": len(fused),
             "posed": n_posed,
             "mean_views_per_shoot": float(np.mean([s.n_views for s in fused])) if fused else 0.0,
+            "looked_again": sum(s.looked_again for s in fused),
             "seconds": round(time.perf_counter() - t0, 2),
         },
         **({"masks": masks} if masks is not None else {}),
@@ -734,12 +860,22 @@ def format_tables(report: dict[str, Any]) -> str:
         + (f", ICP ({b.get('icp_scope', 'patch')})" if b["icp"] else "")
         + (", errors in the camera frame" if b.get("frame") == "camera" else "")
         + (
+            f", looking again at {b.get('look_again_elevation_deg', 45.0):g} deg elevation"
+            if b.get("look_again")
+            else ""
+        )
+        + (
             ", crop " + ", ".join(f"{k} {_crop_value(v)}" for k, v in b["scene"].items())
             if b.get("scene")
             else ""
         )
         + f"\n{c['shoots']} shoots, {c['tracked']} tracked, {c['posed']} posed "
         f"({c['mean_views_per_shoot']:.2f} views per shoot), {c['seconds']:.0f} s"
+        + (
+            f"\n{c.get('looked_again', 0)} shoots looked at again (one more view each)"
+            if b.get("look_again")
+            else ""
+        )
     )
     lines = [head]
     if not all(methods[n]["n"] for n in names):
@@ -909,6 +1045,19 @@ def add_parser(evsub: Any) -> None:
         "bud_length_mm, leaf_splay_deg, ...; docs/simulator.md), or a service config's camera.scene; "
         "over the profile's own (docs/tea-pose.md, 'Set harvestd for your crop')",
     )
+    p.add_argument(
+        "--look-again",
+        action="store_true",
+        help="one more view for each shoot whose stem harvestd continued or does not trust, "
+        "planned from its pose: from the side opposite the views, looking at C (pipeline.plan)",
+    )
+    p.add_argument(
+        "--look-again-elevation",
+        type=float,
+        default=45.0,
+        metavar="DEG",
+        help="with --look-again: that view's elevation above C's horizontal plane (45; 90 is straight down)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
 
 
@@ -935,6 +1084,8 @@ def cmd_eval_tea(args: argparse.Namespace) -> int:
             segmenter=args.segmenter,
             tilt_deg=args.tilt_deg,
             config=args.config,
+            look_again=args.look_again,
+            look_again_elevation_deg=args.look_again_elevation,
         )
         report = run(b, log)
     except (ValueError, ConfigError) as e:

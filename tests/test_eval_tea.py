@@ -345,6 +345,33 @@ def test_instances_match_true_shoots_by_mask_iou():
     assert match_instances([poor, twin, good], truth) == [None, None, 1]
 
 
+def test_looking_again_gives_the_shoots_it_plans_for_one_more_view_and_leaves_the_rest(report, capsys):
+    again = run(Benchmark(seed=31, scenes=1, views=2, look_again=True))
+    assert again["benchmark"]["look_again"] is True and again["benchmark"]["look_again_elevation_deg"] == 45.0
+    h0, h1 = report["_per_shoot"]["harvestd"], again["_per_shoot"]["harvestd"]
+    looked = h1["looked_again"]
+    assert len(looked) == len(h0["looked_again"]) and not h0["looked_again"].any()
+    assert looked.sum() == again["counts"]["looked_again"] >= 1 and report["counts"]["looked_again"] == 0
+    assert again["counts"]["mean_views_per_shoot"] > report["counts"]["mean_views_per_shoot"]
+    for m in METHODS:  # the shoots it did not look at are posed as before, to the bit
+        for key in ("angle_deg", "distance_mm"):
+            a, b = report["_per_shoot"][m][key], again["_per_shoot"][m][key]
+            assert np.array_equal(a[~looked], b[~looked]), (m, key)
+            assert not np.array_equal(a[looked], b[looked]), (m, key)  # and those it did are not
+    # which: every shoot the pipeline would flag, and only shoots with less than bud_stem_m seen
+    flagged = (h0["stem_length_m"] < 0.010) | (h0["c_to_b_m"] < 0.022)
+    assert np.all(looked[flagged]) and np.all(h0["stem_length_m"][looked] < 0.018)
+    print(format_tables({k: v for k, v in again.items() if k != "_per_shoot"}))
+    assert "shoots looked at again (one more view each)" in capsys.readouterr().out
+
+
+def test_look_again_s_elevation_is_checked(capsys):
+    with pytest.raises(ValueError, match="look-again-elevation"):
+        run(Benchmark(seed=31, scenes=1, look_again=True, look_again_elevation_deg=0.0))
+    assert main(["eval", "tea", "--scenes", "1", "--look-again", "--look-again-elevation", "91"]) == 2
+    assert "look-again-elevation" in capsys.readouterr().err
+
+
 def test_cli_prints_one_json_object(capsys):
     assert main(["eval", "tea", "--seed", "32", "--scenes", "1", "--views", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
