@@ -323,6 +323,11 @@ class PipelineConfig(_Strict):
     #: ``bundled`` (``pipeline/models/harvestd-pose-risk-fused.json``, ``tools/fit_pose_risk.py
     #: --views 3``), a path, or null: off
     pose_risk_fused: str | None = "bundled"
+    #: harvestd: a target whose stem was continued down the bud's axis or is not trusted
+    #: carries ``look_again``, a camera pose for one more view of it
+    #: (``pipeline.plan.look_again_pose``: opposite the views that saw it, at their mean
+    #: distance, this many degrees above C's horizontal plane, looking at C); null: none
+    look_again_elevation_deg: float | None = Field(45.0, gt=0, le=90)
 
     @model_validator(mode="after")
     def _check_range(self) -> PipelineConfig:

@@ -27,6 +27,7 @@ from pipeline.fuse import FusionWindow, ViewPiece, patch_points, seen_through, t
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import angle_error_deg
+from pipeline.plan import look_again_pose, wants_look_again
 from pipeline.pose_risk import PoseRisk, load_configured, pose_figures, views_score
 from pipeline.segment import make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
@@ -197,6 +198,8 @@ class _Posed:
     pose: TeaPose
     info: dict
     checked: tuple[float | None, bool] | None = None
+    #: where to look again (``pipeline.plan``), this frame; None: not wanted
+    look_again: np.ndarray | None = None
 
 
 class Pipeline:
@@ -279,6 +282,22 @@ class Pipeline:
             return lambda x: seen_through(x, views, st.tol_m, st.radius_px)
         return lambda x: window_seen(to_world(x, T_world_camera))
 
+    def _look_again(self, p: _Posed, down: np.ndarray) -> np.ndarray | None:
+        """Where to look at ``p`` again (this frame), if its pose wants it
+        (:func:`pipeline.plan.wants_look_again`): from its C, opposite the views that saw
+        it (this camera alone with one view; with several, each piece's camera)."""
+        cfg, info = self.config, p.info
+        stem_m = info.get("stem_length_m")
+        if stem_m is None:
+            return None
+        trusted = bool(stem_seen(stem_m, cfg.min_stem_length_m, info.get("c_to_b_m"), cfg.min_c_to_b_m))
+        if not wants_look_again(info, trusted):
+            return None
+        eyes = np.zeros((1, 3))
+        if p.pieces is not None:
+            eyes = to_camera(np.array([q.T_world_camera[:3, 3] for q in p.pieces]), p.T_wc)
+        return look_again_pose(p.pose.stem_point, eyes, -down, cfg.look_again_elevation_deg)
+
     def _target(self, p: _Posed) -> Target:
         """The published target of one posed instance, from its final pose."""
         cfg, pose, info, inst = self.config, p.pose, p.info, p.inst
@@ -308,6 +327,7 @@ class Pipeline:
             mask_agreement=p.agreement,
             view_spread_deg=None if p.checked is None else p.checked[0],
             pose_risk=info.get("pose_risk"),
+            look_again=p.look_again,
             extras=extras,
         )
 
@@ -392,6 +412,9 @@ class Pipeline:
                         p.pose = with_axis(p.pose, R_wc.T @ axis, p.pts, cfg.pick_offset_m)
                     p.checked = (spread, axis is not None)
         with timer.stage("estimate"):
+            if cfg.estimator == "harvestd" and cfg.look_again_elevation_deg is not None:
+                for p in posed:
+                    p.look_again = self._look_again(p, down)
             result.targets = [self._target(p) for p in posed]
         result.timings_ms = timer.total()
         return result

@@ -33,6 +33,17 @@ def tool_rotation(approach: np.ndarray, axis: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z], axis=1)
 
 
+def _pose_dict(T: np.ndarray) -> dict:
+    """A ``(4, 4)`` rigid pose as the message's ``position`` + ``quaternion_xyzw``."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(T, dtype=np.float64)
+    return {
+        "position": [float(v) for v in T[:3, 3]],
+        "quaternion_xyzw": [float(v) for v in Rotation.from_matrix(T[:3, :3]).as_quat()],
+    }
+
+
 @dataclass
 class Target:
     """One target, every point and vector in the frame's optical frame (metres).
@@ -75,6 +86,10 @@ class Target:
     #: own figures (``pipeline.pose_risk``; a fused target: ``pipeline.pose_risk_fused``);
     #: None with that score null
     pose_risk: float | None = None
+    #: tea ``harvestd``: where to look again (``pipeline.plan``), the ``(4, 4)`` pose of a
+    #: camera optical frame in this frame, for a target whose stem was continued or is
+    #: not trusted; None otherwise
+    look_again: np.ndarray | None = None
     extras: dict = field(default_factory=dict)
 
     def to_dict(self, index: int, quaternion_xyzw: np.ndarray | None = None) -> dict:
@@ -115,6 +130,7 @@ class Target:
                 **({} if self.view_spread_deg is None else {"view_spread_deg": float(self.view_spread_deg)}),
                 **({} if self.pose_risk is None else {"pose_risk": float(np.clip(self.pose_risk, 0.0, 1.0))}),
             },
+            **({} if self.look_again is None else {"look_again": _pose_dict(self.look_again)}),
         }
 
 

@@ -3,6 +3,8 @@ the mask vote, and the pipeline fusing a simulated arc of views."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -629,3 +631,49 @@ def test_the_piece_drop_s_config_is_checked():
     for bad in ({"piece_drop_share": -0.1}, {"piece_drop_share": 1.0}, {"piece_drop_min_pieces": 1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             MaskVoteConfig(**bad)
+
+
+def test_targets_whose_stem_was_not_seen_say_where_to_look_again_and_that_view_joins_them():
+    """``look_again``: on the targets whose stem harvestd continued or does not trust, a
+    camera pose opposite the views that saw it, looking at C; sent there (the
+    simulator renders the pose), the camera's next frame fuses into the shoot's track."""
+    from service.messages import validate
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(seed=31, realtime=False, path={"type": "arc", "n_views": 3, "span_deg": 80.0})
+    cfg = PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="harvestd", fuse=FuseConfig(views=4))
+    pipe = Pipeline(cfg)
+    frames = [cam.frame_at(seq) for seq in range(3)]
+    result = [pipe.process(f) for f in frames][-1]
+    for t in result.targets:  # exactly the targets whose pose wants it
+        wants = t.stem_seen is False or t.stem_continued_mm > 0 or bool(t.extras.get("stem_hidden"))
+        assert (t.look_again is not None) == wants
+        assert ("look_again" in t.to_dict(0)) == wants
+    asked = [t for t in result.targets if t.look_again is not None and t.n_views == 3]
+    assert asked
+    msg = validate(result.to_message("robot1", "d405", 30))
+    assert any("look_again" in m for m in msg["targets"])
+    T_w2 = frames[2].T_world_camera
+    t = asked[0]
+    T = t.look_again
+    C = t.extras["stem_point"]
+    np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(T[:3, 2], (C - T[:3, 3]) / np.linalg.norm(C - T[:3, 3]), atol=1e-9)
+    # in the world: 45 deg above C, on the side of the row the arc's views are not
+    eye_w = T_w2[:3, :3] @ T[:3, 3] + T_w2[:3, 3]
+    C_w = T_w2[:3, :3] @ C + T_w2[:3, 3]
+    rel = eye_w - C_w
+    assert math.degrees(math.asin(rel[2] / np.linalg.norm(rel))) == pytest.approx(45.0, abs=1e-6)
+    arc_eyes = np.array([f.T_world_camera[:3, 3] for f in frames]) - C_w
+    assert np.all(arc_eyes[:, :2] @ rel[:2] < 0)
+    # go there: the frame from that pose joins the shoot's track (nearest D, a fourth view)
+    D_w = T_w2[:3, :3] @ t.axis_point + T_w2[:3, 3]
+    frame, _ = cam.look_from(T_w2 @ T, 10)
+    again = pipe.process(frame).targets
+    Tf = frame.T_world_camera
+    near = min(again, key=lambda u: np.linalg.norm(Tf[:3, :3] @ u.axis_point + Tf[:3, 3] - D_w))
+    assert np.linalg.norm(Tf[:3, :3] @ near.axis_point + Tf[:3, 3] - D_w) < 0.005
+    assert near.n_views == 4
+    # null turns it off
+    off = Pipeline(cfg.model_copy(update={"look_again_elevation_deg": None}))
+    assert all(u.look_again is None for u in off.process(frames[0]).targets)

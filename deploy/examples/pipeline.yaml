@@ -29,6 +29,9 @@ pipeline:
                            #   from tools/fit_pose_risk.py, or null: off)
   pose_risk_fused: bundled # harvestd, a fused target's: the same figures fitted on fused poses
                            #   (bundled, a path from tools/fit_pose_risk.py --views 3, or null)
+  look_again_elevation_deg: 45 # harvestd: a target whose stem was continued or is not trusted
+                           #   carries look_again, a camera pose opposite the views, this far
+                           #   above C, looking at it (docs/messages.md; null: none)
   harvestd:                # the tea estimator's priors (docs/tea-pose.md, step 9)
     bud_stem_m: 0.018      #   a stem seen shorter than this is continued down the bud's axis
                            #   to this length: set it to the cultivar's stem (0: off)
