@@ -7,7 +7,9 @@ scenes 2000-2011: the default benchmark (3 views, ground-truth masks), one view,
 views tilted 35 deg, five views, the bundled model's masks and the colour segmenter's,
 the seed's failure cases as scenarios, and noisy reported poses without registration,
 with one registration per view and with one per shoot's patch (errors in the world
-frame, and in the camera frame the pipeline publishes in).
+frame, and in the camera frame the pipeline publishes in), and three of them with one
+more view for each shoot that wants it (``--look-again``: docs/tea-pose.md, "Looking
+again").
 The first table is the seed's Tables 5 and 6 side by side for the three methods; the
 second splits harvestd's shoots by its own verdict (``stem_length_m`` against the
 pipeline's ``min_stem_length_m``: the targets the arm acts on, and those it flags as
@@ -60,6 +62,17 @@ BENCHMARKS: tuple[tuple[str, str, Benchmark], ...] = (
         "3v-pose-noise-icp-patch",
         "3 views, gt, pose noise 2 mm / 1°, ICP of each shoot's patch",
         Benchmark(pose_noise_mm=2.0, pose_noise_deg=1.0, icp=True, icp_scope="patch"),
+    ),
+    ("3v-look-again", "3 views, gt masks, and a look again", Benchmark(look_again=True)),
+    (
+        "3v-model-look-again",
+        "3 views, bundled model's masks, and a look again",
+        Benchmark(masks="model", look_again=True),
+    ),
+    (
+        "1v-model-look-again",
+        "1 view, bundled model's masks, and a look again",
+        Benchmark(views=1, masks="model", look_again=True),
     ),
 )
 METHODS = ("lsq", "pso-wls", "harvestd")
