@@ -2,7 +2,7 @@
 the design's budget (DESIGN.md: 2 CPU cores, 848x480, 20 targets).
 
     python benchmarks/bench_pipeline.py [--frames 30] [--seed 0] [--masks model|gt]
-                                        [--views 1] [--warmup 3] [--json]
+                                        [--views 1] [--warmup 3] [--no-look-again] [--json]
 
 Frames come from the simulated D405 over a tea scene (``--views N`` > 1: an arc of N
 views, fused as ``pipeline.fuse.views: N`` would), made before the clock starts. Each
@@ -78,7 +78,9 @@ def _camera(seed: int, views: int):
     return SimCamera(seed=seed, realtime=False, path=path)
 
 
-def run(frames: int, seed: int, masks: str, views: int, warmup: int, log=None) -> dict[str, Any]:
+def run(
+    frames: int, seed: int, masks: str, views: int, warmup: int, log=None, look_again: bool = True
+) -> dict[str, Any]:
     from pipeline.core import Pipeline
     from service.bus import Bus
     from service.cli import free_tcp_port
@@ -89,6 +91,8 @@ def run(frames: int, seed: int, masks: str, views: int, warmup: int, log=None) -
     pcfg = cfg.pipeline
     if views > 1:
         pcfg = pcfg.model_copy(update={"fuse": pcfg.fuse.model_copy(update={"views": views})})
+    if not look_again:
+        pcfg = pcfg.model_copy(update={"look_again_elevation_deg": None})
     pipeline = Pipeline(pcfg)
     cam = _camera(seed, views)
     truth = _TruthSegmenter() if masks == "gt" else None
@@ -239,11 +243,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--masks", choices=("model", "gt"), default="model")
     ap.add_argument("--views", type=int, default=1)
+    ap.add_argument(
+        "--no-look-again",
+        action="store_true",
+        help="targets without look_again (pipeline.look_again_elevation_deg: null), to time what it costs",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     if args.frames < 1 or args.warmup < 1 or args.views < 1:
         ap.error("--frames, --warmup and --views must be at least 1")
-    r = run(args.frames, args.seed, args.masks, args.views, args.warmup, log=sys.stderr)
+    r = run(
+        args.frames,
+        args.seed,
+        args.masks,
+        args.views,
+        args.warmup,
+        log=sys.stderr,
+        look_again=not args.no_look_again,
+    )
     print(json.dumps(r, indent=2) if args.json else format_report(r))
     return 0
 

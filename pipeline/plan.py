@@ -25,8 +25,6 @@ from typing import Any
 
 import numpy as np
 
-from drivers.types import look_at
-
 
 def look_again_pose(
     target: np.ndarray,
@@ -84,9 +82,18 @@ def look_again_pose(
             away = np.array([0.0, 1.0, 0.0]) - up[1] * up
         away /= np.linalg.norm(away)
     el = math.radians(elevation_deg)
-    eye = target + radius * (math.cos(el) * away + math.sin(el) * up)
-    tangent = np.cross(up, away)  # counter-clockwise seen from above
-    return look_at(eye, target, right=tangent)
+    back = math.cos(el) * away + math.sin(el) * up  # unit: away is horizontal
+    # the frame of drivers.types.look_at(eye, target, right=up x away), built directly:
+    # right is already across the line of sight (np.cross is slow on 3-vectors)
+    x = _cross(up, away)  # image right: counter-clockwise seen from above
+    z = -back
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, _cross(z, x), z, target + radius * back
+    return T
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def wants_look_again(info: dict[str, Any], stem_seen: bool) -> bool:

@@ -33,15 +33,15 @@ def tool_rotation(approach: np.ndarray, axis: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z], axis=1)
 
 
-def _pose_dict(T: np.ndarray) -> dict:
-    """A ``(4, 4)`` rigid pose as the message's ``position`` + ``quaternion_xyzw``."""
-    from scipy.spatial.transform import Rotation
-
+def _pose_dict(T: np.ndarray, quaternion_xyzw: np.ndarray | None = None) -> dict:
+    """A ``(4, 4)`` rigid pose as the message's ``position`` + ``quaternion_xyzw``
+    (``quaternion_xyzw``: its rotation's, when the caller made it already)."""
     T = np.asarray(T, dtype=np.float64)
-    return {
-        "position": [float(v) for v in T[:3, 3]],
-        "quaternion_xyzw": [float(v) for v in Rotation.from_matrix(T[:3, :3]).as_quat()],
-    }
+    if quaternion_xyzw is None:
+        from scipy.spatial.transform import Rotation
+
+        quaternion_xyzw = Rotation.from_matrix(T[:3, :3]).as_quat()
+    return {"position": [float(v) for v in T[:3, 3]], "quaternion_xyzw": [float(v) for v in quaternion_xyzw]}
 
 
 @dataclass
@@ -92,10 +92,13 @@ class Target:
     look_again: np.ndarray | None = None
     extras: dict = field(default_factory=dict)
 
-    def to_dict(self, index: int, quaternion_xyzw: np.ndarray | None = None) -> dict:
-        """This target as the message's ``targets[index]``; ``quaternion_xyzw``: the
-        tool rotation's quaternion when the caller made it already (one scipy call for
-        a whole frame's targets, :meth:`FrameResult.to_message`)."""
+    def to_dict(
+        self, index: int, quaternion_xyzw: np.ndarray | None = None, look_again_xyzw: np.ndarray | None = None
+    ) -> dict:
+        """This target as the message's ``targets[index]``; ``quaternion_xyzw``,
+        ``look_again_xyzw``: the tool rotation's and the look-again view's quaternions
+        when the caller made them already (one scipy call for a whole frame's targets,
+        :meth:`FrameResult.to_message`)."""
         if quaternion_xyzw is None:
             from scipy.spatial.transform import Rotation
 
@@ -130,7 +133,11 @@ class Target:
                 **({} if self.view_spread_deg is None else {"view_spread_deg": float(self.view_spread_deg)}),
                 **({} if self.pose_risk is None else {"pose_risk": float(np.clip(self.pose_risk, 0.0, 1.0))}),
             },
-            **({} if self.look_again is None else {"look_again": _pose_dict(self.look_again)}),
+            **(
+                {}
+                if self.look_again is None
+                else {"look_again": _pose_dict(self.look_again, look_again_xyzw)}
+            ),
         }
 
 
@@ -170,10 +177,18 @@ class FrameResult:
         if self.T_base_frame is not None:
             T = [float(v) for v in np.asarray(self.T_base_frame).reshape(16)]
         quats: list = []
-        if self.targets:  # every target's tool quaternion in one call (scipy's is slow per call)
+        looks: list = [None] * len(self.targets)
+        if self.targets:  # every rotation's quaternion in one call (scipy's is slow per call)
             from scipy.spatial.transform import Rotation
 
-            quats = list(Rotation.from_matrix(np.stack([t.tool_rotation for t in self.targets])).as_quat())
+            again = [i for i, t in enumerate(self.targets) if t.look_again is not None]
+            mats = [t.tool_rotation for t in self.targets] + [
+                self.targets[i].look_again[:3, :3] for i in again
+            ]
+            q = Rotation.from_matrix(np.stack(mats)).as_quat()
+            quats = list(q[: len(self.targets)])
+            for i, qi in zip(again, q[len(self.targets) :], strict=True):
+                looks[i] = qi
         return {
             "schema": SCHEMA,
             "robot": robot,
@@ -186,6 +201,8 @@ class FrameResult:
             "frame_id": self.frame_id,
             "T_base_frame": T,
             "image": {"width": int(self.width), "height": int(self.height)},
-            "targets": [t.to_dict(i, q) for i, (t, q) in enumerate(zip(self.targets, quats, strict=True))],
+            "targets": [
+                t.to_dict(i, q, a) for i, (t, q, a) in enumerate(zip(self.targets, quats, looks, strict=True))
+            ],
             "timings_ms": {k: round(float(v), 4) for k, v in self.timings_ms.items()},
         }

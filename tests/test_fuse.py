@@ -653,6 +653,15 @@ def test_targets_whose_stem_was_not_seen_say_where_to_look_again_and_that_view_j
     assert asked
     msg = validate(result.to_message("robot1", "d405", 30))
     assert any("look_again" in m for m in msg["targets"])
+    for i, (u, m) in enumerate(
+        zip(result.targets, msg["targets"], strict=True)
+    ):  # one batched quaternion call
+        if u.look_again is not None:
+            alone = u.to_dict(i)["look_again"]
+            assert m["look_again"]["position"] == alone["position"]
+            np.testing.assert_allclose(
+                m["look_again"]["quaternion_xyzw"], alone["quaternion_xyzw"], atol=1e-12
+            )
     T_w2 = frames[2].T_world_camera
     t = asked[0]
     T = t.look_again
