@@ -211,19 +211,3 @@ class Pose:
     def inverse(self) -> Pose:
         Rt = self.rotation.T
         return Pose(-Rt @ self.position, Rt)
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, right: np.ndarray = (1.0, 0.0, 0.0)) -> np.ndarray:
-    """``(4, 4)`` T_world_camera of an optical frame at ``eye`` whose z axis points at
-    ``target`` and whose x axis (image right) is as close to ``right`` as it can be."""
-    eye = np.asarray(eye, dtype=np.float64)
-    z = np.asarray(target, dtype=np.float64) - eye
-    z /= np.linalg.norm(z)
-    r = np.asarray(right, dtype=np.float64)
-    x = r - (r @ z) * z
-    if np.linalg.norm(x) < 1e-9:
-        raise ValueError("look_at: 'right' is parallel to the viewing direction")
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
-    return T

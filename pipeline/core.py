@@ -296,7 +296,10 @@ class Pipeline:
         eyes = np.zeros((1, 3))
         if p.pieces is not None:
             eyes = to_camera(np.array([q.T_world_camera[:3, 3] for q in p.pieces]), p.T_wc)
-        return look_again_pose(p.pose.stem_point, eyes, -down, cfg.look_again_elevation_deg)
+        try:
+            return look_again_pose(p.pose.stem_point, eyes, -down, cfg.look_again_elevation_deg)
+        except ValueError:  # a pose it cannot place a view for (not finite): the target goes out without one
+            return None
 
     def _target(self, p: _Posed) -> Target:
         """The published target of one posed instance, from its final pose."""

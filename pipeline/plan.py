@@ -83,7 +83,7 @@ def look_again_pose(
         away /= np.linalg.norm(away)
     el = math.radians(elevation_deg)
     back = math.cos(el) * away + math.sin(el) * up  # unit: away is horizontal
-    # the frame of drivers.types.look_at(eye, target, right=up x away), built directly:
+    # the frame sim_drivers.paths.look_at(eye, target, right=up x away) gives, built here:
     # right is already across the line of sight (np.cross is slow on 3-vectors)
     x = _cross(up, away)  # image right: counter-clockwise seen from above
     z = -back

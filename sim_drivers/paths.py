@@ -41,7 +41,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from drivers.errors import ConfigError
-from drivers.types import look_at
 from sim_drivers.streams import STREAM_PATH, STREAM_POSE_NOISE, frame_rng
 from sim_drivers.validate import check_bool, check_int, check_mapping, check_number, check_vector
 
@@ -58,6 +57,22 @@ class CameraPath(Protocol):
     def reported(self, seq: int) -> np.ndarray:
         """``(4, 4)`` T_world_camera an arm would report for frame ``seq``."""
         ...
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, right: np.ndarray = (1.0, 0.0, 0.0)) -> np.ndarray:
+    """``(4, 4)`` T_world_camera of an optical frame at ``eye`` whose z axis points at
+    ``target`` and whose x axis (image right) is as close to ``right`` as it can be."""
+    eye = np.asarray(eye, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - eye
+    z /= np.linalg.norm(z)
+    r = np.asarray(right, dtype=np.float64)
+    x = r - (r @ z) * z
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: 'right' is parallel to the viewing direction")
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
+    return T
 
 
 def perturb(T: np.ndarray, rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> np.ndarray:

@@ -686,3 +686,26 @@ def test_targets_whose_stem_was_not_seen_say_where_to_look_again_and_that_view_j
     # null turns it off
     off = Pipeline(cfg.model_copy(update={"look_again_elevation_deg": None}))
     assert all(u.look_again is None for u in off.process(frames[0]).targets)
+
+
+def test_a_target_whose_look_again_cannot_be_placed_still_goes_out(monkeypatch):
+    """A pose the planner refuses (ValueError) costs that target its look_again, not
+    the frame its targets."""
+    import pipeline.core as core
+    from sim_drivers.camera import SimCamera
+
+    def refuse(*a, **k):
+        raise ValueError("look_again_pose: target, eyes and up must be finite")
+
+    cam = SimCamera(seed=31, realtime=False)
+    frame = cam.frame_at(0)
+    pipe = Pipeline(PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="harvestd"))
+    wanted = [t for t in pipe.process(frame).targets if t.look_again is not None]
+    assert wanted
+    monkeypatch.setattr(core, "look_again_pose", refuse)
+    targets = (
+        Pipeline(PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="harvestd"))
+        .process(frame)
+        .targets
+    )
+    assert len(targets) >= len(wanted) and all(t.look_again is None for t in targets)
