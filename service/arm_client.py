@@ -72,10 +72,12 @@ MESSAGE_OUTCOMES = (
     "arm_error",  # the arm's state could not be read
     "internal_error",  # a bug; logged with its traceback
     "accepted",  # a target was chosen and its execution started
+    "look_again",  # every target refused for its stem, the camera sent to look at one again
 )
 #: what became of accepted targets, and other activity
 OTHER_COUNTERS = (
     "executed",
+    "looked",  # a look again reached its pose and held it
     "aborted",
     "inputs_stale",  # watchdog trips
     "moves",  # move_linear calls
@@ -83,6 +85,10 @@ OTHER_COUNTERS = (
     "state_errors",
 )
 _SILENT = {"empty", "superseded", "shutdown"}
+#: a place looked at again (its target's action point in base) is not looked at again
+#: while it is among the last ``LOOKED_KEEP`` looks, within this distance
+LOOKED_RADIUS_M = 0.01
+LOOKED_KEEP = 32
 
 
 class ArmClient:
@@ -117,6 +123,7 @@ class ArmClient:
         self._last_input = time.monotonic()
         self._last_event: dict[str, Any] | None = None
         self._history: deque[tuple[int, Pose]] = deque()
+        self._looked: deque[np.ndarray] = deque(maxlen=LOOKED_KEEP)
         self._warned: set[str] = set()
 
         self._state = "new"  # new -> running -> stopping -> stopped
@@ -379,6 +386,8 @@ class ArmClient:
             s.max_pose_risk,
         )
         if plan is None:
+            if s.look_again and self._look_again(msg, ref, T_base_frame, refused, progress):
+                return
             reason = planning.summarise_refusals(refused)
             self._reject(reason, {**ref, "refused": {str(k): v for k, v in refused.items()}})
             return
@@ -415,6 +424,60 @@ class ArmClient:
                 return
         self._finish("executed", None, ref)
         return
+
+    def _look_again(
+        self,
+        msg: dict[str, Any],
+        ref: dict[str, Any],
+        T_base_frame: np.ndarray,
+        refused: dict[int, str],
+        progress: dict[str, bool],
+    ) -> bool:
+        """``arm_client.look_again``: move the camera to the ``look_again`` pose of the
+        best target refused for its stem (not seen, or continued too far) whose place
+        was not looked at yet, and hold it there; True when a look was started (its
+        events and counters are then out), False to reject the message as usual."""
+        assert self._T_tool_camera is not None  # the config asks for it
+        from scipy.spatial.transform import Rotation
+
+        stem = (planning.STEM_UNSEEN, planning.STEM_CONTINUED)
+        for t in msg["targets"]:  # best score first, as published
+            if refused.get(int(t["id"])) not in stem or "look_again" not in t:
+                continue
+            place = T_base_frame[:3, :3] @ np.asarray(t["action_point"], float) + T_base_frame[:3, 3]
+            if any(np.linalg.norm(place - k) < LOOKED_RADIUS_M for k in self._looked):
+                continue  # looked at already: what is seen from there is what there is
+            view = np.eye(4)
+            view[:3, :3] = Rotation.from_quat(t["look_again"]["quaternion_xyzw"]).as_matrix()
+            view[:3, 3] = t["look_again"]["position"]
+            pose = Pose.from_matrix(T_base_frame @ view @ np.linalg.inv(self._T_tool_camera))
+            if not (np.all(np.isfinite(pose.position)) and self.box.contains(pose.position)):
+                continue
+            self._looked.append(place)
+            ref = {**ref, "id": int(t["id"]), "class": t["class"], "score": t["score"]}
+            self._count("look_again")
+            progress["accepted"] = True
+            self._event("look_again", None, ref, [planning.pose_dict("look_again", pose)])
+            try:
+                reached = self._command(pose)
+            except planning.PlanningError as e:
+                self._finish("aborted", e.reason, {**ref, "at": "look_again"})
+                return True
+            except DriverError as e:
+                self._warn_once("arm_error", f"moving to look again: {e}")
+                self._stop_arm()
+                self._finish("aborted", "arm_error", {**ref, "at": "look_again"})
+                return True
+            if reached:  # hold still while the camera takes its frames from there
+                self._stopping.wait(self.section.look_again_dwell_s)
+            with self._lock:
+                reason = self._abort_reason or ("shutdown" if self._stopping.is_set() else None)
+            if not reached or reason is not None:
+                self._finish("aborted", reason or "arm_stopped", {**ref, "at": "look_again"})
+                return True
+            self._finish("looked", None, ref)
+            return True
+        return False
 
     def _command(self, pose: Pose) -> bool:
         """The one place that moves the arm: the pose and the straight segment from

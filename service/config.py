@@ -147,6 +147,13 @@ class ArmClientSection(_Strict):
     T_base_camera: list[float] | None = None
     #: hand-eye extrinsic (eye-in-hand): camera pose in the tool frame
     T_tool_camera: list[float] | None = None
+    #: eye-in-hand (needs ``T_tool_camera``): when every target of a message is refused
+    #: because its stem was not seen or was continued too far, move the camera to the
+    #: best such target's ``look_again`` pose (pipeline.plan: opposite the views that
+    #: saw it, looking at C) and hold it ``look_again_dwell_s``, so that the pipeline's
+    #: next frames add that view; once per place (``LOOKED_RADIUS_M`` of its action point)
+    look_again: bool = False
+    look_again_dwell_s: float = Field(1.0, ge=0, le=30)
     #: with no message on the bus for this long while moving, the arm is stopped
     input_timeout_s: float = Field(2.0, gt=0)
     state_period_s: float = Field(0.1, gt=0)
@@ -160,6 +167,10 @@ class ArmClientSection(_Strict):
             raise ValueError(f"speed_mps {self.speed_mps} exceeds max_speed_mps {self.max_speed_mps}")
         if self.accel_mps2 > self.max_accel_mps2:
             raise ValueError(f"accel_mps2 {self.accel_mps2} exceeds max_accel_mps2 {self.max_accel_mps2}")
+        if self.look_again and self.T_tool_camera is None:
+            raise ValueError(
+                "look_again needs T_tool_camera: the camera it moves is on the arm (eye-in-hand)"
+            )
         return self
 
 

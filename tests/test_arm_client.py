@@ -347,6 +347,73 @@ def test_eye_in_hand_uses_the_arm_pose_at_capture(rig):
     np.testing.assert_allclose(r.movels()[1].pose.position, [0.0, 0.45, 0.10], atol=1e-6)
 
 
+def _looking(t: dict, eyes=((0.0, 0.0, 0.0),)) -> dict:
+    """An unseen-stem target with the look_again pose the pipeline gives it (camera frame:
+    the camera looks straight down, so up is -z)."""
+    from pipeline.plan import look_again_pose
+    from pipeline.target import _pose_dict
+
+    _unseen(t)
+    t["look_again"] = _pose_dict(
+        look_again_pose(np.array(t["action_point"]), np.array(eyes), (0.0, 0.0, -1.0))
+    )
+    return t
+
+
+def _hand_eye() -> dict:
+    T_tool_camera = np.eye(4)
+    T_tool_camera[2, 3] = 0.10  # the camera 10 cm along the tool's z
+    return {"T_tool_camera": [float(v) for v in T_tool_camera.reshape(16)], "look_again": True}
+
+
+def test_a_message_whose_stems_were_not_seen_sends_the_camera_to_look_again_once(rig):
+    from scipy.spatial.transform import Rotation
+
+    r = rig({**_hand_eye(), "look_again_dwell_s": 0.05})
+    t = _looking(target(id=0, action_point=(0.0, 0.0, 0.25)))
+    r.send(seq=3, targets=[t])
+    assert wait_until(lambda: r.events_of("looked")), r.events
+    (look,) = r.events_of("look_again")
+    assert look["target"]["id"] == 0 and look["target"]["seq"] == 3
+    (move,) = r.movels()
+    # where the camera should be, in base, and the tool 10 cm behind it along its z
+    view = np.eye(4)
+    view[:3, :3] = Rotation.from_quat(t["look_again"]["quaternion_xyzw"]).as_matrix()
+    view[:3, 3] = t["look_again"]["position"]
+    cam = T_CAM @ view
+    np.testing.assert_allclose(move.pose.position, cam[:3, 3] - 0.10 * cam[:3, 2], atol=1e-9)
+    np.testing.assert_allclose(move.pose.rotation, cam[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(look["poses"][0]["position"], move.pose.position, atol=1e-9)
+    C = np.array([0.0, 0.45, 0.15])  # the target in base: the camera 45 deg above it, looking at it
+    np.testing.assert_allclose(cam[:3, 2], (C - cam[:3, 3]) / np.linalg.norm(C - cam[:3, 3]), atol=1e-9)
+    assert math.degrees(math.asin((cam[2, 3] - C[2]) / np.linalg.norm(cam[:3, 3] - C))) == pytest.approx(45.0)
+    for e in r.events:
+        validate(e, "harvestd.arm_event/1")
+    # the same place again: looked at already, so the message is refused as without it
+    r.send(seq=4, targets=[_looking(target(id=0, action_point=(0.0, 0.0, 0.25)))])
+    assert wait_until(lambda: r.events_of("rejected", "stem_unseen")), r.events
+    # a target without a look_again pose is refused too
+    r.send(seq=5, targets=[_unseen(target(id=0, action_point=(0.1, 0.0, 0.25)))])
+    assert wait_until(lambda: len(r.events_of("rejected", "stem_unseen")) == 2), r.events
+    c = r.client.counters
+    assert (c["look_again"], c["looked"], c["moves"], c["stem_unseen"], c["accepted"]) == (1, 1, 1, 2, 0)
+    assert len(r.movels()) == 1
+    assert_every_message_counted(c)
+
+
+def test_a_look_again_outside_the_workspace_is_a_refusal_with_no_motion(rig):
+    r = rig({**_hand_eye(), "workspace": {"min": [-0.4, 0.15, -0.1], "max": [0.2, 0.75, 0.45]}})
+    r.send(targets=[_looking(target(id=0, action_point=(0.0, 0.0, 0.25)))])  # its tool at x 0.25
+    assert wait_until(lambda: r.events_of("rejected", "stem_unseen")), r.events
+    assert not r.movels() and r.client.counters["look_again"] == 0
+    assert_every_message_counted(r.client.counters)
+
+
+def test_look_again_needs_the_hand_eye_calibration():
+    with pytest.raises(ValueError, match="look_again needs T_tool_camera"):
+        parse({"arm_client": {"look_again": True}})
+
+
 def test_only_configured_cameras_are_consumed(rig):
     r = rig({"cameras": ["left"]})
     r.send(camera="left", seq=1)

@@ -33,5 +33,9 @@ arm_client:
   #   targets message carries no T_base_frame.
   # T_tool_camera: hand-eye extrinsic for an eye-in-hand camera (also what perception
   #   poses its frames with under service.camera_pose: arm; see camera.yaml).
+  # look_again: true         # eye-in-hand (needs T_tool_camera): when every target is refused
+                             #   for its stem, move the camera to the best one's look_again
+                             #   pose and hold it look_again_dwell_s (once per place)
+  # look_again_dwell_s: 1.0
   input_timeout_s: 2.0       # no bus input this long while moving: stop the arm
   state_period_s: 0.1        # arm state publish period
