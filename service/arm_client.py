@@ -447,11 +447,14 @@ class ArmClient:
             place = T_base_frame[:3, :3] @ np.asarray(t["action_point"], float) + T_base_frame[:3, 3]
             if any(np.linalg.norm(place - k) < LOOKED_RADIUS_M for k in self._looked):
                 continue  # looked at already: what is seen from there is what there is
-            view = np.eye(4)
-            view[:3, :3] = Rotation.from_quat(t["look_again"]["quaternion_xyzw"]).as_matrix()
-            view[:3, 3] = t["look_again"]["position"]
-            pose = Pose.from_matrix(T_base_frame @ view @ np.linalg.inv(self._T_tool_camera))
-            if not (np.all(np.isfinite(pose.position)) and self.box.contains(pose.position)):
+            try:
+                view = np.eye(4)
+                view[:3, :3] = Rotation.from_quat(t["look_again"]["quaternion_xyzw"]).as_matrix()
+                view[:3, 3] = t["look_again"]["position"]
+                pose = Pose.from_matrix(T_base_frame @ view @ np.linalg.inv(self._T_tool_camera))
+            except ValueError:  # a zero or non-finite quaternion, a non-finite position
+                continue
+            if not self.box.contains(pose.position):
                 continue
             self._looked.append(place)
             ref = {**ref, "id": int(t["id"]), "class": t["class"], "score": t["score"]}

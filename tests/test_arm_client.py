@@ -405,6 +405,10 @@ def test_a_look_again_outside_the_workspace_is_a_refusal_with_no_motion(rig):
     r = rig({**_hand_eye(), "workspace": {"min": [-0.4, 0.15, -0.1], "max": [0.2, 0.75, 0.45]}})
     r.send(targets=[_looking(target(id=0, action_point=(0.0, 0.0, 0.25)))])  # its tool at x 0.25
     assert wait_until(lambda: r.events_of("rejected", "stem_unseen")), r.events
+    broken = _looking(target(id=0, action_point=(-0.1, 0.0, 0.25)))
+    broken["look_again"]["quaternion_xyzw"] = [0.0, 0.0, 0.0, 0.0]  # no rotation at all
+    r.send(seq=1, targets=[broken])
+    assert wait_until(lambda: len(r.events_of("rejected", "stem_unseen")) == 2), r.events
     assert not r.movels() and r.client.counters["look_again"] == 0
     assert_every_message_counted(r.client.counters)
 
