@@ -401,7 +401,7 @@ def test_a_message_whose_stems_were_not_seen_sends_the_camera_to_look_again_once
     assert_every_message_counted(c)
 
 
-def test_a_look_again_outside_the_workspace_is_a_refusal_with_no_motion(rig):
+def test_a_look_again_outside_the_workspace_or_with_a_broken_pose_is_a_refusal_with_no_motion(rig):
     r = rig({**_hand_eye(), "workspace": {"min": [-0.4, 0.15, -0.1], "max": [0.2, 0.75, 0.45]}})
     r.send(targets=[_looking(target(id=0, action_point=(0.0, 0.0, 0.25)))])  # its tool at x 0.25
     assert wait_until(lambda: r.events_of("rejected", "stem_unseen")), r.events
