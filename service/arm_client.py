@@ -402,28 +402,36 @@ class ArmClient:
             [planning.pose_dict(n, p) for n, p in plan.poses],
         )
         for name, pose in plan.poses:
-            with self._lock:
-                reason = self._abort_reason
-            if reason is not None:
-                self._finish("aborted", reason, {**ref, "at": name})
-                return
-            try:
-                reached = self._command(pose)
-            except planning.PlanningError as e:
-                self._finish("aborted", e.reason, {**ref, "at": name})
-                return
-            except DriverError as e:
-                self._warn_once("arm_error", f"moving to {name}: {e}")
-                self._stop_arm()
-                self._finish("aborted", "arm_error", {**ref, "at": name})
-                return
-            if not reached:
-                with self._lock:
-                    reason = self._abort_reason or "arm_stopped"
-                self._finish("aborted", reason, {**ref, "at": name})
+            if not self._move(pose, ref, name):
                 return
         self._finish("executed", None, ref)
         return
+
+    def _move(self, pose: Pose, ref: dict[str, Any], at: str) -> bool:
+        """One move of an accepted target (or a look again) to ``pose``, named ``at``:
+        True when the arm got there; else its ``aborted`` event is out (an abort asked
+        for, a pose the checks refuse, a driver error, the arm stopped short)."""
+        with self._lock:
+            reason = self._abort_reason
+        if reason is not None:
+            self._finish("aborted", reason, {**ref, "at": at})
+            return False
+        try:
+            reached = self._command(pose)
+        except planning.PlanningError as e:
+            self._finish("aborted", e.reason, {**ref, "at": at})
+            return False
+        except DriverError as e:
+            self._warn_once("arm_error", f"moving to {at}: {e}")
+            self._stop_arm()
+            self._finish("aborted", "arm_error", {**ref, "at": at})
+            return False
+        if not reached:
+            with self._lock:
+                reason = self._abort_reason or "arm_stopped"
+            self._finish("aborted", reason, {**ref, "at": at})
+            return False
+        return True
 
     def _look_again(
         self,
@@ -461,22 +469,13 @@ class ArmClient:
             self._count("look_again")
             progress["accepted"] = True
             self._event("look_again", None, ref, [planning.pose_dict("look_again", pose)])
-            try:
-                reached = self._command(pose)
-            except planning.PlanningError as e:
-                self._finish("aborted", e.reason, {**ref, "at": "look_again"})
+            if not self._move(pose, ref, "look_again"):
                 return True
-            except DriverError as e:
-                self._warn_once("arm_error", f"moving to look again: {e}")
-                self._stop_arm()
-                self._finish("aborted", "arm_error", {**ref, "at": "look_again"})
-                return True
-            if reached:  # hold still while the camera takes its frames from there
-                self._stopping.wait(self.section.look_again_dwell_s)
+            self._stopping.wait(self.section.look_again_dwell_s)  # still, while the camera looks
             with self._lock:
                 reason = self._abort_reason or ("shutdown" if self._stopping.is_set() else None)
-            if not reached or reason is not None:
-                self._finish("aborted", reason or "arm_stopped", {**ref, "at": "look_again"})
+            if reason is not None:
+                self._finish("aborted", reason, {**ref, "at": "look_again"})
                 return True
             self._finish("looked", None, ref)
             return True

@@ -413,6 +413,19 @@ def test_a_look_again_outside_the_workspace_or_with_a_broken_pose_is_a_refusal_w
     assert_every_message_counted(r.client.counters)
 
 
+def test_a_stop_while_the_camera_looks_again_aborts_the_look(rig):
+    r = rig({**_hand_eye(), "look_again_dwell_s": 5.0})
+    r.send(targets=[_looking(target(id=0, action_point=(0.0, 0.0, 0.25)))])
+    assert wait_until(lambda: r.movels() and r.movels()[0].outcome == "reached"), r.events
+    t0 = time.monotonic()
+    r.client.stop()
+    assert time.monotonic() - t0 < 4.0  # the dwell does not hold the stop up
+    assert wait_until(lambda: r.events_of("aborted")), r.events
+    (aborted,) = r.events_of("aborted")
+    assert aborted["reason"] == "shutdown" and aborted["target"]["at"] == "look_again"
+    assert not r.events_of("looked") and r.client.counters["looked"] == 0
+
+
 def test_look_again_needs_the_hand_eye_calibration():
     with pytest.raises(ValueError, match="look_again needs T_tool_camera"):
         parse({"arm_client": {"look_again": True}})
