@@ -365,6 +365,31 @@ def test_looking_again_gives_the_shoots_it_plans_for_one_more_view_and_leaves_th
     assert "shoots looked at again (one more view each)" in capsys.readouterr().out
 
 
+def test_looking_again_in_the_camera_frame_takes_the_truth_with_the_looked_view_s_pose():
+    """With exact poses the camera frame changes nothing, a look again included (the
+    looked-at shoot's last view is the planned one: its true pose is what the truth is
+    moved with); with noisy ones and ICP the looks still happen and their errors are finite."""
+    world, camera = (
+        run(Benchmark(seed=31, scenes=1, views=2, look_again=True, frame=f)) for f in ("world", "camera")
+    )
+    w, c = world["_per_shoot"]["harvestd"], camera["_per_shoot"]["harvestd"]
+    assert w["looked_again"].any() and np.array_equal(w["looked_again"], c["looked_again"])
+    np.testing.assert_allclose(c["angle_deg"], w["angle_deg"], atol=1e-6)
+    noisy = run(
+        Benchmark(
+            seed=31,
+            scenes=1,
+            views=2,
+            look_again=True,
+            pose_noise_mm=2,
+            pose_noise_deg=1,
+            icp=True,
+            frame="camera",
+        )
+    )["_per_shoot"]["harvestd"]
+    assert noisy["looked_again"].any() and np.all(np.isfinite(noisy["angle_deg"]))
+
+
 def test_look_again_s_elevation_is_checked(capsys):
     with pytest.raises(ValueError, match="look-again-elevation"):
         run(Benchmark(seed=31, scenes=1, look_again=True, look_again_elevation_deg=0.0))
