@@ -198,8 +198,6 @@ class _Posed:
     pose: TeaPose
     info: dict
     checked: tuple[float | None, bool] | None = None
-    #: where to look again (``pipeline.plan``), this frame; None: not wanted
-    look_again: np.ndarray | None = None
 
 
 class Pipeline:
@@ -282,16 +280,13 @@ class Pipeline:
             return lambda x: seen_through(x, views, st.tol_m, st.radius_px)
         return lambda x: window_seen(to_world(x, T_world_camera))
 
-    def _look_again(self, p: _Posed, down: np.ndarray) -> np.ndarray | None:
+    def _look_again(self, p: _Posed, down: np.ndarray, trusted: bool) -> np.ndarray | None:
         """Where to look at ``p`` again (this frame), if its pose wants it
-        (:func:`pipeline.plan.wants_look_again`): from its C, opposite the views that saw
-        it (this camera alone with one view; with several, each piece's camera)."""
-        cfg, info = self.config, p.info
-        stem_m = info.get("stem_length_m")
-        if stem_m is None:
-            return None
-        trusted = bool(stem_seen(stem_m, cfg.min_stem_length_m, info.get("c_to_b_m"), cfg.min_c_to_b_m))
-        if not wants_look_again(info, trusted):
+        (:func:`pipeline.plan.wants_look_again`; ``trusted``: its ``quality.stem_seen``):
+        from its C, opposite the views that saw it (this camera alone with one view; with
+        several, each piece's camera)."""
+        cfg = self.config
+        if cfg.look_again_elevation_deg is None or not wants_look_again(p.info, trusted):
             return None
         eyes = np.zeros((1, 3))
         if p.pieces is not None:
@@ -301,10 +296,14 @@ class Pipeline:
         except ValueError:  # a pose it cannot place a view for (not finite): the target goes out without one
             return None
 
-    def _target(self, p: _Posed) -> Target:
-        """The published target of one posed instance, from its final pose."""
+    def _target(self, p: _Posed, down: np.ndarray) -> Target:
+        """The published target of one posed instance, from its final pose (``down``: the
+        frame's, for where to look again)."""
         cfg, pose, info, inst = self.config, p.pose, p.info, p.inst
         stem_m = info.get("stem_length_m")
+        seen = None
+        if stem_m is not None:
+            seen = bool(stem_seen(stem_m, cfg.min_stem_length_m, info.get("c_to_b_m"), cfg.min_c_to_b_m))
         extras = {"stem_point": pose.stem_point, **info}
         if p.checked is not None:
             extras["axis_from_views"] = p.checked[1]
@@ -322,15 +321,13 @@ class Pipeline:
             n_views=p.n_views,
             residual_mm=pose.residual_m * 1e3,
             stem_length_mm=None if stem_m is None else stem_m * 1e3,
-            stem_seen=None
-            if stem_m is None
-            else bool(stem_seen(stem_m, cfg.min_stem_length_m, info.get("c_to_b_m"), cfg.min_c_to_b_m)),
+            stem_seen=seen,
             c_to_b_mm=None if "c_to_b_m" not in info else 1e3 * info["c_to_b_m"],
             stem_continued_mm=None if stem_m is None else 1e3 * info.get("stem_continued_m", 0.0),
             mask_agreement=p.agreement,
             view_spread_deg=None if p.checked is None else p.checked[0],
             pose_risk=info.get("pose_risk"),
-            look_again=p.look_again,
+            look_again=None if seen is None else self._look_again(p, down, seen),
             extras=extras,
         )
 
@@ -415,9 +412,6 @@ class Pipeline:
                         p.pose = with_axis(p.pose, R_wc.T @ axis, p.pts, cfg.pick_offset_m)
                     p.checked = (spread, axis is not None)
         with timer.stage("estimate"):
-            if cfg.estimator == "harvestd" and cfg.look_again_elevation_deg is not None:
-                for p in posed:
-                    p.look_again = self._look_again(p, down)
-            result.targets = [self._target(p) for p in posed]
+            result.targets = [self._target(p, down) for p in posed]
         result.timings_ms = timer.total()
         return result

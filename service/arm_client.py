@@ -446,8 +446,6 @@ class ArmClient:
         was not looked at yet, and hold it there; True when a look was started (its
         events and counters are then out), False to reject the message as usual."""
         assert self._T_tool_camera is not None  # the config asks for it
-        from scipy.spatial.transform import Rotation
-
         stem = (planning.STEM_UNSEEN, planning.STEM_CONTINUED)
         for t in msg["targets"]:  # best score first, as published
             if refused.get(int(t["id"])) not in stem or "look_again" not in t:
@@ -457,10 +455,10 @@ class ArmClient:
                 continue  # looked at already: what is seen from there is what there is
             try:
                 view = np.eye(4)
-                view[:3, :3] = Rotation.from_quat(t["look_again"]["quaternion_xyzw"]).as_matrix()
+                view[:3, :3] = planning.rotation_from_quaternion(t["look_again"]["quaternion_xyzw"])
                 view[:3, 3] = t["look_again"]["position"]
                 pose = Pose.from_matrix(T_base_frame @ view @ np.linalg.inv(self._T_tool_camera))
-            except ValueError:  # a zero or non-finite quaternion, a non-finite position
+            except ValueError:  # a zero or non-finite quaternion (a PlanningError), a non-finite position
                 continue
             if not self.box.contains(pose.position):
                 continue
