@@ -360,6 +360,7 @@ def test_looking_again_gives_the_shoots_it_plans_for_one_more_view_and_leaves_th
             assert not np.array_equal(a[looked], b[looked]), (m, key)  # and those it did are not
     # which: every shoot the pipeline would flag, and only shoots with less than bud_stem_m seen
     flagged = (h0["stem_length_m"] < 0.010) | (h0["c_to_b_m"] < 0.022)
+    assert flagged.any()  # else the first check below has nothing to check
     assert np.all(looked[flagged]) and np.all(h0["stem_length_m"][looked] < 0.018)
     print(format_tables({k: v for k, v in again.items() if k != "_per_shoot"}))
     assert "shoots looked at again (one more view each)" in capsys.readouterr().out

@@ -187,6 +187,7 @@ def test_an_exposure_jump_scales_the_colour_and_holds_for_its_frames():
     assert all(abs(r - 1.6) < 0.1 for r, j in zip(ratios, jumped, strict=True) if j)
     assert all(abs(r - 1.0) < 0.02 for r, j in zip(ratios, jumped, strict=True) if not j)
     starts = np.flatnonzero(jumped & ~np.r_[False, jumped[:-1]])
+    assert any(s + 3 <= 24 for s in starts)  # a jump whose hold fits in the run, to check
     assert all(jumped[s : s + 3].all() for s in starts if s + 3 <= 24)  # held for 3 frames
 
 

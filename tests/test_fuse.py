@@ -685,7 +685,8 @@ def test_targets_whose_stem_was_not_seen_say_where_to_look_again_and_that_view_j
     assert near.n_views == 4
     # null turns it off
     off = Pipeline(cfg.model_copy(update={"look_again_elevation_deg": None}))
-    assert all(u.look_again is None for u in off.process(frames[0]).targets)
+    off_targets = off.process(frames[0]).targets
+    assert off_targets and all(u.look_again is None for u in off_targets)
 
 
 def test_a_target_whose_look_again_cannot_be_placed_still_goes_out(monkeypatch):
