@@ -32,11 +32,11 @@ from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
 from sim_drivers import corn, flower, tea
 from sim_drivers.faults import ContentFaults, FaultInjector, faults_from_config
-from sim_drivers.paths import ArcPath, CameraPath, StaticView, SweepPath, look_at, path_from_config, perturb
+from sim_drivers.paths import ArcPath, CameraPath, StaticView, SweepPath, look_at, path_from_config
 from sim_drivers.render import RenderBuffers, Renderer
 from sim_drivers.scene import FrameTruth, Scene, SceneProfile
 from sim_drivers.sensors import SensorModel, sensor_models
-from sim_drivers.streams import STREAM_PATH, STREAM_POSE_NOISE, STREAM_SENSOR, frame_rng
+from sim_drivers.streams import STREAM_PATH, STREAM_SENSOR, frame_rng
 from sim_drivers.validate import check_int as _check_int
 from sim_drivers.validate import check_number as _check_number
 
@@ -444,11 +444,7 @@ class SimCamera(RGBDCamera):
             color, depth = self.sensor.measure(
                 buffers.depth_m, buffers.color, frame_rng(self.seed, seq, STREAM_SENSOR)
             )
-            reported = T
-            sm, sd = getattr(self._path, "pose_noise_m", 0.0), getattr(self._path, "pose_noise_deg", 0.0)
-            if sm > 0 or sd > 0:
-                rng = frame_rng(getattr(self._path, "seed", 0), seq, STREAM_POSE_NOISE)
-                reported = perturb(T, rng, sm, sd)
+            reported = self._path.as_reported(T, seq)
             truth = self.profile.truth(self.scene, self._renderer, buffers, seq)
         truth = dataclasses.replace(truth, T_world_camera_reported=reported.copy())
         frame = self._frame(seq, _Rendered(buffers, color, depth, reported, ContentFaults()))

@@ -113,7 +113,11 @@ class _PathBase(abc.ABC):
     def reported(self, seq: int) -> np.ndarray:
         """The pose an arm reports for frame ``seq``: the true pose with this path's
         pose noise, drawn from ``(seed, seq)``."""
-        T = self(seq)
+        return self.as_reported(self(seq), seq)
+
+    def as_reported(self, T: np.ndarray, seq: int) -> np.ndarray:
+        """What an arm at true pose ``T`` reports for frame ``seq``: ``T`` with this
+        path's pose noise drawn from ``(seed, seq)`` (``T`` itself without noise)."""
         if self.pose_noise_m <= 0 and self.pose_noise_deg <= 0:
             return T
         rng = frame_rng(getattr(self, "seed", 0), seq, STREAM_POSE_NOISE)
