@@ -21,7 +21,7 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,7 +32,7 @@ from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
 from sim_drivers import corn, flower, tea
 from sim_drivers.faults import ContentFaults, FaultInjector, faults_from_config
-from sim_drivers.paths import ArcPath, CameraPath, StaticView, SweepPath, look_at, path_from_config
+from sim_drivers.paths import ArcPath, ArmPath, CameraPath, StaticView, SweepPath, look_at, path_from_config
 from sim_drivers.render import RenderBuffers, Renderer
 from sim_drivers.scene import FrameTruth, Scene, SceneProfile
 from sim_drivers.sensors import SensorModel, sensor_models
@@ -76,6 +76,7 @@ class _Rendered:
     reported: np.ndarray  # (4, 4) T_world_camera the arm reports for the frame
     faults: ContentFaults
     truth: FrameTruth | None = None
+    from_path: bool = True  # False: a look_from frame, at no seq of the path
 
 
 def _buffers_nbytes(b: RenderBuffers) -> int:
@@ -105,10 +106,11 @@ class SimCamera(RGBDCamera):
             ``default_view``, else 0.30 m and 20 degrees. Also the defaults of the
             other paths' height, tilt and radius.
         jitter_m, jitter_deg: per-frame true pose jitter of the static view (1 sigma).
-        path: the camera path, ``{"type": "static" | "arc" | "sweep", ...}`` (see
+        path: the camera path, ``{"type": "static" | "arc" | "sweep" | "arm", ...}`` (see
             :func:`~sim_drivers.paths.path_from_config`; errors name
             ``camera.path.<key>``), with ``pose_noise_m`` / ``pose_noise_deg`` for
-            the error of the reported pose.
+            the error of the reported pose. An ``arm`` path (eye-in-hand) renders from
+            the arm the camera is put on with :meth:`mount` before it is opened.
         faults: faults on request (see :func:`~sim_drivers.faults.faults_from_config`;
             errors name ``camera.faults.<fault>.<key>``); none by default.
         scene: the profile's scene parameters (tea: :class:`~sim_drivers.tea.TeaSceneParams`).
@@ -195,7 +197,7 @@ class SimCamera(RGBDCamera):
         )
         self.scene_params = self.profile.params_from_dict(scene, "camera.scene")
         # the path's target is the scene's look-at point unless given: resolved with the scene
-        self._path: StaticView | ArcPath | SweepPath = path_from_config(
+        self._path: StaticView | ArcPath | SweepPath | ArmPath = path_from_config(
             path,
             "camera.path",
             seed=self.seed,
@@ -234,6 +236,15 @@ class SimCamera(RGBDCamera):
         ``path.reported(seq)`` the pose the frame carries."""
         self._ensure_scene()
         return self._path
+
+    def mount(self, tool_pose: Callable[[], np.ndarray]) -> None:
+        """Put a camera with an ``arm`` path on the arm whose true ``(4, 4)`` T_base_tool
+        ``tool_pose()`` returns (in one process: ``lambda: mock_arm.pose_now().matrix``);
+        ``ConfigError`` naming ``camera.path.type`` for any other path."""
+        if not isinstance(self._path, ArmPath):
+            kind = self._info()["path"]
+            raise ConfigError("camera.path.type", f"{kind}: only a camera on an arm path is put on an arm")
+        self._path.mount(tool_pose)
 
     @property
     def renderer(self) -> Renderer:
@@ -291,6 +302,12 @@ class SimCamera(RGBDCamera):
                     f"(simulated disconnect, back in {left:.2f} s)"
                 )
             self._faults.down_until = None
+        if isinstance(self._path, ArmPath) and not self._path.mounted:
+            raise ConfigError(
+                "camera.path.type",
+                "arm: the camera is not mounted on an arm (SimCamera.mount; `harvestd demo --config FILE` "
+                "mounts it on the mock arm; `harvestd run` has no arm in its process)",
+            )
         self._ensure_scene()
         # keep the sequence going across close/open; re-anchor the device clock to now
         self._anchor = time.monotonic() - self._next_seq / self.fps
@@ -309,7 +326,9 @@ class SimCamera(RGBDCamera):
         return f"SIM-{self.profile.name}-{self.seed:06d}"
 
     def _info(self) -> dict[str, Any]:
-        path_type = {StaticView: "static", ArcPath: "arc", SweepPath: "sweep"}.get(type(self._path), "custom")
+        path_type = {StaticView: "static", ArcPath: "arc", SweepPath: "sweep", ArmPath: "arm"}.get(
+            type(self._path), "custom"
+        )
         return {
             "model": self.sensor.model,
             "serial": self._serial(),
@@ -382,6 +401,11 @@ class SimCamera(RGBDCamera):
                 self._next_seq = seq + 1
                 faults.count("dropped", seq)
                 continue
+            if self.realtime and self._path.live:
+                # where the arm is at the exposure, not when the last read returned
+                wait = self._anchor + seq / self.fps - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
             rendered = self._rendered(seq)
             if rendered.faults.rejected:
                 self._next_seq = seq + 1
@@ -447,7 +471,7 @@ class SimCamera(RGBDCamera):
             reported = self._path.as_reported(T, seq)
             truth = self.profile.truth(self.scene, self._renderer, buffers, seq)
         truth = dataclasses.replace(truth, T_world_camera_reported=reported.copy())
-        frame = self._frame(seq, _Rendered(buffers, color, depth, reported, ContentFaults()))
+        frame = self._frame(seq, _Rendered(buffers, color, depth, reported, ContentFaults(), from_path=False))
         return frame, truth
 
     def _render_pose(self, T_true: np.ndarray) -> RenderBuffers:
@@ -494,13 +518,15 @@ class SimCamera(RGBDCamera):
             return rendered
 
     def _frame(self, seq: int, rendered: _Rendered) -> RGBDFrame:
+        host_stamp = self._path.host_stamp_ns(seq) if rendered.from_path else None
         return RGBDFrame(
             color=rendered.color.copy(),  # the cache keeps its own; a consumer may write
             depth=rendered.depth.copy(),
             depth_scale=self.sensor.depth_scale,
             intrinsics=self.intrinsics,
             stamp_ns=round(seq * 1e9 / self.fps),
-            host_stamp_ns=time.time_ns(),
+            # a live path's frame is stamped when its pose was taken (the exposure)
+            host_stamp_ns=time.time_ns() if host_stamp is None else host_stamp,
             seq=seq,
             frame_id=self.frame_id,
             T_world_camera=rendered.reported.copy(),

@@ -160,6 +160,13 @@ class MockArm(Arm):
     def home(self) -> Pose:
         return self._home
 
+    def pose_now(self) -> Pose:
+        """Where the tool truly is this instant, open or not (a simulated camera on the
+        arm renders from it: ``sim_drivers.paths.ArmPath``); the same matrices while
+        the arm stands still."""
+        with self._lock:
+            return self._pose
+
     # -- Device / Arm hooks -------------------------------------------------------
 
     def _do_open(self) -> None:

@@ -11,7 +11,7 @@ frame in the world (z up, metres):
   reported pose; ground truth carries both, which is what makes registration
   refinement measurable.
 
-Three paths:
+Four paths:
 
 - :class:`StaticView`: a fixed view ``height_m`` above a target, tilted ``tilt_deg``
   from straight down towards +y (the camera stands on the -y side of the row and looks
@@ -21,10 +21,14 @@ Three paths:
   target; the views come in order and repeat (or go back and forth).
 - :class:`SweepPath`: the static view's height and tilt, moving along the row at
   ``speed_mps`` (device time ``seq / fps``) over ``length_m``, back and forth.
+- :class:`ArmPath`: the camera on an arm (eye-in-hand): each frame is rendered from
+  where the arm it is mounted on (:meth:`ArmPath.mount`, an in-process mock arm) is
+  when the frame is made, through the hand-eye ``T_tool_camera``.
 
 Every random draw comes from :func:`sim_drivers.streams.frame_rng` of the frame, so a
-pose is a pure function of ``(path settings, seed, seq)``; a path that revisits a view
-gives bit-identical matrices, which the renderer's per-pose caches rely on.
+pose is a pure function of ``(path settings, seed, seq)`` (the arm path's, of where the
+arm was); a path that revisits a view gives bit-identical matrices, which the
+renderer's per-pose caches rely on.
 
 :func:`path_from_config` validates the ``path:`` mapping of a ``sim`` camera.
 """
@@ -33,8 +37,11 @@ from __future__ import annotations
 
 import abc
 import math
-from collections.abc import Mapping
-from dataclasses import KW_ONLY, dataclass, replace
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
+from dataclasses import KW_ONLY, dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -44,7 +51,7 @@ from drivers.errors import ConfigError
 from sim_drivers.streams import STREAM_PATH, STREAM_POSE_NOISE, frame_rng
 from sim_drivers.validate import check_bool, check_int, check_mapping, check_number, check_vector
 
-PATH_TYPES = ("static", "arc", "sweep")
+PATH_TYPES = ("static", "arc", "sweep", "arm")
 
 
 class CameraPath(Protocol):
@@ -109,6 +116,16 @@ class _PathBase(abc.ABC):
     def revisits(self) -> bool:
         """Whether true poses come back bit for bit (so renders are worth keeping per pose)."""
         return True
+
+    @property
+    def live(self) -> bool:
+        """Whether a frame's pose is where something is when the frame is made (the arm
+        path), so a real-time camera waits for the frame's exposure before it renders."""
+        return False
+
+    def host_stamp_ns(self, seq: int) -> int | None:
+        """The host time frame ``seq``'s pose was taken at, where the path knows it."""
+        return None
 
     def reported(self, seq: int) -> np.ndarray:
         """The pose an arm reports for frame ``seq``: the true pose with this path's
@@ -252,6 +269,95 @@ class SweepPath(_PathBase):
         return look_at(eye, centre, right=along)
 
 
+#: frames whose arm pose an :class:`ArmPath` remembers (for ``frame_at`` / ``ground_truth``)
+ARM_POSES_KEPT = 4096
+
+
+def rigid(T: Any, what: str) -> np.ndarray:
+    """``T`` (16 numbers or a 4x4) as a ``(4, 4)`` rigid transform; ``ValueError``
+    naming ``what`` otherwise."""
+    try:
+        M = np.array(T, dtype=np.float64).reshape(4, 4)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: expected 16 numbers (a 4x4 row-major transform), got {T!r}") from None
+    R = M[:3, :3]
+    ok = np.all(np.isfinite(M)) and np.allclose(M[3], (0.0, 0.0, 0.0, 1.0))
+    if not ok or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError(f"{what}: not a finite rigid transform (a rotation and a translation)")
+    return M
+
+
+class _Mount:
+    """An :class:`ArmPath`'s mutable part: the arm it is on and the poses it had."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.source: Callable[[], np.ndarray] | None = None
+        self.poses: OrderedDict[int, tuple[np.ndarray, int]] = OrderedDict()
+
+
+@dataclass(frozen=True)
+class ArmPath(_PathBase):
+    """The camera on an arm (eye-in-hand). Frame ``seq`` is rendered from
+    ``T_world_base @ T_base_tool @ T_tool_camera``, ``T_base_tool`` the true tool pose
+    of the arm the path is mounted on (:meth:`mount`: a callable returning it, e.g. a
+    :class:`~sim_drivers.mock_arm.MockArm`'s ``pose_now().matrix``), read when the frame
+    is first made and remembered for it (the last :data:`ARM_POSES_KEPT` frames), so
+    ``frame_at`` and ``ground_truth`` of a frame read earlier give that frame again.
+    ``T_tool_camera`` is where the camera truly is on the tool (the arm client's
+    ``arm_client.T_tool_camera`` is its calibration: the two may differ, as a hand-eye
+    error does); ``T_world_base`` puts the arm's base in the scene (default: the base
+    is the world). The reported pose is the true one with the path's pose noise."""
+
+    T_tool_camera: tuple[float, ...]
+    T_world_base: tuple[float, ...] = tuple(float(v) for v in np.eye(4).reshape(16))
+    seed: int = 0
+    _mount: _Mount = field(default_factory=_Mount, compare=False, repr=False)
+
+    @property
+    def live(self) -> bool:
+        return True
+
+    @property
+    def mounted(self) -> bool:
+        return self._mount.source is not None
+
+    def mount(self, source: Callable[[], np.ndarray]) -> None:
+        """Put the camera on the arm whose true ``(4, 4)`` T_base_tool ``source()`` returns."""
+        if not callable(source):
+            raise TypeError(f"ArmPath.mount: expected a callable returning T_base_tool, got {source!r}")
+        with self._mount.lock:
+            self._mount.source = source
+
+    def with_target(self, target: np.ndarray) -> ArmPath:
+        return self  # it looks wherever the arm points it
+
+    def _pose(self, seq: int) -> tuple[np.ndarray, int]:
+        m = self._mount
+        with m.lock:
+            hit = m.poses.get(seq)
+            if hit is not None:
+                return hit
+            if m.source is None:
+                raise RuntimeError(
+                    "camera.path type arm: the camera is not mounted on an arm (SimCamera.mount; "
+                    "`harvestd demo --config FILE` mounts it on the mock arm)"
+                )
+            stamp = time.time_ns()
+            T_base_tool = rigid(m.source(), "the arm's tool pose")
+            T = np.reshape(self.T_world_base, (4, 4)) @ T_base_tool @ np.reshape(self.T_tool_camera, (4, 4))
+            m.poses[seq] = (T, stamp)
+            while len(m.poses) > ARM_POSES_KEPT:
+                m.poses.popitem(last=False)
+            return T, stamp
+
+    def __call__(self, seq: int) -> np.ndarray:
+        return self._pose(seq)[0]
+
+    def host_stamp_ns(self, seq: int) -> int | None:
+        return self._pose(seq)[1]
+
+
 def path_from_config(
     d: Mapping[str, Any] | None,
     field: str,
@@ -262,7 +368,7 @@ def path_from_config(
     tilt_deg: float,
     jitter_m: float = 0.0,
     jitter_deg: float = 0.0,
-) -> StaticView | ArcPath | SweepPath:
+) -> StaticView | ArcPath | SweepPath | ArmPath:
     """A validated path from a camera's ``path:`` mapping; ``ConfigError`` naming
     ``<field>.<key>``. ``height_m``, ``tilt_deg``, ``jitter_m`` and ``jitter_deg`` are
     the camera's top-level view settings, the defaults of the matching path keys;
@@ -277,6 +383,7 @@ def path_from_config(
         arc:    radius_m, n_views, span_deg, elevation_deg, azimuth_deg,
                 frames_per_view, pingpong
         sweep:  height_m, tilt_deg, length_m, speed_mps, direction_deg, pingpong
+        arm:    T_tool_camera (required), T_world_base   16 numbers each, row-major
     """
     common = ("type", "target", "pose_noise_m", "pose_noise_deg")
     per_type = {
@@ -291,6 +398,7 @@ def path_from_config(
             "pingpong",
         ),
         "sweep": ("height_m", "tilt_deg", "length_m", "speed_mps", "direction_deg", "pingpong"),
+        "arm": ("T_tool_camera", "T_world_base"),
     }
     if d is not None and not isinstance(d, Mapping):
         raise ConfigError(field, f"expected a mapping with a 'type' ({', '.join(PATH_TYPES)}), got {d!r}")
@@ -319,6 +427,21 @@ def path_from_config(
             seed,
             **noise,
         )
+    if kind == "arm":
+        if target is not None:
+            raise ConfigError(f"{field}.target", "an arm path looks wherever the arm points it: no target")
+        if "T_tool_camera" not in p:
+            raise ConfigError(
+                f"{field}.T_tool_camera", "required: where the camera is on the tool (16 numbers, row-major)"
+            )
+        mats = {}
+        for key in ("T_tool_camera", "T_world_base"):
+            if key in p:
+                try:
+                    mats[key] = tuple(float(v) for v in rigid(p[key], key).reshape(16))
+                except ValueError as e:
+                    raise ConfigError(f"{field}.{key}", str(e).removeprefix(f"{key}: ")) from None
+        return ArmPath(seed=seed, **mats, **noise)
     if kind == "arc":
         distance = height_m / math.cos(math.radians(tilt_deg))
         return ArcPath(
