@@ -255,6 +255,12 @@ class FuseConfig(_Strict):
 
     #: 1: every frame on its own; N: each shoot's points from the last N frames, world frame
     views: int = Field(1, ge=1, le=64)
+    #: a frame taken within ``same_view_m`` and ``same_view_deg`` of a view in the window
+    #: (by the poses the frames carry) replaces that view instead of pushing the oldest
+    #: out: a camera that stands still (on an arm that waits, or looks again) keeps its
+    #: other places' views. None: off (every frame a view; a path that never stands still)
+    same_view_m: float | None = Field(None, gt=0)
+    same_view_deg: float = Field(3.0, gt=0, le=180)
     #: association: centroids this close are candidates, scored by the share of the
     #: new points within ``overlap_radius_m`` of the track's; at least ``min_overlap``
     max_centroid_m: float = Field(0.03, gt=0)

@@ -372,7 +372,10 @@ class Track:
 
 
 class FusionWindow:
-    """The last ``config.views`` views and the tracks their instances form.
+    """The last ``config.views`` views and the tracks their instances form. With
+    ``config.same_view_m`` a view taken from (nearly) the pose of one in the window
+    replaces it: the window holds distinct views (an eye-in-hand camera that stood
+    still, then looked again from elsewhere, fuses the two places, not copies of one).
 
     ``add_view(pieces_camera, T_world_camera)`` moves one view's instance clouds into
     the world, (optionally) registers each to its track and returns the track of
@@ -385,6 +388,10 @@ class FusionWindow:
         self.tracks: dict[int, Track] = {}
         self._next_track = 0
         self._view = -1
+        #: the window's views, oldest first: (view, its pose as given to add_view)
+        self._live: list[tuple[int, np.ndarray]] = []
+        #: views a revisit replaced (``same_view_m``), in all
+        self.replaced = 0
         self.icp_log: list[dict] = []
         #: view -> its registration cloud (``icp.scope == "view"``), the window's views only
         self._view_clouds: dict[int, o3d.geometry.PointCloud] = {}
@@ -402,18 +409,31 @@ class FusionWindow:
         self._view_clouds.clear()
         self._view_depth.clear()
         self._view_pose.clear()
+        self._live.clear()
         self._view = -1
 
-    def _expire(self) -> None:
-        oldest = self._view - self.config.views + 1
-        for v in [v for v in self._view_clouds if v < oldest]:
-            del self._view_clouds[v]
-        for v in [v for v in self._view_depth if v < oldest]:
-            del self._view_depth[v]
-        for v in [v for v in self._view_pose if v < oldest]:
-            del self._view_pose[v]
+    def _same_view(self, A: np.ndarray, B: np.ndarray) -> bool:
+        """Whether poses ``A`` and ``B`` are the same view by ``same_view_m`` / ``_deg``."""
+        cfg = self.config
+        if cfg.same_view_m is None or np.linalg.norm(A[:3, 3] - B[:3, 3]) > cfg.same_view_m:
+            return False
+        cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1.0) / 2.0
+        return bool(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) <= cfg.same_view_deg)
+
+    def _expire(self, T_new: np.ndarray) -> None:
+        """Make room for a view at ``T_new``: drop the window's views taken from the same
+        place (``same_view_m``), then the oldest, so that ``views - 1`` remain."""
+        T_new = np.asarray(T_new, dtype=np.float64)
+        kept = [(v, T) for v, T in self._live if not self._same_view(T, T_new)]
+        self.replaced += len(self._live) - len(kept)
+        kept = kept[max(0, len(kept) - (self.config.views - 1)) :]
+        live = {v for v, _ in kept}
+        self._live = kept
+        for store in (self._view_clouds, self._view_depth, self._view_pose):
+            for v in [v for v in store if v not in live]:
+                del store[v]
         for t in list(self.tracks.values()):
-            t.pieces = [p for p in t.pieces if p.view >= oldest]
+            t.pieces = [p for p in t.pieces if p.view in live]
             if not t.pieces:
                 del self.tracks[t.track_id]
 
@@ -481,7 +501,8 @@ class FusionWindow:
         other's points (:meth:`points`). ``scores``: each instance's detection score, kept
         on its piece. Returns the track id of every cloud."""
         self._view += 1
-        self._expire()
+        self._expire(T_world_camera)
+        self._live.append((self._view, np.asarray(T_world_camera, dtype=np.float64)))
         n = len(clouds_camera)
         keys = keys if keys is not None else list(range(n))
         patches_camera = patches_camera or [None] * n

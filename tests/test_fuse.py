@@ -72,6 +72,29 @@ def test_the_window_keeps_only_the_last_n_views():
     assert window.track(ids[0]).n_views == 2 and len(window.track(ids[0]).points()) == 200
 
 
+def test_a_view_from_where_one_was_taken_replaces_it_and_keeps_the_other_places():
+    rng = np.random.default_rng(5)
+    here, there = pose((180, 0, 0), (0, 0.3, 0.3)), pose((150, 0, 0), (0, 0.45, 0.35))
+    near = pose((180.5, 0, 0.5), (0.004, 0.3, 0.3))  # 4 mm and under a degree from `here`
+    shoot = np.array([0.0, 0.4, 0.0])
+    kept = FusionWindow(FuseConfig(views=3, same_view_m=0.01, same_view_deg=3.0))
+    plain = FusionWindow(FuseConfig(views=3))
+    for T in (here, there, near, here, near):  # a look elsewhere, then standing still
+        cloud = [to_camera(blob(rng, shoot, n=100), T)]
+        k, p = kept.add_view(cloud, T)[0], plain.add_view(cloud, T)[0]
+    # the window holds `there` and the newest frame from `here`; without it, 3 copies of here
+    assert kept.track(k).n_views == 2 and len(kept.track(k).points()) == 200
+    assert [v for v, _ in kept._live] == [1, 4] and kept.replaced == 3
+    np.testing.assert_array_equal(kept.track(k).pieces[0].T_world_camera, there)
+    assert plain.track(p).n_views == 3 and plain.replaced == 0
+    assert not any(np.array_equal(q.T_world_camera, there) for q in plain.track(p).pieces)
+    # further than either tolerance is another view
+    far = FusionWindow(FuseConfig(views=3, same_view_m=0.01, same_view_deg=3.0))
+    for T in (here, pose((184, 0, 0), (0, 0.3, 0.3)), pose((180, 0, 0), (0.011, 0.3, 0.3))):
+        t = far.add_view([to_camera(blob(rng, shoot, n=100), T)], T)[0]
+    assert far.track(t).n_views == 3 and far.replaced == 0
+
+
 def test_single_view_fusion_never_associates():
     rng = np.random.default_rng(4)
     window = FusionWindow(FuseConfig(views=1))
