@@ -35,6 +35,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from drivers.errors import ConfigError, DriverError
 from drivers.interfaces import Arm, ArmState
@@ -78,6 +79,7 @@ MESSAGE_OUTCOMES = (
 OTHER_COUNTERS = (
     "executed",
     "looked",  # a look again reached its pose and held it
+    "observe",  # the arm went back to arm_client.observe_pose
     "aborted",
     "inputs_stale",  # watchdog trips
     "moves",  # move_linear calls
@@ -124,6 +126,10 @@ class ArmClient:
         self._last_event: dict[str, Any] | None = None
         self._history: deque[tuple[int, Pose]] = deque()
         self._looked: deque[np.ndarray] = deque(maxlen=LOOKED_KEEP)
+        op = self.section.observe_pose
+        self._observe = None if op is None else Pose.from_ur(op)
+        self._last_move = time.monotonic()  # when the arm last finished a move
+        self._at_observe = False  # known to stand at the observe pose (no move since)
         self._warned: set[str] = set()
 
         self._state = "new"  # new -> running -> stopping -> stopped
@@ -313,25 +319,68 @@ class ArmClient:
 
     # -- the worker -----------------------------------------------------------------
 
+    def _observe_in_s(self) -> float | None:
+        """Seconds until the arm is due back at its observe pose (<= 0: now), or None."""
+        if self._observe is None or self._at_observe:
+            return None
+        return self._last_move + self.section.observe_idle_s - time.monotonic()
+
     def _work(self) -> None:
         while True:
             with self._wake:
+                observe = False
                 while self._pending is None and not self._stopping.is_set():
-                    self._wake.wait(0.5)
+                    due = self._observe_in_s()
+                    if due is not None and due <= 0:
+                        observe = True
+                        break
+                    self._wake.wait(0.5 if due is None else min(0.5, due))
                 if self._stopping.is_set():
                     if self._pending is not None:
                         self._counters["shutdown"] += 1
                         self._pending = None
                     return
-                msg, self._pending = self._pending, None
+                due = self._observe_in_s()
+                observe = observe or (due is not None and due <= 0)
+                msg = None
+                if not observe:  # a message waiting when the return is due waits for it
+                    msg, self._pending = self._pending, None
                 self._executing = True
                 self._busy_event_sent = False
                 self._abort_reason = None
             try:
-                self._handle(msg)
+                if msg is None:
+                    self._go_observe()
+                else:
+                    self._handle(msg)
             finally:
                 with self._lock:
                     self._executing = False
+
+    def _go_observe(self) -> None:
+        """Back to ``arm_client.observe_pose`` (events ``observe``, or ``aborted`` at it)."""
+        assert self._observe is not None
+        try:
+            here = self._sample_state().tcp_pose
+        except DriverError as e:
+            self._warn_once("arm_error", f"reading the arm state: {e}")
+            self._last_move = time.monotonic()  # try again after another idle spell
+            return
+        turn = np.degrees(
+            np.linalg.norm(Rotation.from_matrix(here.rotation.T @ self._observe.rotation).as_rotvec())
+        )
+        if np.linalg.norm(here.position - self._observe.position) < 1e-3 and turn < 0.5:
+            self._at_observe = True  # there already
+            return
+        self._count("observe")
+        self._event("observe", None, None, [planning.pose_dict("observe", self._observe)])
+        try:
+            if self._move(self._observe, {}, "observe"):
+                self._at_observe = True
+        except Exception:
+            log.exception("arm client: going back to the observe pose")
+            self._stop_arm()
+            self._last_move = time.monotonic()
 
     def _handle(self, msg: dict[str, Any]) -> None:
         ref: dict[str, Any] = {"camera": msg["camera"], "seq": msg["seq"]}
@@ -470,6 +519,7 @@ class ArmClient:
             if not self._move(pose, ref, "look_again"):
                 return True
             self._stopping.wait(self.section.look_again_dwell_s)  # still, while the camera looks
+            self._last_move = time.monotonic()  # the idle spell before going back starts now
             with self._lock:
                 reason = self._abort_reason or ("shutdown" if self._stopping.is_set() else None)
             if reason is not None:
@@ -491,7 +541,11 @@ class ArmClient:
         if planning.check_limits(s.speed_mps, s.accel_mps2, s.max_speed_mps, s.max_accel_mps2):
             raise planning.PlanningError(planning.LIMITS, "speed or acceleration beyond limits")
         self._count("moves")
-        return self.arm.move_linear(pose, s.speed_mps, s.accel_mps2)
+        self._at_observe = False
+        try:
+            return self.arm.move_linear(pose, s.speed_mps, s.accel_mps2)
+        finally:
+            self._last_move = time.monotonic()
 
     # -- the monitor: arm state and watchdog ----------------------------------------
 

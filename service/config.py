@@ -154,6 +154,12 @@ class ArmClientSection(_Strict):
     #: next frames add that view; once per place (``LOOKED_RADIUS_M`` of its action point)
     look_again: bool = False
     look_again_dwell_s: float = Field(1.0, ge=0, le=30)
+    #: where the arm waits for targets, UR ``[x, y, z, rx, ry, rz]`` in base (metres,
+    #: rotation vector): when the arm has made no move for ``observe_idle_s`` and is not
+    #: there, it goes back (after a pick, or a look that found nothing to pick); for an
+    #: eye-in-hand camera, the pose it surveys the plants from. None: it stays where it is
+    observe_pose: list[float] | None = None
+    observe_idle_s: float = Field(1.5, gt=0, le=600)
     #: with no message on the bus for this long while moving, the arm is stopped
     input_timeout_s: float = Field(2.0, gt=0)
     state_period_s: float = Field(0.1, gt=0)
@@ -161,12 +167,26 @@ class ArmClientSection(_Strict):
     _tb = field_validator("T_base_camera")(lambda v: _matrix(v, "T_base_camera"))
     _tt = field_validator("T_tool_camera")(lambda v: _matrix(v, "T_tool_camera"))
 
+    @field_validator("observe_pose")
+    @classmethod
+    def _ur_pose(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None and (len(v) != 6 or not np.all(np.isfinite(v))):
+            raise ValueError(
+                "observe_pose must be 6 finite numbers: x, y, z (m), rx, ry, rz (rotation vector)"
+            )
+        return v
+
     @model_validator(mode="after")
     def _limits(self) -> ArmClientSection:
         if self.speed_mps > self.max_speed_mps:
             raise ValueError(f"speed_mps {self.speed_mps} exceeds max_speed_mps {self.max_speed_mps}")
         if self.accel_mps2 > self.max_accel_mps2:
             raise ValueError(f"accel_mps2 {self.accel_mps2} exceeds max_accel_mps2 {self.max_accel_mps2}")
+        if self.observe_pose is not None:
+            lo, hi = np.array(self.workspace.min), np.array(self.workspace.max)
+            xyz = np.array(self.observe_pose[:3])
+            if np.any(xyz < lo) or np.any(xyz > hi):
+                raise ValueError(f"observe_pose {self.observe_pose[:3]} is outside the workspace")
         if self.look_again and self.T_tool_camera is None:
             raise ValueError(
                 "look_again needs T_tool_camera: the camera it moves is on the arm (eye-in-hand)"

@@ -21,6 +21,7 @@ import pytest
 from helpers_messages import look_down, target, targets_message
 
 from drivers.errors import DriverError
+from drivers.types import Pose
 from service.arm_client import MESSAGE_OUTCOMES, ArmClient
 from service.bus import Bus, arm_events_key, arm_state_key, targets_key
 from service.config import Config, ZenohSection, parse
@@ -429,6 +430,48 @@ def test_a_stop_while_the_camera_looks_again_aborts_the_look(rig):
 def test_look_again_needs_the_hand_eye_calibration():
     with pytest.raises(ValueError, match="look_again needs T_tool_camera"):
         parse({"arm_client": {"look_again": True}})
+
+
+def test_an_idle_arm_goes_back_to_its_observe_pose_once_and_after_a_pick_again(rig):
+    observe = [0.10, 0.40, 0.30, math.pi, 0.0, 0.0]
+    r = rig({"observe_pose": observe, "observe_idle_s": 0.3})
+    assert wait_until(lambda: r.events_of("observe"), timeout_s=5.0), r.events
+    there = Pose.from_ur(observe)
+    (back,) = r.movels()  # from home, where it started, with nothing to do
+    np.testing.assert_allclose(back.pose.position, there.position, atol=1e-12)
+    np.testing.assert_allclose(back.pose.rotation, there.rotation, atol=1e-12)
+    assert wait_until(lambda: r.movels()[0].outcome == "reached")
+    (event,) = r.events_of("observe")
+    validate(event, "harvestd.arm_event/1")
+    assert event["target"] is None and [p["name"] for p in event["poses"]] == ["observe"]
+    np.testing.assert_allclose(event["poses"][0]["position"], there.position, atol=1e-9)
+    time.sleep(0.8)  # standing there: it does not go again
+    assert len(r.movels()) == 1 and r.client.counters["observe"] == 1
+
+    r.send(seq=5)
+    assert wait_until(lambda: r.events_of("executed"))
+    assert wait_until(lambda: len(r.events_of("observe")) == 2, timeout_s=5.0), r.events
+    moves = r.movels()
+    assert len(moves) == 1 + 3 + 1  # the return, pre-approach -> approach -> retreat, the return
+    np.testing.assert_allclose(moves[-1].pose.position, there.position, atol=1e-12)
+    order = [e["event"] for e in r.events if e["event"] in ("accepted", "executed", "observe")]
+    assert order == ["observe", "accepted", "executed", "observe"]
+    assert_every_message_counted(r.client.counters)
+
+
+def test_an_arm_already_at_its_observe_pose_does_not_move(rig):
+    r = rig({"observe_pose": list(MockArm().home.to_ur()), "observe_idle_s": 0.2})
+    time.sleep(1.0)
+    assert r.movels() == [] and not r.events_of("observe") and r.client.counters["observe"] == 0
+
+
+@pytest.mark.parametrize(
+    "observe, words",
+    [([0.0, 0.45, 0.35], "6 finite numbers"), ([0.0, 0.45, 0.9, math.pi, 0.0, 0.0], "outside the workspace")],
+)
+def test_an_observe_pose_must_be_a_pose_inside_the_workspace(observe, words):
+    with pytest.raises(ValueError, match=words):
+        parse({"arm_client": {"observe_pose": observe}})
 
 
 def test_only_configured_cameras_are_consumed(rig):
