@@ -140,10 +140,18 @@ def build_parser() -> argparse.ArgumentParser:
         parents=[common],
         help="perception service and arm client in one process, on the embedded default",
         description="Run the simulated camera, the pipeline and the mock arm in one process "
-        "(two Zenoh sessions on loopback) and print a live summary every second.",
+        "(two Zenoh sessions on loopback) and print a live summary every second. With "
+        "--config, on that config instead (its listen endpoints are replaced by a free port "
+        "unless --listen is given).",
     )
     p.add_argument("--duration", type=float, default=20.0, metavar="S", help="seconds (20)")
     p.add_argument("--seed", type=int, default=None, metavar="N", help="scene seed of the camera")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="another config (default: the embedded one); a simulated camera with path type arm "
+        "rides on the mock arm (deploy/examples/sim-eye-in-hand.yaml)",
+    )
 
     p = sub.add_parser(
         "echo",
@@ -343,6 +351,21 @@ def _make_arm(section: DeviceSection):
         raise ConfigError("arm", f"{section.type}: {e}") from None
 
 
+def _on_arm(cfg: Config) -> bool:
+    """Whether the config's camera is a simulated one riding on the arm (path type arm)."""
+    path = (cfg.camera.model_extra or {}).get("path")
+    return cfg.camera.type == "sim" and isinstance(path, dict) and path.get("type") == "arm"
+
+
+def _mount(camera: Any, arm: Any) -> None:
+    """Put a simulated camera with an arm path on the (in-process) mock arm."""
+    if not hasattr(arm, "pose_now"):
+        raise ConfigError(
+            "arm.type", f"{arm.type_name}: a simulated camera on the arm needs the mock arm (type: mock)"
+        )
+    camera.mount(lambda: arm.pose_now().matrix)
+
+
 def _make_pipeline(cfg: Config):
     from pipeline.core import Pipeline
 
@@ -369,6 +392,12 @@ def cmd_run(args: argparse.Namespace, shutdown: _Shutdown) -> int:
     cfg = load(args.config)
     cfg = _with_zenoh(cfg, apply_zenoh_options(cfg.zenoh, **_zenoh_args(args)))
     zenoh_config(cfg.zenoh)  # a bad Zenoh option is reported before the slow set-up
+    if _on_arm(cfg):
+        raise ConfigError(
+            "camera.path.type",
+            "arm: a simulated camera on the arm renders from an arm in its own process; "
+            "`harvestd demo --config FILE` runs it with the mock arm",
+        )
     camera = _make_camera(cfg.camera)
     pipeline = _make_pipeline(cfg)
     with Bus(cfg.zenoh, cfg.robot, node_name(cfg.camera.name)) as bus:
@@ -427,6 +456,10 @@ class _DemoMonitor:
         self.first_target_s: float | None = None
         self.target_messages = 0
         self.events: dict[str, int] = {}
+        self.timeline: list[tuple[float, str, str | None, dict[str, Any] | None]] = []
+        self._approach: list[float] | None = None  # the accepted target's approach point, base
+        #: approach points (base) of the targets executed, in order
+        self.picks: list[list[float]] = []
 
     def on_targets(self, msg: dict[str, Any], sample: Any) -> None:
         with self._lock:
@@ -438,7 +471,15 @@ class _DemoMonitor:
 
     def on_event(self, msg: dict[str, Any], sample: Any) -> None:
         with self._lock:
-            self.events[msg["event"]] = self.events.get(msg["event"], 0) + 1
+            event = msg["event"]
+            self.events[event] = self.events.get(event, 0) + 1
+            self.timeline.append((time.monotonic() - self._started, event, msg["reason"], msg["target"]))
+            if event == "accepted":
+                at = [p["position"] for p in msg.get("poses", []) if p["name"] == "approach"]
+                self._approach = list(at[0]) if at else None
+            elif event == "executed" and self._approach is not None:
+                self.picks.append(self._approach)
+                self._approach = None
 
 
 def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
@@ -449,7 +490,7 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
     if not args.duration > 0:
         raise ConfigError("--duration", f"must be a positive number of seconds, got {args.duration}")
     started = time.monotonic()
-    cfg = load(None)
+    cfg = load(args.config)
     if args.seed is not None:
         camera = {**cfg.camera.model_dump(), "seed": args.seed}
         cfg = cfg.model_copy(update={"camera": DeviceSection.model_validate(camera)})
@@ -485,6 +526,8 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
     camera = _make_camera(cfg.camera)
     pipeline = _make_pipeline(cfg)
     arm = _make_arm(cfg.arm)
+    if _on_arm(cfg):
+        _mount(camera, arm)
     monitor = _DemoMonitor(started, out)
     with (
         Bus(perception, cfg.robot, node_name(cam)) as pbus,
@@ -513,10 +556,49 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
     elapsed = time.monotonic() - started
     for line in _demo_report(elapsed, final, monitor, arm_summary, cfg.arm_client.max_age_s):
         out(line)
+    if cfg.service.camera_pose == "arm":
+        c = final["counters"]
+        out(
+            f"  posed:    {c['frames_processed'] - c['frames_unposed']} of {c['frames_processed']} frames "
+            f"from the arm's state (service.camera_pose: arm), {c['frames_unposed']} unposed"
+        )
+    for line in _picks_against_truth(camera, monitor.picks, cfg.pipeline.pick_offset_m):
+        out(line)
     if shutdown.signal is None and monitor.first_target_s is None:
         out("harvestd demo: no targets reached the arm client (see the log above)")
         return EXIT_FAILED
     return EXIT_OK
+
+
+def _picks_against_truth(camera: Any, picks: list[list[float]], pick_offset_m: float) -> list[str]:
+    """The demo's executed picks against a simulated tea scene's truth: how far each
+    approach point (base) was from the nearest shoot's true picking point (its stem
+    ``pick_offset_m`` up from C), one line; none for another camera or profile."""
+    import numpy as np
+
+    targets = getattr(getattr(camera, "scene", None), "targets", None)
+    if not picks or not targets or not hasattr(targets[0], "stem_axis"):
+        return []
+    truth = []
+    for g in targets:  # the point pick_offset_m up the stem's centre line from C
+        axis = np.asarray(g.stem_axis, dtype=np.float64)
+        seg = np.linalg.norm(np.diff(axis, axis=0), axis=1)
+        at = np.concatenate([[0.0], np.cumsum(seg)])
+        k = min(int(np.searchsorted(at, pick_offset_m, side="right")), len(seg)) - 1
+        k = max(k, 0)
+        u = 0.0 if seg[k] == 0 else min((pick_offset_m - at[k]) / seg[k], 1.0)
+        truth.append(axis[k] + u * (axis[k + 1] - axis[k]))
+    truth = np.stack(truth)
+    T_world_base = np.reshape(getattr(camera.path, "T_world_base", np.eye(4).reshape(16)), (4, 4))
+    world = np.asarray(picks, dtype=np.float64) @ T_world_base[:3, :3].T + T_world_base[:3, 3]
+    d = np.linalg.norm(world[:, None] - truth[None], axis=2)
+    off_mm = d.min(axis=1) * 1e3
+    shoots = len(set(d.argmin(axis=1).tolist()))
+    return [
+        f"  picks:    {len(picks)} executed on {shoots} shoot(s); the cutter's approach point was "
+        f"{np.median(off_mm):.1f} mm (median), {off_mm.max():.1f} mm (max) from the nearest "
+        "shoot's true picking point (simulator truth)"
+    ]
 
 
 def _demo_line(t: float, s: dict[str, Any], m: _DemoMonitor) -> str:
