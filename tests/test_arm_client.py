@@ -435,27 +435,29 @@ def test_look_again_needs_the_hand_eye_calibration():
 def test_an_idle_arm_goes_back_to_its_observe_pose_once_and_after_a_pick_again(rig):
     observe = [0.10, 0.40, 0.30, math.pi, 0.0, 0.0]
     r = rig({"observe_pose": observe, "observe_idle_s": 0.3})
-    assert wait_until(lambda: r.events_of("observe"), timeout_s=5.0), r.events
+    # (its first event may go out before the test's subscriber is known: count instead)
+    assert wait_until(lambda: r.client.counters["observe"] == 1 and r.movels(), timeout_s=5.0)
     there = Pose.from_ur(observe)
     (back,) = r.movels()  # from home, where it started, with nothing to do
     np.testing.assert_allclose(back.pose.position, there.position, atol=1e-12)
     np.testing.assert_allclose(back.pose.rotation, there.rotation, atol=1e-12)
     assert wait_until(lambda: r.movels()[0].outcome == "reached")
-    (event,) = r.events_of("observe")
-    validate(event, "harvestd.arm_event/1")
-    assert event["target"] is None and [p["name"] for p in event["poses"]] == ["observe"]
-    np.testing.assert_allclose(event["poses"][0]["position"], there.position, atol=1e-9)
     time.sleep(0.8)  # standing there: it does not go again
     assert len(r.movels()) == 1 and r.client.counters["observe"] == 1
 
     r.send(seq=5)
     assert wait_until(lambda: r.events_of("executed"))
-    assert wait_until(lambda: len(r.events_of("observe")) == 2, timeout_s=5.0), r.events
+    assert wait_until(lambda: r.client.counters["observe"] == 2 and len(r.movels()) == 5, timeout_s=5.0)
     moves = r.movels()
     assert len(moves) == 1 + 3 + 1  # the return, pre-approach -> approach -> retreat, the return
     np.testing.assert_allclose(moves[-1].pose.position, there.position, atol=1e-12)
+    assert wait_until(lambda: r.events_of("observe"))
+    event = r.events_of("observe")[-1]
+    validate(event, "harvestd.arm_event/1")
+    assert event["target"] is None and [p["name"] for p in event["poses"]] == ["observe"]
+    np.testing.assert_allclose(event["poses"][0]["position"], there.position, atol=1e-9)
     order = [e["event"] for e in r.events if e["event"] in ("accepted", "executed", "observe")]
-    assert order == ["observe", "accepted", "executed", "observe"]
+    assert order[-3:] == ["accepted", "executed", "observe"]
     assert_every_message_counted(r.client.counters)
 
 

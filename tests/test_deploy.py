@@ -3,6 +3,7 @@ deployed default is the embedded one, the Zenoh JSON5 files open as Zenoh config
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 import zenoh
@@ -57,3 +58,20 @@ def test_the_crop_example_simulates_the_long_stemmed_crop_and_builds_its_camera(
     assert cfg.pipeline.harvestd.bud_stem_m == 0.033 and cfg.pipeline.min_c_to_b_m == 0.027
     cam = create("camera", cfg.camera.params(), name=cfg.camera.name)
     assert cam.scene_params.stem_length_mm == (30.0, 60.0)
+
+
+def test_the_eye_in_hand_example_starts_with_the_default_view_and_a_true_calibration():
+    from sim_drivers.mock_arm import MockArm
+
+    cfg = config.parse(yaml.safe_load((DEPLOY / "examples" / "sim-eye-in-hand.yaml").read_text()))
+    true_mount = np.reshape(cfg.camera.params()["path"]["T_tool_camera"], (4, 4))
+    np.testing.assert_array_equal(true_mount, np.reshape(cfg.arm_client.T_tool_camera, (4, 4)))
+    arm = create("arm", cfg.arm.params(), name=cfg.arm.name)
+    assert isinstance(arm, MockArm) and cfg.service.camera_pose == "arm" and cfg.arm_client.look_again
+    np.testing.assert_allclose(cfg.arm_client.observe_pose, arm.home.to_ur(), atol=1e-8)
+    cam = create("camera", cfg.camera.params(), name=cfg.camera.name)
+    cam.mount(lambda: arm.pose_now().matrix)
+    default = config.load(None)
+    static = create("camera", default.camera.params(), name=default.camera.name)
+    np.testing.assert_allclose(cam.path(0), static.path(0), atol=1e-6)  # 7-digit sines in the file
+    assert cfg.pipeline.fuse.views == 3 and cfg.pipeline.fuse.same_view_m == 0.01

@@ -37,5 +37,8 @@ arm_client:
                              #   for its stem, move the camera to the best one's look_again
                              #   pose and hold it look_again_dwell_s (once per place)
   # look_again_dwell_s: 1.0
+  # observe_pose: [0.0, 0.45, 0.35, 3.14159265, 0.0, 0.0]  # where the arm waits for targets
+                             #   (UR pose in base): back there after observe_idle_s without a move
+  # observe_idle_s: 1.5
   input_timeout_s: 2.0       # no bus input this long while moving: stop the arm
   state_period_s: 0.1        # arm state publish period

@@ -17,11 +17,13 @@ camera:
   # tilt_deg: 20.0        # from straight down
   scene: {}               # the profile's scene parameters (docs/simulator.md)
   path:                   # where the camera is, and the pose it reports
-    type: static          # static | arc | sweep
+    type: static          # static | arc | sweep | arm
     pose_noise_m: 0.0     # error of the *reported* pose (arm kinematics x hand-eye)
     pose_noise_deg: 0.0
     # arc:   radius_m, n_views, span_deg, elevation_deg, azimuth_deg, frames_per_view, pingpong
     # sweep: height_m, tilt_deg, length_m, speed_mps, direction_deg, pingpong
+    # arm:   T_tool_camera (required), T_world_base -- the camera rides on the mock arm of
+    #        `harvestd demo --config` (eye-in-hand; sim-eye-in-hand.yaml)
   faults: {}              # all off; e.g. to rehearse a bad day in the field:
   #   drop:       {prob: 0.02}                   # frames lost (seq gaps)
   #   stall:      {prob: 0.01, duration_s: 0.5}  # longer than the read timeout

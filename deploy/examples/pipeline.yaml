@@ -45,6 +45,8 @@ pipeline:
                            #   for a noisier depth camera than the D405
   fuse:                    # multi-view: each shoot from its points of the last N frames
     views: 1               #   (1: single view, the default; needs each frame's pose, camera.yaml)
+    # same_view_m: 0.01    # a frame within 1 cm and same_view_deg of a window view replaces
+    # same_view_deg: 3.0   #   it (a camera standing still keeps its other places); unset: off
     icp:                   # register the views when the reported poses are off by more
       enabled: false       #   than about 0.5 mm / 0.1 deg (arm kinematics x hand-eye)
       scope: view          # view: one registration per view, before association (default);
