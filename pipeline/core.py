@@ -205,7 +205,7 @@ class Pipeline:
 
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = config or PipelineConfig()
-        self.segmenter = make_segmenter(self.config.segmenter)
+        self.segmenter = make_segmenter(self.config.segmenter, self.config.profile)
         self.window = FusionWindow(self.config.fuse.for_segmenter(self.config.segmenter.type))
         # the scores of quality.pose_risk, one view and fused (harvestd only)
         harvestd = self.config.estimator == "harvestd"

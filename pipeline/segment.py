@@ -121,11 +121,23 @@ def model_path(model: str) -> Path:
     return BUNDLED_MODELS.get(model) or Path(model).expanduser()
 
 
+#: the classes each pipeline profile picks (pipeline names). From a model that also
+#: knows other classes (the bundled one is trained on every simulated crop) a profile's
+#: segmenter keeps only these unless ``classes`` says otherwise: a tea pipeline that
+#: took a corn_leaf detection would publish an old leaf as a shoot to cut
+PROFILE_CLASSES: dict[str, tuple[str, ...]] = {"tea": ("tea_Y", "tea_I", "tea_V", "tea_shoot")}
+
+
 class YoloDetector:
     """A configured YOLO ONNX model: boxes, scores and pipeline class names (after
-    ``class_map`` and the ``classes`` filter), and masks when it is a seg model."""
+    ``class_map`` and the ``classes`` filter), and masks when it is a seg model. With
+    ``config.classes`` unset and ``profile`` given, a model that knows some of the
+    profile's classes (:data:`PROFILE_CLASSES`) and others keeps the profile's; a model
+    that knows none of them keeps all its classes."""
 
-    def __init__(self, config: DetectorConfig, field: str = "pipeline.segmenter") -> None:
+    def __init__(
+        self, config: DetectorConfig, field: str = "pipeline.segmenter", profile: str | None = None
+    ) -> None:
         from pipeline.yolo import YoloModel, apply_class_map
 
         self.config = config
@@ -147,6 +159,10 @@ class YoloDetector:
                     f"(classes: {', '.join(self.names)})"
                 )
             keep = [i for i, n in enumerate(self.names) if n in config.classes]
+        elif profile in PROFILE_CLASSES:
+            own = [i for i, n in enumerate(self.names) if n in PROFILE_CLASSES[profile]]
+            if own and len(own) < len(self.names):
+                keep = own
         self.keep = keep
 
     def detect(self, color: np.ndarray):
@@ -160,9 +176,9 @@ class YoloDetector:
 class YoloSegmenter:
     """Instance masks from a YOLO-seg ONNX export (box-cropped)."""
 
-    def __init__(self, config: YoloSegmenterConfig | None = None) -> None:
+    def __init__(self, config: YoloSegmenterConfig | None = None, profile: str | None = None) -> None:
         self.config = config or YoloSegmenterConfig()
-        self.detector = YoloDetector(self.config)
+        self.detector = YoloDetector(self.config, profile=profile)
         if self.detector.model.task != "segment":
             raise ModelError(
                 f"pipeline.segmenter.model: {self.detector.model.path.name} is a detection model "
@@ -185,9 +201,11 @@ class YoloSegmenter:
 class BoxPromptSegmenter:
     """Boxes from a YOLO detector, one mask per box from GrabCut or SAM."""
 
-    def __init__(self, config: GrabCutSegmenterConfig | SamSegmenterConfig) -> None:
+    def __init__(
+        self, config: GrabCutSegmenterConfig | SamSegmenterConfig, profile: str | None = None
+    ) -> None:
         self.config = config
-        self.detector = YoloDetector(config.detector, "pipeline.segmenter.detector")
+        self.detector = YoloDetector(config.detector, "pipeline.segmenter.detector", profile)
         if isinstance(config, SamSegmenterConfig):
             from pipeline.sam import SamModel
 
@@ -216,12 +234,13 @@ class BoxPromptSegmenter:
         return self.grabcut.segment_boxes(color, depth_m, det.boxes, names, det.scores)
 
 
-def make_segmenter(config):
-    """The segmenter a ``pipeline.segmenter`` config section names."""
+def make_segmenter(config, profile: str | None = None):
+    """The segmenter a ``pipeline.segmenter`` config section names; ``profile`` (the
+    pipeline's) keeps a multi-crop model to that profile's classes (:data:`PROFILE_CLASSES`)."""
     if config.type == "color":
         return ColorSegmenter(config)
     if config.type == "yolo":
-        return YoloSegmenter(config)
+        return YoloSegmenter(config, profile)
     if config.type in ("grabcut", "sam"):
-        return BoxPromptSegmenter(config)
+        return BoxPromptSegmenter(config, profile)
     raise ValueError(f"pipeline.segmenter.type: unknown segmenter {config.type!r}")

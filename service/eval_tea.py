@@ -785,7 +785,7 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         if b.segmenter != "configured" and b.segmenter not in named:
             raise ValueError(f"--segmenter: expected configured, color or yolo, got {b.segmenter!r}")
         seg_cfg = named.get(b.segmenter, pcfg.segmenter)
-        segmenter = make_segmenter(seg_cfg)
+        segmenter = make_segmenter(seg_cfg, "tea")  # as the tea pipeline: its classes only
         seg_name = seg_cfg.type + (f" ({seg_cfg.model})" if hasattr(seg_cfg, "model") else "")
     fuse = pcfg.fuse.for_segmenter(seg_cfg.type if b.masks == "model" else None)
     pcfg = pcfg.model_copy(update={"fuse": fuse})

@@ -281,3 +281,26 @@ def test_the_int8_model_is_made_from_the_bundled_one_and_finds_what_it_finds(gol
     assert total > 30 and matched >= 0.85 * total, (matched, total)
     seg = make_segmenter(YoloSegmenterConfig(model="bundled-int8"))
     assert seg.detector.model.path == int8
+
+
+def test_a_tea_pipeline_keeps_the_tea_classes_of_a_model_that_knows_other_crops(tmp_path):
+    from pipeline.core import Pipeline
+
+    protos = np.ones((1, 1, 16, 16), np.float32)
+    # two boxes far apart: one a tea shoot, one (by its best score) a corn leaf
+    rows = np.array([[16, 16, 12, 12, 0.9, 0.1, 1.0], [48, 48, 12, 12, 0.2, 0.8, 1.0]])
+    outputs = {"output0": rows.T[None].astype(np.float32), "output1": protos}
+    mixed = constant_model(tmp_path / "mixed.onnx", outputs, {0: "tea_Y", 1: "corn_leaf"})
+    other = constant_model(tmp_path / "other.onnx", outputs, {0: "bud", 1: "leaf"})
+    image = np.zeros((64, 64, 3), np.uint8)
+
+    def classes(path, profile, **seg):
+        cfg = YoloSegmenterConfig(model=str(path), **seg)
+        return sorted(i.class_name for i in make_segmenter(cfg, profile).segment(image, None))
+
+    assert classes(mixed, None) == ["corn_leaf", "tea_Y"]  # no profile: every class
+    assert classes(mixed, "tea") == ["tea_Y"]
+    assert classes(mixed, "tea", classes=("corn_leaf",)) == ["corn_leaf"]  # said outright: that
+    assert classes(other, "tea") == ["bud", "leaf"]  # none of tea's names: the model's own
+    cfg = PipelineConfig.model_validate({"segmenter": {"type": "yolo", "model": str(mixed)}})
+    assert Pipeline(cfg).segmenter.detector.keep == [0]

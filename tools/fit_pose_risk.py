@@ -103,7 +103,7 @@ def shoot_rows(
     if masks == "model":
         from pipeline.segment import make_segmenter
 
-        segmenter = make_segmenter(pcfg.segmenter)
+        segmenter = make_segmenter(pcfg.segmenter, pcfg.profile)  # as the pipeline
     fuse = pcfg.fuse.for_segmenter(pcfg.segmenter.type if masks == "model" else None)
     pcfg = pcfg.model_copy(update={"fuse": fuse})
     params = harvestd_params(pcfg)
