@@ -220,6 +220,8 @@ class SimCamera(RGBDCamera):
         self._delivered = 0
         self._overrun = 0
         self._ended = 0
+        #: instance ids of the shoots :meth:`cut` took, in order
+        self.cuts: list[int] = []
 
     # ------------------------------------------------------------------ scene
 
@@ -260,6 +262,49 @@ class SimCamera(RGBDCamera):
             self._renderer = Renderer(scene)
             self._path = self._path.with_target(scene.look_at)
             self._scene = scene
+
+    def cut(self, point_world: np.ndarray, radius_m: float = 0.01) -> int | None:
+        """Harvest: the shoot whose stem's centre line passes within ``radius_m`` of
+        ``point_world`` (the nearest, where several do) is cut off and gone from the
+        scene -- from every later frame and its truth; returns its instance id, or None
+        when no stem is that near (nothing changes). For a profile whose targets have
+        stems (tea); ``ValueError`` for another. Frames already made are kept as they
+        were (``frame_at`` of an earlier ``seq`` renders the scene as it is now)."""
+        point = np.asarray(point_world, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(point)) or not radius_m > 0:
+            raise ValueError("cut: point_world must be finite and radius_m positive")
+        with self._lock:
+            scene = self.scene
+        if scene.targets and not hasattr(scene.targets[0], "stem_axis"):
+            raise ValueError(f"cut: the {self.profile.name} profile's targets have no stems to cut")
+        best, best_d = None, radius_m
+        for g in scene.targets:
+            a = np.asarray(g.stem_axis, dtype=np.float64)
+            if len(a) == 1:
+                d = float(np.linalg.norm(point - a[0]))
+            else:
+                seg = a[1:] - a[:-1]
+                along = np.einsum("ij,ij->i", point - a[:-1], seg) / np.maximum((seg**2).sum(1), 1e-18)
+                u = np.clip(along, 0.0, 1.0)
+                d = float(np.min(np.linalg.norm(a[:-1] + u[:, None] * seg - point, axis=1)))
+            if d <= best_d:
+                best, best_d = g.instance_id, d
+        if best is None:
+            return None
+        cut = dataclasses.replace(
+            scene,
+            meshes=[m for m in scene.meshes if m.instance_id != best],
+            targets=[g for g in scene.targets if g.instance_id != best],
+        )
+        renderer = Renderer(cut)  # built outside the lock: reads go on meanwhile
+        with self._lock:
+            if self._scene is not scene:  # cut meanwhile: cut that scene instead
+                return self.cut(point, radius_m)
+            self._scene, self._renderer = cut, renderer
+            self._cache.clear()
+            self._pose_cache.clear()
+            self.cuts.append(best)
+        return best
 
     # ------------------------------------------------------------------ counters
 

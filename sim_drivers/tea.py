@@ -628,7 +628,7 @@ def tea_frame_truth(
     rules = rules or TeaLabelRules()
     K, T = buffers.intrinsics, buffers.T_world_camera
     T_camera_world = np.linalg.inv(T)
-    n = len(scene.targets)
+    n = max((g.instance_id for g in scene.targets), default=0)  # a cut shoot leaves a gap
     inst, part = buffers.instance_ids, buffers.part_ids
     parts = {"stem": Part.STEM, "bud": Part.BUD, "leaf": Part.LEAF}
     visible = {name: np.bincount(inst[part == pid], minlength=n + 1) for name, pid in parts.items()}

@@ -1,0 +1,107 @@
+"""Picks on a simulated tea row, graded and carried out: where the arm's cutter went
+against where the shoot's stem truly was, and the shoot gone once it is cut.
+
+:class:`Harvest` takes each executed pick's approach point (the arm's base frame) from
+any thread, and on its own thread, in order: finds the shoot whose true picking point
+(``pick_offset_m`` up its stem's centre line from C, as the pipeline places it) is
+nearest, records how far off the cutter was, then, with ``cut``, asks the camera to
+cut the stem within ``cut_radius_m`` (:meth:`SimCamera.cut`): that shoot is gone from
+every later frame. A cutter further than that from every stem cuts nothing (a miss,
+counted). ``harvestd demo`` reports its :meth:`summary`.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+def picking_point(stem_axis: np.ndarray, offset_m: float) -> np.ndarray:
+    """The point ``offset_m`` up a stem's centre line (``(K, 3)``, from C up) from C;
+    its top when the stem is shorter."""
+    axis = np.asarray(stem_axis, dtype=np.float64)
+    if len(axis) == 1:
+        return axis[0].copy()
+    seg = np.linalg.norm(np.diff(axis, axis=0), axis=1)
+    at = np.concatenate([[0.0], np.cumsum(seg)])
+    k = int(np.clip(np.searchsorted(at, offset_m, side="right") - 1, 0, len(seg) - 1))
+    u = 0.0 if seg[k] == 0 else float(np.clip((offset_m - at[k]) / seg[k], 0.0, 1.0))
+    return axis[k] + u * (axis[k + 1] - axis[k])
+
+
+@dataclass(frozen=True)
+class Pick:
+    """One executed pick: its approach point (world), the nearest shoot's instance id
+    and how far its true picking point was, mm; ``cut`` the shoot cut (None: none)."""
+
+    point_world: tuple[float, float, float]
+    nearest: int | None
+    off_mm: float | None
+    cut: int | None
+
+
+class Harvest:
+    """Grades (and, with ``cut``, carries out) the picks of an arm on a simulated
+    tea camera's scene. ``T_world_base``: the arm's base in the scene (the camera
+    path's, else the identity: the static camera's world is the arm's base)."""
+
+    def __init__(
+        self, camera: Any, pick_offset_m: float, cut: bool = True, cut_radius_m: float = 0.01
+    ) -> None:
+        targets = camera.scene.targets
+        if targets and not hasattr(targets[0], "stem_axis"):
+            raise ValueError(f"Harvest: the {camera.profile.name} profile's targets have no stems")
+        self.camera = camera
+        self.pick_offset_m = float(pick_offset_m)
+        self.cut = bool(cut)
+        self.cut_radius_m = float(cut_radius_m)
+        T = getattr(camera.path, "T_world_base", None)
+        self.T_world_base = np.eye(4) if T is None else np.reshape(T, (4, 4)).astype(np.float64)
+        self.picks: list[Pick] = []
+        self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue[np.ndarray | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="sim-harvest", daemon=True)
+        self._thread.start()
+
+    def pick(self, point_base: Any) -> None:
+        """An executed pick's approach point in the arm's base frame (any thread)."""
+        p = np.asarray(point_base, dtype=np.float64).reshape(3)
+        self._queue.put(self.T_world_base[:3, :3] @ p + self.T_world_base[:3, 3])
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Finish the picks queued so far, then stop."""
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while (p := self._queue.get()) is not None:
+            nearest, off_mm = None, None
+            targets = self.camera.scene.targets
+            if targets:
+                pts = np.stack([picking_point(g.stem_axis, self.pick_offset_m) for g in targets])
+                d = np.linalg.norm(pts - p, axis=1)
+                i = int(np.argmin(d))
+                nearest, off_mm = int(targets[i].instance_id), float(d[i] * 1e3)
+            cut = self.camera.cut(p, self.cut_radius_m) if self.cut else None
+            with self._lock:
+                self.picks.append(Pick(tuple(float(v) for v in p), nearest, off_mm, cut))
+
+    def summary(self) -> dict[str, Any]:
+        """``picks``; ``shoots`` (distinct nearest shoots); ``off_mm`` median and max;
+        ``cut`` (shoots cut) and ``missed`` (picks that cut nothing), with ``cut`` on;
+        ``cut_radius_mm``."""
+        with self._lock:
+            picks = list(self.picks)
+        off = [p.off_mm for p in picks if p.off_mm is not None]
+        return {
+            "picks": len(picks),
+            "shoots": len({p.nearest for p in picks if p.nearest is not None}),
+            "off_mm": {"median": float(np.median(off)), "max": float(np.max(off))} if off else None,
+            "cut": sum(p.cut is not None for p in picks) if self.cut else None,
+            "missed": sum(p.cut is None for p in picks) if self.cut else None,
+            "cut_radius_mm": self.cut_radius_m * 1e3,
+        }

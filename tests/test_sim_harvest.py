@@ -1,0 +1,96 @@
+"""Picks carried out on the simulated tea row: ``SimCamera.cut`` takes the shoot whose
+stem passes the cutter, ``sim_drivers.harvest`` grades each pick against the truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim_drivers.camera import SimCamera
+from sim_drivers.harvest import Harvest, picking_point
+
+SEED = 32
+
+
+def _seen_shoot(cam: SimCamera):
+    """The shoot with the most visible pixels in frame 0, and that frame's truth."""
+    truth = cam.ground_truth(0)
+    best = max(truth.targets, key=lambda t: t.n_visible_px)
+    return next(g for g in cam.scene.targets if g.instance_id == best.instance_id), truth
+
+
+def test_a_cut_shoot_is_gone_from_the_frames_and_the_truth_and_nothing_else_moves():
+    cam = SimCamera(seed=SEED, realtime=False)
+    g, before = _seen_shoot(cam)
+    n = len(cam.scene.targets)
+    depth0 = cam.frame_at(0).depth
+    # 2 cm from every stem: nothing is cut, nothing changes
+    far = np.array([0.0, 0.0, 0.5])
+    assert cam.cut(far) is None and cam.cuts == []
+    np.testing.assert_array_equal(cam.frame_at(0).depth, depth0)
+
+    stem = np.asarray(g.stem_axis)
+    at = stem[len(stem) // 2] + np.array([0.004, 0.0, 0.0])  # 4 mm beside the stem's middle
+    assert cam.cut(at) == g.instance_id and cam.cuts == [g.instance_id]
+    after = cam.ground_truth(0)
+    assert len(cam.scene.targets) == n - 1 == len(after.targets)
+    assert g.instance_id not in {t.instance_id for t in after.targets}
+    was = before.instance_ids == g.instance_id
+    assert was.sum() > 100 and not np.any(after.instance_ids == g.instance_id)
+    # the other shoots' pixels: the same, or more where the cut one hid them
+    for t in before.targets:
+        if t.instance_id != g.instance_id:
+            mine = before.instance_ids == t.instance_id
+            assert np.all(after.instance_ids[mine] == t.instance_id)
+    assert not np.array_equal(cam.frame_at(0).depth, depth0)
+    assert cam.cut(at) is None  # that stem is gone
+
+
+@pytest.mark.parametrize("point, radius", [((np.nan, 0.0, 0.0), 0.01), ((0.0, 0.45, 0.0), 0.0)])
+def test_cut_wants_a_finite_point_and_a_radius(point, radius):
+    with pytest.raises(ValueError, match="finite"):
+        SimCamera(seed=SEED, realtime=False).cut(point, radius)
+
+
+def test_only_a_profile_with_stems_is_cut():
+    cam = SimCamera(profile="flower", seed=SEED, realtime=False)
+    with pytest.raises(ValueError, match="no stems"):
+        cam.cut((0.0, 0.45, 0.0))
+    with pytest.raises(ValueError, match="no stems"):
+        Harvest(cam, 0.005)
+
+
+def test_the_picking_point_walks_up_the_stem():
+    axis = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.002], [0.0, 0.003, 0.002]])
+    np.testing.assert_allclose(picking_point(axis, 0.001), [0.0, 0.0, 0.001])
+    np.testing.assert_allclose(picking_point(axis, 0.0035), [0.0, 0.0015, 0.002])
+    np.testing.assert_allclose(picking_point(axis, 0.01), axis[-1])  # past the top: the top
+    np.testing.assert_allclose(picking_point(axis[:1], 0.004), axis[0])
+
+
+def test_a_harvest_grades_each_pick_then_cuts_and_a_second_pick_there_cuts_nothing():
+    cam = SimCamera(seed=SEED, realtime=False)
+    g, _ = _seen_shoot(cam)
+    at = picking_point(g.stem_axis, 0.005)
+    h = Harvest(cam, 0.005)
+    h.pick(at)
+    h.pick(at + np.array([0.0, 0.0, 0.002]))
+    h.close()
+    first, second = h.picks
+    assert first.nearest == g.instance_id and first.off_mm == pytest.approx(0.0, abs=1e-9)
+    assert first.cut == g.instance_id
+    assert second.nearest != g.instance_id and second.off_mm > 2.0  # the next shoot's
+    assert second.cut is None
+    s = h.summary()
+    assert s["picks"] == 2 and s["shoots"] == 2 and s["cut"] == 1 and s["missed"] == 1
+    assert s["off_mm"]["median"] == pytest.approx(second.off_mm / 2)
+    # a base elsewhere in the scene: picks come in the base frame
+    cam2 = SimCamera(seed=SEED, realtime=False)
+    keep = Harvest(cam2, 0.005, cut=False)
+    keep.T_world_base = np.eye(4)
+    keep.T_world_base[:3, 3] = (0.0, 0.1, 0.0)
+    keep.pick(at - np.array([0.0, 0.1, 0.0]))
+    keep.close()
+    (p,) = keep.picks
+    assert p.nearest == g.instance_id and p.off_mm < 1e-9 and p.cut is None and cam2.cuts == []
+    assert keep.summary()["cut"] is None
