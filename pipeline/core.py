@@ -351,6 +351,11 @@ class Pipeline:
         )
         return voxel_down(around, 0.002)
 
+    def forget_views(self) -> None:
+        """Empty the fusion window: the scene changed (a pick took a shoot), and the
+        views taken before show what is no longer there. Not while ``process`` runs."""
+        self.window.reset()
+
     def process(self, frame: RGBDFrame) -> FrameResult:
         cfg = self.config
         timer = StageTimer()

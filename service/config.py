@@ -71,6 +71,11 @@ class ServiceSection(_Strict):
     #: ``camera_pose: arm``: a frame waits at most this long for the arm state after
     #: it; with no arm state this close around it, it goes unposed (``frames_unposed``)
     camera_pose_max_gap_s: float = Field(0.3, gt=0)
+    #: on the arm client's ``executed`` event (``harvestd/<robot>/arm/events``) the
+    #: pipeline's fusion window forgets its views before the next frame: a pick changed
+    #: the scene, and views from before it still show the shoot it took (a track that
+    #: outlives its shoot is a target where nothing is); counted ``views_forgotten``
+    forget_views_on_pick: bool = False
     #: how the capture thread reads the camera: ``continuous`` reads every frame into
     #: the newest-frame mailbox (a real device streams anyway: the freshest frame is
     #: ready when the pipeline is); ``on_demand`` reads one frame each time the

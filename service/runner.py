@@ -51,7 +51,7 @@ from drivers.errors import DriverError, FrameRejected, FrameTimeout
 from drivers.interfaces import RGBDCamera
 from drivers.types import Pose, RGBDFrame
 from service import planning
-from service.bus import Bus, arm_state_key, status_key, targets_key
+from service.bus import Bus, arm_events_key, arm_state_key, status_key, targets_key
 from service.config import Config
 
 if TYPE_CHECKING:
@@ -69,6 +69,7 @@ COUNTERS = (
     "frames_dropped_old",
     "frames_repeated",
     "frames_unposed",
+    "views_forgotten",
     "arm_states_invalid",
     "read_timeouts",
     "frames_rejected",
@@ -189,6 +190,7 @@ class PerceptionService:
         # camera_pose: arm -- the arm's states in stamp order: (host_stamp_ns, T_base_tool, moving)
         self._arm_poses: deque[tuple[int, Pose, bool]] = deque()
         self._arm_cond = threading.Condition()
+        self._forget = threading.Event()  # service.forget_views_on_pick: a pick happened
         ac = cfg.arm_client
         self._T_base_camera = None if ac.T_base_camera is None else np.reshape(ac.T_base_camera, (4, 4))
         self._T_tool_camera = None if ac.T_tool_camera is None else np.reshape(ac.T_tool_camera, (4, 4))
@@ -206,6 +208,8 @@ class PerceptionService:
             self.bus.subscribe(
                 arm_state_key(robot), self._on_arm_state, self._on_bad_arm_state, "harvestd.arm_state/1"
             )
+        if self.cfg.service.forget_views_on_pick:
+            self.bus.subscribe(arm_events_key(robot), self._on_arm_event, None, "harvestd.arm_event/1")
         self._stop.clear()
         self._want.clear()
         mode = self.cfg.service.capture
@@ -475,6 +479,10 @@ class PerceptionService:
                 self._arm_poses.popleft()
             self._arm_cond.notify_all()
 
+    def _on_arm_event(self, msg: dict[str, Any], sample: Any) -> None:
+        if msg["robot"] == self.cfg.robot and msg["event"] == "executed":
+            self._forget.set()  # the process thread forgets before its next frame
+
     def _on_bad_arm_state(self, e: BaseException, _sample: Any) -> None:
         self._count("arm_states_invalid")
         self._set_error(f"arm state: {_describe(e)}")
@@ -520,6 +528,12 @@ class PerceptionService:
             if time.time_ns() - frame.host_stamp_ns > max_age_ns:
                 self._count("frames_dropped_old")
                 continue
+            if self._forget.is_set():
+                self._forget.clear()
+                forget = getattr(self.pipeline, "forget_views", None)
+                if forget is not None:
+                    forget()
+                    self._count("views_forgotten")
             t0 = time.perf_counter()
             try:
                 frame = self._posed(frame)

@@ -169,6 +169,23 @@ def test_view_registration_comes_before_association():
     assert counts == {False: 0, True: 3}
 
 
+def test_a_pipeline_that_forgets_its_views_fuses_from_the_next_frame_on_its_own():
+    from sim_drivers.camera import SimCamera
+
+    cam = SimCamera(seed=31, realtime=False, path={"type": "arc", "n_views": 3, "span_deg": 80.0})
+    cfg = PipelineConfig(segmenter=ColorSegmenterConfig(), estimator="harvestd", fuse=FuseConfig(views=3))
+    pipe = Pipeline(cfg)
+    for seq in range(3):
+        fused = pipe.process(cam.frame_at(seq)).targets
+    assert max(t.n_views for t in fused) == 3
+    pipe.forget_views()
+    assert pipe.window.tracks == {}
+    after = pipe.process(cam.frame_at(3)).targets
+    assert after and all(t.n_views == 1 for t in after)
+    again = pipe.process(cam.frame_at(4)).targets
+    assert max(t.n_views for t in again) == 2  # the window fills again
+
+
 def test_pipeline_fuses_an_arc_of_simulated_views():
     from sim_drivers.camera import SimCamera
 

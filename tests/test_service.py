@@ -726,3 +726,59 @@ def test_a_camera_pose_source_without_its_transform_is_a_config_error(source, fi
 
     with pytest.raises(ConfigError, match=f"arm_client.{field}"):
         parse({"service": {"camera_pose": source}})
+
+
+class ForgettingPipeline(StandInPipeline):
+    """The stand-in with the pipeline's ``forget_views``: it notes how many frames it had
+    been handed each time it was asked to forget."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.forgot_after: list[int] = []
+
+    def forget_views(self) -> None:
+        self.forgot_after.append(len(self.seen))
+
+
+def _event_msg(event: str, robot: str = ROBOT) -> dict[str, Any]:
+    return {
+        "schema": "harvestd.arm_event/1",
+        "robot": robot,
+        "stamp_ns": time.time_ns(),
+        "event": event,
+        "reason": None,
+        "target": {"camera": CAM, "seq": 1, "id": 0},
+        "counters": {},
+    }
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_an_executed_pick_makes_the_pipeline_forget_its_views_before_the_next_frame(
+    zenoh_pair, plain_session, enabled
+):
+    listener, _ = zenoh_pair
+    cfg = make_cfg(listener, None, None, forget_views_on_pick=enabled)
+    events = plain_session(connect=listener.listen).declare_publisher(f"harvestd/{ROBOT}/arm/events")
+    pipeline = ForgettingPipeline()
+    with running(cfg, TickCamera(fps=30), pipeline) as service:
+        deadline = time.monotonic() + 10.0
+        while len(pipeline.seen) < 3 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for event in ("accepted", "look_again", "rejected"):  # none of these changes the scene
+            events.put(json.dumps(_event_msg(event)))
+        events.put(json.dumps(_event_msg("executed", robot="another")))  # another robot's pick
+        events.put(b"{not json")
+        events.put(json.dumps(_event_msg("executed")))
+        time.sleep(0.5)
+        seen_then = len(pipeline.seen)
+        while len(pipeline.seen) < seen_then + 3 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        c = service.summary()["counters"]
+    assert len(pipeline.seen) >= seen_then + 3
+    if enabled:
+        # once, after the frames before the event, before the ones after it
+        (after,) = pipeline.forgot_after
+        assert 3 <= after <= seen_then and c["views_forgotten"] == 1
+    else:
+        assert pipeline.forgot_after == [] and c["views_forgotten"] == 0
+    assert_counters_add_up(c)

@@ -37,3 +37,5 @@ service:
   camera_pose: driver       # driver | fixed (arm_client.T_base_camera) | arm (eye-in-hand:
                             #   the arm state at capture x arm_client.T_tool_camera)
   camera_pose_max_gap_s: 0.3
+  forget_views_on_pick: false  # true: on the arm client's `executed` event the fusion window
+                            #   forgets its views (a pick took a shoot the older views still show)
