@@ -374,13 +374,16 @@ class ArmClient:
             return
         self._count("observe")
         self._event("observe", None, None, [planning.pose_dict("observe", self._observe)])
+        reached = False
         try:
-            if self._move(self._observe, {}, "observe"):
-                self._at_observe = True
+            reached = self._move(self._observe, {}, "observe")
         except Exception:
             log.exception("arm client: going back to the observe pose")
             self._stop_arm()
-            self._last_move = time.monotonic()
+        finally:
+            self._at_observe = reached
+            if not reached:  # refused or stopped short: try again after another idle spell
+                self._last_move = time.monotonic()
 
     def _handle(self, msg: dict[str, Any]) -> None:
         ref: dict[str, Any] = {"camera": msg["camera"], "seq": msg["seq"]}
@@ -646,9 +649,8 @@ class ArmClient:
     def _finish(self, event: str, reason: str | None, target: dict[str, Any]) -> None:
         self._count(event)
         if event == "aborted":
-            log.warning(
-                "arm client: aborted camera %s seq %s: %s", target.get("camera"), target.get("seq"), reason
-            )
+            what = f"camera {target['camera']} seq {target['seq']}" if "camera" in target else "move"
+            log.warning("arm client: aborted %s at %s: %s", what, target.get("at", "-"), reason)
         self._event(event, reason, target)
 
     def _event(

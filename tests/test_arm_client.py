@@ -461,6 +461,21 @@ def test_an_idle_arm_goes_back_to_its_observe_pose_once_and_after_a_pick_again(r
     assert_every_message_counted(r.client.counters)
 
 
+def test_an_observe_return_the_checks_refuse_is_tried_again_only_after_another_idle_spell(rig):
+    # the arm stands above the workspace: no move from there is commanded
+    r = rig(
+        {"observe_pose": [0.0, 0.45, 0.35, math.pi, 0.0, 0.0], "observe_idle_s": 0.3},
+        home=[0.0, 0.45, 0.6, math.pi, 0.0, 0.0],
+    )
+    time.sleep(1.45)
+    tries = r.client.counters["observe"]
+    assert 2 <= tries <= 5, r.client.counters  # one an idle spell, not a busy loop
+    assert r.movels() == [] and r.client.counters["aborted"] == tries
+    aborted = r.events_of("aborted")
+    assert aborted
+    assert all(e["reason"] == "out_of_workspace" and e["target"]["at"] == "observe" for e in aborted)
+
+
 def test_an_arm_already_at_its_observe_pose_does_not_move(rig):
     r = rig({"observe_pose": list(MockArm().home.to_ur()), "observe_idle_s": 0.2})
     time.sleep(1.0)
