@@ -152,6 +152,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="another config (default: the embedded one); a simulated camera with path type arm "
         "rides on the mock arm (deploy/examples/sim-eye-in-hand.yaml)",
     )
+    p.add_argument(
+        "--no-cut",
+        action="store_true",
+        help="a simulated tea shoot the arm picks stays in the scene (default: it is cut off)",
+    )
 
     p = sub.add_parser(
         "echo",
@@ -449,17 +454,20 @@ def _first_target_line(msg: dict[str, Any], after_s: float) -> str:
 class _DemoMonitor:
     """Watches the bus from the arm client's session: first target, arm events."""
 
-    def __init__(self, started: float, out: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        started: float,
+        out: Callable[[str], None],
+        on_pick: Callable[[list[float]], None] | None = None,
+    ) -> None:
         self._started = started
         self._out = out
+        self._on_pick = on_pick
         self._lock = threading.Lock()
         self.first_target_s: float | None = None
         self.target_messages = 0
         self.events: dict[str, int] = {}
-        self.timeline: list[tuple[float, str, str | None, dict[str, Any] | None]] = []
         self._approach: list[float] | None = None  # the accepted target's approach point, base
-        #: approach points (base) of the targets executed, in order
-        self.picks: list[list[float]] = []
 
     def on_targets(self, msg: dict[str, Any], sample: Any) -> None:
         with self._lock:
@@ -473,12 +481,12 @@ class _DemoMonitor:
         with self._lock:
             event = msg["event"]
             self.events[event] = self.events.get(event, 0) + 1
-            self.timeline.append((time.monotonic() - self._started, event, msg["reason"], msg["target"]))
             if event == "accepted":
                 at = [p["position"] for p in msg.get("poses", []) if p["name"] == "approach"]
                 self._approach = list(at[0]) if at else None
             elif event == "executed" and self._approach is not None:
-                self.picks.append(self._approach)
+                if self._on_pick is not None:
+                    self._on_pick(self._approach)
                 self._approach = None
 
 
@@ -528,7 +536,12 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
     arm = _make_arm(cfg.arm)
     if _on_arm(cfg):
         _mount(camera, arm)
-    monitor = _DemoMonitor(started, out)
+    harvest = None
+    if getattr(getattr(camera, "profile", None), "name", None) == "tea" and hasattr(camera, "cut"):
+        from sim_drivers.harvest import Harvest  # the simulated tea row: grade the picks, cut
+
+        harvest = Harvest(camera, cfg.pipeline.pick_offset_m, cut=not args.no_cut)
+    monitor = _DemoMonitor(started, out, None if harvest is None else harvest.pick)
     with (
         Bus(perception, cfg.robot, node_name(cam)) as pbus,
         Bus(arm_side, cfg.robot, f"{cfg.arm.name}-client") as abus,
@@ -562,43 +575,33 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
             f"  posed:    {c['frames_processed'] - c['frames_unposed']} of {c['frames_processed']} frames "
             f"from the arm's state (service.camera_pose: arm), {c['frames_unposed']} unposed"
         )
-    for line in _picks_against_truth(camera, monitor.picks, cfg.pipeline.pick_offset_m):
-        out(line)
+    if harvest is not None:
+        harvest.close()
+        for line in _harvest_lines(harvest.summary(), harvest.cut):
+            out(line)
     if shutdown.signal is None and monitor.first_target_s is None:
         out("harvestd demo: no targets reached the arm client (see the log above)")
         return EXIT_FAILED
     return EXIT_OK
 
 
-def _picks_against_truth(camera: Any, picks: list[list[float]], pick_offset_m: float) -> list[str]:
-    """The demo's executed picks against a simulated tea scene's truth: how far each
-    approach point (base) was from the nearest shoot's true picking point (its stem
-    ``pick_offset_m`` up from C), one line; none for another camera or profile."""
-    import numpy as np
-
-    targets = getattr(getattr(camera, "scene", None), "targets", None)
-    if not picks or not targets or not hasattr(targets[0], "stem_axis"):
+def _harvest_lines(h: dict[str, Any], cut: bool) -> list[str]:
+    """The report's lines on the executed picks, graded against the simulator's truth."""
+    if not h["picks"]:
         return []
-    truth = []
-    for g in targets:  # the point pick_offset_m up the stem's centre line from C
-        axis = np.asarray(g.stem_axis, dtype=np.float64)
-        seg = np.linalg.norm(np.diff(axis, axis=0), axis=1)
-        at = np.concatenate([[0.0], np.cumsum(seg)])
-        k = min(int(np.searchsorted(at, pick_offset_m, side="right")), len(seg)) - 1
-        k = max(k, 0)
-        u = 0.0 if seg[k] == 0 else min((pick_offset_m - at[k]) / seg[k], 1.0)
-        truth.append(axis[k] + u * (axis[k + 1] - axis[k]))
-    truth = np.stack(truth)
-    T_world_base = np.reshape(getattr(camera.path, "T_world_base", np.eye(4).reshape(16)), (4, 4))
-    world = np.asarray(picks, dtype=np.float64) @ T_world_base[:3, :3].T + T_world_base[:3, 3]
-    d = np.linalg.norm(world[:, None] - truth[None], axis=2)
-    off_mm = d.min(axis=1) * 1e3
-    shoots = len(set(d.argmin(axis=1).tolist()))
-    return [
-        f"  picks:    {len(picks)} executed on {shoots} shoot(s); the cutter's approach point was "
-        f"{np.median(off_mm):.1f} mm (median), {off_mm.max():.1f} mm (max) from the nearest "
-        "shoot's true picking point (simulator truth)"
+    off = h["off_mm"]
+    lines = [
+        f"  picks:    {h['picks']} executed on {h['shoots']} shoot(s); the cutter's approach point was "
+        f"{off['median']:.1f} mm (median), {off['max']:.1f} mm (max) from the nearest shoot's true "
+        "picking point (simulator truth)"
     ]
+    if cut:
+        lines.append(
+            f"  harvest:  {h['cut']} shoot(s) cut from the scene (a stem within {h['cut_radius_mm']:g} mm "
+            "of the cutter), "
+            f"{h['missed']} pick(s) cut nothing"
+        )
+    return lines
 
 
 def _demo_line(t: float, s: dict[str, Any], m: _DemoMonitor) -> str:

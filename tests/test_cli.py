@@ -14,10 +14,7 @@ import subprocess
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
-
-from sim_drivers.camera import SimCamera
 
 CONFIG_ERROR = 2
 REPO = Path(__file__).resolve().parents[1]
@@ -183,26 +180,16 @@ def test_the_eye_in_hand_demo_rides_the_camera_on_the_arm_and_grades_its_picks(h
     (picks,) = [line for line in out.splitlines() if line.startswith("  picks:")]
     assert int(re.search(r"(\d+) executed", picks).group(1)) >= 1, out
     assert "(median)" in picks and "simulator truth" in picks
+    (harvest,) = [line for line in out.splitlines() if line.startswith("  harvest:")]
+    counts = re.findall(r"(\d+) shoot\(s\) cut .* (\d+) pick\(s\) cut nothing", harvest)
+    cut, missed = (int(v) for v in counts[0])
+    assert cut + missed == int(re.search(r"(\d+) executed", picks).group(1))
 
 
 def test_run_refuses_a_simulated_camera_on_an_arm_it_does_not_have(harvestd_exe):
     config = str(REPO / "deploy" / "examples" / "sim-eye-in-hand.yaml")
     proc = run_cli(harvestd_exe, "run", "--config", config, timeout_s=30)
     assert_one_config_error_line(proc, "camera.path.type", "harvestd demo --config")
-
-
-def test_the_demo_grades_picks_against_the_simulated_shoots_picking_points():
-    from service.cli import _picks_against_truth
-
-    cam = SimCamera(seed=31, realtime=False)
-    axis = np.asarray(cam.scene.targets[3].stem_axis)
-    s0, s1 = np.linalg.norm(axis[1] - axis[0]), np.linalg.norm(axis[2] - axis[1])
-    offset = s0 + 0.5 * s1  # half way up the stem's second segment
-    at = axis[1] + 0.5 * (axis[2] - axis[1])
-    (line,) = _picks_against_truth(cam, [list(at), list(at + [0.0, 0.003, 0.0])], offset)
-    assert "2 executed on 1 shoot(s)" in line and "1.5 mm (median), 3.0 mm (max)" in line, line
-    assert _picks_against_truth(cam, [], offset) == []
-    assert _picks_against_truth(object(), [list(at)], offset) == []
 
 
 def test_sigterm_stops_the_arm_client_with_a_stopped_event_and_exit_0(

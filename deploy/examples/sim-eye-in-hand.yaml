@@ -47,6 +47,7 @@ pipeline:
 service:
   max_frame_age_s: 0.5
   camera_pose: arm            # a frame's pose: the arm's state at its stamp x T_tool_camera
+  forget_views_on_pick: true  # a pick takes a shoot: views from before it show it still
 
 zenoh:
   mode: peer
