@@ -68,6 +68,7 @@ MESSAGE_OUTCOMES = (
     planning.MASKS_DISAGREE,  # every other target's views disagreed on its mask
     planning.VIEWS_DISAGREE,  # every other target's fused pose is far from its views' own
     planning.POSE_RISK,  # every other target is a one-view pose its own figures say is likely wrong
+    planning.LOW_SCORE,  # every other target's detection score is below min_score
     planning.INVALID_TARGET,  # every target has broken geometry (zero approach, NaN)
     planning.ARM_OUTSIDE_WORKSPACE,  # the arm itself is outside the box: no move is safe
     "arm_error",  # the arm's state could not be read
@@ -436,6 +437,7 @@ class ArmClient:
             s.max_stem_continued_mm,
             s.max_view_spread_deg,
             s.max_pose_risk,
+            s.min_score,
         )
         if plan is None:
             if s.look_again and self._look_again(msg, ref, T_base_frame, refused, progress):

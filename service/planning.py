@@ -40,6 +40,7 @@ VIEWS_DISAGREE = "views_disagree"
 #: a tea target whose own figures say it is likely wrong (``quality.pose_risk`` above the
 #: arm client's limit)
 POSE_RISK = "pose_risk"
+LOW_SCORE = "low_score"
 #: a tea target whose C (and picking point) was continued past the stem seen by more
 #: than the arm client allows (``quality.stem_continued_mm``)
 STEM_CONTINUED = "stem_continued"
@@ -279,6 +280,7 @@ def plan_message(
     max_stem_continued_mm: float | None = None,
     max_view_spread_deg: float | None = None,
     max_pose_risk: float | None = None,
+    min_score: float = 0.0,
 ) -> tuple[Plan | None, dict[int, str]]:
     """Plan every target of ``msg`` and choose one.
 
@@ -293,13 +295,17 @@ def plan_message(
     own) exceeds it is refused (``views_disagree``); one without it, or None, is
     not. With ``max_pose_risk``, a target whose ``quality.pose_risk`` (a pose's chance of
     being more than 7.5 deg off, from its own figures) exceeds it is refused
-    (``pose_risk``); one without it, or None, is not.
+    (``pose_risk``); one without it, or None, is not. A target whose detection ``score``
+    is below ``min_score`` is refused (``low_score``).
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.
     """
     feasible: list[Plan] = []
     refused: dict[int, str] = {}
     for target in msg["targets"]:
+        if target["score"] < min_score:
+            refused[int(target["id"])] = LOW_SCORE
+            continue
         if require_stem_seen and target.get("quality", {}).get("stem_seen") is False:
             refused[int(target["id"])] = STEM_UNSEEN
             continue
@@ -348,6 +354,7 @@ def summarise_refusals(refused: dict[int, str]) -> str:
         MASKS_DISAGREE,
         VIEWS_DISAGREE,
         POSE_RISK,
+        LOW_SCORE,
         INVALID_TARGET,
     )
     return next((r for r in priority if r in reasons), INVALID_TARGET)

@@ -238,6 +238,14 @@ def _refused_beside_a_good_one(r, bad: dict, good: dict, reason: str) -> None:
     assert_every_message_counted(r.client.counters)
 
 
+def test_a_target_scored_below_min_score_is_refused_and_off_by_default(rig):
+    r = rig({"min_score": 0.5})
+    faint = target(id=0, score=0.26)
+    sure = target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5)  # at the limit: taken
+    _refused_beside_a_good_one(r, faint, sure, "low_score")
+    assert parse({}).arm_client.min_score == 0.0
+
+
 def test_a_target_continued_past_its_stem_further_than_allowed_is_refused(rig):
     r = rig({"max_stem_continued_mm": 3.0})
     far = _continued(target(id=0, score=0.99), 6.0)

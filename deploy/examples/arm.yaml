@@ -26,6 +26,9 @@ arm_client:
   max_pose_risk: 0.5         # refuse tea targets whose own figures give them more than this
                              #   chance of being over 7.5 deg off (quality.pose_risk, one view
                              #   or fused); null: off
+  min_score: 0.0             # refuse targets whose detection score is below this (the
+                             #   segmenter keeps from 0.25; things that are not shoots score
+                             #   there: the eye-in-hand example uses 0.5); 0: off
   # max_stem_continued_mm: 3   # refuse tea targets whose picking point was continued down the
                              #   bud's axis past the stem seen by more than this
                              #   (quality.stem_continued_mm); unset: no limit

@@ -47,7 +47,8 @@ pipeline:
 service:
   max_frame_age_s: 0.5
   camera_pose: arm            # a frame's pose: the arm's state at its stamp x T_tool_camera
-  forget_views_on_pick: true  # a pick takes a shoot: views from before it show it still
+  forget_views_on_pick: false # true: forget the fusion views after each pick (measured: no
+                              #   fewer misses, README "The eye-in-hand loop")
 
 zenoh:
   mode: peer
@@ -69,6 +70,7 @@ arm_client:
   pre_approach_m: 0.06
   retreat_m: 0.08
   require_stem_seen: true
+  min_score: 0.5        # the detections the arm cut at far from any shoot scored 0.25-0.26
   # the calibrated hand-eye extrinsic (here: exact; the camera path's is the truth)
   T_tool_camera: [1.0, 0.0, 0.0, 0.0,
                   0.0, 0.9396926, -0.3420201, 0.1091910,
