@@ -150,9 +150,9 @@ class ArmClientSection(_Strict):
     max_pose_risk: float | None = Field(0.5, gt=0, le=1)
     #: refuse targets whose detection ``score`` is below this: the segmenter's own
     #: threshold (``pipeline.segmenter.conf``, 0.25) lets through things that are not
-    #: shoots; in the simulated eye-in-hand loop the arm's picks far from any shoot
-    #: (44-156 mm) were single views scored 0.25-0.26, every pick that hit above 0.78
-    #: (README, "The eye-in-hand loop"); 0: off
+    #: shoots; in the simulated eye-in-hand loop two picks 44 and 109 mm from any shoot
+    #: were single views scored 0.25-0.26, the picks that hit above 0.78 (README, "The
+    #: eye-in-hand loop"); 0: off
     min_score: float = Field(0.0, ge=0, le=1)
     #: static pose of the camera in base (fixed mount); used when a message has none
     T_base_camera: list[float] | None = None

@@ -70,7 +70,7 @@ arm_client:
   pre_approach_m: 0.06
   retreat_m: 0.08
   require_stem_seen: true
-  min_score: 0.5        # the detections the arm cut at far from any shoot scored 0.25-0.26
+  min_score: 0.5        # two detections the arm cut at far from any shoot scored 0.25-0.26
   # the calibrated hand-eye extrinsic (here: exact; the camera path's is the truth)
   T_tool_camera: [1.0, 0.0, 0.0, 0.0,
                   0.0, 0.9396926, -0.3420201, 0.1091910,
