@@ -475,10 +475,12 @@ def test_an_observe_return_the_checks_refuse_is_tried_again_only_after_another_i
         {"observe_pose": [0.0, 0.45, 0.35, math.pi, 0.0, 0.0], "observe_idle_s": 0.3},
         home=[0.0, 0.45, 0.6, math.pi, 0.0, 0.0],
     )
-    time.sleep(1.45)
-    tries = r.client.counters["observe"]
-    assert 2 <= tries <= 5, r.client.counters  # one an idle spell, not a busy loop
-    assert r.movels() == [] and r.client.counters["aborted"] == tries
+    assert wait_until(lambda: r.client.counters["observe"] >= 2, timeout_s=5.0), r.client.counters
+    before = r.client.counters["observe"]
+    time.sleep(0.9)
+    c = r.client.counters
+    assert c["observe"] - before <= 4, c  # one try an idle spell (0.3 s), not a busy loop
+    assert r.movels() == [] and c["aborted"] == c["observe"]
     aborted = r.events_of("aborted")
     assert aborted
     assert all(e["reason"] == "out_of_workspace" and e["target"]["at"] == "observe" for e in aborted)

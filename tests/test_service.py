@@ -27,7 +27,7 @@ from drivers.errors import DeviceDisconnected, DeviceNotFound, FrameTimeout
 from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
 from pipeline.target import FrameResult
-from service.bus import Bus
+from service.bus import Bus, arm_events_key
 from service.config import Config, ZenohSection, parse
 from service.runner import COUNTERS, NewestFrame, PerceptionService, node_name
 
@@ -753,22 +753,25 @@ def _event_msg(event: str, robot: str = ROBOT) -> dict[str, Any]:
 
 
 @pytest.mark.parametrize("enabled", [True, False])
-def test_an_executed_pick_makes_the_pipeline_forget_its_views_before_the_next_frame(
-    zenoh_pair, plain_session, enabled
-):
-    listener, _ = zenoh_pair
+def test_an_executed_pick_makes_the_pipeline_forget_its_views_before_the_next_frame(zenoh_pair, enabled):
+    listener, connector = zenoh_pair
     cfg = make_cfg(listener, None, None, forget_views_on_pick=enabled)
-    events = plain_session(connect=listener.listen).declare_publisher(f"harvestd/{ROBOT}/arm/events")
     pipeline = ForgettingPipeline()
-    with running(cfg, TickCamera(fps=30), pipeline) as service:
+    with (
+        running(cfg, TickCamera(fps=30), pipeline) as service,
+        Bus(connector, ROBOT, "arm-client") as arm_bus,
+    ):
+        events = arm_bus.publisher(arm_events_key(ROBOT))
         deadline = time.monotonic() + 10.0
         while len(pipeline.seen) < 3 and time.monotonic() < deadline:
             time.sleep(0.02)
+        # where the service listens, the route is there before the first event goes out
+        assert not enabled or events.wait_matched(5.0)
         for event in ("accepted", "look_again", "rejected"):  # none of these changes the scene
-            events.put(json.dumps(_event_msg(event)))
-        events.put(json.dumps(_event_msg("executed", robot="another")))  # another robot's pick
-        events.put(b"{not json")
-        events.put(json.dumps(_event_msg("executed")))
+            events.put(_event_msg(event))
+        events.put(_event_msg("executed", robot="another"))  # another robot's pick
+        arm_bus.session.put(arm_events_key(ROBOT), b"{not json")
+        events.put(_event_msg("executed"))
         time.sleep(0.5)
         seen_then = len(pipeline.seen)
         while len(pipeline.seen) < seen_then + 3 and time.monotonic() < deadline:
