@@ -268,8 +268,9 @@ class SimCamera(RGBDCamera):
         ``point_world`` (the nearest, where several do) is cut off and gone from the
         scene -- from every later frame and its truth; returns its instance id, or None
         when no stem is that near (nothing changes). For a profile whose targets have
-        stems (tea); ``ValueError`` for another. Frames already made are kept as they
-        were (``frame_at`` of an earlier ``seq`` renders the scene as it is now)."""
+        stems (tea); ``ValueError`` for another. Frames already read stay what they
+        were; ``frame_at`` and ``ground_truth`` of an earlier ``seq`` render the scene as it
+        is now."""
         point = np.asarray(point_world, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(point)) or not radius_m > 0:
             raise ValueError("cut: point_world must be finite and radius_m positive")
