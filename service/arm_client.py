@@ -69,6 +69,7 @@ MESSAGE_OUTCOMES = (
     planning.VIEWS_DISAGREE,  # every other target's fused pose is far from its views' own
     planning.POSE_RISK,  # every other target is a one-view pose its own figures say is likely wrong
     planning.LOW_SCORE,  # every other target's detection score is below min_score
+    planning.JUST_PICKED,  # every other target is where the arm picked after its frame was taken
     planning.INVALID_TARGET,  # every target has broken geometry (zero approach, NaN)
     planning.ARM_OUTSIDE_WORKSPACE,  # the arm itself is outside the box: no move is safe
     "arm_error",  # the arm's state could not be read
@@ -127,6 +128,8 @@ class ArmClient:
         self._last_event: dict[str, Any] | None = None
         self._history: deque[tuple[int, Pose]] = deque()
         self._looked: deque[np.ndarray] = deque(maxlen=LOOKED_KEEP)
+        #: the action points (base) of the last executed targets and when they were done
+        self._picked: deque[tuple[np.ndarray, int]] = deque(maxlen=LOOKED_KEEP)
         op = self.section.observe_pose
         self._observe = None if op is None else Pose.from_ur(op)
         self._last_move = time.monotonic()  # when the arm last finished a move
@@ -438,6 +441,7 @@ class ArmClient:
             s.max_view_spread_deg,
             s.max_pose_risk,
             s.min_score,
+            [p for p, done_ns in self._picked if done_ns > msg["host_stamp_ns"]],
         )
         if plan is None:
             if s.look_again and self._look_again(msg, ref, T_base_frame, refused, progress):
@@ -458,6 +462,7 @@ class ArmClient:
         for name, pose in plan.poses:
             if not self._move(pose, ref, name):
                 return
+        self._picked.append((np.array(plan.action_point, dtype=np.float64), int(self.clock_ns())))
         self._finish("executed", None, ref)
         return
 

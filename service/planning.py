@@ -41,6 +41,13 @@ VIEWS_DISAGREE = "views_disagree"
 #: arm client's limit)
 POSE_RISK = "pose_risk"
 LOW_SCORE = "low_score"
+#: a target where the arm picked after the target's frame was taken: the frame cannot
+#: say whether the shoot is still there (a later frame that shows it again can)
+JUST_PICKED = "just_picked"
+#: how near a target's action point must be to such a pick's to be taken for that pick's
+#: shoot (posed again from another frame it moves by a centimetre or more; a neighbour
+#: refused here is picked from the next frame, taken after the pick)
+PICKED_RADIUS_M = 0.025
 #: a tea target whose C (and picking point) was continued past the stem seen by more
 #: than the arm client allows (``quality.stem_continued_mm``)
 STEM_CONTINUED = "stem_continued"
@@ -281,6 +288,7 @@ def plan_message(
     max_view_spread_deg: float | None = None,
     max_pose_risk: float | None = None,
     min_score: float = 0.0,
+    picked_since: Sequence[np.ndarray] = (),
 ) -> tuple[Plan | None, dict[int, str]]:
     """Plan every target of ``msg`` and choose one.
 
@@ -296,7 +304,9 @@ def plan_message(
     not. With ``max_pose_risk``, a target whose ``quality.pose_risk`` (a pose's chance of
     being more than 7.5 deg off, from its own figures) exceeds it is refused
     (``pose_risk``); one without it, or None, is not. A target whose detection ``score``
-    is below ``min_score`` is refused (``low_score``).
+    is below ``min_score`` is refused (``low_score``); one whose action point (base) is
+    within :data:`PICKED_RADIUS_M` of a point in ``picked_since`` (the action points the
+    arm executed after the message's frame was taken) is refused (``just_picked``).
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.
     """
@@ -330,6 +340,9 @@ def plan_message(
         except PlanningError as e:
             refused[int(target["id"])] = e.reason
             continue
+        if any(np.linalg.norm(plan.action_point - p) < PICKED_RADIUS_M for p in picked_since):
+            refused[plan.target_id] = JUST_PICKED
+            continue
         reason = check_plan(plan, tcp_position, box)
         if reason is None:
             feasible.append(plan)
@@ -349,6 +362,7 @@ def summarise_refusals(refused: dict[int, str]) -> str:
     priority = (
         ARM_OUTSIDE_WORKSPACE,
         OUT_OF_WORKSPACE,
+        JUST_PICKED,
         STEM_UNSEEN,
         STEM_CONTINUED,
         MASKS_DISAGREE,

@@ -238,6 +238,30 @@ def _refused_beside_a_good_one(r, bad: dict, good: dict, reason: str) -> None:
     assert_every_message_counted(r.client.counters)
 
 
+def test_a_place_picked_after_a_frame_was_taken_is_not_picked_from_that_frame(rig):
+    r = rig({"max_age_s": 5.0})
+    before = time.time_ns()  # a frame taken now, before the pick below
+    r.send(seq=1)
+    assert wait_until(lambda: r.events_of("executed"))
+    moves = len(r.movels())
+    # the same shoot, 4 mm off, in a frame from before the pick: it may be gone
+    old = r.send(seq=2, host_stamp_ns=before, targets=[target(id=0, action_point=(0.004, 0.0, 0.25))])
+    assert wait_until(lambda: r.events_of("rejected", "just_picked")), r.events
+    (rejected,) = r.events_of("rejected", "just_picked")
+    assert rejected["target"] == {"camera": CAMERA, "seq": 2, "refused": {"0": "just_picked"}}
+    assert len(r.movels()) == moves and old["host_stamp_ns"] == before
+    # beside it, in that old frame, another shoot is picked
+    other = target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5)
+    r.send(seq=3, host_stamp_ns=before, targets=[target(id=0), other])
+    assert wait_until(lambda: len(r.events_of("executed")) == 2), r.events
+    assert r.events_of("accepted")[-1]["target"]["id"] == 1
+    # a frame taken after the pick that still shows the shoot: the pick failed, go again
+    r.send(seq=4)
+    assert wait_until(lambda: len(r.events_of("executed")) == 3), r.events
+    assert r.client.counters["just_picked"] == 1
+    assert_every_message_counted(r.client.counters)
+
+
 def test_a_target_scored_below_min_score_is_refused_and_off_by_default(rig):
     r = rig({"min_score": 0.5})
     faint = target(id=0, score=0.26)

@@ -246,6 +246,9 @@ def test_summarise_refusals_ranks_the_arm_then_the_workspace_then_geometry():
     assert planning.summarise_refusals({0: risk, 1: inv}) == risk
     assert planning.summarise_refusals({0: risk, 1: views}) == views
     assert planning.summarise_refusals({0: risk, 1: masks}) == masks
+    picked = planning.JUST_PICKED  # after the workspace, before any doubt about the pose
+    assert planning.summarise_refusals({0: picked, 1: stem}) == picked
+    assert planning.summarise_refusals({0: picked, 1: ws}) == ws
     low = planning.LOW_SCORE  # a faint detection: after every doubt about the pose
     assert planning.summarise_refusals({0: low, 1: inv}) == low
     assert planning.summarise_refusals({0: low, 1: risk}) == risk
