@@ -51,6 +51,11 @@ def to_camera(points: np.ndarray, T_world_camera: np.ndarray) -> np.ndarray:
     return (np.asarray(points, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]
 
 
+def turn_deg(R: np.ndarray) -> float:
+    """The angle of the rotation ``R`` (3x3), degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def patch_points(
     depth_m: np.ndarray,
     intrinsics: Intrinsics,
@@ -141,7 +146,7 @@ def _icp(
         return np.eye(4), info
     centre = np.asarray(src.get_center())
     moved = float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - centre))
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1.0, 1.0))))
+    angle = turn_deg(T[:3, :3])
     info.update(
         fitness=float(result.fitness), rmse_m=float(result.inlier_rmse), moved_m=moved, angle_deg=angle
     )
@@ -417,8 +422,7 @@ class FusionWindow:
         cfg = self.config
         if cfg.same_view_m is None or np.linalg.norm(A[:3, 3] - B[:3, 3]) > cfg.same_view_m:
             return False
-        cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1.0) / 2.0
-        return bool(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) <= cfg.same_view_deg)
+        return turn_deg(A[:3, :3].T @ B[:3, :3]) <= cfg.same_view_deg
 
     def _expire(self, T_new: np.ndarray) -> None:
         """Make room for a view at ``T_new``: drop the window's views taken from the same

@@ -577,7 +577,7 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
         )
     if harvest is not None:
         harvest.close()
-        for line in _harvest_lines(harvest.summary(), harvest.cut):
+        for line in _harvest_lines(harvest.summary()):
             out(line)
     if shutdown.signal is None and monitor.first_target_s is None:
         out("harvestd demo: no targets reached the arm client (see the log above)")
@@ -585,7 +585,7 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
     return EXIT_OK
 
 
-def _harvest_lines(h: dict[str, Any], cut: bool) -> list[str]:
+def _harvest_lines(h: dict[str, Any]) -> list[str]:
     """The report's lines on the executed picks, graded against the simulator's truth."""
     if not h["picks"]:
         return []
@@ -595,7 +595,7 @@ def _harvest_lines(h: dict[str, Any], cut: bool) -> list[str]:
         f"{off['median']:.1f} mm (median), {off['max']:.1f} mm (max) from the nearest shoot's true "
         "picking point (simulator truth)"
     ]
-    if cut:
+    if h["cut"] is not None:  # the shoots were cut (not --no-cut)
         lines.append(
             f"  harvest:  {h['cut']} shoot(s) cut from the scene (a stem within {h['cut_radius_mm']:g} mm "
             "of the cutter), "

@@ -32,7 +32,16 @@ from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
 from sim_drivers import corn, flower, tea
 from sim_drivers.faults import ContentFaults, FaultInjector, faults_from_config
-from sim_drivers.paths import ArcPath, ArmPath, CameraPath, StaticView, SweepPath, look_at, path_from_config
+from sim_drivers.paths import (
+    ArcPath,
+    ArmPath,
+    CameraPath,
+    StaticView,
+    SweepPath,
+    look_at,
+    path_from_config,
+    rigid,
+)
 from sim_drivers.render import RenderBuffers, Renderer
 from sim_drivers.scene import FrameTruth, Scene, SceneProfile
 from sim_drivers.sensors import SensorModel, sensor_models
@@ -502,11 +511,7 @@ class SimCamera(RGBDCamera):
         noise is drawn for ``seq`` too, so use a ``seq`` no path frame of the run uses.
         Content faults are not applied; nothing is cached."""
         seq = _check_int("seq", seq, 0)
-        T = np.array(T_world_camera, dtype=np.float64).reshape(4, 4)
-        R = T[:3, :3]
-        rigid = np.allclose(T[3], (0.0, 0.0, 0.0, 1.0)) and np.allclose(R.T @ R, np.eye(3), atol=1e-6)
-        if not np.all(np.isfinite(T)) or not rigid or np.linalg.det(R) < 0:
-            raise ValueError("look_from: T_world_camera must be a finite 4x4 rigid transform")
+        T = rigid(T_world_camera, "look_from: T_world_camera")
         with self._lock:
             self._ensure_scene()
             assert self._renderer is not None
