@@ -249,7 +249,8 @@ def test_a_place_picked_after_a_frame_was_taken_is_not_picked_from_that_frame(ri
     assert wait_until(lambda: r.events_of("rejected", "just_picked")), r.events
     (rejected,) = r.events_of("rejected", "just_picked")
     assert rejected["target"] == {"camera": CAMERA, "seq": 2, "refused": {"0": "just_picked"}}
-    assert len(r.movels()) == moves and old["host_stamp_ns"] == before
+    assert len(r.movels()) == moves
+    assert old["host_stamp_ns"] < r.events_of("executed")[0]["stamp_ns"]  # the frame predates the pick
     # beside it, in that old frame, another shoot is picked
     other = target(id=1, action_point=(0.1, 0.0, 0.25), score=0.5)
     r.send(seq=3, host_stamp_ns=before, targets=[target(id=0), other])

@@ -183,7 +183,8 @@ def test_the_eye_in_hand_demo_rides_the_camera_on_the_arm_and_grades_its_picks(h
     (harvest,) = [line for line in out.splitlines() if line.startswith("  harvest:")]
     counts = re.findall(r"(\d+) shoot\(s\) cut .* (\d+) pick\(s\) cut nothing", harvest)
     cut, missed = (int(v) for v in counts[0])
-    assert cut + missed == int(re.search(r"(\d+) executed", picks).group(1))
+    (events,) = [line for line in out.splitlines() if line.startswith("  arm:")]
+    assert cut + missed == int(re.search(r'"executed": (\d+)', events).group(1))  # every pick graded
 
 
 def test_run_refuses_a_simulated_camera_on_an_arm_it_does_not_have(harvestd_exe):

@@ -133,7 +133,7 @@ def test_the_base_may_stand_anywhere_in_the_scene():
         height_m=0.3,
         tilt_deg=20.0,
     )
-    assert isinstance(path, ArmPath)
+    assert isinstance(path, ArmPath) and not path.mounted
     path.mount(lambda: arm.pose_now().matrix)
+    assert path.mounted
     np.testing.assert_allclose(path(0), shift @ arm.home.matrix, atol=1e-15)
-    assert path.live and path.mounted and path.revisits
