@@ -32,6 +32,7 @@ from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
 from sim_drivers import corn, flower, tea
 from sim_drivers.faults import ContentFaults, FaultInjector, faults_from_config
+from sim_drivers.harvest import CUT_RADIUS_M, distance_to_stem
 from sim_drivers.paths import (
     ArcPath,
     ArmPath,
@@ -272,7 +273,7 @@ class SimCamera(RGBDCamera):
             self._path = self._path.with_target(scene.look_at)
             self._scene = scene
 
-    def cut(self, point_world: np.ndarray, radius_m: float = 0.01) -> int | None:
+    def cut(self, point_world: np.ndarray, radius_m: float = CUT_RADIUS_M) -> int | None:
         """Harvest: the shoot whose stem's centre line passes within ``radius_m`` of
         ``point_world`` (the nearest, where several do) is cut off and gone from the
         scene -- from every later frame and its truth; returns its instance id, or None
@@ -289,14 +290,7 @@ class SimCamera(RGBDCamera):
             raise ValueError(f"cut: the {self.profile.name} profile's targets have no stems to cut")
         best, best_d = None, radius_m
         for g in scene.targets:
-            a = np.asarray(g.stem_axis, dtype=np.float64)
-            if len(a) == 1:
-                d = float(np.linalg.norm(point - a[0]))
-            else:
-                seg = a[1:] - a[:-1]
-                along = np.einsum("ij,ij->i", point - a[:-1], seg) / np.maximum((seg**2).sum(1), 1e-18)
-                u = np.clip(along, 0.0, 1.0)
-                d = float(np.min(np.linalg.norm(a[:-1] + u[:, None] * seg - point, axis=1)))
+            d = distance_to_stem(g.stem_axis, point)
             if d <= best_d:
                 best, best_d = g.instance_id, d
         if best is None:

@@ -19,6 +19,23 @@ from typing import Any
 
 import numpy as np
 
+#: how near the cutter must come to a stem's centre line to cut it (the simulator's
+#: cutter: :meth:`SimCamera.cut`, :class:`Harvest`; ``harvestd eval tea``'s ``pick_cuts``)
+CUT_RADIUS_M = 0.01
+
+
+def distance_to_stem(stem_axis: np.ndarray, point: np.ndarray) -> float:
+    """How far ``point`` ``(3,)`` is from a stem's centre line ``(K, 3)`` (a polyline;
+    one point: that point), metres."""
+    a = np.asarray(stem_axis, dtype=np.float64)
+    p = np.asarray(point, dtype=np.float64).reshape(3)
+    if len(a) == 1:
+        return float(np.linalg.norm(p - a[0]))
+    seg = a[1:] - a[:-1]
+    along = np.einsum("ij,ij->i", p - a[:-1], seg) / np.maximum((seg**2).sum(1), 1e-18)
+    u = np.clip(along, 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a[:-1] + u[:, None] * seg - p, axis=1)))
+
 
 def picking_point(stem_axis: np.ndarray, offset_m: float) -> np.ndarray:
     """The point ``offset_m`` up a stem's centre line (``(K, 3)``, from C up) from C;
@@ -50,7 +67,7 @@ class Harvest:
     path's, else the identity: the static camera's world is the arm's base)."""
 
     def __init__(
-        self, camera: Any, pick_offset_m: float, cut: bool = True, cut_radius_m: float = 0.01
+        self, camera: Any, pick_offset_m: float, cut: bool = True, cut_radius_m: float = CUT_RADIUS_M
     ) -> None:
         targets = camera.scene.targets
         if targets and not hasattr(targets[0], "stem_axis"):

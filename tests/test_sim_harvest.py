@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sim_drivers.camera import SimCamera
-from sim_drivers.harvest import Harvest, picking_point
+from sim_drivers.harvest import Harvest, distance_to_stem, picking_point
 
 SEED = 32
 
@@ -66,6 +66,15 @@ def test_the_picking_point_walks_up_the_stem():
     np.testing.assert_allclose(picking_point(axis, 0.0035), [0.0, 0.0015, 0.002])
     np.testing.assert_allclose(picking_point(axis, 0.01), axis[-1])  # past the top: the top
     np.testing.assert_allclose(picking_point(axis[:1], 0.004), axis[0])
+
+
+def test_the_distance_to_a_stem_is_to_its_nearest_segment():
+    axis = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.002], [0.0, 0.003, 0.002]])
+    assert distance_to_stem(axis, [0.004, 0.0, 0.001]) == pytest.approx(0.004)  # beside the first
+    assert distance_to_stem(axis, [0.0, 0.0015, 0.006]) == pytest.approx(0.004)  # above the second
+    assert distance_to_stem(axis, [0.0, 0.0, -0.003]) == pytest.approx(0.003)  # below C: to C
+    assert distance_to_stem(axis, [0.0, 0.007, 0.002]) == pytest.approx(0.004)  # past the top
+    assert distance_to_stem(axis[:1], [0.0, 0.0, 0.005]) == pytest.approx(0.005)  # one point
 
 
 def test_a_harvest_grades_each_pick_then_cuts_and_a_second_pick_there_cuts_nothing():
