@@ -73,6 +73,7 @@ from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summa
 from pipeline.pose_risk import PoseRisk, load_configured, pose_figures, views_score
 from pipeline.tea import METHODS, estimate, stem_seen
 from service.config import load as load_config
+from sim_drivers.harvest import CUT_RADIUS_M, distance_to_stem, picking_point
 
 #: first scene seed of the benchmark
 EVAL_SEED = 2000
@@ -216,6 +217,17 @@ class FusedShoot:
     det_score: float | None = None
     #: ``--look-again`` gave it one more view, planned from its pose (pipeline.plan)
     looked_again: bool = False
+    #: (K, 3) truth, world: its stem's centre line from C up (None: not known)
+    stem_axis: np.ndarray | None = None
+    #: (3,) truth, world: its picking point, ``pipeline.pick_offset_m`` up that line
+    #: from C (:func:`sim_drivers.harvest.picking_point`; None: not known)
+    pick: np.ndarray | None = None
+    #: None: the track the benchmark took for its shoot; else a track it did not take,
+    #: which the pipeline publishes too: ``"duplicate"`` (another track of ``shoot``) or
+    #: ``"unmatched"`` (no piece matched a shoot; ``shoot`` 0, the truth NaN)
+    extra: str | None = None
+    #: (extras) every stem of its scene, (K, 3) centre lines, in its world
+    scene_stems: list[np.ndarray] | None = None
 
     @property
     def risk_det_score(self) -> float | None:
@@ -439,42 +451,60 @@ def _fused_shoots(
     pcfg: PipelineConfig,
     pixels: dict[int, MaskPixels],
     only: int | None = None,
+    extras: list[FusedShoot] | None = None,
 ) -> list[tuple[FusedShoot, Any]]:
     """Each true shoot's fused cloud (``only``: that shoot's alone), from the track
-    with the most points among those whose pieces most often matched it; with the track."""
+    with the most points among those whose pieces most often matched it; with the track.
+    ``extras`` (a list; not with ``only``) gets the window's other tracks, which the
+    pipeline publishes as targets too: a shoot's other tracks (``extra="duplicate"``,
+    with that shoot's truth) and those none of whose pieces matched a shoot
+    (``"unmatched"``: a false detection, or a mask of IoU < 0.5 with every shoot; truth
+    NaN); each with the scene's stems (``scene_stems``)."""
     best: dict[int, tuple[int, Any]] = {}
+    rest: list[tuple[int | None, Any]] = []
     for track in window.tracks.values():
         votes = Counter(p.key for p in track.pieces if p.key is not None)
         if not votes:
+            rest.append((None, track))
             continue
         k = votes.most_common(1)[0][0]
         if only is not None and k != only:
             continue
         n = sum(len(p.points) for p in track.pieces)
-        if k not in best or n > best[k][0]:
+        if k not in best:
             best[k] = (n, track)
+        elif n > best[k][0]:
+            rest.append((k, best[k][1]))
+            best[k] = (n, track)
+        else:
+            rest.append((k, track))
     free = window_seen_through(window, pcfg)
     stem_seen = set().union(*(v.stem_seen for v in views))
-    out = []
-    for k, (_, track) in sorted(best.items()):
-        kp = targets[k - 1].keypoints
+
+    def truth_mover(track: Any) -> np.ndarray:
+        # the truth in the world the fused cloud is in: as is, or (frame camera) as the
+        # track's last view saw it, moved out with the pose that view's points went with
+        if b.frame != "camera":
+            return np.eye(4)
+        last = track.pieces[-1]
+        return last.T_world_camera @ np.linalg.inv(views[last.view].true_pose)
+
+    def fused(k: int | None, track: Any) -> FusedShoot:
         raw, votes = track.points(), window.votes(track.track_id)
         point, keep = (None, None) if votes is None else votes  # the point vote, what stays
         points = raw if keep is None else raw[keep]
-        # the truth in the world the fused cloud is in: as is, or (frame camera) as the
-        # track's last view saw it, moved out with the pose that view's points went with
-        M = np.eye(4)
-        if b.frame == "camera":
-            last = track.pieces[-1]
-            M = last.T_world_camera @ np.linalg.inv(views[last.view].true_pose)
+        M = truth_mover(track)
+        move = lambda x: x @ M[:3, :3].T + M[:3, 3]  # noqa: E731
+        nan = np.full(3, np.nan)
+        kp = None if k is None else targets[k - 1].keypoints
         fs = FusedShoot(
             seed,
-            k,
+            0 if k is None else k,
             points,
-            M[:3, :3] @ kp.D + M[:3, 3],
-            M[:3, :3] @ kp.direction,
+            nan if kp is None else move(kp.D),
+            nan if kp is None else M[:3, :3] @ kp.direction,
             track.n_views,
-            M[:3, :3] @ kp.C + M[:3, 3],
+            nan if kp is None else move(kp.C),
             track.surroundings(),
             k in stem_seen,
             agreement(point),
@@ -482,11 +512,22 @@ def _fused_shoots(
             None if keep is None else raw[point & ~keep],
             track.pieces if len(track.pieces) > 1 else None,
             free,
-            pixels.get(k, MaskPixels()) if b.masks == "model" else None,
+            (pixels.get(k, MaskPixels()) if k is not None else None) if b.masks == "model" else None,
             track.pieces[0].score if len(track.pieces) == 1 else None,
         )
-        out.append((fs, track))
-    return out
+        if k is not None:
+            fs.stem_axis = move(targets[k - 1].stem_axis)
+            fs.pick = picking_point(fs.stem_axis, pcfg.pick_offset_m)
+        return fs
+
+    if extras is not None and only is None:
+        for k, track in rest:
+            fs = fused(k, track)
+            fs.extra = "unmatched" if k is None else "duplicate"
+            M = truth_mover(track)
+            fs.scene_stems = [g.stem_axis @ M[:3, :3].T + M[:3, 3] for g in targets]
+            extras.append(fs)
+    return [(fused(k, track), track) for k, (_, track) in sorted(best.items())]
 
 
 def _look_again(
@@ -539,9 +580,10 @@ def _look_again(
 
 
 def scene_shoots(
-    b: Benchmark, seed: int, pcfg: PipelineConfig, segmenter: Any
+    b: Benchmark, seed: int, pcfg: PipelineConfig, segmenter: Any, extras: list[FusedShoot] | None = None
 ) -> tuple[list[FusedShoot], int]:
-    """Every true shoot's fused cloud in one scene, and how many shoots it has."""
+    """Every true shoot's fused cloud in one scene, and how many shoots it has;
+    ``extras`` (a list) gets the scene's other tracks (:func:`_fused_shoots`)."""
     from sim_drivers.camera import SimCamera
 
     cam = SimCamera(**camera_config(b, seed))
@@ -551,7 +593,9 @@ def scene_shoots(
         for seq in range(b.views)
     ]
     n_shoots = len(set().union(*(v.shoots for v in views)))
-    fused = _fused_shoots(b, seed, cam.scene.targets, _window(b, pcfg, views), views, pcfg, pixels)
+    fused = _fused_shoots(
+        b, seed, cam.scene.targets, _window(b, pcfg, views), views, pcfg, pixels, extras=extras
+    )
     if b.look_again:
         return _look_again(b, seed, cam, fused, views, pcfg, segmenter, pixels), n_shoots
     return [s for s, _ in fused], n_shoots
@@ -562,11 +606,14 @@ def measure(
     pcfg: PipelineConfig,
     risk: PoseRisk | None = None,
     risk_fused: PoseRisk | None = None,
+    methods: tuple[str, ...] = METHODS,
 ) -> tuple[dict[str, dict], int]:
     """Per method: per-shoot angle (deg), distance (mm) and time (ms) arrays on the
     same cleaned clouds; and how many shoots had a cloud to pose. ``risk``,
     ``risk_fused``: the scores of the pipeline's ``quality.pose_risk`` for harvestd's
-    one-view and fused shoots (None: none)."""
+    one-view and fused shoots (None: none). An ``extra`` track's errors are those
+    against its shoot (a duplicate) or NaN (unmatched), and ``stem_nearest_mm`` how far
+    its picking point is from the nearest stem of its scene."""
     up = np.array([0.0, 0.0, 1.0])
     harvestd = harvestd_params(pcfg)
     own = pcfg.model_copy(update={"estimator": "harvestd"})
@@ -577,8 +624,9 @@ def measure(
             clouds.append((s, pts))
     seen = np.array([s.stem_seen for s, _ in clouds], dtype=bool)
     out = {}
-    for method in METHODS:
+    for method in methods:
         ang, dist, ms, stem, c_to_b, spread, turned, hidden, risky = [], [], [], [], [], [], [], [], []
+        c_mm, pick_mm, cuts, nearest = [], [], [], []
         for s, pts in clouds:
             t0 = time.perf_counter()
             extra = (
@@ -599,14 +647,36 @@ def measure(
                 np.nan if score is None else score.risk(pose_figures(line, pts, up, s.risk_det_score))
             )
             spread.append(views)
-            ang.append(float(angle_error_deg(direction, s.direction)))
-            dist.append(1e3 * float(line_distance(line.point, direction, s.D, s.direction)))
+            known = bool(np.isfinite(s.direction).all())  # not an unmatched track
+            ang.append(float(angle_error_deg(direction, s.direction)) if known else np.nan)
+            d_mm = 1e3 * float(line_distance(line.point, direction, s.D, s.direction)) if known else np.nan
+            dist.append(d_mm)
+            # C and the picking point as the pipeline publishes them (pipeline.tea.to_tea_pose,
+            # with_axis where the view check turned the line about D)
+            C = line.stem_point
+            if axis is not None:
+                C = line.point + float(np.dot(line.stem_point - line.point, direction)) * direction
+            pick = C - pcfg.pick_offset_m * direction
+            c_mm.append(1e3 * float(np.linalg.norm(C - s.C)) if known else np.nan)
+            stems = s.scene_stems or []
+            nearest.append(1e3 * min((distance_to_stem(a, pick) for a in stems), default=np.nan))
+            pick_mm.append(np.nan if s.pick is None else 1e3 * float(np.linalg.norm(pick - s.pick)))
+            cuts.append(s.stem_axis is not None and distance_to_stem(s.stem_axis, pick) <= CUT_RADIUS_M)
             stem.append(line.info.get("stem_length_m", np.nan))
             c_to_b.append(line.info.get("c_to_b_m", np.nan))
         out[method] = {
             "angle_deg": np.array(ang),
             "distance_mm": np.array(dist),
             "time_ms": np.array(ms),
+            # how far its C and its picking point are from the true ones (Eq. 19's distance
+            # does not see C moved along the line), and whether the simulator's cutter there
+            # would cut the shoot (its stem's centre line within CUT_RADIUS_M)
+            "c_mm": np.array(c_mm, dtype=np.float64),
+            "pick_mm": np.array(pick_mm, dtype=np.float64),
+            "pick_cuts": np.array(cuts, dtype=bool),
+            # (extra tracks) the picking point's distance to the nearest stem of its scene
+            "stem_nearest_mm": np.array(nearest, dtype=np.float64),
+            "extra": np.array([s.extra or "" for s, _ in clouds]),
             "stem_seen": seen,
             "mask_agreement": np.array(
                 [np.nan if s.mask_agreement is None else s.mask_agreement for s, _ in clouds], float
@@ -651,6 +721,47 @@ def mask_report(fused: list[FusedShoot], r: dict[str, np.ndarray], arm: np.ndarr
         "not_merged": _subset(r, ~merged),
         "merged_arm_takes": _subset(r, merged & arm),
     }
+
+
+def _extra_report(
+    r: dict[str, np.ndarray],
+    tracks: int,
+    min_stem_m: float,
+    min_agreement: float,
+    min_c_to_b_m: float,
+    max_view_spread_deg: float | None,
+    max_pose_risk: float | None,
+) -> dict[str, Any]:
+    """``extra_targets`` of the JSON: the fused tracks the benchmark's shoots did not take
+    (``r`` harvestd's per-track arrays of the posed ones; ``tracks`` all of them), which
+    the pipeline publishes as targets too, and those of them the arm would take (as
+    :func:`_method_report`'s ``arm_takes``) with where their picking points are: within
+    the cutter's reach of some stem or of none (``cut_nothing``)."""
+    kind = r["extra"]
+    out: dict[str, Any] = {
+        "tracks": tracks,
+        "posed": int(len(kind)),
+        "unmatched": int(np.count_nonzero(kind == "unmatched")),
+        "duplicates": int(np.count_nonzero(kind == "duplicate")),
+    }
+    takes = np.zeros(len(kind), bool)
+    if len(kind):
+        _, agreed, spread_over, risk_over = _verdicts(
+            r, min_stem_m, min_agreement, min_c_to_b_m, max_view_spread_deg, max_pose_risk
+        )
+        takes = agreed & ~spread_over & ~risk_over
+    near = r["stem_nearest_mm"][takes]
+    out["arm_takes"] = {
+        "n": int(np.count_nonzero(takes)),
+        "unmatched": int(np.count_nonzero(takes & (kind == "unmatched"))),
+        "duplicates": int(np.count_nonzero(takes & (kind == "duplicate"))),
+        # no stem of the scene within the cutter's reach of the picking point
+        "cut_nothing": int(np.count_nonzero(~(near <= 1e3 * CUT_RADIUS_M))),
+        "stem_nearest_mm": (
+            {"median": float(np.median(near)), "max": float(np.max(near))} if len(near) else None
+        ),
+    }
+    return out
 
 
 def _stats(e: ErrorSummary) -> dict[str, Any]:
@@ -713,6 +824,11 @@ def _method_report(
         "recall": recall,
         "angle_deg": _stats(summarize(r["angle_deg"])) if n else empty,
         "distance_mm": _stats(summarize(r["distance_mm"])) if n else empty,
+        # not the seed's: C and the picking point against the true ones, and the picks whose
+        # cutter would miss the stem (farther than CUT_RADIUS_M from its centre line)
+        "c_mm": _stats(summarize(r["c_mm"])) if n else empty,
+        "pick_mm": _stats(summarize(r["pick_mm"])) if n else empty,
+        "n_pick_misses": int(np.count_nonzero(~r["pick_cuts"])),
         "time_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95))} if n else None,
         "n_angle_over_7.5_deg": int(np.count_nonzero(r["angle_deg"] > 7.5)),
         "by_stem": {
@@ -746,12 +862,15 @@ def _verdicts(
 
 def _subset(r: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, Any]:
     """Angle statistics of the shoots ``sel`` picks (those whose stem the simulator saw
-    in some view, or in none)."""
-    a = r["angle_deg"][sel]
+    in some view, or in none, ...), with their picking points' error (median, max) and
+    how many of those would cut nothing."""
+    a, pick = r["angle_deg"][sel], r["pick_mm"][sel]
     return {
         "n": int(len(a)),
         "angle_deg": _stats(summarize(a)) if len(a) else None,
         "n_angle_over_7.5_deg": int(np.count_nonzero(a > 7.5)),
+        "pick_mm": {"median": float(np.median(pick)), "max": float(np.max(pick))} if len(a) else None,
+        "n_pick_misses": int(np.count_nonzero(~r["pick_cuts"][sel])),
     }
 
 
@@ -793,14 +912,16 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     risk, risk_fused = load_configured(pcfg.pose_risk), load_configured(pcfg.pose_risk_fused, fused=True)
     t0 = time.perf_counter()
     fused: list[FusedShoot] = []
+    extras: list[FusedShoot] = []
     n_shoots = 0
     for seed in range(b.seed, b.seed + b.scenes):
-        shoots, n = scene_shoots(b, seed, pcfg, segmenter)
+        shoots, n = scene_shoots(b, seed, pcfg, segmenter, extras)
         fused += shoots
         n_shoots += n
         if log:
             log(f"scene {seed}: {len(shoots)} of {n} shoots tracked ({time.perf_counter() - t0:.1f} s)")
     results, n_posed = measure(fused, pcfg, risk, risk_fused)
+    extra = measure(extras, pcfg, risk, risk_fused, ("harvestd",))[0]["harvestd"]
     methods = {}
     for name, r in results.items():
         methods[name] = _method_report(
@@ -825,8 +946,13 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
             "width": camera_config(b, b.seed)["width"],
             "height": camera_config(b, b.seed)["height"],
             "segmenter_used": seg_name,
+            "pick_offset_mm": 1e3 * pcfg.pick_offset_m,
+            "cut_radius_mm": 1e3 * CUT_RADIUS_M,
         },
         "methods": methods,
+        "extra_targets": _extra_report(
+            extra, len(extras), pcfg.min_stem_length_m, min_agreement, pcfg.min_c_to_b_m, max_spread, max_risk
+        ),
         "counts": {
             "shoots": n_shoots,
             "tracked": len(fused),
@@ -895,6 +1021,17 @@ def format_tables(report: dict[str, Any]) -> str:
         cis = [methods[n][key]["mean_ci95"] for n in names]
         ci = "".join(f"{f'{lo:.2f}-{hi:.2f}':>12s}" for lo, hi in cis)
         lines.append(f"{'mean 95% CI':<14s}{ci}")
+    cut_mm = b.get("cut_radius_mm", 10.0)
+    lines.append(f"\nthe picking point ({b.get('pick_offset_mm', 5.0):g} mm up from C): error (mm)")
+    lines.append(f"{'':<14s}" + "".join(f"{n:>12s}" for n in names))
+    for stat in ("max", "mean", "median", "mad"):
+        lines.append(f"{stat:<14s}" + "".join(f"{methods[n]['pick_mm'][stat]:12.2f}" for n in names))
+    lines.append(f"{'C, median':<14s}" + "".join(f"{methods[n]['c_mm']['median']:12.2f}" for n in names))
+    lines.append(
+        f"{'misses':<14s}"
+        + "".join(f"{methods[n]['n_pick_misses']:12d}" for n in names)
+        + f"  (no stem within {cut_mm:g} mm of the picking point)"
+    )
     lines.append("")
     lines.append(f"{'n':<14s}" + "".join(f"{methods[n]['n']:12d}" for n in names))
     lines.append(f"{'recall':<14s}" + "".join(f"{methods[n]['recall']:12.3f}" for n in names))
@@ -933,9 +1070,16 @@ def format_tables(report: dict[str, Any]) -> str:
         spread, max_risk = f.get("max_view_spread_deg"), f.get("max_pose_risk")
         limit = "" if spread is None else f", view spread <= {spread:g} deg"
         limit += "" if max_risk is None else f", pose risk <= {max_risk:g}"
+        pick = x.get("pick_mm")
+        picks = (
+            f"; picking point median {pick['median']:.1f}, max {pick['max']:.1f} mm, "
+            f"{x['n_pick_misses']} would cut nothing"
+            if pick
+            else ""
+        )
         lines.append(
             f"the arm takes (stem seen, mask agreement >= {f['min_mask_agreement']:g}{limit}): "
-            f"{x['n']} shoots, {stats}, {x['n_angle_over_7.5_deg']} over 7.5 deg"
+            f"{x['n']} shoots, {stats}, {x['n_angle_over_7.5_deg']} over 7.5 deg{picks}"
         )
         if out and out["n"]:
             a = out["angle_deg"]
@@ -980,6 +1124,21 @@ def format_tables(report: dict[str, Any]) -> str:
         lines.append(
             f"harvestd on masks holding part of a neighbour (> {limit:g} % foreign, mostly another "
             f"shoot's): {cells[0]}; the arm takes {cells[1]}; the rest: {cells[2]}"
+        )
+    x = report.get("extra_targets")
+    if x and x["tracks"]:
+        t = x["arm_takes"]
+        near = t["stem_nearest_mm"]
+        where = (
+            f": picking points median {near['median']:.1f}, max {near['max']:.1f} mm from the nearest stem, "
+            f"{t['cut_nothing']} of them cutting nothing"
+            if near
+            else ""
+        )
+        lines.append(
+            f"other tracks, published as targets too: {x['tracks']} ({x['duplicates']} a shoot's second "
+            f"track, {x['unmatched']} matching no shoot); the arm takes {t['n']} ({t['duplicates']} "
+            f"second, {t['unmatched']} matching none){where}"
         )
     lines.append(f"{'ms median':<14s}" + "".join(f"{methods[n]['time_ms']['median']:12.2f}" for n in names))
     return "\n".join(lines)

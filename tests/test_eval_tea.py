@@ -604,3 +604,53 @@ def test_one_view_shoots_carry_their_instance_s_detection_score():
     assert {s.det_score for s in scene_shoots(Benchmark(views=1), 31, pcfg, None)[0]} == {1.0}
     fused, _ = scene_shoots(Benchmark(views=3), 31, pcfg, None)
     assert len(fused) > 5 and all(s.n_views > 1 and s.det_score is None for s in fused)
+
+
+def test_c_and_the_picking_point_see_a_c_moved_along_the_line_that_eq_19_does_not():
+    """The picking-point columns: each shoot's true picking point is 5 mm up its true
+    stem from C; with the true C moved 10 mm along the true line the seed's errors stay
+    to the bit (Eq. 19 measures the line, not where C is on it) and every method's C
+    error moves by up to 10 mm -- the median by several."""
+    from dataclasses import replace
+
+    from pipeline.config import PipelineConfig
+    from service.eval_tea import measure, scene_shoots
+    from sim_drivers.harvest import distance_to_stem
+
+    pcfg = PipelineConfig()
+    fused, _ = scene_shoots(Benchmark(views=3), 31, pcfg, None)
+    for s in fused:
+        assert distance_to_stem(s.stem_axis, s.pick) < 1e-9
+        assert np.linalg.norm(s.pick - s.C) == pytest.approx(pcfg.pick_offset_m, rel=0.05)
+    r, n = measure(fused, pcfg)
+    step = 0.010
+    moved = [replace(s, C=s.C + step * s.direction, pick=s.pick + step * s.direction) for s in fused]
+    r2, n2 = measure(moved, pcfg)
+    assert n2 == n > 10
+    for m in METHODS:
+        for key in ("angle_deg", "distance_mm"):
+            np.testing.assert_array_equal(r2[m][key], r[m][key])
+        shift = r2[m]["c_mm"] - r[m]["c_mm"]
+        assert np.all(np.abs(shift) <= 1e3 * step + 1e-9)  # the triangle inequality
+        assert np.abs(np.median(r2[m]["c_mm"]) - np.median(r[m]["c_mm"])) > 3.0
+        assert not np.array_equal(r2[m]["pick_mm"], r[m]["pick_mm"])
+    # on ground-truth masks with three views harvestd's picking point is within a few mm
+    h = r["harvestd"]
+    assert np.median(h["pick_mm"]) < 4.0 and h["pick_cuts"].mean() > 0.9
+    assert np.median(h["pick_mm"]) < np.median(r["lsq"]["pick_mm"])
+
+
+def test_the_report_gives_the_picking_point_and_what_the_arm_takes_of_it(report):
+    per = report["_per_shoot"]
+    for m in METHODS:
+        r = report["methods"][m]
+        for key in ("c_mm", "pick_mm"):
+            assert set(r[key]) >= set(STATS)
+            assert r[key]["max"] == pytest.approx(float(per[m][key].max()))
+        assert r["n_pick_misses"] == int((~per[m]["pick_cuts"]).sum())
+    takes = report["methods"]["harvestd"]["flagged"]["arm_takes"]
+    assert 0 < takes["pick_mm"]["median"] <= takes["pick_mm"]["max"] <= per["harvestd"]["pick_mm"].max()
+    assert report["benchmark"]["cut_radius_mm"] == 10.0 and report["benchmark"]["pick_offset_mm"] == 5.0
+    assert "the picking point (5 mm up from C)" in format_tables(report)
+    # ground-truth masks: one mask per shoot and view, so one track per shoot
+    assert report["extra_targets"]["tracks"] == 0 and report["extra_targets"]["arm_takes"]["n"] == 0

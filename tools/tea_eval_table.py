@@ -13,9 +13,11 @@ again").
 The first table is the seed's Tables 5 and 6 side by side for the three methods; the
 second splits harvestd's shoots by its own verdict (``stem_length_m`` against the
 pipeline's ``min_stem_length_m``: the targets the arm acts on, and those it flags as
-stem unseen). With ``--json-dir`` every run's report is also written there as
-``NAME.json``; ``--from-json`` prints the tables from such a folder without running
-anything. Progress goes to stderr. All of it takes 10-15 minutes on 2 cores.
+stem unseen); the third says where the cutter goes (the picking point against the true
+one, the picks that would cut nothing, and the tracks besides the shoots' own). With
+``--json-dir`` every run's report is also written there as ``NAME.json``;
+``--from-json`` prints the tables from such a folder without running anything.
+Progress goes to stderr. All of it takes 10-15 minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -134,6 +136,38 @@ def trusted_table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(out)
 
 
+def picks_table(rows: list[tuple[str, dict]]) -> str:
+    """Where the cutter goes: each method's picking-point error (median, max) and misses
+    (no stem within the cutter's reach), harvestd's on the shoots the arm takes, and the
+    tracks that are not one shoot's own (published as targets too) that the arm takes.
+    Rows from reports made before these figures existed are left out."""
+    out = [
+        "| benchmark | lsq: median | misses | pso-wls: median | misses | harvestd: median | max | misses "
+        "| arm takes: median | max | misses | other tracks | the arm takes | cutting nothing |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, report in rows:
+        m = report["methods"]
+        if "pick_mm" not in m["harvestd"] or not m["harvestd"]["n"]:
+            continue
+        cells = []
+        for name in METHODS:
+            p = m[name]["pick_mm"]
+            cells += [f"{p['median']:.1f}"] + ([f"{p['max']:.1f}"] if name == "harvestd" else [])
+            cells.append(str(m[name]["n_pick_misses"]))
+        takes = m["harvestd"].get("flagged", {}).get("arm_takes")
+        if takes and takes.get("pick_mm"):
+            p = takes["pick_mm"]
+            cells += [f"{p['median']:.1f}", f"{p['max']:.1f}", str(takes["n_pick_misses"])]
+        else:
+            cells += ["", "", ""]
+        x = report.get("extra_targets") or {}
+        t = x.get("arm_takes") or {}
+        cells += [str(x.get("tracks", "")), str(t.get("n", "")), str(t.get("cut_nothing", ""))]
+        out.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", help="comma-separated names: " + ", ".join(n for n, _, _ in BENCHMARKS))
@@ -177,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     print(methods_table(rows))
     print()
     print(trusted_table(rows))
+    print()
+    print(picks_table(rows))
     return 0
 
 
