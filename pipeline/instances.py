@@ -43,3 +43,29 @@ class Instance:
         x0, y0, x1, y1 = self.box
         out[y0:y1, x0:x1] = self.mask
         return out
+
+
+def mask_iou(a: Instance, b: Instance) -> float:
+    """IoU of two instances' masks (each box-cropped; compared where their boxes meet)."""
+    x0, y0 = max(a.box[0], b.box[0]), max(a.box[1], b.box[1])
+    x1, y1 = min(a.box[2], b.box[2]), min(a.box[3], b.box[3])
+    if x0 >= x1 or y0 >= y1:
+        return 0.0
+    ma = a.mask[y0 - a.box[1] : y1 - a.box[1], x0 - a.box[0] : x1 - a.box[0]]
+    mb = b.mask[y0 - b.box[1] : y1 - b.box[1], x0 - b.box[0] : x1 - b.box[0]]
+    inter = int(np.count_nonzero(ma & mb))
+    union = a.area + b.area - inter
+    return inter / union if union else 0.0
+
+
+def suppress_duplicates(instances: list[Instance], max_iou: float) -> tuple[list[Instance], int]:
+    """Greedy mask NMS across classes: best score first, an instance whose mask's IoU
+    with one already kept is above ``max_iou`` is dropped. A detector's box NMS runs per
+    class and compares boxes; one object seen as two classes, or as two boxes whose
+    masks are the same pixels, comes out twice, and a picking pipeline would publish it
+    as two targets. Returns the kept instances (in score order) and how many were dropped."""
+    kept: list[Instance] = []
+    for inst in sorted(instances, key=lambda i: -i.score):
+        if all(mask_iou(inst, k) <= max_iou for k in kept):
+            kept.append(inst)
+    return kept, len(instances) - len(kept)

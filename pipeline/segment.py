@@ -28,7 +28,7 @@ from pipeline.config import (
     YoloSegmenterConfig,
 )
 from pipeline.grabcut import GrabCutParams, GrabCutSegmenter
-from pipeline.instances import Instance
+from pipeline.instances import Instance, suppress_duplicates
 from pipeline.isolate import grow_into, trim_behind
 from pipeline.onnx_runtime import ModelError
 
@@ -179,6 +179,8 @@ class YoloSegmenter:
     def __init__(self, config: YoloSegmenterConfig | None = None, profile: str | None = None) -> None:
         self.config = config or YoloSegmenterConfig()
         self.detector = YoloDetector(self.config, profile=profile)
+        #: masks dropped as another's duplicate (``mask_nms_iou``), since it was made
+        self.duplicates_dropped = 0
         if self.detector.model.task != "segment":
             raise ModelError(
                 f"pipeline.segmenter.model: {self.detector.model.path.name} is a detection model "
@@ -187,9 +189,12 @@ class YoloSegmenter:
 
     def segment(self, color: np.ndarray, depth_m: np.ndarray | None = None) -> list[Instance]:
         found = self.detector.detect(color).instances()
+        c = self.config
+        if c.mask_nms_iou is not None:
+            found, dropped = suppress_duplicates(found, c.mask_nms_iou)
+            self.duplicates_dropped += dropped
         if depth_m is None:
             return found
-        c = self.config
         found = [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m, c.trim_shared_m) for i in found]
         g = c.grow
         if g.px > 0 and any(i.class_name in g.classes for i in found):

@@ -269,6 +269,14 @@ def add_parser(sub: Any) -> Any:
         help="yolo: grow tea masks into young-tissue-coloured pixels within PX steps, after the trim"
         " (0: the model's own masks, the default; the pipeline runs with 3)",
     )
+    p.add_argument(
+        "--mask-nms",
+        type=float,
+        default=None,
+        metavar="IOU",
+        help="yolo: drop a mask whose IoU with a better-scored one (any class) is above IOU (default: "
+        "off, the model's own masks as Ultralytics' validator scores them; the pipeline runs with 0.5)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     return evsub
 
@@ -305,7 +313,9 @@ def cmd_eval(args: Any) -> int:
     try:
         if args.segmenter == "yolo":
             grow = MaskGrowConfig(px=args.grow)
-            cfg: Any = YoloSegmenterConfig(**det, trim_behind_px=args.trim_behind, grow=grow)
+            cfg: Any = YoloSegmenterConfig(
+                **det, trim_behind_px=args.trim_behind, grow=grow, mask_nms_iou=args.mask_nms
+            )
         else:
             cfg = GrabCutSegmenterConfig(detector=DetectorConfig(**det))
         segmenter = make_segmenter(cfg)

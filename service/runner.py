@@ -70,6 +70,7 @@ COUNTERS = (
     "frames_repeated",
     "frames_unposed",
     "views_forgotten",
+    "masks_duplicate",
     "arm_states_invalid",
     "read_timeouts",
     "frames_rejected",
@@ -555,7 +556,11 @@ class PerceptionService:
                 continue
             n = len(msg["targets"])
             now = time.monotonic()
+            # the segmenter's masks dropped as another's duplicate (pipeline.segmenter.mask_nms_iou)
+            dup = getattr(getattr(self.pipeline, "segmenter", None), "duplicates_dropped", None)
             with self._lock:
+                if isinstance(dup, int):
+                    self.counters["masks_duplicate"] = dup
                 self.counters["frames_processed"] += 1
                 self.counters["targets_published"] += n
                 self._latency_ms.append((stamp - frame.host_stamp_ns) / 1e6)

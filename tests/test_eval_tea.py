@@ -550,10 +550,11 @@ def test_a_hidden_stem_a_view_saw_through_is_turned_counted_and_scored_as_publis
 
 
 def test_a_view_s_piece_dropped_whole_is_reported_apart_from_the_point_vote():
-    """Seed 34, three views, the bundled model's masks: two shoots lose a view's whole
-    piece. The point vote took more than a tenth of each piece that went whole and at
-    most a tenth of each that stayed, the agreement counts only the point vote's, and
-    with what went only with its piece (``piece_dropped``) every point of a piece is out."""
+    """Seed 34, three views, the bundled model's masks: a shoot loses a view's whole
+    piece (two did before the segmenter's mask NMS). The point vote took more than a
+    tenth of each piece that went whole and at most a tenth of each that stayed, the
+    agreement counts only the point vote's, and with what went only with its piece
+    (``piece_dropped``) every point of a piece is out."""
     from pipeline.config import PipelineConfig
     from pipeline.segment import make_segmenter
     from service.eval_tea import scene_shoots
@@ -565,7 +566,7 @@ def test_a_view_s_piece_dropped_whole_is_reported_apart_from_the_point_vote():
         return {tuple(p) for p in np.asarray(a)}
 
     dropped = [s for s in shoots if s.piece_dropped is not None and len(s.piece_dropped)]
-    assert len(dropped) >= 2
+    assert len(dropped) >= 1
     for s in dropped:
         out, whole = rows(s.voted_out), rows(s.piece_dropped)
         n_raw = len(s.points) + len(s.voted_out)
@@ -654,3 +655,23 @@ def test_the_report_gives_the_picking_point_and_what_the_arm_takes_of_it(report)
     assert "the picking point (5 mm up from C)" in format_tables(report)
     # ground-truth masks: one mask per shoot and view, so one track per shoot
     assert report["extra_targets"]["tracks"] == 0 and report["extra_targets"]["arm_takes"]["n"] == 0
+
+
+def test_tracks_the_benchmark_did_not_take_are_counted_as_the_targets_they_are(tmp_path):
+    """The bundled model's masks, three views: the fusion makes tracks besides each
+    shoot's -- a shoot's second track, a track of masks matching no shoot -- and the
+    pipeline would publish them too. Without the segmenter's mask NMS the model lets
+    shoots through twice (two classes, two boxes) and the second tracks are more."""
+    raw = tmp_path / "raw.yaml"
+    raw.write_text("pipeline: {segmenter: {type: yolo, mask_nms_iou: null}}\n")
+    out = {}
+    for name, config in (("nms", None), ("raw", str(raw))):
+        rep = run(Benchmark(seed=34, scenes=1, views=3, masks="model", config=config))
+        x, per = rep["extra_targets"], rep["_per_shoot"]["harvestd"]
+        assert x["posed"] == x["unmatched"] + x["duplicates"] <= x["tracks"]
+        t = x["arm_takes"]
+        assert t["n"] == t["unmatched"] + t["duplicates"] <= x["posed"]
+        assert 0 <= t["cut_nothing"] <= t["n"]
+        assert "other tracks, published as targets too" in format_tables(rep)
+        out[name] = (x, per)
+    assert out["raw"][0]["duplicates"] > out["nms"][0]["duplicates"]

@@ -230,11 +230,13 @@ def test_targets_reach_an_independent_zenoh_subscriber_and_follow_the_json_schem
     validator = jsonschema.Draft202012Validator(schema)
     sub = plain_subscriber(listener.listen, f"harvestd/{ROBOT}/**")
     camera = drivers.create("camera", cfg.camera.params(), name=cfg.camera.name)
-    with running(cfg, camera, Pipeline(cfg.pipeline)) as service:
+    pipeline = Pipeline(cfg.pipeline)
+    with running(cfg, camera, pipeline) as service:
         got = sub.wait_for(
             lambda ms: sum(1 for m in ms if m["targets"]) >= 3, timeout_s=30.0, key_suffix="/targets"
         )
         summary = service.summary()
+        dropped = pipeline.segmenter.duplicates_dropped
     assert got, f"no targets arrived; service said {summary}"
     messages = sub.messages("/targets")
     for msg in messages:
@@ -248,6 +250,10 @@ def test_targets_reach_an_independent_zenoh_subscriber_and_follow_the_json_schem
     assert t["class"].startswith("tea_")
     assert 0.05 < t["action_point"][2] < 0.6  # in front of the camera, metres
     assert summary["state"] == "running"
+    # the bundled model lets some shoots of this row through twice; the segmenter's mask
+    # NMS drops them and the status counts them (read between frames: one frame's worth apart)
+    assert dropped > 0
+    assert dropped - 20 <= summary["counters"]["masks_duplicate"] <= dropped
 
 
 class FlakyCamera(RGBDCamera):

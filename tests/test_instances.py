@@ -1,0 +1,76 @@
+"""Instances: mask IoU of box-cropped masks, and the mask NMS that keeps one instance
+of an object the detector's per-class box NMS let through twice."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.config import YoloSegmenterConfig
+from pipeline.instances import Instance, mask_iou, suppress_duplicates
+
+
+def square(x0: int, y0: int, size: int = 10, score: float = 0.9, cls: str = "tea_Y") -> Instance:
+    return Instance(cls, score, (x0, y0, x0 + size, y0 + size), np.ones((size, size), bool))
+
+
+def test_mask_iou_of_box_cropped_masks_is_that_of_their_full_frame_masks():
+    a, b = square(0, 0), square(5, 0)  # 50 px shared of 150
+    assert mask_iou(a, b) == pytest.approx(50 / 150)
+    assert mask_iou(b, a) == pytest.approx(50 / 150)
+    # a mask that does not fill its box: the box overlap alone does not count
+    ring = np.ones((10, 10), bool)
+    ring[2:8, 2:8] = False
+    c = Instance("tea_I", 0.5, (0, 0, 10, 10), ring)
+    fa, fc = a.full_mask(20, 30), c.full_mask(20, 30)
+    assert mask_iou(a, c) == pytest.approx((fa & fc).sum() / (fa | fc).sum()) == pytest.approx(64 / 100)
+    assert mask_iou(a, square(10, 0)) == 0.0  # boxes that only touch
+    assert mask_iou(a, a) == 1.0
+
+
+def test_duplicates_across_classes_go_the_best_scored_stays_and_neighbours_are_kept():
+    best = square(0, 0, score=0.8, cls="tea_I")
+    dup = square(1, 0, score=0.6, cls="tea_Y")  # IoU 90 / 110 = 0.82
+    same_class = square(0, 1, score=0.7, cls="tea_I")  # 0.82 with best
+    neighbour = square(7, 0, score=0.95)  # IoU 30 / 170 with best: another shoot beside it
+    kept, dropped = suppress_duplicates([dup, neighbour, best, same_class], 0.5)
+    assert kept == [neighbour, best] and dropped == 2  # best score first
+    # the threshold is on IoU: at 0.9 the 0.82 pairs both stay
+    kept, dropped = suppress_duplicates([dup, neighbour, best, same_class], 0.9)
+    assert len(kept) == 4 and dropped == 0
+    assert suppress_duplicates([], 0.5) == ([], 0)
+
+
+def test_the_bundled_model_s_masks_of_one_shoot_twice_come_out_once(sim_tea_frame):
+    # the bundled model on a simulated tea row: its per-class box NMS lets one shoot out
+    # under two classes or two boxes; with mask_nms_iou none is left above it
+    from pipeline.segment import YoloSegmenter
+
+    color, depth = sim_tea_frame
+
+    def pairs_over(found, thr):
+        return [(i, j) for i in range(len(found)) for j in range(i) if mask_iou(found[i], found[j]) > thr]
+
+    raw = YoloSegmenter(YoloSegmenterConfig(mask_nms_iou=None), "tea")
+    nms = YoloSegmenter(YoloSegmenterConfig(), "tea")
+    assert nms.config.mask_nms_iou == 0.5  # on by default
+    found_raw = raw.segment(color)
+    found = nms.segment(color)
+    assert pairs_over(found_raw, 0.5), "the frame has no duplicate masks to suppress"
+    assert not pairs_over(found, 0.5)
+    assert nms.duplicates_dropped == len(found_raw) - len(found) > 0
+    # every mask dropped overlaps a kept one of a better score above 0.5
+    kept = {(i.box, i.score) for i in found}
+    for inst in found_raw:
+        if (inst.box, inst.score) not in kept:
+            assert any(mask_iou(inst, k) > 0.5 and k.score >= inst.score for k in found)
+
+
+@pytest.fixture(scope="module")
+def sim_tea_frame():
+    """One view of a simulated tea row (eval tea's scene 31): colour and depth."""
+    from service.eval_tea import Benchmark, camera_config
+    from sim_drivers.camera import SimCamera
+
+    frame = SimCamera(**camera_config(Benchmark(), 31)).frame_at(0)
+    return frame.color, frame.depth_m()
