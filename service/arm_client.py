@@ -70,6 +70,7 @@ MESSAGE_OUTCOMES = (
     planning.POSE_RISK,  # every other target is a one-view pose its own figures say is likely wrong
     planning.LOW_SCORE,  # every other target's detection score is below min_score
     planning.JUST_PICKED,  # every other target is where the arm picked after its frame was taken
+    planning.TRIED_HERE,  # every other target is where the arm has picked max_tries_per_place times
     planning.INVALID_TARGET,  # every target has broken geometry (zero approach, NaN)
     planning.ARM_OUTSIDE_WORKSPACE,  # the arm itself is outside the box: no move is safe
     "arm_error",  # the arm's state could not be read
@@ -442,6 +443,8 @@ class ArmClient:
             s.max_pose_risk,
             s.min_score,
             [p for p, done_ns in self._picked if done_ns > msg["host_stamp_ns"]],
+            [p for p, _ in self._picked],
+            s.max_tries_per_place,
         )
         if plan is None:
             if s.look_again and self._look_again(msg, ref, T_base_frame, refused, progress):

@@ -154,6 +154,12 @@ class ArmClientSection(_Strict):
     #: were single views scored 0.25-0.26, the picks that hit above 0.78 (README, "The
     #: eye-in-hand loop"); 0: off
     min_score: float = Field(0.0, ge=0, le=1)
+    #: refuse a target within 10 mm (``planning.TRIED_RADIUS_M``) of this many picks the
+    #: arm has executed: a shoot still there after a pick was missed, and posed again
+    #: within 10 mm of that pick it is the same pose, which misses again (in the simulated
+    #: default demo one shoot posed 35 mm off was picked three times in 30 s); a shoot the
+    #: pick moved further is another place. 1: never twice at one place; None: no limit
+    max_tries_per_place: int | None = Field(1, ge=1)
     #: static pose of the camera in base (fixed mount); used when a message has none
     T_base_camera: list[float] | None = None
     #: hand-eye extrinsic (eye-in-hand): camera pose in the tool frame

@@ -48,6 +48,13 @@ JUST_PICKED = "just_picked"
 #: shoot (posed again from another frame it moves by a centimetre or more; a neighbour
 #: refused here is picked from the next frame, taken after the pick)
 PICKED_RADIUS_M = 0.025
+#: a target where the arm has already picked as often as the arm client allows
+#: (``max_tries_per_place``): picked again from the same pose, it cuts nothing again
+TRIED_HERE = "tried_here"
+#: how near a target's action point must be to an earlier pick's to count as another try
+#: at the same place (a shoot posed again from the same view moves by a few mm; a
+#: neighbouring shoot's picking point is rarely this near)
+TRIED_RADIUS_M = 0.010
 #: a tea target whose C (and picking point) was continued past the stem seen by more
 #: than the arm client allows (``quality.stem_continued_mm``)
 STEM_CONTINUED = "stem_continued"
@@ -289,6 +296,8 @@ def plan_message(
     max_pose_risk: float | None = None,
     min_score: float = 0.0,
     picked_since: Sequence[np.ndarray] = (),
+    picked: Sequence[np.ndarray] = (),
+    max_tries: int | None = None,
 ) -> tuple[Plan | None, dict[int, str]]:
     """Plan every target of ``msg`` and choose one.
 
@@ -306,7 +315,9 @@ def plan_message(
     (``pose_risk``); one without it, or None, is not. A target whose detection ``score``
     is below ``min_score`` is refused (``low_score``); one whose action point (base) is
     within :data:`PICKED_RADIUS_M` of a point in ``picked_since`` (the action points the
-    arm executed after the message's frame was taken) is refused (``just_picked``).
+    arm executed after the message's frame was taken) is refused (``just_picked``). With
+    ``max_tries``, one within :data:`TRIED_RADIUS_M` of that many points of ``picked``
+    (the action points the arm executed, whenever) is refused (``tried_here``).
     Returns the chosen plan (``None`` when no target is feasible) and the reason each
     infeasible target was refused, by target id.
     """
@@ -343,6 +354,11 @@ def plan_message(
         if any(np.linalg.norm(plan.action_point - p) < PICKED_RADIUS_M for p in picked_since):
             refused[plan.target_id] = JUST_PICKED
             continue
+        if max_tries is not None and (
+            sum(np.linalg.norm(plan.action_point - p) < TRIED_RADIUS_M for p in picked) >= max_tries
+        ):
+            refused[plan.target_id] = TRIED_HERE
+            continue
         reason = check_plan(plan, tcp_position, box)
         if reason is None:
             feasible.append(plan)
@@ -363,6 +379,7 @@ def summarise_refusals(refused: dict[int, str]) -> str:
         ARM_OUTSIDE_WORKSPACE,
         OUT_OF_WORKSPACE,
         JUST_PICKED,
+        TRIED_HERE,
         STEM_UNSEEN,
         STEM_CONTINUED,
         MASKS_DISAGREE,

@@ -239,7 +239,9 @@ def _refused_beside_a_good_one(r, bad: dict, good: dict, reason: str) -> None:
 
 
 def test_a_place_picked_after_a_frame_was_taken_is_not_picked_from_that_frame(rig):
-    r = rig({"max_age_s": 5.0})
+    # max_tries_per_place off: a second try at one place is what the end of this test
+    # shows (with the default it is refused: the test after the next)
+    r = rig({"max_age_s": 5.0, "max_tries_per_place": None})
     before = time.time_ns()  # a frame taken now, before the pick below
     r.send(seq=1)
     assert wait_until(lambda: r.events_of("executed"))
@@ -261,6 +263,41 @@ def test_a_place_picked_after_a_frame_was_taken_is_not_picked_from_that_frame(ri
     assert wait_until(lambda: len(r.events_of("executed")) == 3), r.events
     assert r.client.counters["just_picked"] == 1
     assert_every_message_counted(r.client.counters)
+
+
+@pytest.mark.parametrize("tries", [1, 2, None])
+def test_a_place_picked_max_tries_per_place_times_is_not_picked_again(rig, tries):
+    # fresh frames that still show the shoot after each pick: it was missed, and the same
+    # view poses it the same way again; a neighbour 20 mm off is another place
+    r = rig({"max_tries_per_place": tries})
+    limit = 3 if tries is None else tries  # None: no limit (three picks shown)
+    for seq in range(limit):
+        r.send(seq=seq, targets=[target(id=0, action_point=(0.003 * seq, 0.0, 0.25))])
+        assert wait_until(lambda n=seq + 1: len(r.events_of("executed")) == n), r.events
+    moves = len(r.movels())
+    r.send(seq=limit, targets=[target(id=0, action_point=(0.004, 0.0, 0.25))])
+    if tries is None:
+        assert wait_until(lambda: len(r.events_of("executed")) == limit + 1), r.events
+        assert r.client.counters["tried_here"] == 0
+        return
+    assert wait_until(lambda: r.events_of("rejected", "tried_here")), r.events
+    (rejected,) = r.events_of("rejected", "tried_here")
+    assert rejected["target"]["refused"] == {"0": "tried_here"}
+    assert len(r.movels()) == moves
+    neighbour = target(id=1, action_point=(0.020, 0.0, 0.25), score=0.5)
+    r.send(seq=limit + 1, targets=[target(id=0), neighbour])
+    assert wait_until(lambda: len(r.events_of("executed")) == limit + 1), r.events
+    assert r.events_of("accepted")[-1]["target"]["id"] == 1
+    assert r.client.counters["tried_here"] == 1
+    assert_every_message_counted(r.client.counters)
+
+
+def test_max_tries_per_place_is_one_by_default_and_checked():
+    from service.config import ArmClientSection
+
+    assert ArmClientSection().max_tries_per_place == 1
+    with pytest.raises(ValueError):
+        ArmClientSection(max_tries_per_place=0)
 
 
 def test_a_target_scored_below_min_score_is_refused_and_off_by_default(rig):
@@ -532,7 +569,7 @@ def test_only_configured_cameras_are_consumed(rig):
     assert wait_until(lambda: r.events_of("executed"))
     # Nobody subscribes to "right": Zenoh does not even deliver it to the client.
     r.send(camera="right", seq=2, wait=False)
-    r.send(camera="left", seq=3)
+    r.send(camera="left", seq=3, targets=[target(id=0, action_point=(0.1, 0.0, 0.25))])  # another shoot
     assert wait_until(lambda: len(r.events_of("executed")) == 2)
     assert r.client.counters["received"] == 2
     assert [e["target"]["seq"] for e in r.events_of("accepted")] == [1, 3]

@@ -29,6 +29,9 @@ arm_client:
   min_score: 0.0             # refuse targets whose detection score is below this (the
                              #   segmenter keeps from 0.25; things that are not shoots score
                              #   there: the eye-in-hand example uses 0.5); 0: off
+  max_tries_per_place: 1     # refuse a target within 10 mm of this many executed picks: a
+                             #   shoot still there, posed again where it was, is the same
+                             #   pose and misses again; null: no limit
   # max_stem_continued_mm: 3   # refuse tea targets whose picking point was continued down the
                              #   bud's axis past the stem seen by more than this
                              #   (quality.stem_continued_mm); unset: no limit
