@@ -27,6 +27,14 @@ simulator's keypoints: the directed angle (Eq. 18) and the line-to-line distance
 (Eq. 19), as max, mean, median and median absolute deviation (Eqs. 20-21) with a
 bootstrap 95 % interval of the mean (``pipeline.metrics.summarize``).
 
+Beside the seed's figures, each method's C and picking point (``pipeline.pick_offset_m``
+up the line from C, as the pipeline publishes it) against the true ones, and the picks
+farther than the simulator's cutter reaches (``CUT_RADIUS_M``) from the true stem:
+Eq. 19 does not see C moved along the line. The fusion's tracks that are no shoot's
+own (a shoot's second track, a track whose pieces matched no shoot) are posed too and
+counted with what the arm would take of them (``extra_targets``): the pipeline
+publishes them as targets.
+
 Scenarios reproduce the seed's failure cases (its Figs. 12-13) by taking depth away
 from the shoots in every view: ``stem-missing`` (no depth on any stem),
 ``partial`` (about half of each bud and each leaf gone, cut by a random line),

@@ -2,6 +2,9 @@
 pipeline:
   profile: tea
   segmenter:
+    # The embedded default is the bundled model (type: yolo, model: bundled); with it,
+    # mask_nms_iou: 0.5 keeps the best-scored of masks that overlap by more (any class:
+    # the model gives an unsure shoot twice, and each would be a target; null: off).
     type: color            # weight-free: young-tissue colour + valid depth + components
     hue: [30, 50]          # OpenCV HSV hue window of young shoots (0-179)
     min_saturation: 50     # strong (seed) pixels ...
