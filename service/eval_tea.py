@@ -79,7 +79,7 @@ from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import ErrorSummary, angle_error_deg, line_distance, summarize
 from pipeline.pose_risk import PoseRisk, load_configured, pose_figures, views_score
-from pipeline.tea import METHODS, estimate, stem_seen
+from pipeline.tea import METHODS, estimate, stem_seen, to_tea_pose, with_axis
 from service.config import load as load_config
 from sim_drivers.harvest import CUT_RADIUS_M, distance_to_stem, picking_point
 
@@ -489,19 +489,16 @@ def _fused_shoots(
     free = window_seen_through(window, pcfg)
     stem_seen = set().union(*(v.stem_seen for v in views))
 
-    def truth_mover(track: Any) -> np.ndarray:
-        # the truth in the world the fused cloud is in: as is, or (frame camera) as the
-        # track's last view saw it, moved out with the pose that view's points went with
-        if b.frame != "camera":
-            return np.eye(4)
-        last = track.pieces[-1]
-        return last.T_world_camera @ np.linalg.inv(views[last.view].true_pose)
-
-    def fused(k: int | None, track: Any) -> FusedShoot:
+    def fused(k: int | None, track: Any, extra: str | None = None) -> FusedShoot:
         raw, votes = track.points(), window.votes(track.track_id)
         point, keep = (None, None) if votes is None else votes  # the point vote, what stays
         points = raw if keep is None else raw[keep]
-        M = truth_mover(track)
+        # the truth in the world the fused cloud is in: as is, or (frame camera) as the
+        # track's last view saw it, moved out with the pose that view's points went with
+        M = np.eye(4)
+        if b.frame == "camera":
+            last = track.pieces[-1]
+            M = last.T_world_camera @ np.linalg.inv(views[last.view].true_pose)
         move = lambda x: x @ M[:3, :3].T + M[:3, 3]  # noqa: E731
         nan = np.full(3, np.nan)
         kp = None if k is None else targets[k - 1].keypoints
@@ -526,15 +523,12 @@ def _fused_shoots(
         if k is not None:
             fs.stem_axis = move(targets[k - 1].stem_axis)
             fs.pick = picking_point(fs.stem_axis, pcfg.pick_offset_m)
+        if extra is not None:
+            fs.extra, fs.scene_stems = extra, [move(g.stem_axis) for g in targets]
         return fs
 
     if extras is not None and only is None:
-        for k, track in rest:
-            fs = fused(k, track)
-            fs.extra = "unmatched" if k is None else "duplicate"
-            M = truth_mover(track)
-            fs.scene_stems = [g.stem_axis @ M[:3, :3].T + M[:3, 3] for g in targets]
-            extras.append(fs)
+        extras += [fused(k, track, "unmatched" if k is None else "duplicate") for k, track in rest]
     return [(fused(k, track), track) for k, (_, track) in sorted(best.items())]
 
 
@@ -659,12 +653,12 @@ def measure(
             ang.append(float(angle_error_deg(direction, s.direction)) if known else np.nan)
             d_mm = 1e3 * float(line_distance(line.point, direction, s.D, s.direction)) if known else np.nan
             dist.append(d_mm)
-            # C and the picking point as the pipeline publishes them (pipeline.tea.to_tea_pose,
-            # with_axis where the view check turned the line about D)
-            C = line.stem_point
+            # C and the picking point as the pipeline publishes them (with_axis where the view
+            # check turned the line about D)
+            pose = to_tea_pose(line, pcfg.pick_offset_m)
             if axis is not None:
-                C = line.point + float(np.dot(line.stem_point - line.point, direction)) * direction
-            pick = C - pcfg.pick_offset_m * direction
+                pose = with_axis(pose, axis, pts, pcfg.pick_offset_m)
+            C, pick = pose.stem_point, pose.pick_point
             c_mm.append(1e3 * float(np.linalg.norm(C - s.C)) if known else np.nan)
             stems = s.scene_stems or []
             nearest.append(1e3 * min((distance_to_stem(a, pick) for a in stems), default=np.nan))
