@@ -661,17 +661,55 @@ def test_tracks_the_benchmark_did_not_take_are_counted_as_the_targets_they_are(t
     """The bundled model's masks, three views: the fusion makes tracks besides each
     shoot's -- a shoot's second track, a track of masks matching no shoot -- and the
     pipeline would publish them too. Without the segmenter's mask NMS the model lets
-    shoots through twice (two classes, two boxes) and the second tracks are more."""
+    shoots through twice (two classes, two boxes) and the second tracks are more: each
+    lies mostly on its shoot, and the arm would cut a stem with those it takes. With one view,
+    the tracks matching no shoot are the masks that match none, counted here anew."""
+    from pipeline.config import PipelineConfig
+    from pipeline.isolate import backproject_instance, flying_pixels
+    from pipeline.segment import make_segmenter
+    from service.eval_tea import camera_config, scene_shoots
+    from sim_drivers.camera import SimCamera
+
     raw = tmp_path / "raw.yaml"
     raw.write_text("pipeline: {segmenter: {type: yolo, mask_nms_iou: null}}\n")
-    out = {}
-    for name, config in (("nms", None), ("raw", str(raw))):
-        rep = run(Benchmark(seed=34, scenes=1, views=3, masks="model", config=config))
-        x, per = rep["extra_targets"], rep["_per_shoot"]["harvestd"]
-        assert x["posed"] == x["unmatched"] + x["duplicates"] <= x["tracks"]
-        t = x["arm_takes"]
-        assert t["n"] == t["unmatched"] + t["duplicates"] <= x["posed"]
-        assert 0 <= t["cut_nothing"] <= t["n"]
+    reports = {
+        name: run(Benchmark(seed=34, scenes=1, views=3, masks="model", config=config))
+        for name, config in (("nms", None), ("raw", str(raw)))
+    }
+    for rep in reports.values():
         assert "other tracks, published as targets too" in format_tables(rep)
-        out[name] = (x, per)
-    assert out["raw"][0]["duplicates"] > out["nms"][0]["duplicates"]
+    x = reports["raw"]["extra_targets"]
+    assert x["duplicates"] > reports["nms"]["extra_targets"]["duplicates"]
+    # those the arm takes lie on shoots: their picking points a few mm from a stem
+    t = x["arm_takes"]
+    assert t["n"] > 0 and t["stem_nearest_mm"]["median"] < 5.0 and t["cut_nothing"] < t["n"]
+    # each second track lies mostly on its shoot's scored track
+    pcfg = PipelineConfig()
+    pcfg = pcfg.model_copy(update={"segmenter": pcfg.segmenter.model_copy(update={"mask_nms_iou": None})})
+    seg = make_segmenter(pcfg.segmenter, "tea")
+    extras = []
+    shoots, _ = scene_shoots(Benchmark(views=3, masks="model"), 34, pcfg, seg, extras)
+    scored = {s.shoot: s.points for s in shoots}
+    dups = [e for e in extras if e.extra == "duplicate"]
+    assert len(dups) == x["duplicates"] > 0
+    for e in dups:
+        d = np.linalg.norm(e.points[:, None, :] - scored[e.shoot][None, :, :], axis=2).min(axis=1)
+        assert np.median(d) < 0.004, (e.shoot, np.median(d))  # most of it on the shoot
+    # one view: a track per mask with enough points, so those matching no shoot are the
+    # segmenter's masks that match_instances leaves without one
+    one = run(Benchmark(seed=34, scenes=1, views=1, masks="model", config=str(raw)))["extra_targets"]
+    b = Benchmark(views=1, masks="model")
+    cam = SimCamera(**camera_config(b, 34))
+    frame, truth = cam.frame_at(0), cam.ground_truth(0)
+    depth = frame.depth_m()
+    found = seg.segment(frame.color, depth)
+    keys = match_instances(found, truth)
+    fp = pcfg.flying_pixels
+    depth[flying_pixels(depth, fp.tol_m, fp.tol_rel, fp.min_support)] = np.nan
+    unmatched = [
+        inst
+        for inst, key in zip(found, keys, strict=True)
+        if key is None
+        and len(backproject_instance(depth, frame.intrinsics, inst, pcfg.depth_range_m)[0]) >= pcfg.min_points
+    ]
+    assert one["duplicates"] == 0 and one["tracks"] == len(unmatched) > 0
