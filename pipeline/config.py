@@ -94,16 +94,16 @@ class YoloSegmenterConfig(DetectorConfig):
     """Instance segmentation with a YOLO-seg ONNX (default: the bundled model)."""
 
     type: Literal["yolo"] = "yolo"
-    #: with depth: drop mask pixels more than ``trim_behind_m`` behind the nearest
-    #: masked pixel within ``trim_behind_px`` (the coarse mask's spill onto what lies
-    #: behind; ``pipeline.isolate.trim_behind``); 0 px: masks as the model made them
-    trim_behind_px: int = Field(5, ge=0, le=50)
-    trim_behind_m: float = Field(0.02, gt=0)
     #: first, of masks overlapping above this IoU (any classes) only the best-scored stays
     #: (``pipeline.instances.suppress_duplicates``): the model's per-class box NMS lets one
     #: shoot through as two classes or two boxes, and each would be a target.
     #: None: masks as the model made them
     mask_nms_iou: float | None = Field(0.5, gt=0, le=1)
+    #: with depth: drop mask pixels more than ``trim_behind_m`` behind the nearest
+    #: masked pixel within ``trim_behind_px`` (the coarse mask's spill onto what lies
+    #: behind; ``pipeline.isolate.trim_behind``); 0 px: masks as the model made them
+    trim_behind_px: int = Field(5, ge=0, le=50)
+    trim_behind_m: float = Field(0.02, gt=0)
     #: ... but only where the surface it sees goes on outside the mask: an unmasked
     #: pixel in the window within ``trim_shared_m`` of its depth. A pixel behind that
     #: nothing outside shares is the shoot's own part behind a nearer one (a stem under
