@@ -111,6 +111,9 @@ def grabcut_box(
     if (mask == cv2.GC_BGD).all() or not ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).any():
         return (x0, y0, x1, y1), np.zeros((bh, bw), bool)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    # GrabCut starts its colour models from k-means on OpenCV's random generator: seeded
+    # here, a box's mask depends on the box and the image only, not on what ran before
+    cv2.setRNGSeed(0)
     cv2.grabCut(roi, mask, None, bgd, fgd, params.iterations, cv2.GC_INIT_WITH_MASK)
     fg = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
     return (x0, y0, x1, y1), _largest_filled(fg[by0:by1, bx0:bx1])

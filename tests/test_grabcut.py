@@ -43,6 +43,26 @@ def test_instances_are_cropped_to_their_own_mask_and_empty_ones_dropped():
     assert abs(x0 - 20) <= 1 and abs(x1 - 40) <= 1 and abs(y0 - 20) <= 1 and abs(y1 - 40) <= 1
 
 
+def test_a_box_s_mask_does_not_depend_on_what_ran_before():
+    # GrabCut's colour models start from k-means on OpenCV's random generator; unseeded,
+    # a box's mask on a simulated tea row changed from one call to the next (5 of 19)
+    import cv2
+
+    from pipeline.config import GrabCutSegmenterConfig
+    from pipeline.segment import BoxPromptSegmenter
+    from service.eval_tea import Benchmark, camera_config
+    from sim_drivers.camera import SimCamera
+
+    frame = SimCamera(**camera_config(Benchmark(), 31)).frame_at(0)
+    seg = BoxPromptSegmenter(GrabCutSegmenterConfig(mask_nms_iou=None), "tea")
+    first = seg.segment(frame.color, frame.depth_m())
+    cv2.randu(np.zeros((100, 100), np.float32), 0, 1)  # moves OpenCV's generator on
+    again = seg.segment(frame.color, frame.depth_m())
+    assert len(first) == len(again) > 10
+    for a, b in zip(first, again, strict=True):
+        assert a.box == b.box and np.array_equal(a.mask, b.mask)
+
+
 def _flowers_available() -> bool:
     from sim_drivers.camera import scene_profiles
 
