@@ -126,6 +126,10 @@ class GrabCutSegmenterConfig(_Strict):
     seed: float = Field(0.6, gt=0, le=1)
     seed_band_m: float = Field(0.012, gt=0)
     min_area_px: int = Field(4, ge=1)
+    #: of the masks overlapping above this IoU (any classes) only the best-scored stays,
+    #: as the yolo segmenter's ``mask_nms_iou``: the detector's per-class NMS gives one
+    #: shoot two boxes, and each box its own mask. None: every box's mask
+    mask_nms_iou: float | None = Field(0.5, gt=0, le=1)
 
 
 class SamSegmenterConfig(_Strict):
@@ -137,6 +141,8 @@ class SamSegmenterConfig(_Strict):
     detector: DetectorConfig = DetectorConfig()
     providers: tuple[str, ...] = ("cpu",)
     threads: int = Field(0, ge=0)
+    #: as the grabcut segmenter's
+    mask_nms_iou: float | None = Field(0.5, gt=0, le=1)
 
 
 SegmenterConfig = Annotated[

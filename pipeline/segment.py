@@ -211,6 +211,8 @@ class BoxPromptSegmenter:
     ) -> None:
         self.config = config
         self.detector = YoloDetector(config.detector, "pipeline.segmenter.detector", profile)
+        #: masks dropped as another's duplicate (``mask_nms_iou``), since it was made
+        self.duplicates_dropped = 0
         if isinstance(config, SamSegmenterConfig):
             from pipeline.sam import SamModel
 
@@ -234,9 +236,14 @@ class BoxPromptSegmenter:
         det = self.detector.detect(color)
         names = [det.names[int(c)] for c in det.class_ids]
         if self.sam is not None:
-            return self.sam.segment(color, det.boxes, names, det.scores)
-        assert self.grabcut is not None
-        return self.grabcut.segment_boxes(color, depth_m, det.boxes, names, det.scores)
+            found = self.sam.segment(color, det.boxes, names, det.scores)
+        else:
+            assert self.grabcut is not None
+            found = self.grabcut.segment_boxes(color, depth_m, det.boxes, names, det.scores)
+        if self.config.mask_nms_iou is not None:
+            found, dropped = suppress_duplicates(found, self.config.mask_nms_iou)
+            self.duplicates_dropped += dropped
+        return found
 
 
 def make_segmenter(config, profile: str | None = None):

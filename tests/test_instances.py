@@ -1,5 +1,6 @@
 """Instances: mask IoU of box-cropped masks, and the mask NMS that keeps one instance
-of an object the detector's per-class box NMS let through twice."""
+of an object the detector's per-class box NMS let through twice (the yolo segmenter's
+masks and the box-prompted ones')."""
 
 from __future__ import annotations
 
@@ -60,6 +61,32 @@ def test_the_bundled_model_s_masks_of_one_shoot_twice_come_out_once(sim_tea_fram
     assert not pairs_over(found, 0.5)
     assert nms.duplicates_dropped == len(found_raw) - len(found) > 0
     # every mask dropped overlaps a kept one of a better score above 0.5
+    kept = {(i.box, i.score) for i in found}
+    for inst in found_raw:
+        if (inst.box, inst.score) not in kept:
+            assert any(mask_iou(inst, k) > 0.5 and k.score >= inst.score for k in found)
+
+
+def test_grabcut_s_masks_of_one_shoot_twice_come_out_once(sim_tea_frame):
+    # the box-prompted segmenters take the same detector's boxes, and GrabCut gives each
+    # of a shoot's two boxes (two classes) nearly the same mask; mask_nms_iou keeps one
+    from pipeline.config import GrabCutSegmenterConfig
+    from pipeline.segment import BoxPromptSegmenter
+
+    color, depth = sim_tea_frame
+    raw = BoxPromptSegmenter(GrabCutSegmenterConfig(mask_nms_iou=None), "tea")
+    nms = BoxPromptSegmenter(GrabCutSegmenterConfig(), "tea")
+    assert nms.config.mask_nms_iou == 0.5
+    found_raw, found = raw.segment(color, depth), nms.segment(color, depth)
+    over = [(a, b) for k, a in enumerate(found_raw) for b in found_raw[:k] if mask_iou(a, b) > 0.5]
+    assert over, "the frame has no duplicate masks to suppress"
+    assert all(mask_iou(a, b) <= 0.5 for k, a in enumerate(found) for b in found[:k])
+    assert nms.duplicates_dropped == len(found_raw) - len(found) > 0
+    assert raw.duplicates_dropped == 0
+    # what stays are masks as GrabCut made them; each dropped one overlaps a better kept one
+    raw_by = {(i.box, i.score): i for i in found_raw}
+    for inst in found:
+        assert np.array_equal(raw_by[(inst.box, inst.score)].mask, inst.mask)
     kept = {(i.box, i.score) for i in found}
     for inst in found_raw:
         if (inst.box, inst.score) not in kept:
