@@ -125,6 +125,9 @@ class GrabCutSegmenterConfig(_Strict):
     #: sure foreground: this central fraction of the box where depth is within seed_band_m
     seed: float = Field(0.6, gt=0, le=1)
     seed_band_m: float = Field(0.012, gt=0)
+    #: the object's depth: this quantile of the depths in the box's central 40 % (a thin
+    #: shoot fills a fifth of it, and the median is the background's)
+    depth_quantile: float = Field(0.25, ge=0, le=1)
     min_area_px: int = Field(4, ge=1)
     #: of the masks overlapping above this IoU (any classes) only the best-scored stays,
     #: as the yolo segmenter's ``mask_nms_iou``: the detector's per-class NMS gives one

@@ -4,14 +4,19 @@ The flower pipeline's zero-shot path (boxes from a detector, a mask per box) mus
 on a fresh install with no SAM weights. GrabCut fits colour models to the inside and
 outside of a box and cuts the object out along colour edges; depth makes the seed
 much better than the box alone: inside the box, pixels within ``depth_band_m`` of
-the object's depth (the median valid depth of the box's central part, where the
-object is) start as *probably foreground*, the rest as *probably background*; pixels
-clearly behind the object (more than ``behind_m`` farther) and everything outside
-the box are *background*; the central part of the box at the object's depth (within
-``seed_band_m``) is *foreground*. That large depth seed matters for flowers of two
-colours (a snapdragon's yellow palate in magenta lips): seeded only at the centre,
-GrabCut keeps the palate and gives the lips to the background (mean IoU on simulated
-flowers 0.74 with a 15 % colour-only core, 0.91 with this seed). The largest
+the object's depth (the lower quartile of the valid depths in the box's central part,
+where the object is, in front of what lies behind it) start as *probably
+foreground*, the rest as *probably background*; pixels clearly behind the object
+(more than ``behind_m`` farther) and everything outside the box are *background*; the
+central part of the box at the object's depth (within ``seed_band_m``) is
+*foreground*. That large depth seed matters for flowers of two colours (a
+snapdragon's yellow palate in magenta lips): seeded only at the centre, GrabCut keeps
+the palate and gives the lips to the background (mean IoU on simulated flowers 0.74
+with a 15 % colour-only core, 0.91 with this seed). The lower quartile, not the
+median, matters for thin objects: a tea shoot lying across its box fills a fifth of
+the core, and the median is then the canopy's (the bundled model's boxes on six
+simulated tea views: mean mask IoU 0.685 with the median, 0.747 with the quartile,
+masks under 0.5 IoU 38 → 29 of 139; simulated flowers 0.928 → 0.921). The largest
 connected piece of the result inside the box is kept, with its holes filled.
 """
 
@@ -36,8 +41,13 @@ class GrabCutParams:
     iterations: int = 4
     #: context around the box that GrabCut sees as background, fraction of the box size
     margin: float = 0.25
-    #: central part of the box whose median depth is the object's depth (fraction of the box)
+    #: central part of the box whose depth at ``depth_quantile`` is the object's depth
+    #: (fraction of the box)
     core: float = 0.4
+    #: the quantile of the core's depths taken for the object's: a thin object (a tea
+    #: shoot across its box) fills a fifth of the core, and the median is then the
+    #: background's; the object stands in front of it
+    depth_quantile: float = 0.25
     #: |depth - object depth| below this: probably foreground (metres)
     depth_band_m: float = 0.03
     #: farther than object depth + this: background (metres)
@@ -99,7 +109,7 @@ def grabcut_box(
         core = d[central(params.core)]
         core = core[np.isfinite(core)]
         if core.size:
-            z = float(np.median(core))
+            z = float(np.quantile(core, params.depth_quantile))
             db = d[by0:by1, bx0:bx1]
             valid = np.isfinite(db)
             inner[valid & (np.abs(db - z) > params.depth_band_m)] = cv2.GC_PR_BGD

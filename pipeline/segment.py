@@ -229,6 +229,7 @@ class BoxPromptSegmenter:
                 behind_m=config.behind_m,
                 seed=config.seed,
                 seed_band_m=config.seed_band_m,
+                depth_quantile=config.depth_quantile,
             )
             self.grabcut = GrabCutSegmenter(p, config.min_area_px)
 

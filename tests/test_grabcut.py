@@ -31,6 +31,30 @@ def test_a_disc_in_front_of_a_textured_background_is_cut_out_with_depth_and_with
         assert iou(full, disc) > 0.9
 
 
+def test_a_thin_shoot_across_its_box_is_cut_out_at_its_own_depth_not_the_canopy_s():
+    # a bar 6 px wide from corner to corner of its box fills about a third of the box's
+    # central part: the median depth there is the canopy's, the lower quartile the bar's
+    from pipeline.grabcut import GrabCutParams
+
+    rng = np.random.default_rng(1)
+    H, W = 120, 160
+    yy, xx = np.mgrid[:H, :W]
+    bar = (np.abs((xx - 50) - (yy - 30)) <= 4) & (xx >= 50) & (xx < 110) & (yy >= 30) & (yy < 90)
+    color = rng.integers(40, 120, (H, W, 3)).astype(np.uint8)
+    color[..., 1] = np.clip(color[..., 1].astype(int) + 50, 0, 255)  # canopy: greens
+    color[bar] = (150, 200, 90) + rng.integers(-20, 20, (bar.sum(), 3))  # a paler green
+    depth = np.where(bar, 0.30, 0.34).astype(np.float32) + rng.normal(0, 0.001, (H, W)).astype(np.float32)
+    box = (48.0, 28.0, 112.0, 92.0)
+    got = {}
+    for q in (0.5, 0.25):
+        (x0, y0, x1, y1), m = grabcut_box(color, depth, box, GrabCutParams(depth_quantile=q))
+        full = np.zeros((H, W), bool)
+        full[y0:y1, x0:x1] = m
+        got[q] = iou(full, bar)
+    assert GrabCutParams().depth_quantile == 0.25
+    assert got[0.25] > 0.8 and got[0.5] < 0.5, got
+
+
 def test_instances_are_cropped_to_their_own_mask_and_empty_ones_dropped():
     color = np.zeros((60, 60, 3), np.uint8)
     color[20:40, 20:40] = 255
