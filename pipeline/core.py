@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -29,7 +30,7 @@ from pipeline.isolate import backproject_instance, flying_pixels
 from pipeline.metrics import angle_error_deg
 from pipeline.plan import look_again_pose, wants_look_again
 from pipeline.pose_risk import PoseRisk, load_configured, pose_figures, views_score
-from pipeline.segment import make_segmenter
+from pipeline.segment import BUNDLED_MODELS, make_segmenter
 from pipeline.target import FrameResult, Target, tool_rotation
 from pipeline.tea import TeaPose, estimate, estimate_pca, stem_seen, to_tea_pose, with_axis
 from pipeline.timing import StageTimer
@@ -84,6 +85,8 @@ def harvestd_params(cfg: PipelineConfig) -> dict:
     space the views saw through (``cfg.see_through.max_turn_deg``)."""
     return {**cfg.harvestd.model_dump(), "hidden_turn_max_deg": cfg.see_through.max_turn_deg}
 
+
+_log = logging.getLogger(__name__)
 
 #: world "down" (the frames' poses put z up)
 DOWN_WORLD = np.array([0.0, 0.0, -1.0])
@@ -200,6 +203,28 @@ class _Posed:
     checked: tuple[float | None, bool] | None = None
 
 
+def warn_foreign_masks(cfg: PipelineConfig) -> str | None:
+    """Log (and return) a warning when a shipped pose-risk score will read masks it was
+    not fitted on: ``bundled`` scores were fitted on the bundled YOLO model's masks
+    (``tools/fit_pose_risk.py``), and another segmenter's masks fail in other ways (with
+    GrabCut on simulated tea the arm client would take poses at 16° mean). None when the
+    scores and the masks go together."""
+    seg = cfg.segmenter
+    own = seg.type == "yolo" and getattr(seg, "model", None) in BUNDLED_MODELS
+    fields = [f for f in ("pose_risk", "pose_risk_fused") if getattr(cfg, f) == "bundled"]
+    if own or not fields:
+        return None
+    what = f"{seg.type} ({seg.model})" if seg.type == "yolo" else seg.type
+    msg = (
+        f"pipeline.{' and pipeline.'.join(fields)}: the bundled score was fitted on the bundled "
+        f"model's masks, and the segmenter is {what}, whose masks may fail in other ways: fit a "
+        "score on them (python tools/fit_pose_risk.py --config FILE [--views 3] --write PATH) "
+        "or set it to null"
+    )
+    _log.warning(msg)
+    return msg
+
+
 class Pipeline:
     """The configured perception pipeline for one profile (see the module docstring)."""
 
@@ -211,6 +236,8 @@ class Pipeline:
         harvestd = self.config.estimator == "harvestd"
         self.risk = load_configured(self.config.pose_risk) if harvestd else None
         self.risk_fused = load_configured(self.config.pose_risk_fused, fused=True) if harvestd else None
+        if harvestd:
+            warn_foreign_masks(self.config)
 
     def _fused(self, frame: RGBDFrame, depth_m: np.ndarray, clouds: list) -> list:
         """``(inst, fused raw cloud in the camera frame, n_views, surroundings (camera),

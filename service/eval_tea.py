@@ -73,7 +73,7 @@ import numpy as np
 
 from pipeline.clean import clean, voxel_down
 from pipeline.config import FuseConfig, PipelineConfig
-from pipeline.core import harvestd_params, view_check, window_seen_through
+from pipeline.core import harvestd_params, view_check, warn_foreign_masks, window_seen_through
 from pipeline.fuse import FusionWindow, ViewPiece, agreement, patch_points
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
@@ -910,8 +910,10 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
         seg_name = seg_cfg.type + (f" ({seg_cfg.model})" if hasattr(seg_cfg, "model") else "")
     fuse = pcfg.fuse.for_segmenter(seg_cfg.type if b.masks == "model" else None)
     pcfg = pcfg.model_copy(update={"fuse": fuse})
-    # as the pipeline: read before the first frame
+    # as the pipeline: read before the first frame, and a warning for scores fitted on other masks
     risk, risk_fused = load_configured(pcfg.pose_risk), load_configured(pcfg.pose_risk_fused, fused=True)
+    if b.masks == "model":
+        warn_foreign_masks(pcfg.model_copy(update={"segmenter": seg_cfg}))
     t0 = time.perf_counter()
     fused: list[FusedShoot] = []
     extras: list[FusedShoot] = []

@@ -90,6 +90,35 @@ def test_the_bundled_scores_are_the_configured_defaults():
         pose_risk.load_configured("/nonexistent/nope.json", fused=True)
 
 
+def test_a_bundled_score_on_another_segmenter_s_masks_is_warned_of(caplog):
+    from pipeline.core import Pipeline, warn_foreign_masks
+
+    def cfg(segmenter, **kw):
+        return PipelineConfig.model_validate({"segmenter": segmenter, **kw})
+
+    # the masks it was fitted on: the bundled model, or its int8 copy
+    assert warn_foreign_masks(PipelineConfig()) is None
+    assert warn_foreign_masks(cfg({"type": "yolo", "model": "bundled-int8"})) is None
+    # other masks: the fields named, the segmenter named, the way out given
+    msg = warn_foreign_masks(cfg({"type": "grabcut"}))
+    assert msg.startswith("pipeline.pose_risk and pipeline.pose_risk_fused: the bundled score")
+    assert "segmenter is grabcut" in msg and "tools/fit_pose_risk.py" in msg and "null" in msg
+    msg = warn_foreign_masks(cfg({"type": "yolo", "model": "/opt/models/tea-seg.onnx"}, pose_risk=None))
+    assert msg.startswith("pipeline.pose_risk_fused: ") and "yolo (/opt/models/tea-seg.onnx)" in msg
+    # a score of one's own, or none, is not warned of
+    assert warn_foreign_masks(cfg({"type": "color"}, pose_risk=None, pose_risk_fused="/x.json")) is None
+    # the pipeline says it when it is made, once, as a warning
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="pipeline.core"):
+        Pipeline(cfg({"type": "color"}))
+    (rec,) = [r for r in caplog.records if r.name == "pipeline.core"]
+    assert rec.levelname == "WARNING" and "segmenter is color" in rec.getMessage()
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="pipeline.core"):
+        Pipeline(PipelineConfig())
+    assert not [r for r in caplog.records if r.name == "pipeline.core"]
+
+
 def test_the_line_angle_with_a_true_end():
     down = np.array([0.0, 0.0, -1.0])
     assert fit_tool._line_angle(np.zeros(3), np.array([0.0, 0.0, -0.03]), down) == pytest.approx(0.0)

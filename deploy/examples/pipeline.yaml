@@ -28,9 +28,11 @@ pipeline:
   min_stem_length_m: 0.010 # harvestd: less stem seen than this -> quality.stem_seen false
   min_c_to_b_m: 0.022      # harvestd: C nearer the bud's apex than this -> stem_seen false too
                            #   (docs/tea-pose.md, 'Set harvestd for your crop': set these from it)
-  pose_risk: bundled       # harvestd, one view: the score of quality.pose_risk (bundled, a path
-                           #   from tools/fit_pose_risk.py, or null: off)
-  pose_risk_fused: bundled # harvestd, a fused target's: the same figures fitted on fused poses
+  pose_risk: null          # harvestd, one view: the score of quality.pose_risk (bundled, the
+                           #   default, a path from tools/fit_pose_risk.py, or null: off). The
+                           #   bundled scores were fitted on the bundled model's masks, not on
+                           #   this colour segmenter's: with them the pipeline warns of that
+  pose_risk_fused: null    # harvestd, a fused target's: the same figures fitted on fused poses
                            #   (bundled, a path from tools/fit_pose_risk.py --views 3, or null)
   look_again_elevation_deg: 45 # harvestd: a target whose stem was continued or is not trusted
                            #   carries look_again, a camera pose opposite the views, this far
