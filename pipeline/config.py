@@ -90,18 +90,18 @@ class DetectorConfig(_Strict):
     multi_label: bool = False
 
 
-class YoloSegmenterConfig(DetectorConfig):
-    """Instance segmentation with a YOLO-seg ONNX (default: the bundled model)."""
+class MaskRefineConfig(_Strict):
+    """What every mask-making segmenter but the colour one does to its masks: the mask
+    NMS, then (with depth) the trim and the growth (``pipeline.segment.refine_masks``)."""
 
-    type: Literal["yolo"] = "yolo"
     #: first, of masks overlapping above this IoU (any classes) only the best-scored stays
-    #: (``pipeline.instances.suppress_duplicates``): the model's per-class box NMS lets one
-    #: shoot through as two classes or two boxes, and each would be a target.
-    #: None: masks as the model made them
+    #: (``pipeline.instances.suppress_duplicates``): the detector's per-class box NMS lets
+    #: one shoot through as two classes or two boxes, and each would be a target.
+    #: None: every mask
     mask_nms_iou: float | None = Field(0.5, gt=0, le=1)
     #: with depth: drop mask pixels more than ``trim_behind_m`` behind the nearest
-    #: masked pixel within ``trim_behind_px`` (the coarse mask's spill onto what lies
-    #: behind; ``pipeline.isolate.trim_behind``); 0 px: masks as the model made them
+    #: masked pixel within ``trim_behind_px`` (a coarse mask's spill onto what lies
+    #: behind; ``pipeline.isolate.trim_behind``); 0 px: no trim
     trim_behind_px: int = Field(5, ge=0, le=50)
     trim_behind_m: float = Field(0.02, gt=0)
     #: ... but only where the surface it sees goes on outside the mask: an unmasked
@@ -113,8 +113,16 @@ class YoloSegmenterConfig(DetectorConfig):
     grow: MaskGrowConfig = MaskGrowConfig()
 
 
-class GrabCutSegmenterConfig(_Strict):
-    """Boxes from a detector, a mask per box from GrabCut seeded by box and depth (no weights)."""
+class YoloSegmenterConfig(DetectorConfig, MaskRefineConfig):
+    """Instance segmentation with a YOLO-seg ONNX (default: the bundled model), its
+    masks refined (:class:`MaskRefineConfig`)."""
+
+    type: Literal["yolo"] = "yolo"
+
+
+class GrabCutSegmenterConfig(MaskRefineConfig):
+    """Boxes from a detector, a mask per box from GrabCut seeded by box and depth (no
+    weights), the masks refined as a model's (:class:`MaskRefineConfig`)."""
 
     type: Literal["grabcut"] = "grabcut"
     detector: DetectorConfig = DetectorConfig()
@@ -129,14 +137,11 @@ class GrabCutSegmenterConfig(_Strict):
     #: shoot fills a fifth of it, and the median is the background's)
     depth_quantile: float = Field(0.25, ge=0, le=1)
     min_area_px: int = Field(4, ge=1)
-    #: of the masks overlapping above this IoU (any classes) only the best-scored stays,
-    #: as the yolo segmenter's ``mask_nms_iou``: the detector's per-class NMS gives one
-    #: shoot two boxes, and each box its own mask. None: every box's mask
-    mask_nms_iou: float | None = Field(0.5, gt=0, le=1)
 
 
-class SamSegmenterConfig(_Strict):
-    """Boxes from a detector, a mask per box from a SAM-style encoder + decoder ONNX pair."""
+class SamSegmenterConfig(MaskRefineConfig):
+    """Boxes from a detector, a mask per box from a SAM-style encoder + decoder ONNX
+    pair, the masks refined as a model's (:class:`MaskRefineConfig`)."""
 
     type: Literal["sam"] = "sam"
     encoder: str
@@ -144,8 +149,6 @@ class SamSegmenterConfig(_Strict):
     detector: DetectorConfig = DetectorConfig()
     providers: tuple[str, ...] = ("cpu",)
     threads: int = Field(0, ge=0)
-    #: as the grabcut segmenter's
-    mask_nms_iou: float | None = Field(0.5, gt=0, le=1)
 
 
 SegmenterConfig = Annotated[

@@ -23,6 +23,7 @@ from pipeline.config import (
     ColorSegmenterConfig,
     DetectorConfig,
     GrabCutSegmenterConfig,
+    MaskRefineConfig,
     SamSegmenterConfig,
     ShootColour,
     YoloSegmenterConfig,
@@ -173,6 +174,26 @@ class YoloDetector:
         )
 
 
+def refine_masks(
+    found: list[Instance], color: np.ndarray, depth_m: np.ndarray | None, c: MaskRefineConfig
+) -> tuple[list[Instance], int]:
+    """A segmenter's masks refined (:class:`pipeline.config.MaskRefineConfig`): one of
+    each set of duplicates (``mask_nms_iou``), then with a depth image the pixels seen
+    behind trimmed and the masks grown into the shoot-coloured pixels round them.
+    Returns the masks and how many duplicates were dropped."""
+    dropped = 0
+    if c.mask_nms_iou is not None:
+        found, dropped = suppress_duplicates(found, c.mask_nms_iou)
+    if depth_m is None:
+        return found, dropped
+    found = [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m, c.trim_shared_m) for i in found]
+    g = c.grow
+    if g.px > 0 and any(i.class_name in g.classes for i in found):
+        (strong,) = young_tissue(g, color, depth_m, (g.min_saturation, g.min_value))
+        found = grow_into(found, strong & ~depth_edges(depth_m, g.depth_edge_m), g.px, set(g.classes))
+    return found, dropped
+
+
 class YoloSegmenter:
     """Instance masks from a YOLO-seg ONNX export (box-cropped)."""
 
@@ -188,18 +209,8 @@ class YoloSegmenter:
             )
 
     def segment(self, color: np.ndarray, depth_m: np.ndarray | None = None) -> list[Instance]:
-        found = self.detector.detect(color).instances()
-        c = self.config
-        if c.mask_nms_iou is not None:
-            found, dropped = suppress_duplicates(found, c.mask_nms_iou)
-            self.duplicates_dropped += dropped
-        if depth_m is None:
-            return found
-        found = [trim_behind(depth_m, i, c.trim_behind_px, c.trim_behind_m, c.trim_shared_m) for i in found]
-        g = c.grow
-        if g.px > 0 and any(i.class_name in g.classes for i in found):
-            (strong,) = young_tissue(g, color, depth_m, (g.min_saturation, g.min_value))
-            found = grow_into(found, strong & ~depth_edges(depth_m, g.depth_edge_m), g.px, set(g.classes))
+        found, dropped = refine_masks(self.detector.detect(color).instances(), color, depth_m, self.config)
+        self.duplicates_dropped += dropped
         return found
 
 
@@ -241,9 +252,8 @@ class BoxPromptSegmenter:
         else:
             assert self.grabcut is not None
             found = self.grabcut.segment_boxes(color, depth_m, det.boxes, names, det.scores)
-        if self.config.mask_nms_iou is not None:
-            found, dropped = suppress_duplicates(found, self.config.mask_nms_iou)
-            self.duplicates_dropped += dropped
+        found, dropped = refine_masks(found, color, depth_m, self.config)
+        self.duplicates_dropped += dropped
         return found
 
 

@@ -74,9 +74,10 @@ def test_grabcut_s_masks_of_one_shoot_twice_come_out_once(sim_tea_frame):
     from pipeline.segment import BoxPromptSegmenter
 
     color, depth = sim_tea_frame
-    raw = BoxPromptSegmenter(GrabCutSegmenterConfig(mask_nms_iou=None), "tea")
-    nms = BoxPromptSegmenter(GrabCutSegmenterConfig(), "tea")
-    assert nms.config.mask_nms_iou == 0.5
+    unrefined = {"trim_behind_px": 0, "grow": {"px": 0}}  # the NMS alone: masks as GrabCut made them
+    raw = BoxPromptSegmenter(GrabCutSegmenterConfig(mask_nms_iou=None, **unrefined), "tea")
+    nms = BoxPromptSegmenter(GrabCutSegmenterConfig(**unrefined), "tea")
+    assert nms.config.mask_nms_iou == 0.5 and GrabCutSegmenterConfig().mask_nms_iou == 0.5
     found_raw, found = raw.segment(color, depth), nms.segment(color, depth)
     over = [(a, b) for k, a in enumerate(found_raw) for b in found_raw[:k] if mask_iou(a, b) > 0.5]
     assert over, "the frame has no duplicate masks to suppress"
@@ -91,6 +92,34 @@ def test_grabcut_s_masks_of_one_shoot_twice_come_out_once(sim_tea_frame):
     for inst in found_raw:
         if (inst.box, inst.score) not in kept:
             assert any(mask_iou(inst, k) > 0.5 and k.score >= inst.score for k in found)
+
+
+def test_box_prompted_masks_are_refined_as_a_model_s(sim_tea_frame):
+    # GrabCut's masks go through the yolo segmenter's NMS, depth trim and growth into
+    # shoot-coloured pixels (pipeline.segment.refine_masks), with the same defaults
+    from pipeline.config import GrabCutSegmenterConfig, MaskRefineConfig, YoloSegmenterConfig
+    from pipeline.segment import BoxPromptSegmenter, refine_masks
+
+    color, depth = sim_tea_frame
+    defaults = MaskRefineConfig().model_dump()
+    assert {k: v for k, v in GrabCutSegmenterConfig().model_dump().items() if k in defaults} == defaults
+    assert {k: v for k, v in YoloSegmenterConfig().model_dump().items() if k in defaults} == defaults
+    bare = BoxPromptSegmenter(
+        GrabCutSegmenterConfig(mask_nms_iou=None, trim_behind_px=0, grow={"px": 0}), "tea"
+    ).segment(color, depth)
+    refined = BoxPromptSegmenter(GrabCutSegmenterConfig(), "tea").segment(color, depth)
+    expected, _ = refine_masks(bare, color, depth, GrabCutSegmenterConfig())
+    assert [(i.box, i.score) for i in refined] == [(i.box, i.score) for i in expected]
+    assert all(np.array_equal(a.mask, b.mask) for a, b in zip(refined, expected, strict=True))
+    # and the refinement did something: masks trimmed or grown
+    by = {i.score: i for i in bare}
+    changed = sum(
+        not np.array_equal(i.full_mask(*depth.shape), by[i.score].full_mask(*depth.shape)) for i in refined
+    )
+    assert changed >= 3
+    # without depth there is nothing to trim or grow by: only the NMS
+    flat, _ = refine_masks(bare, color, None, GrabCutSegmenterConfig())
+    assert all(np.array_equal(i.mask, by[i.score].mask) for i in flat)
 
 
 @pytest.fixture(scope="module")
