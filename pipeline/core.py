@@ -207,8 +207,9 @@ def warn_foreign_masks(cfg: PipelineConfig) -> str | None:
     """Log (and return) a warning when a shipped pose-risk score will read masks it was
     not fitted on: ``bundled`` scores were fitted on the bundled YOLO model's masks
     (``tools/fit_pose_risk.py``), and another segmenter's masks fail in other ways (with
-    GrabCut on simulated tea the arm client would take poses at 16° mean). None when the
-    scores and the masks go together."""
+    GrabCut's masks of simulated tea the arm client would take poses at 11.6° mean, with
+    the bundled model's at 4.0°; docs/models.md). None when the scores and the masks go
+    together."""
     seg = cfg.segmenter
     own = seg.type == "yolo" and getattr(seg, "model", None) in BUNDLED_MODELS
     fields = [f for f in ("pose_risk", "pose_risk_fused") if getattr(cfg, f) == "bundled"]
