@@ -42,29 +42,34 @@ def test_duplicates_across_classes_go_the_best_scored_stays_and_neighbours_are_k
     assert suppress_duplicates([], 0.5) == ([], 0)
 
 
+def check_one_mask_per_object(raw, nms, found_raw, found) -> None:
+    """``found`` (from segmenter ``nms``, the mask NMS on) against ``found_raw`` (from
+    ``raw``, off): duplicates there, none left, the count, and each mask dropped for a
+    better-scored kept one that it overlaps; kept masks are the raw ones unchanged."""
+    over = [(a, b) for k, a in enumerate(found_raw) for b in found_raw[:k] if mask_iou(a, b) > 0.5]
+    assert over, "the frame has no duplicate masks to suppress"
+    assert all(mask_iou(a, b) <= 0.5 for k, a in enumerate(found) for b in found[:k])
+    assert nms.duplicates_dropped == len(found_raw) - len(found) > 0
+    assert raw.duplicates_dropped == 0
+    raw_by = {(i.box, i.score): i for i in found_raw}
+    for inst in found:
+        assert np.array_equal(raw_by[(inst.box, inst.score)].mask, inst.mask)
+    kept = {(i.box, i.score) for i in found}
+    for inst in found_raw:
+        if (inst.box, inst.score) not in kept:
+            assert any(mask_iou(inst, k) > 0.5 and k.score >= inst.score for k in found)
+
+
 def test_the_bundled_model_s_masks_of_one_shoot_twice_come_out_once(sim_tea_frame):
     # the bundled model on a simulated tea row: its per-class box NMS lets one shoot out
     # under two classes or two boxes; with mask_nms_iou none is left above it
     from pipeline.segment import YoloSegmenter
 
-    color, depth = sim_tea_frame
-
-    def pairs_over(found, thr):
-        return [(i, j) for i in range(len(found)) for j in range(i) if mask_iou(found[i], found[j]) > thr]
-
+    color, _ = sim_tea_frame
     raw = YoloSegmenter(YoloSegmenterConfig(mask_nms_iou=None), "tea")
     nms = YoloSegmenter(YoloSegmenterConfig(), "tea")
     assert nms.config.mask_nms_iou == 0.5  # on by default
-    found_raw = raw.segment(color)
-    found = nms.segment(color)
-    assert pairs_over(found_raw, 0.5), "the frame has no duplicate masks to suppress"
-    assert not pairs_over(found, 0.5)
-    assert nms.duplicates_dropped == len(found_raw) - len(found) > 0
-    # every mask dropped overlaps a kept one of a better score above 0.5
-    kept = {(i.box, i.score) for i in found}
-    for inst in found_raw:
-        if (inst.box, inst.score) not in kept:
-            assert any(mask_iou(inst, k) > 0.5 and k.score >= inst.score for k in found)
+    check_one_mask_per_object(raw, nms, raw.segment(color), nms.segment(color))
 
 
 def test_grabcut_s_masks_of_one_shoot_twice_come_out_once(sim_tea_frame):
@@ -77,21 +82,8 @@ def test_grabcut_s_masks_of_one_shoot_twice_come_out_once(sim_tea_frame):
     unrefined = {"trim_behind_px": 0, "grow": {"px": 0}}  # the NMS alone: masks as GrabCut made them
     raw = BoxPromptSegmenter(GrabCutSegmenterConfig(mask_nms_iou=None, **unrefined), "tea")
     nms = BoxPromptSegmenter(GrabCutSegmenterConfig(**unrefined), "tea")
-    assert nms.config.mask_nms_iou == 0.5 and GrabCutSegmenterConfig().mask_nms_iou == 0.5
-    found_raw, found = raw.segment(color, depth), nms.segment(color, depth)
-    over = [(a, b) for k, a in enumerate(found_raw) for b in found_raw[:k] if mask_iou(a, b) > 0.5]
-    assert over, "the frame has no duplicate masks to suppress"
-    assert all(mask_iou(a, b) <= 0.5 for k, a in enumerate(found) for b in found[:k])
-    assert nms.duplicates_dropped == len(found_raw) - len(found) > 0
-    assert raw.duplicates_dropped == 0
-    # what stays are masks as GrabCut made them; each dropped one overlaps a better kept one
-    raw_by = {(i.box, i.score): i for i in found_raw}
-    for inst in found:
-        assert np.array_equal(raw_by[(inst.box, inst.score)].mask, inst.mask)
-    kept = {(i.box, i.score) for i in found}
-    for inst in found_raw:
-        if (inst.box, inst.score) not in kept:
-            assert any(mask_iou(inst, k) > 0.5 and k.score >= inst.score for k in found)
+    assert GrabCutSegmenterConfig().mask_nms_iou == 0.5
+    check_one_mask_per_object(raw, nms, raw.segment(color, depth), nms.segment(color, depth))
 
 
 def test_box_prompted_masks_are_refined_as_a_model_s(sim_tea_frame):
