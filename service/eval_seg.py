@@ -258,7 +258,7 @@ def add_parser(sub: Any) -> Any:
         type=int,
         default=0,
         metavar="PX",
-        help="yolo: trim mask pixels behind the object within PX (0: the model's own masks, the default;"
+        help="trim mask pixels behind the object within PX (0: the model's own masks, the default;"
         " the pipeline runs with 5)",
     )
     p.add_argument(
@@ -266,7 +266,7 @@ def add_parser(sub: Any) -> Any:
         type=int,
         default=0,
         metavar="PX",
-        help="yolo: grow tea masks into young-tissue-coloured pixels within PX steps, after the trim"
+        help="grow tea masks into young-tissue-coloured pixels within PX steps, after the trim"
         " (0: the model's own masks, the default; the pipeline runs with 3)",
     )
     p.add_argument(
@@ -274,7 +274,7 @@ def add_parser(sub: Any) -> Any:
         type=float,
         default=None,
         metavar="IOU",
-        help="yolo: drop a mask whose IoU with a better-scored one (any class) is above IOU (default: "
+        help="drop a mask whose IoU with a better-scored one (any class) is above IOU (default: "
         "off, the model's own masks as Ultralytics' validator scores them; the pipeline runs with 0.5)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -311,13 +311,16 @@ def cmd_eval(args: Any) -> int:
             return err(f"--imgsz: expected S or HxW (pixels >= 32), got {args.imgsz!r}")
         det["imgsz"] = parts[0] if len(parts) == 1 else (parts[0], parts[1])
     try:
+        # the masks' refinement (pipeline.segment.refine_masks) is the same for both
+        refine = {
+            "trim_behind_px": args.trim_behind,
+            "grow": MaskGrowConfig(px=args.grow),
+            "mask_nms_iou": args.mask_nms,
+        }
         if args.segmenter == "yolo":
-            grow = MaskGrowConfig(px=args.grow)
-            cfg: Any = YoloSegmenterConfig(
-                **det, trim_behind_px=args.trim_behind, grow=grow, mask_nms_iou=args.mask_nms
-            )
+            cfg: Any = YoloSegmenterConfig(**det, **refine)
         else:
-            cfg = GrabCutSegmenterConfig(detector=DetectorConfig(**det))
+            cfg = GrabCutSegmenterConfig(detector=DetectorConfig(**det), **refine)
         segmenter = make_segmenter(cfg)
     except (ModelError, ValueError) as e:
         return err(" ".join(str(e).split()))

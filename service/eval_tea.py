@@ -748,10 +748,7 @@ def _extra_report(
     }
     takes = np.zeros(len(kind), bool)
     if len(kind):
-        _, agreed, spread_over, risk_over = _verdicts(
-            r, min_stem_m, min_agreement, min_c_to_b_m, max_view_spread_deg, max_pose_risk
-        )
-        takes = agreed & ~spread_over & ~risk_over
+        takes = _arm_takes(r, min_stem_m, min_agreement, min_c_to_b_m, max_view_spread_deg, max_pose_risk)
     near = r["stem_nearest_mm"][takes]
     out["arm_takes"] = {
         "n": int(np.count_nonzero(takes)),
@@ -851,7 +848,7 @@ def _verdicts(
     """Per shoot, as the pipeline and the arm client judge it: trusted (the stem
     verdict), trusted with good mask agreement, view spread over its limit, pose risk over
     its limit. NaN (no vote, no views posed: one view; no risk: its score off) passes, as the arm
-    client lets it. The arm takes ``agreed & ~spread_over & ~risk_over``."""
+    client lets it. The arm takes ``agreed & ~spread_over & ~risk_over`` (:func:`_arm_takes`)."""
     n = len(r["angle_deg"])
     trusted = stem_seen(r["stem_length_m"], min_stem_m, r.get("c_to_b_m"), min_c_to_b_m)
     agreed = trusted & ~(r["mask_agreement"] < min_agreement)
@@ -860,6 +857,13 @@ def _verdicts(
     risk = r.get("pose_risk", np.full(n, np.nan))
     risk_over = np.zeros(n, bool) if max_pose_risk is None else risk > max_pose_risk
     return trusted, agreed, spread_over, risk_over
+
+
+def _arm_takes(r: dict[str, np.ndarray], *limits: Any) -> np.ndarray:
+    """Per shoot, whether the arm client takes it: :func:`_verdicts`' (same ``limits``)
+    ``agreed & ~spread_over & ~risk_over``."""
+    _, agreed, spread_over, risk_over = _verdicts(r, *limits)
+    return agreed & ~spread_over & ~risk_over
 
 
 def _subset(r: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, Any]:
@@ -940,10 +944,8 @@ def run(b: Benchmark, log: Any = None) -> dict[str, Any]:
     masks = None
     h = results.get("harvestd")
     if b.masks == "model" and h is not None and len(h["angle_deg"]):
-        _, agreed, spread_over, risk_over = _verdicts(
-            h, pcfg.min_stem_length_m, min_agreement, pcfg.min_c_to_b_m, max_spread, max_risk
-        )
-        masks = mask_report(fused, h, agreed & ~spread_over & ~risk_over)
+        takes = _arm_takes(h, pcfg.min_stem_length_m, min_agreement, pcfg.min_c_to_b_m, max_spread, max_risk)
+        masks = mask_report(fused, h, takes)
     return {
         "benchmark": {
             **asdict(b),
