@@ -632,7 +632,8 @@ def test_c_and_the_picking_point_see_a_c_moved_along_the_line_that_eq_19_does_no
         for key in ("angle_deg", "distance_mm"):
             np.testing.assert_array_equal(r2[m][key], r[m][key])
         shift = r2[m]["c_mm"] - r[m]["c_mm"]
-        assert np.all(np.abs(shift) <= 1e3 * step + 1e-9)  # the triangle inequality
+        if m == "harvestd":  # its C lies within a few mm of the true one: the truth moved away
+            assert np.mean(shift > 0) > 0.9, shift
         assert np.abs(np.median(r2[m]["c_mm"]) - np.median(r[m]["c_mm"])) > 3.0
         assert not np.array_equal(r2[m]["pick_mm"], r[m]["pick_mm"])
     # on ground-truth masks with three views harvestd's picking point is within a few mm

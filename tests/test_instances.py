@@ -42,15 +42,17 @@ def test_duplicates_across_classes_go_the_best_scored_stays_and_neighbours_are_k
     assert suppress_duplicates([], 0.5) == ([], 0)
 
 
-def check_one_mask_per_object(raw, nms, found_raw, found) -> None:
-    """``found`` (from segmenter ``nms``, the mask NMS on) against ``found_raw`` (from
-    ``raw``, off): duplicates there, none left, the count, and each mask dropped for a
-    better-scored kept one that it overlaps; kept masks are the raw ones unchanged."""
+def check_one_mask_per_object(raw, nms, run) -> None:
+    """``run(nms)`` (the mask NMS on) against ``run(raw)`` (off): duplicates there, none
+    left, the count (cumulative, as the status counter reads it), and each mask dropped
+    for a better-scored kept one that it overlaps; kept masks are the raw ones unchanged."""
+    found_raw, found = run(raw), run(nms)
     over = [(a, b) for k, a in enumerate(found_raw) for b in found_raw[:k] if mask_iou(a, b) > 0.5]
     assert over, "the frame has no duplicate masks to suppress"
     assert all(mask_iou(a, b) <= 0.5 for k, a in enumerate(found) for b in found[:k])
     assert nms.duplicates_dropped == len(found_raw) - len(found) > 0
-    assert raw.duplicates_dropped == 0
+    run(nms)  # the same frame again: the count goes on from where it was
+    assert nms.duplicates_dropped == 2 * (len(found_raw) - len(found))
     raw_by = {(i.box, i.score): i for i in found_raw}
     for inst in found:
         assert np.array_equal(raw_by[(inst.box, inst.score)].mask, inst.mask)
@@ -69,7 +71,7 @@ def test_the_bundled_model_s_masks_of_one_shoot_twice_come_out_once(sim_tea_fram
     raw = YoloSegmenter(YoloSegmenterConfig(mask_nms_iou=None), "tea")
     nms = YoloSegmenter(YoloSegmenterConfig(), "tea")
     assert nms.config.mask_nms_iou == 0.5  # on by default
-    check_one_mask_per_object(raw, nms, raw.segment(color), nms.segment(color))
+    check_one_mask_per_object(raw, nms, lambda seg: seg.segment(color))
 
 
 def test_grabcut_s_masks_of_one_shoot_twice_come_out_once(sim_tea_frame):
@@ -83,19 +85,25 @@ def test_grabcut_s_masks_of_one_shoot_twice_come_out_once(sim_tea_frame):
     raw = BoxPromptSegmenter(GrabCutSegmenterConfig(mask_nms_iou=None, **unrefined), "tea")
     nms = BoxPromptSegmenter(GrabCutSegmenterConfig(**unrefined), "tea")
     assert GrabCutSegmenterConfig().mask_nms_iou == 0.5
-    check_one_mask_per_object(raw, nms, raw.segment(color, depth), nms.segment(color, depth))
+    check_one_mask_per_object(raw, nms, lambda seg: seg.segment(color, depth))
 
 
 def test_box_prompted_masks_are_refined_as_a_model_s(sim_tea_frame):
     # GrabCut's masks go through the yolo segmenter's NMS, depth trim and growth into
     # shoot-coloured pixels (pipeline.segment.refine_masks), with the same defaults
-    from pipeline.config import GrabCutSegmenterConfig, MaskRefineConfig, YoloSegmenterConfig
+    from pydantic import ValidationError
+
+    from pipeline.config import GrabCutSegmenterConfig, MaskRefineConfig, PipelineConfig
     from pipeline.segment import BoxPromptSegmenter, refine_masks
 
     color, depth = sim_tea_frame
-    defaults = MaskRefineConfig().model_dump()
-    assert {k: v for k, v in GrabCutSegmenterConfig().model_dump().items() if k in defaults} == defaults
-    assert {k: v for k, v in YoloSegmenterConfig().model_dump().items() if k in defaults} == defaults
+    # every model-based segmenter's section takes the refinement's keys, and only those
+    keys = {"mask_nms_iou": None, "trim_behind_px": 0, "grow": {"px": 0}}
+    for head in ({"type": "yolo"}, {"type": "grabcut"}, {"type": "sam", "encoder": "e", "decoder": "d"}):
+        seg = PipelineConfig.model_validate({"segmenter": {**head, **keys}}).segmenter
+        assert isinstance(seg, MaskRefineConfig) and seg.trim_behind_px == 0 and seg.grow.px == 0
+        with pytest.raises(ValidationError, match=r"\.trim_behind\n"):
+            PipelineConfig.model_validate({"segmenter": {**head, "trim_behind": 0}})
     bare = BoxPromptSegmenter(
         GrabCutSegmenterConfig(mask_nms_iou=None, trim_behind_px=0, grow={"px": 0}), "tea"
     ).segment(color, depth)

@@ -112,7 +112,7 @@ def test_a_bundled_score_on_another_segmenter_s_masks_is_warned_of(caplog):
     with caplog.at_level("WARNING", logger="pipeline.core"):
         Pipeline(cfg({"type": "color"}))
     (rec,) = [r for r in caplog.records if r.name == "pipeline.core"]
-    assert rec.levelname == "WARNING" and "segmenter is color" in rec.getMessage()
+    assert rec.getMessage() == warn_foreign_masks(cfg({"type": "color"}))  # of the pipeline's own config
     caplog.clear()
     with caplog.at_level("WARNING", logger="pipeline.core"):
         Pipeline(PipelineConfig())
