@@ -48,14 +48,24 @@ class MaskGrowConfig(ShootColour):
     """A model's mask grown into the shoot-coloured pixels round it
     (``pipeline.isolate.grow_into``): the masks are decoded at a quarter of the model's
     input, and the thin stems they miss are young tissue beside them. A pixel joins
-    when it is surely shoot-coloured (``min_saturation``, ``min_value``), not next to
-    a depth jump, no other mask's, and within ``px`` steps of the mask through such
-    pixels."""
+    when it is shoot-coloured (``min_saturation``, ``min_value``: by default the colour
+    segmenter's weak window, which takes in the darker, greyer stems), no other
+    mask's, and within ``px`` steps of the mask through such pixels, each step between
+    two pixels within ``depth_edge_m`` of each other in depth (``edges: step``)."""
 
+    min_saturation: int = Field(40, ge=0, le=255)
+    min_value: int = Field(50, ge=0, le=255)
+    depth_edge_m: float = Field(0.004, gt=0)
     #: steps (8-connected pixels) the mask may grow; 0: masks as the model made them
     px: int = Field(3, ge=0, le=20)
     #: the classes grown (pipeline names): the colour above is tea's young tissue
     classes: tuple[str, ...] = ("tea_Y", "tea_I", "tea_V", "tea_shoot")
+    #: what a depth jump stops: ``step``, a step between two pixels further apart in
+    #: depth than ``depth_edge_m`` (a thin stem in front of the canopy is continuous
+    #: along itself, and every pixel of it is next to the jump to the canopy);
+    #: ``pixel`` (before 25 December), any step onto a pixel next to such a jump, as
+    #: ``pipeline.segment.depth_edges`` marks them
+    edges: Literal["pixel", "step"] = "step"
 
 
 #: ``model: bundled`` names the model shipped in ``pipeline/models`` (docs/models.md)

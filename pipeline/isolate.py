@@ -163,7 +163,12 @@ def shared_outside(
 
 
 def grow_into(
-    instances: list[Instance], allowed: np.ndarray, steps: int, classes: set[str] | None = None
+    instances: list[Instance],
+    allowed: np.ndarray,
+    steps: int,
+    classes: set[str] | None = None,
+    depth_m: np.ndarray | None = None,
+    jump_m: float | None = None,
 ) -> list[Instance]:
     """Each instance's mask grown by up to ``steps`` 8-connected pixels into ``allowed``.
 
@@ -177,6 +182,13 @@ def grow_into(
     instance's mask holds (as the masks came in: two neighbours may both reach one
     free pixel). Instances whose class is not in ``classes`` (None: all) are returned
     as they are; so is every instance with ``steps <= 0``.
+
+    With ``depth_m`` (``(H, W)`` metres, NaN: none) each step must also be
+    depth-continuous: from a pixel of the mask onto a neighbour within ``jump_m`` of its
+    depth. A thin stem in front of the canopy is continuous along itself, while every
+    pixel of it is next to the jump to the canopy, so a rule on the pixels alone ("off
+    any depth jump") keeps it out; the step rule follows it and never steps across the
+    jump onto the canopy.
     """
     if steps <= 0 or not instances:
         return instances
@@ -196,9 +208,17 @@ def grow_into(
         own = np.zeros((Y1 - Y0, X1 - X0), dtype=bool)
         own[y0 - Y0 : y1 - Y0, x0 - X0 : x1 - X0] = inst.mask
         free = (allowed[Y0:Y1, X0:X1] & (claims[Y0:Y1, X0:X1] == own)) | own
+        links = None if depth_m is None else _continuous_steps(depth_m[Y0:Y1, X0:X1], float(jump_m))
         cur = own
         for _ in range(steps):
-            nxt = (cv2.dilate(cur.view(np.uint8), kernel) > 0) & free
+            if links is None:
+                nxt = (cv2.dilate(cur.view(np.uint8), kernel) > 0) & free
+            else:
+                nxt = cur.copy()
+                for a, b, ok in links:  # a step either way between the slices a and b
+                    nxt[a] |= cur[b] & ok
+                    nxt[b] |= cur[a] & ok
+                nxt &= free
             if np.array_equal(nxt, cur):
                 break
             cur = nxt
@@ -209,3 +229,21 @@ def grow_into(
         box = (X0 + int(xs[0]), Y0 + int(ys[0]), X0 + int(xs[-1]) + 1, Y0 + int(ys[-1]) + 1)
         out.append(Instance(inst.class_name, inst.score, box, cur[ys[0] : ys[-1] + 1, xs[0] : xs[-1] + 1]))
     return out
+
+
+def _continuous_steps(
+    z: np.ndarray, jump_m: float
+) -> list[tuple[tuple[slice, slice], tuple[slice, slice], np.ndarray]]:
+    """The steps a growth may take in ``z`` (depths, NaN: none): for 4 of the 8
+    neighbour offsets (the other 4 are the same pairs the other way) two slices ``a``
+    and ``b`` such that ``z[a]`` and ``z[b]`` are neighbours at that offset, and where
+    a step between them is allowed: both have depth within ``jump_m`` of each other."""
+    h, w = z.shape
+    links = []
+    for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):
+        a = (slice(dy, h), slice(max(0, dx), w + min(0, dx)))
+        b = (slice(0, h - dy), slice(max(0, -dx), w - max(0, dx)))
+        with np.errstate(invalid="ignore"):
+            ok = np.abs(z[a] - z[b]) <= jump_m  # NaN on either side: False
+        links.append((a, b, ok))
+    return links

@@ -190,7 +190,10 @@ def refine_masks(
     g = c.grow
     if g.px > 0 and any(i.class_name in g.classes for i in found):
         (strong,) = young_tissue(g, color, depth_m, (g.min_saturation, g.min_value))
-        found = grow_into(found, strong & ~depth_edges(depth_m, g.depth_edge_m), g.px, set(g.classes))
+        if g.edges == "step":
+            found = grow_into(found, strong, g.px, set(g.classes), depth_m, g.depth_edge_m)
+        else:
+            found = grow_into(found, strong & ~depth_edges(depth_m, g.depth_edge_m), g.px, set(g.classes))
     return found, dropped
 
 

@@ -57,6 +57,38 @@ def test_another_masks_pixels_other_classes_and_no_steps_are_left_alone():
     assert grow_into([bud], np.zeros_like(allowed), 5)[0] is bud  # nothing allowed: unchanged
 
 
+def test_a_stem_in_front_of_the_canopy_joins_step_by_step_not_the_canopy_beside_it():
+    """A 2 px stem 30 mm in front of the canopy: the pixel rule (``edges: pixel``: no
+    pixel next to a jump, as ``depth_edges`` marks them, on one side of each) lets in
+    one of its columns and the canopy beside it; the step rule (``edges: step``)
+    follows the whole stem down, depth-continuous from the bud, and never steps onto
+    the canopy, though that is shoot-coloured too."""
+    from pipeline.segment import depth_edges
+
+    allowed, bud = bud_without_its_stem()
+    allowed[20:, 10:20] = True  # shoot-coloured canopy beside the stem as well
+    depth = np.full((40, 30), 0.28, np.float32)  # the canopy
+    depth[:20, 10:20] = 0.25  # the bud
+    depth[20:, 14:16] = 0.25 + 0.0004 * np.arange(20, dtype=np.float32)[:, None]  # the stem, leaning back
+    depth[37, 14] = np.nan  # a hole in the stem: no depth, no step
+    jump = 0.006
+    (pixel,) = grow_into([bud], allowed & ~depth_edges(depth, jump), 3)
+    new = pixel.full_mask(40, 30) & ~bud.full_mask(40, 30)
+    assert not new[20:23, 15].any() and (new & (depth > 0.27)).sum() > 6  # half the stem, and canopy
+    (step,) = grow_into([bud], allowed, 3, depth_m=depth, jump_m=jump)
+    full = step.full_mask(40, 30)
+    assert full[:20, 10:20].all() and full[20:23, 14:16].all()  # three rows of stem
+    assert full.sum() == bud.area + 3 * 2  # and not the canopy beside it
+    (far,) = grow_into([bud], allowed, 30, depth_m=depth, jump_m=jump)
+    full = far.full_mask(40, 30)
+    assert full[20:37, 14:16].all() and full[37:, 15].all()  # round the hole in column 14
+    assert not full[37, 14] and full.sum() == bud.area + 20 * 2 - 1
+    # a step larger than the jump stops it: the stem 10 mm further back below row 25
+    depth[26:, 14:16] += 0.010
+    (cut,) = grow_into([bud], allowed, 30, depth_m=depth, jump_m=jump)
+    assert cut.full_mask(40, 30)[20:26, 14:16].all() and not cut.full_mask(40, 30)[26:].any()
+
+
 def test_a_box_at_the_frame_edge_grows_inside_the_frame():
     allowed = np.ones((10, 10), bool)
     inst = Instance("tea_V", 0.5, (0, 0, 2, 2), np.ones((2, 2), bool))
@@ -67,12 +99,13 @@ def test_a_box_at_the_frame_edge_grows_inside_the_frame():
 def test_the_grow_config():
     g = YoloSegmenterConfig().grow
     assert g.px == 3 and "tea_Y" in g.classes and "flower_rose" not in g.classes
-    # the colour window is the colour segmenter's own
-    assert (g.hue, g.min_saturation, g.min_value) == (
-        ColorSegmenterConfig().hue,
-        ColorSegmenterConfig().min_saturation,
-        ColorSegmenterConfig().min_value,
-    )
+    # the colour window is the colour segmenter's weak one (its hysteresis's, which
+    # takes in stems), each step within 4 mm of depth
+    c = ColorSegmenterConfig()
+    assert (g.hue, g.min_saturation, g.min_value) == (c.hue, c.weak_min_saturation, c.weak_min_value)
+    assert g.edges == "step" and g.depth_edge_m == 0.004
+    with pytest.raises(ValueError):
+        MaskGrowConfig(edges="edge")
     with pytest.raises(ValueError):
         MaskGrowConfig(px=-1)
     with pytest.raises(ValueError):
