@@ -1282,7 +1282,10 @@ def fit_harvestd(
        it is the stem, and its end is C; else the stem went unseen: C is put
        ``hidden_stem_m`` straight below the narrowest place of the path from A to B
        (:func:`_neck`: where the blade meets the bud), and the stem length is 0 (the
-       pipeline flags the target). When instead ``T1`` stands less than 10 mm above C,
+       pipeline flags the target). Where that reading would make D->C point up (no
+       tea stem rises from its bud and leaf: the low blade was a piece of the canopy
+       the mask took in, not a leaf of the shoot's), it is refused and the shoot read
+       as before (``info["upward_refused"]``). When instead ``T1`` stands less than 10 mm above C,
        the second apex 10 mm or more, and the stretch from C is a blade: C is a leaf's
        apex hanging level with the stem's foot (whose low end the density test dropped),
        ``T1``, the node farthest from it, that foot, and ``T2`` the bud's apex. If what
@@ -1379,6 +1382,7 @@ def fit_harvestd(
         apex1 = _mean0(q[(g_1 >= 0) & (g_1 <= apex_radius_m)])
         apex2 = _mean_near(q, q[t2], apex_radius_m)
     stands = h[t1] - h[s] >= 2.0 * min_branch_m  # the far apex 10 mm above C: not a flat blob
+    before = (apex1, apex2, stem, dict(info))
     if lab is None and stands and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m):
         # the "stem" is as wide as a blade: the lowest node is a drooping leaf's apex.
         # Seen from there the bud's apex is the farthest node and the second branch, if
@@ -1405,6 +1409,14 @@ def fit_harvestd(
             info["stem_hidden"] = True  # C is a prior: no canopy drop, no foot recovery
         apex1, apex2 = a_leaf, apex1
         info["stem_surface"] = True
+        if (stem - (apex1 + apex2 + stem) / 3.0) @ u > 0.0:
+            # D->C would point up: no shoot's stem rises from its bud and leaf, so the
+            # low blade was not a leaf of this shoot's hanging below its foot (a piece
+            # of the canopy its mask took in); the shoot is read as it was
+            apex1, apex2, stem = before[:3]
+            info.clear()
+            info.update(before[3])
+            info["upward_refused"] = True
     elif (
         lab is None
         and not stands

@@ -415,6 +415,23 @@ def test_without_parts_a_leaf_hanging_below_the_stems_foot_is_told_from_a_stem(s
     assert angle_error_deg(full.direction, d) < 4.0
 
 
+@pytest.mark.parametrize("seed", [3, 23, 27])
+def test_a_blade_of_canopy_under_the_foot_is_no_hanging_leaf_when_the_stem_would_rise(seed):
+    """A piece of the canopy the mask took in, a blade 16 mm wide hanging 14 mm under the
+    stem's foot, passes for a leaf of the shoot's hanging below it (the stem's width
+    test sees a blade); read so, C would sit above D and the line point up, which no tea
+    shoot does: the reading is refused and C stays on the stem."""
+    rng = np.random.default_rng(seed)
+    pts, _, A, B, C = shoot(rng, tilt_deg=10.0, splay_deg=35.0, leaf_m=0.05, stem_m=0.012)
+    u, v = rng.uniform(-0.008, 0.008, 300), rng.uniform(0.0, 0.014, 300)
+    blade = C + np.outer(u, [1.0, 0, 0]) + np.outer(-v, [0, 0.3, 1.0]) + rng.normal(0, 1.5e-4, (300, 3))
+    got = estimate("harvestd", np.vstack([pts, blade]), UP)
+    assert got.info.get("upward_refused") and not got.info.get("stem_surface")
+    assert got.direction @ UP < 0  # D->C points down
+    assert angle_error_deg(got.direction, pose_line_truth(A, B, C)[1]) < 5.0
+    assert np.linalg.norm(got.stem_point - C) < 0.016  # at the blade's low end, not up at the bud (32 mm)
+
+
 @pytest.mark.parametrize("seed", [1, 3, 5])
 def test_a_leaf_hanging_level_with_the_foot_is_told_from_it(seed):
     """A long leaf splayed 100 deg from a leaning stem droops to the foot's height, and
