@@ -243,10 +243,12 @@ def test_the_fit_takes_eval_tea_s_crops_and_scenarios(tmp_path, capsys):
 
 
 def test_on_the_model_s_masks_the_true_c_mends_the_line_and_the_true_d_does_not():
-    # the study's finding, on a scene it was not fitted on: the model's error is C, and
-    # D and C err together (the true D alone makes the line worse)
-    rows = fit_tool.shoot_rows(31, 1, 1, "model")
+    # the study's finding, on scenes it was not fitted on: the model's error is C, and
+    # D and C err together (the true D alone makes the line worse). Two scenes: since the
+    # masks follow their stems (25 December) one scene's C alone mends less (31: 0.76x,
+    # 32: 0.51x; the two 0.64x, the fit's three sets 0.63-0.68x)
+    rows = fit_tool.shoot_rows(31, 2, 1, "model")
     t = rows["trusted"]
-    assert t.sum() >= 10
+    assert t.sum() >= 20
     est, true_c, true_d = (rows[k][t].mean() for k in ("angle_deg", "angle_true_c_deg", "angle_true_d_deg"))
     assert true_c < 0.7 * est and true_d > est
