@@ -120,7 +120,10 @@ def test_the_bundled_models_masks_hold_more_of_their_stems_grown():
 
     grown_seg = YoloSegmenter(YoloSegmenterConfig())
     plain_seg = YoloSegmenter(YoloSegmenterConfig(grow={"px": 0}))
-    stem_in = {"plain": 0, "grown": 0}
+    # the rule before 25 December: no pixel next to a jump, the strong colour window
+    old = {"edges": "pixel", "min_saturation": 50, "min_value": 80, "depth_edge_m": 0.006}
+    pixel_seg = YoloSegmenter(YoloSegmenterConfig(grow=old))
+    stem_in = {"plain": 0, "grown": 0, "pixel rule": 0}
     gained = {"own": 0, "other shoot": 0, "not a shoot": 0}
     n_stem = 0
     for seed in (31, 32):  # scenes the pose risk was not fitted on
@@ -130,6 +133,7 @@ def test_the_bundled_models_masks_hold_more_of_their_stems_grown():
         H, W = depth.shape
         plain = plain_seg.segment(frame.color, depth)
         grown = grown_seg.segment(frame.color, depth)
+        by_pixel = pixel_seg.segment(frame.color, depth)
         # no mask grows further than the 3 steps past its box (the grown box is the
         # grown mask's own, which may be tighter than the model's)
         for p, g in zip(plain, grown, strict=True):
@@ -137,7 +141,7 @@ def test_the_bundled_models_masks_hold_more_of_their_stems_grown():
             c0, d0, c1, d1 = g.box
             assert c0 >= a0 - 3 and d0 >= b0 - 3 and c1 <= a1 + 3 and d1 <= b1 + 3
         assert sum(g.area > p.area for p, g in zip(plain, grown, strict=True)) > len(plain) // 2
-        for p, g, k in zip(plain, grown, match_instances(plain, truth), strict=True):
+        for p, g, q, k in zip(plain, grown, by_pixel, match_instances(plain, truth), strict=True):
             pm, gm = p.full_mask(H, W), g.full_mask(H, W)
             assert (gm >= pm).all()  # growth only adds
             if k is None:
@@ -146,10 +150,15 @@ def test_the_bundled_models_masks_hold_more_of_their_stems_grown():
             n_stem += int(stem.sum())
             stem_in["plain"] += int((pm & stem).sum())
             stem_in["grown"] += int((gm & stem).sum())
+            stem_in["pixel rule"] += int((q.full_mask(H, W) & stem).sum())
             new = gm & ~pm
             gained["own"] += int((new & (truth.instance_ids == k)).sum())
             gained["other shoot"] += int((new & (truth.instance_ids > 0) & (truth.instance_ids != k)).sum())
             gained["not a shoot"] += int((new & (truth.instance_ids == 0)).sum())
     assert n_stem > 500
     assert stem_in["grown"] >= 1.1 * stem_in["plain"], (stem_in, n_stem)
-    assert gained["own"] > gained["other shoot"] + gained["not a shoot"], gained
+    # step by step along depth the masks follow their stems further than the pixel rule
+    # let them (1,825 against 1,413 of 2,259 on 25 December), and what they gain is
+    # nearly all their own shoot's (1,531 of 1,605)
+    assert stem_in["grown"] >= 1.2 * stem_in["pixel rule"], stem_in
+    assert gained["own"] >= 0.9 * sum(gained.values()), gained
