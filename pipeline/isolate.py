@@ -190,6 +190,8 @@ def grow_into(
     any depth jump") keeps it out; the step rule follows it and never steps across the
     jump onto the canopy.
     """
+    if depth_m is not None and jump_m is None:
+        raise ValueError("grow_into: depth_m needs jump_m, the largest depth step (metres)")
     if steps <= 0 or not instances:
         return instances
     H, W = allowed.shape

@@ -1382,8 +1382,8 @@ def fit_harvestd(
         apex1 = _mean0(q[(g_1 >= 0) & (g_1 <= apex_radius_m)])
         apex2 = _mean_near(q, q[t2], apex_radius_m)
     stands = h[t1] - h[s] >= 2.0 * min_branch_m  # the far apex 10 mm above C: not a flat blob
-    before = (apex1, apex2, stem, dict(info))
     if lab is None and stands and _stem_is_surface(q, g_c, info["stem_length_m"], spacing, max_stem_width_m):
+        before = (apex1, apex2, stem, dict(info))  # the reading without this step
         # the "stem" is as wide as a blade: the lowest node is a drooping leaf's apex.
         # Seen from there the bud's apex is the farthest node and the second branch, if
         # it is thin, is the stem: its end is C. Else the stem went unseen, and C is put

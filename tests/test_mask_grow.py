@@ -87,6 +87,8 @@ def test_a_stem_in_front_of_the_canopy_joins_step_by_step_not_the_canopy_beside_
     depth[26:, 14:16] += 0.010
     (cut,) = grow_into([bud], allowed, 30, depth_m=depth, jump_m=jump)
     assert cut.full_mask(40, 30)[20:26, 14:16].all() and not cut.full_mask(40, 30)[26:].any()
+    with pytest.raises(ValueError, match="jump_m"):
+        grow_into([bud], allowed, 3, depth_m=depth)
 
 
 def test_a_box_at_the_frame_edge_grows_inside_the_frame():
