@@ -77,8 +77,9 @@ def test_a_stem_in_front_of_the_canopy_joins_step_by_step_not_the_canopy_beside_
     assert not new[20:23, 15].any() and (new & (depth > 0.27)).sum() > 6  # half the stem, and canopy
     (step,) = grow_into([bud], allowed, 3, depth_m=depth, jump_m=jump)
     full = step.full_mask(40, 30)
-    assert full[:20, 10:20].all() and full[20:23, 14:16].all()  # three rows of stem
-    assert full.sum() == bud.area + 3 * 2  # and not the canopy beside it
+    expected = bud.full_mask(40, 30)
+    expected[20:23, 14:16] = True  # three rows of stem, and not the canopy beside it
+    assert np.array_equal(full, expected)
     (far,) = grow_into([bud], allowed, 30, depth_m=depth, jump_m=jump)
     full = far.full_mask(40, 30)
     assert full[20:37, 14:16].all() and full[37:, 15].all()  # round the hole in column 14

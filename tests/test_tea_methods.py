@@ -426,8 +426,10 @@ def test_a_blade_of_canopy_under_the_foot_is_no_hanging_leaf_when_the_stem_would
     u, v = rng.uniform(-0.008, 0.008, 300), rng.uniform(0.0, 0.014, 300)
     blade = C + np.outer(u, [1.0, 0, 0]) + np.outer(-v, [0, 0.3, 1.0]) + rng.normal(0, 1.5e-4, (300, 3))
     got = estimate("harvestd", np.vstack([pts, blade]), UP)
-    assert got.info.get("upward_refused") and not got.info.get("stem_surface")
-    assert got.direction @ UP < 0  # D->C points down
+    assert got.info.get("upward_refused")
+    # read as without the hanging-leaf step (its blade test off), to the bit
+    plain = estimate("harvestd", np.vstack([pts, blade]), UP, max_stem_width_m=0.0)
+    assert np.array_equal(got.stem_point, plain.stem_point) and np.array_equal(got.direction, plain.direction)
     assert angle_error_deg(got.direction, pose_line_truth(A, B, C)[1]) < 5.0
     assert np.linalg.norm(got.stem_point - C) < 0.016  # at the blade's low end, not up at the bud (32 mm)
 
