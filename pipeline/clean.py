@@ -1,6 +1,8 @@
 """Point-cloud cleaning with Open3D: voxel down-sampling, then statistical outlier
 removal (tea seed, Eq. 7). Voxel first: SOR on 5k raw points costs ~8 ms, after a
-2 mm voxel grid well under 1 ms (../shared/NOTES.md)."""
+2 mm voxel grid well under 1 ms (../shared/NOTES.md). :func:`largest_cluster` (DBSCAN)
+keeps an object's main piece (the flower profile: a streak of flying pixels off a
+head's rim is dense enough to pass SOR, but lies apart from the head)."""
 
 from __future__ import annotations
 
@@ -38,3 +40,18 @@ def clean(points: np.ndarray, voxel_m: float, neighbors: int, std_ratio: float) 
     """Voxel down-sampling followed by statistical outlier removal; ``(M, 3)`` float64."""
     pts = voxel_down(np.asarray(points, dtype=np.float64), voxel_m)
     return pts[statistical_outliers(pts, neighbors, std_ratio)]
+
+
+def largest_cluster(points: np.ndarray, eps_m: float, min_points: int) -> np.ndarray:
+    """The points of the largest DBSCAN cluster (Open3D's ``cluster_dbscan``: a point
+    with ``min_points`` points within ``eps_m``, itself included, is a core point; core
+    points within ``eps_m`` of each other chain into a cluster, with the points within
+    ``eps_m`` of them); ``eps_m = 0``, or no cluster at all, returns ``points``
+    unchanged."""
+    pts = np.asarray(points, dtype=np.float64)
+    if eps_m <= 0 or len(pts) < max(min_points, 1):
+        return pts
+    labels = np.asarray(to_o3d(pts).cluster_dbscan(eps=eps_m, min_points=min_points))
+    if not len(labels) or labels.max() < 0:
+        return pts
+    return pts[labels == np.bincount(labels[labels >= 0]).argmax()]

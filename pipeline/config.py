@@ -197,6 +197,41 @@ class HarvestdConfig(_Strict):
     link_foot_max_m: float = Field(0.04, ge=0, le=0.2)
 
 
+class FlowerLine(_Strict):
+    """A species' plucking depth: ``h = a * d + b_mm`` (d, h in millimetres)."""
+
+    a: float = Field(ge=0)
+    b_mm: float
+
+
+def _seed_upper_lines() -> dict[str, FlowerLine]:
+    from pipeline.flower import SEED_UPPER_MM
+
+    return {k: FlowerLine(a=a, b_mm=b) for k, (a, b) in SEED_UPPER_MM.items()}
+
+
+class FlowerConfig(_Strict):
+    """The flower profile's pose and plucking point (``pipeline.flower``, the flower
+    seed's method; docs/flower.md)."""
+
+    #: per class, the plucking point's depth below the flower's top centre along its main
+    #: axis, ``h = a * d + b_mm`` from the diameter ``d``; default the seed's Table 4,
+    #: the upper bound of the 85 % interval (the cut stays below the calyx). A class the
+    #: segmenter gives that has no line here is published without a target (counted in
+    #: ``poses_rejected``)
+    heights: dict[str, FlowerLine] = Field(default_factory=_seed_upper_lines)
+    #: before the pose, the cloud's largest DBSCAN cluster (``pipeline.clean.largest_cluster``:
+    #: points within ``cluster_m`` of ``cluster_min_points`` others, chained): a streak of
+    #: flying pixels off the head's rim, or a piece of a neighbour in the mask, lies apart
+    #: from the head; 0: off (the seed poses the whole cloud)
+    cluster_m: float = Field(0.003, ge=0)
+    cluster_min_points: int = Field(5, ge=1)
+    #: the top centre: the median depth of the points within ``max(top_radius_min_m,
+    #: top_radius_frac * d)`` of the axis through the flower's centre
+    top_radius_frac: float = Field(0.1, gt=0, le=1)
+    top_radius_min_m: float = Field(0.002, ge=0)
+
+
 class FlyingPixelConfig(_Strict):
     """Image-space flying-pixel rejection before isolation (``pipeline.isolate.flying_pixels``):
     a pixel is dropped when fewer than ``min_support`` of its 8 neighbours have a depth
@@ -317,7 +352,9 @@ class FuseConfig(_Strict):
 
 
 class PipelineConfig(_Strict):
-    profile: Literal["tea"] = "tea"
+    #: ``tea`` (bud-leaf shoots: the pose line D->C and the picking point) or ``flower``
+    #: (edible flowers: the PCA pose and the plucking point, ``flower:``; one view)
+    profile: Literal["tea", "flower"] = "tea"
     #: default: the bundled YOLO-seg model (docs/models.md); ``type: color`` needs no model
     segmenter: SegmenterConfig = YoloSegmenterConfig()
     depth_range_m: tuple[float, float] = (0.07, 0.50)
@@ -332,6 +369,7 @@ class PipelineConfig(_Strict):
     #: tea pose method: ``pca`` (principal axis), or a pipeline.tea method (docs/tea-pose.md)
     estimator: Literal["pca", "lsq", "pso-wls", "harvestd"] = "harvestd"
     harvestd: HarvestdConfig = HarvestdConfig()
+    flower: FlowerConfig = FlowerConfig()
     see_through: SeeThroughConfig = SeeThroughConfig()
     fuse: FuseConfig = FuseConfig()
     #: picking point: this far up the stem from its lowest point, metres
@@ -367,4 +405,14 @@ class PipelineConfig(_Strict):
         lo, hi = self.depth_range_m
         if not 0 <= lo < hi:
             raise ValueError(f"depth_range_m must be 0 <= near < far, got {self.depth_range_m}")
+        if self.profile == "flower":
+            if self.fuse.views > 1:
+                raise ValueError(
+                    f"fuse.views: the flower profile poses each view alone, expected 1, got {self.fuse.views}"
+                )
+            if self.segmenter.type == "color":
+                raise ValueError(
+                    "segmenter.type: color finds tea's young tissue, not flowers; "
+                    "the flower profile takes yolo, grabcut or sam"
+                )
         return self

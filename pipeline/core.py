@@ -22,8 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.types import RGBDFrame
-from pipeline.clean import clean, voxel_down
+from pipeline.clean import clean, largest_cluster, voxel_down
 from pipeline.config import PipelineConfig
+from pipeline.flower import MIN_POINTS as FLOWER_MIN_POINTS
+from pipeline.flower import FlowerPoseError, estimate_flower
 from pipeline.fuse import FusionWindow, ViewPiece, patch_points, seen_through, to_camera, to_world
 from pipeline.instances import Instance
 from pipeline.isolate import backproject_instance, flying_pixels
@@ -233,8 +235,13 @@ class Pipeline:
         self.config = config or PipelineConfig()
         self.segmenter = make_segmenter(self.config.segmenter, self.config.profile)
         self.window = FusionWindow(self.config.fuse.for_segmenter(self.config.segmenter.type))
-        # the scores of quality.pose_risk, one view and fused (harvestd only)
-        harvestd = self.config.estimator == "harvestd"
+        # the scores of quality.pose_risk, one view and fused (tea's harvestd only)
+        harvestd = self.config.estimator == "harvestd" and self.config.profile == "tea"
+        #: instances that gave no target (too few depth points, or cleaned points; the
+        #: flower profile's also: no height line for their class, a cloud with no pose),
+        #: the cap ``max_targets`` aside; the service's status counter ``poses_rejected``
+        self.poses_rejected = 0
+        self._unknown_classes: set[str] = set()
         self.risk = load_configured(self.config.pose_risk) if harvestd else None
         self.risk_fused = load_configured(self.config.pose_risk_fused, fused=True) if harvestd else None
         if harvestd:
@@ -359,13 +366,66 @@ class Pipeline:
             extras=extras,
         )
 
+    def _flower_targets(self, fused: list, down: np.ndarray) -> list[Target]:
+        """The flower profile's targets (``pipeline.flower``, the seed's PCA pose and
+        plucking point) of the cleaned clouds, best-scored first; an instance that gives
+        none is counted in :attr:`poses_rejected`."""
+        cfg = self.config
+        fc = cfg.flower
+        out: list[Target] = []
+        for inst, pts, n_views, *_ in fused:
+            if len(out) >= cfg.max_targets:
+                break
+            line = fc.heights.get(inst.class_name)
+            if line is None:
+                if inst.class_name not in self._unknown_classes:
+                    self._unknown_classes.add(inst.class_name)
+                    _log.warning(
+                        "flower: class %r has no height line (pipeline.flower.heights has %s): not published",
+                        inst.class_name,
+                        ", ".join(sorted(fc.heights)) or "none",
+                    )
+                self.poses_rejected += 1
+                continue
+            pts = largest_cluster(pts, fc.cluster_m, fc.cluster_min_points)
+            if len(pts) < max(cfg.min_points, FLOWER_MIN_POINTS):
+                self.poses_rejected += 1
+                continue
+            try:
+                pose = estimate_flower(
+                    pts, down, (line.a, line.b_mm), fc.top_radius_frac, fc.top_radius_min_m
+                )
+            except FlowerPoseError:
+                self.poses_rejected += 1
+                continue
+            out.append(
+                Target(
+                    class_name=inst.class_name,
+                    score=inst.score,
+                    box_xyxy=tuple(float(v) for v in inst.box),
+                    action="pluck",
+                    action_point=pose.plucking_point,
+                    approach=pose.approach,
+                    axis=pose.axis,
+                    axis_point=pose.top,
+                    tool_rotation=tool_rotation(pose.approach, pose.axis),
+                    n_points=pose.n_points,
+                    n_views=n_views,
+                    residual_mm=pose.residual_m * 1e3,
+                    diameter_mm=pose.diameter_m * 1e3,
+                    pluck_depth_mm=pose.height_m * 1e3,
+                    extras={"method": "pca", "pose": pose, "instance": inst, "points": pts},
+                )
+            )
+        return out
+
     def _surroundings(
         self, depth_m: np.ndarray, frame: RGBDFrame, inst, pts: np.ndarray
     ) -> np.ndarray | None:
         """The depth points round an instance that are not its own (camera frame, 2 mm
         voxels), for ``harvestd``; None when it is not the estimator or it is off."""
         cfg = self.config
-        if cfg.estimator != "harvestd" or cfg.surroundings_m <= 0:
+        if cfg.profile != "tea" or cfg.estimator != "harvestd" or cfg.surroundings_m <= 0:
             return None
         around, _ = patch_points(
             depth_m,
@@ -403,6 +463,8 @@ class Pipeline:
                 pts, _ = backproject_instance(depth_m, frame.intrinsics, inst, cfg.depth_range_m)
                 if len(pts) >= cfg.min_points:
                     clouds.append((inst, pts))
+                else:
+                    self.poses_rejected += 1
         if cfg.fuse.views > 1 and frame.T_world_camera is not None:
             with timer.stage("fuse"):
                 fused = self._fused(frame, depth_m, clouds)
@@ -417,12 +479,20 @@ class Pipeline:
                 (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), *rest)
                 for inst, pts, *rest in fused
             ]
+        if cfg.profile == "flower":
+            with timer.stage("estimate"):
+                result.targets = self._flower_targets(fused, down)
+            result.timings_ms = timer.total()
+            return result
         posed: list[_Posed] = []
         with timer.stage("estimate"):
             harvestd = harvestd_params(cfg)
             window_seen = window_seen_through(self.window, cfg) if cfg.estimator == "harvestd" else None
             for inst, pts, n_views, around, agreement, pieces, T_wc in fused:
-                if len(pts) < max(cfg.min_points, 10) or len(posed) >= cfg.max_targets:
+                if len(posed) >= cfg.max_targets:
+                    break
+                if len(pts) < max(cfg.min_points, 10):
+                    self.poses_rejected += 1
                     continue
                 free = self._seen_through(window_seen, depth_m, frame, T_wc)
                 # a fused pose's score reads the mean of its views' detection scores

@@ -126,7 +126,10 @@ def model_path(model: str) -> Path:
 #: knows other classes (the bundled one is trained on every simulated crop) a profile's
 #: segmenter keeps only these unless ``classes`` says otherwise: a tea pipeline that
 #: took a corn_leaf detection would publish an old leaf as a shoot to cut
-PROFILE_CLASSES: dict[str, tuple[str, ...]] = {"tea": ("tea_Y", "tea_I", "tea_V", "tea_shoot")}
+PROFILE_CLASSES: dict[str, tuple[str, ...]] = {
+    "tea": ("tea_Y", "tea_I", "tea_V", "tea_shoot"),
+    "flower": ("marigold", "snapdragon", "pansy"),
+}
 
 
 class YoloDetector:

@@ -90,6 +90,10 @@ class Target:
     #: camera optical frame in this frame, for a target whose stem was continued or is
     #: not trusted; None otherwise
     look_again: np.ndarray | None = None
+    #: flower: the flower's diameter ``d`` across its main axis, and how far below its top
+    #: centre the plucking point lies (``h``, from ``d`` by its species' line)
+    diameter_mm: float | None = None
+    pluck_depth_mm: float | None = None
     extras: dict = field(default_factory=dict)
 
     def to_dict(
@@ -132,6 +136,8 @@ class Target:
                 **({} if self.mask_agreement is None else {"mask_agreement": float(self.mask_agreement)}),
                 **({} if self.view_spread_deg is None else {"view_spread_deg": float(self.view_spread_deg)}),
                 **({} if self.pose_risk is None else {"pose_risk": float(np.clip(self.pose_risk, 0.0, 1.0))}),
+                **({} if self.diameter_mm is None else {"diameter_mm": float(max(self.diameter_mm, 0.0))}),
+                **({} if self.pluck_depth_mm is None else {"pluck_depth_mm": float(self.pluck_depth_mm)}),
             },
             **(
                 {}

@@ -37,7 +37,7 @@ from typing import Any, NoReturn
 from pydantic import ValidationError
 
 from drivers.errors import ConfigError, DriverError
-from service import eval_seg, eval_tea
+from service import eval_flower, eval_seg, eval_tea
 from service.config import Config, DeviceSection, ZenohSection, load
 
 log = logging.getLogger("harvestd")
@@ -171,7 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop after S seconds")
 
     _add_sim_parser(sub)
-    eval_tea.add_parser(eval_seg.add_parser(sub))
+    evsub = eval_seg.add_parser(sub)
+    eval_tea.add_parser(evsub)
+    eval_flower.add_parser(evsub)
     return parser
 
 
@@ -868,9 +870,10 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
     "demo": cmd_demo,
     "echo": cmd_echo,
     "sim": cmd_sim,
-    "eval": lambda args, shutdown: (
-        eval_tea.cmd_eval_tea(args) if args.eval_command == "tea" else eval_seg.cmd_eval(args)
-    ),
+    "eval": lambda args, shutdown: {
+        "tea": eval_tea.cmd_eval_tea,
+        "flower": eval_flower.cmd_eval_flower,
+    }.get(args.eval_command, eval_seg.cmd_eval)(args),
 }
 
 

@@ -214,10 +214,11 @@ def format_table(result: dict[str, Any], title: str = "") -> str:
 
 def add_parser(sub: Any) -> Any:
     """``harvestd eval seg`` on the CLI's sub-command table; returns the ``eval``
-    sub-command table (where ``harvestd eval tea`` goes)."""
+    sub-command table (where ``harvestd eval tea`` and ``eval flower`` go)."""
     ev = sub.add_parser(
         "eval",
-        help="evaluate on the simulator: seg (segmentation mAP), tea (pose errors)",
+        help="evaluate on the simulator: seg (segmentation mAP), tea (pose errors), "
+        "flower (pose and plucking point)",
         description="Evaluation harnesses on held-out simulated data.",
     )
     evsub = ev.add_subparsers(dest="eval_command", metavar="EVALCOMMAND", required=True)

@@ -71,6 +71,7 @@ COUNTERS = (
     "frames_unposed",
     "views_forgotten",
     "masks_duplicate",
+    "poses_rejected",
     "arm_states_invalid",
     "read_timeouts",
     "frames_rejected",
@@ -558,9 +559,13 @@ class PerceptionService:
             now = time.monotonic()
             # the segmenter's masks dropped as another's duplicate (pipeline.segmenter.mask_nms_iou)
             dup = getattr(getattr(self.pipeline, "segmenter", None), "duplicates_dropped", None)
+            # instances the pipeline gave no target (the flower profile's, pipeline.core)
+            rejected = getattr(self.pipeline, "poses_rejected", None)
             with self._lock:
                 if isinstance(dup, int):
                     self.counters["masks_duplicate"] = dup
+                if isinstance(rejected, int):
+                    self.counters["poses_rejected"] = rejected
                 self.counters["frames_processed"] += 1
                 self.counters["targets_published"] += n
                 self._latency_ms.append((stamp - frame.host_stamp_ns) / 1e6)
