@@ -2,9 +2,11 @@
 the design's budget (DESIGN.md: 2 CPU cores, 848x480, 20 targets).
 
     python benchmarks/bench_pipeline.py [--frames 30] [--seed 0] [--masks model|gt]
-                                        [--views 1] [--warmup 3] [--no-look-again] [--json]
+                                        [--views 1] [--warmup 3] [--no-look-again]
+                                        [--profile tea|flower] [--json]
 
-Frames come from the simulated D405 over a tea scene (``--views N`` > 1: an arc of N
+Frames come from the simulated D405 over a tea scene (``--profile flower``: a greenhouse
+bench of flowers, posed by the flower profile, one view; ``--views N`` > 1: an arc of N
 views, fused as ``pipeline.fuse.views: N`` would), made before the clock starts. Each
 is run through ``Pipeline.process`` with the embedded default's pipeline (the bundled
 model; ``--masks gt`` swaps in the simulator's masks, so the stages after segmentation
@@ -71,15 +73,22 @@ class _TruthSegmenter:
         return list(self.masks[self.seq])
 
 
-def _camera(seed: int, views: int):
+def _camera(seed: int, views: int, profile: str = "tea"):
     from sim_drivers.camera import SimCamera
 
     path = {"type": "arc", "n_views": views, "span_deg": 30.0 * (views - 1)} if views > 1 else None
-    return SimCamera(seed=seed, realtime=False, path=path)
+    return SimCamera(profile=profile, seed=seed, realtime=False, path=path)
 
 
 def run(
-    frames: int, seed: int, masks: str, views: int, warmup: int, log=None, look_again: bool = True
+    frames: int,
+    seed: int,
+    masks: str,
+    views: int,
+    warmup: int,
+    log=None,
+    look_again: bool = True,
+    profile: str = "tea",
 ) -> dict[str, Any]:
     from pipeline.core import Pipeline
     from service.bus import Bus
@@ -93,8 +102,10 @@ def run(
         pcfg = pcfg.model_copy(update={"fuse": pcfg.fuse.model_copy(update={"views": views})})
     if not look_again:
         pcfg = pcfg.model_copy(update={"look_again_elevation_deg": None})
+    if profile != "tea":  # revalidated: the profile's own checks (flower: one view)
+        pcfg = type(pcfg).model_validate({**pcfg.model_dump(), "profile": profile})
     pipeline = Pipeline(pcfg)
-    cam = _camera(seed, views)
+    cam = _camera(seed, views, profile)
     truth = _TruthSegmenter() if masks == "gt" else None
     if truth is not None:
         pipeline.segmenter = truth
@@ -191,6 +202,7 @@ def run(
             "frames": frames,
             "warmup": warmup,
             "seed": seed,
+            "profile": profile,
             "masks": masks,
             "views": views,
             "segmenter": "the simulator's" if masks == "gt" else pcfg.segmenter.type,
@@ -209,7 +221,7 @@ def run(
 def format_report(r: dict[str, Any]) -> str:
     b = r["benchmark"]
     out = [
-        f"pipeline, {b['width']}x{b['height']}, {b['views']} view(s), {b['segmenter']} masks, "
+        f"{b['profile']} pipeline, {b['width']}x{b['height']}, {b['views']} view(s), {b['segmenter']} masks, "
         f"{b['frames']} frames (seed {b['seed']}), targets per frame p50 {r['targets_per_frame']['p50']:.0f}",
         f"{'stage':<12s} {'frame p50':>10s} {'frame p95':>10s} {'target p50':>11s} {'target p95':>11s}",
     ]
@@ -248,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="targets without look_again (pipeline.look_again_elevation_deg: null), to time what it costs",
     )
+    ap.add_argument(
+        "--profile", choices=("tea", "flower"), default="tea", help="the scene and pipeline profile"
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     if args.frames < 1 or args.warmup < 1 or args.views < 1:
@@ -260,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         args.warmup,
         log=sys.stderr,
         look_again=not args.no_look_again,
+        profile=args.profile,
     )
     print(json.dumps(r, indent=2) if args.json else format_report(r))
     return 0
