@@ -267,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.frames < 1 or args.warmup < 1 or args.views < 1:
         ap.error("--frames, --warmup and --views must be at least 1")
+    if args.profile == "flower" and args.views > 1:
+        ap.error("--profile flower poses each view alone: --views 1")
     r = run(
         args.frames,
         args.seed,

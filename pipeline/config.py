@@ -6,9 +6,9 @@ the pipeline itself only ever sees the validated object.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 
 class _Strict(BaseModel):
@@ -198,10 +198,17 @@ class HarvestdConfig(_Strict):
 
 
 class FlowerLine(_Strict):
-    """A species' plucking depth: ``h = a * d + b_mm`` (d, h in millimetres)."""
+    """A species' plucking depth: ``h = a * d + b_mm`` (d, h in millimetres), below the
+    top centre for every diameter (``a``, ``b_mm`` >= 0, not both 0)."""
 
     a: float = Field(ge=0)
-    b_mm: float
+    b_mm: float = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _below_the_top(self) -> FlowerLine:
+        if self.a == 0 and self.b_mm == 0:
+            raise ValueError("a and b_mm are both 0: the plucking point would be the flower's top")
+        return self
 
 
 def _seed_upper_lines() -> dict[str, FlowerLine]:
@@ -215,10 +222,12 @@ class FlowerConfig(_Strict):
     seed's method; docs/flower.md)."""
 
     #: per class, the plucking point's depth below the flower's top centre along its main
-    #: axis, ``h = a * d + b_mm`` from the diameter ``d``; default the seed's Table 4,
-    #: the upper bound of the 85 % interval (the cut stays below the calyx). A class the
-    #: segmenter gives that has no line here is published without a target (counted in
-    #: ``poses_rejected``)
+    #: axis, ``h = a * d + b_mm`` from the diameter ``d``: the seed's Table 4 (the upper
+    #: bound of the 85 % interval, so the cut stays below the calyx) for marigold,
+    #: snapdragon and pansy, and the lines given here added to them or put in their place.
+    #: A class the segmenter gives that has no line is published without a target (counted
+    #: in ``poses_rejected``); a class not to pluck is left out of the segmenter's
+    #: ``classes``
     heights: dict[str, FlowerLine] = Field(default_factory=_seed_upper_lines)
     #: before the pose, the cloud's largest DBSCAN cluster (``pipeline.clean.largest_cluster``:
     #: points within ``cluster_m`` of ``cluster_min_points`` others, chained): a streak of
@@ -230,6 +239,13 @@ class FlowerConfig(_Strict):
     #: top_radius_frac * d)`` of the axis through the flower's centre
     top_radius_frac: float = Field(0.1, gt=0, le=1)
     top_radius_min_m: float = Field(0.002, ge=0)
+
+    @field_validator("heights", mode="before")
+    @classmethod
+    def _over_the_seed_s(cls, given: Any) -> Any:
+        if not isinstance(given, dict):
+            return given  # the field's own validation says what is wrong
+        return {**_seed_upper_lines(), **given}
 
 
 class FlyingPixelConfig(_Strict):

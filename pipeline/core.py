@@ -366,7 +366,7 @@ class Pipeline:
             extras=extras,
         )
 
-    def _flower_targets(self, fused: list, down: np.ndarray) -> list[Target]:
+    def _flower_targets(self, fused: list, down: np.ndarray | None) -> list[Target]:
         """The flower profile's targets (``pipeline.flower``, the seed's PCA pose and
         plucking point) of the cleaned clouds, best-scored first; an instance that gives
         none is counted in :attr:`poses_rejected`."""
@@ -395,7 +395,8 @@ class Pipeline:
                 pose = estimate_flower(
                     pts, down, (line.a, line.b_mm), fc.top_radius_frac, fc.top_radius_min_m
                 )
-            except FlowerPoseError:
+            except FlowerPoseError as e:
+                _log.debug("flower: %s %.2f at %s: no pose: %s", inst.class_name, inst.score, inst.box, e)
                 self.poses_rejected += 1
                 continue
             out.append(
@@ -481,7 +482,10 @@ class Pipeline:
             ]
         if cfg.profile == "flower":
             with timer.stage("estimate"):
-                result.targets = self._flower_targets(fused, down)
+                # without a pose, "down" is a level camera's guess: the axis is signed
+                # away from the camera instead (pipeline.flower.estimate_flower)
+                known = frame.T_world_camera is not None
+                result.targets = self._flower_targets(fused, down if known else None)
             result.timings_ms = timer.total()
             return result
         posed: list[_Posed] = []

@@ -9,18 +9,19 @@ For one flower's cleaned cloud (camera optical frame, metres):
    from above shows its face (a pansy's petals, a marigold's dome, a snapdragon
    floret's lips), and the face's points spread across it, not along it: the main
    axis is the direction of *least* spread, the face's normal. It is signed to point
-   from the top down the stem (``down``: world down in the camera frame).
+   from the top down the stem (``down``: world down in the camera frame; without it,
+   away from the camera).
 2. **Diameter** ``d`` -- the seed: the smallest convex polygon enclosing the flower's
    points (its convex hull). We take the cloud's points projected on the plane across
    the main axis, so ``d`` is metric whatever the flower's tilt, and ``d`` the hull's
    width (the largest distance between two of its corners). The seed does not say
    which of the polygon's sizes is ``d``; on simulated flowers the width matches the
    simulator's ``d`` (the smallest circle about the axis that holds the head) within
-   2-4 mm mean absolute error, twice the inscribed circle is 7-11 mm short
+   2.5-4.4 mm mean absolute error, twice the inscribed circle is 7-11 mm short
    (docs/flower.md, "Readings of the seed").
 3. **Centre** -- the point of the polygon farthest from its boundary (the seed's
-   words; for a convex polygon the centre of its largest inscribed circle, a linear
-   programme), and the **top centre** above it: the median depth along the main axis of
+   words; for a convex polygon the centre of its largest inscribed circle), and the
+   **top centre** above it: the median depth along the main axis of
    the cloud's points within ``top_radius`` of the line through the centre (the seed:
    "the center point of the flower is found among the top points of the 3D cloud").
 4. **Plucking point** -- the top centre moved down the main axis by ``h = a * d + b``
@@ -35,12 +36,12 @@ plucking point.
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
 
 from pipeline.geometry import perpendicular_part
@@ -65,7 +66,7 @@ MIN_POINTS = 10
 
 class FlowerPoseError(ValueError):
     """A cloud the flower pose cannot be taken from (too few points, not finite, flat
-    to a line), or a class without a height line."""
+    to a line)."""
 
 
 @dataclass(frozen=True)
@@ -115,35 +116,86 @@ def pluck_height_m(diameter_m: float, line_mm: tuple[float, float]) -> float:
 
 def hull_centre(xy: np.ndarray) -> tuple[np.ndarray, float, float, np.ndarray]:
     """The convex hull of ``xy`` ``(N, 2)``: ``(centre (2,), inscribed radius, width,
-    corners (K, 2))``, the centre the point of the hull farthest from its boundary (the
-    Chebyshev centre: maximise ``r`` with ``n_i . x + r <= b_i`` for every edge, unit
-    normals ``n_i``) and the width the largest distance between two corners. Raises
-    :class:`FlowerPoseError` for points on a line or fewer than three."""
+    corners (K, 2))``, the centre the point of the hull farthest from its boundary (its
+    Chebyshev centre, where its largest inscribed circle sits) and the width the largest
+    distance between two corners. Raises :class:`FlowerPoseError` for points on a line
+    or fewer than three.
+
+    The centre is where the hull, its edges all moved inwards at the same speed, shrinks
+    to a point: an edge is gone when its two neighbours' moved lines meet on it, and the
+    last three edges' lines meet at the centre, at the inscribed radius from each. The
+    same inscribed radius as the linear programme (maximise ``r`` with ``n_i . x + r <=
+    b_i`` for every edge) to 1e-13 on 2,000 random hulls (a throwaway check;
+    ``tests/test_flower.py`` checks 300 against scipy's ``linprog``), in a fraction of its
+    time (docs/flower.md, "Speed")."""
     try:
         hull = ConvexHull(np.asarray(xy, dtype=np.float64))
     except (QhullError, ValueError) as e:
-        raise FlowerPoseError(f"flower pose: the points across the axis span no polygon ({e})") from e
-    corners = hull.points[hull.vertices]
-    eq = hull.equations  # (E, 3): n . x + c <= 0 inside, n unit
-    res = linprog(
-        [0.0, 0.0, -1.0],
-        A_ub=np.column_stack([eq[:, :2], np.ones(len(eq))]),
-        b_ub=-eq[:, 2],
-        bounds=[(None, None), (None, None), (0.0, None)],
-        method="highs",
-    )
-    if res.status != 0:  # a hull always has a centre; guard against solver failure all the same
-        centre, radius = corners.mean(axis=0), 0.0
-    else:
-        centre, radius = res.x[:2], float(res.x[2])
-    d = corners[:, None, :] - corners[None, :, :]
-    width = float(np.sqrt(np.max(np.einsum("ijk,ijk->ij", d, d))))
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise FlowerPoseError(f"flower pose: the points across the axis span no polygon ({first})") from e
+    corners = hull.points[hull.vertices]  # counter-clockwise for a 2-D hull
+    d = np.roll(corners, -1, axis=0) - corners
+    length = np.hypot(d[:, 0], d[:, 1])
+    ok = length > 1e-12
+    normal = np.column_stack([d[ok, 1], -d[ok, 0]]) / length[ok, None]  # outward
+    lines = [
+        (float(a), float(b), float(a * x + b * y)) for (a, b), (x, y) in zip(normal, corners[ok], strict=True)
+    ]
+    centre, radius = _shrink_to_centre(lines)
+    diff = corners[:, None, :] - corners[None, :, :]
+    width = float(np.sqrt(np.max(np.einsum("ijk,ijk->ij", diff, diff))))
     return centre, radius, width, corners
+
+
+def _meet(a: tuple, b: tuple, c: tuple) -> tuple[float, float, float] | None:
+    """Where three edge lines ``n . x = b`` (``(nx, ny, b)``, unit outward ``n``), each
+    moved inwards by ``t``, meet: ``(x, y, t)`` solving ``n_j . x + t = b_j`` (Cramer's
+    rule), None where they do not (two of them parallel and the third not between)."""
+    (a1, b1, d1), (a2, b2, d2), (a3, b3, d3) = a, b, c
+    det = a1 * (b2 - b3) - b1 * (a2 - a3) + (a2 * b3 - a3 * b2)
+    if abs(det) < 1e-15:
+        return None
+    x = (d1 * (b2 - b3) - b1 * (d2 - d3) + (d2 * b3 - d3 * b2)) / det
+    y = (a1 * (d2 - d3) - d1 * (a2 - a3) + (a2 * d3 - a3 * d2)) / det
+    t = (a1 * (b2 * d3 - b3 * d2) - b1 * (a2 * d3 - a3 * d2) + d1 * (a2 * b3 - a3 * b2)) / det
+    return x, y, t
+
+
+def _shrink_to_centre(lines: list[tuple[float, float, float]]) -> tuple[np.ndarray, float]:
+    """The Chebyshev centre and inscribed radius of the convex polygon whose edge lines
+    are ``lines`` in order round it (:func:`hull_centre`)."""
+    k = len(lines)
+    prev, nxt = [(i - 1) % k for i in range(k)], [(i + 1) % k for i in range(k)]
+    alive, version = [True] * k, [0] * k
+
+    def gone_at(i: int) -> float:
+        m = _meet(lines[prev[i]], lines[i], lines[nxt[i]])
+        return math.inf if m is None or m[2] < 0 else m[2]
+
+    heap = [(gone_at(i), i, 0) for i in range(k)]
+    heapq.heapify(heap)
+    left = k
+    while left > 3:
+        _, i, v = heapq.heappop(heap)
+        if not alive[i] or v != version[i]:
+            continue  # gone already, or its time changed when a neighbour went
+        alive[i] = False
+        left -= 1
+        p, q = prev[i], nxt[i]
+        nxt[p], prev[q] = q, p
+        for j in (p, q):
+            version[j] += 1
+            heapq.heappush(heap, (gone_at(j), j, version[j]))
+    i = alive.index(True)
+    m = _meet(lines[prev[i]], lines[i], lines[nxt[i]])
+    if m is None:  # cannot happen for a triangle; guard against rounding all the same
+        raise FlowerPoseError("flower pose: the hull has no centre")
+    return np.array([m[0], m[1]]), max(m[2], 0.0)
 
 
 def estimate_flower(
     points: np.ndarray,
-    down: np.ndarray,
+    down: np.ndarray | None,
     height_line_mm: tuple[float, float],
     top_radius_frac: float = 0.1,
     top_radius_min_m: float = 0.002,
@@ -152,7 +204,9 @@ def estimate_flower(
 
     Args:
         points: ``(N, 3)`` the flower's cleaned cloud, camera optical frame, metres.
-        down: world down in the same frame (signs the main axis: from the top down).
+        down: world down in the same frame (signs the main axis: from the top down), or
+            None where it is not known (a frame without a pose): the axis then points
+            away from the camera (the origin), as the stem lies behind the face it sees.
         height_line_mm: the species' ``(a, b)`` of ``h = a d + b`` in mm
             (:data:`SEED_UPPER_MM` for the seed's).
         top_radius_frac, top_radius_min_m: the top centre is taken from the points
@@ -170,10 +224,13 @@ def estimate_flower(
         raise FlowerPoseError(f"flower pose: {len(pts)} points, at least {MIN_POINTS} needed")
     if not np.isfinite(pts).all():
         raise FlowerPoseError("flower pose: non-finite points (NaN or inf depth got through)")
-    dn = np.asarray(down, dtype=np.float64)
-    if dn.shape != (3,) or not np.isfinite(dn).all() or np.linalg.norm(dn) == 0:
-        raise FlowerPoseError(f"flower pose: down must be a non-zero (3,) vector, got {down!r}")
     c = pts.mean(axis=0)
+    if down is None:
+        dn = c  # away from the camera
+    else:
+        dn = np.asarray(down, dtype=np.float64)
+        if dn.shape != (3,) or not np.isfinite(dn).all() or np.linalg.norm(dn) == 0:
+            raise FlowerPoseError(f"flower pose: down must be a non-zero (3,) vector, got {down!r}")
     w, v = np.linalg.eigh(np.cov((pts - c).T))  # ascending variances
     axis = v[:, 0]
     if axis @ dn < 0:

@@ -168,6 +168,8 @@ def run(b: FlowerBenchmark, log: Any = None) -> dict[str, Any]:
         raise ValueError(f"--masks: expected gt or model, got {b.masks!r}")
     if b.scenes < 1:
         raise ValueError(f"--scenes must be >= 1, got {b.scenes}")
+    if b.masks == "gt" and b.segmenter != "configured":
+        raise ValueError(f"--segmenter {b.segmenter}: with --masks gt no segmenter runs (add --masks model)")
     pipeline = _pipeline(b)
     rows: list[dict[str, Any]] = []
     labelled = {s: 0 for s in SPECIES}
@@ -242,7 +244,8 @@ def format_tables(report: dict[str, Any]) -> str:
         f"flower pose, {b['scenes']} scenes from seed {b['seed']}, {b['masks']} masks"
         + ("" if b["masks"] == "gt" else f" ({b['segmenter']} segmenter)")
         + f", {b['sensor']}: {c['flowers_labelled']} flowers labelled, {c['targets']} targets "
-        f"({c['targets_unmatched']} no labelled flower's), {c['poses_rejected']} instances without a pose, "
+        f"({c['targets_unmatched']} no labelled flower's), {c['poses_rejected']} "
+        f"instance{'' if c['poses_rejected'] == 1 else 's'} without a target, "
         f"{c['seconds']:.0f} s",
         "each cell: mean / median / max; + signed (positive: larger, deeper): mean / mean |x| / max |x|",
         "",

@@ -5,6 +5,7 @@ against the truth the simulator keeps beside each frame."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 
@@ -22,7 +23,6 @@ from pipeline.flower import (
     FlowerPoseError,
     estimate_flower,
     hull_centre,
-    pluck_height_m,
 )
 from pipeline.instances import Instance
 from service.eval_flower import FlowerBenchmark, flower_errors, run
@@ -60,9 +60,8 @@ def test_a_flat_face_gives_its_normal_its_width_and_its_centre(tilt_deg):
     assert abs(pose.diameter_m - 0.040) < 0.0012  # the hull of 1,500 points nearly reaches the rim
     assert abs(pose.inscribed_m - 0.040) < 0.003
     assert np.linalg.norm(pose.top - centre) < 0.001
-    h = pluck_height_m(pose.diameter_m, line)
-    assert pose.height_m == pytest.approx(h)
-    assert h == pytest.approx((0.36 * 1e3 * pose.diameter_m + 43.20) * 1e-3)
+    h = pose.height_m
+    assert h == pytest.approx((0.36 * 1e3 * pose.diameter_m + 43.20) * 1e-3)  # the seed's pansy line
     np.testing.assert_allclose(pose.plucking_point, pose.top + h * pose.axis, atol=1e-12)
     assert abs(pose.approach @ pose.axis) < 1e-9  # across the stem
     assert pose.approach @ pose.plucking_point > 0  # from the camera's side
@@ -120,6 +119,30 @@ def test_the_hull_centre_is_the_point_farthest_from_the_boundary():
     np.testing.assert_allclose(centre, [1, 1], atol=1e-9)
     assert r == pytest.approx(1.0)
     assert width == pytest.approx(5.0)
+
+
+def test_the_hull_centre_is_the_linear_programme_s_on_random_hulls():
+    from scipy.optimize import linprog
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        n = int(rng.integers(3, 600))
+        xy = rng.normal(size=(n, 2)) * rng.uniform(0.2, 3.0, 2) if trial % 2 else rng.uniform(-1, 1, (n, 2))
+        eq = ConvexHull(xy).equations
+        lp = linprog(
+            [0, 0, -1.0],
+            A_ub=np.column_stack([eq[:, :2], np.ones(len(eq))]),
+            b_ub=-eq[:, 2],
+            bounds=[(None, None), (None, None), (0, None)],
+        )
+        centre, r, _, _ = hull_centre(xy)
+        assert r == pytest.approx(lp.x[2], rel=1e-9)
+        assert np.all(eq[:, :2] @ centre + eq[:, 2] <= -r + 1e-9)  # inside, r from every edge
+    # a rectangle's centres are a segment: any of them, at the half-height
+    centre, r, width, _ = hull_centre(np.array([[0, 0], [4, 0], [4, 1], [0, 1]], float))
+    assert r == pytest.approx(0.5) and centre[1] == pytest.approx(0.5) and 0.5 <= centre[0] <= 3.5
+    assert width == pytest.approx(np.hypot(4, 1))
 
 
 def test_clouds_without_a_pose_are_refused_with_a_clear_error():
@@ -189,11 +212,8 @@ def test_the_pipeline_plucks_simulated_flowers_where_the_seed_says():
         tr = byid[ids[id(target.extras["instance"])]]
         e = flower_errors(target, tr)
         errs[tr.species].append(e)
-        # the seed's upper line puts the point below the true one by its margin over the fit
         a, b = SEED_UPPER_MM[tr.species]
-        fa, fb = SEED_FIT_MM[tr.species]
         assert target.pluck_depth_mm == pytest.approx(a * target.diameter_mm + b)
-        assert target.pluck_depth_mm - (fa * target.diameter_mm + fb) == pytest.approx(b - fb)
     flat = errs["pansy"] + errs["marigold"]
     assert len(errs["pansy"]) >= 3 and len(flat) >= 6
     # a flat face seen from above: the seed's PCA axis, top and diameter hold
@@ -208,6 +228,10 @@ def test_the_pipeline_plucks_simulated_flowers_where_the_seed_says():
 def test_a_class_without_a_height_line_is_counted_not_published(caplog):
     frame, truth, _ = _truth_frame(32)
     found = [inst for inst, _ in truth_instances(truth)]
+    plain = Pipeline(PipelineConfig(profile="flower"))
+    plain.segmenter = _Masks(found)
+    n_plain = len(plain.process(frame).targets)
+    others = plain.poses_rejected  # the frame's own: flowers seen by too few points
     odd = [Instance("dahlia", i.score, i.box, i.mask) for i in found[:2]]
     pipeline = Pipeline(PipelineConfig(profile="flower"))
     pipeline.segmenter = _Masks(odd + found[2:])
@@ -215,8 +239,62 @@ def test_a_class_without_a_height_line_is_counted_not_published(caplog):
         result = pipeline.process(frame)
         pipeline.process(frame)
     assert all(t.class_name != "dahlia" for t in result.targets)
-    assert pipeline.poses_rejected >= 4  # two a frame, twice
+    assert len(result.targets) == n_plain - 2
+    assert pipeline.poses_rejected == 2 * (2 + others)  # two a frame, twice, and the frame's own
     assert sum("dahlia" in r.getMessage() for r in caplog.records) == 1  # warned once
+    # a line of its own publishes it, and the seed's lines stay
+    cfg = PipelineConfig(profile="flower", flower={"heights": {"dahlia": {"a": 0.5, "b_mm": 20.0}}})
+    assert sorted(cfg.flower.heights) == ["dahlia", "marigold", "pansy", "snapdragon"]
+    pipeline = Pipeline(cfg)
+    pipeline.segmenter = _Masks(odd + found[2:])
+    dahlias = [t for t in pipeline.process(frame).targets if t.class_name == "dahlia"]
+    assert len(dahlias) == 2
+    assert all(t.pluck_depth_mm == pytest.approx(0.5 * t.diameter_mm + 20.0) for t in dahlias)
+
+
+def test_a_frame_without_a_pose_signs_the_axis_away_from_the_camera():
+    # without a pose "down" is a level camera's guess (the image's +y); a flower seen from
+    # above has its axis across that guess, and the stem behind the face the camera sees
+    face = _disc(np.array([0.0, 0.0, 1.0]), np.array([0.01, 0.0, 0.30]), 0.02)
+    line = SEED_UPPER_MM["pansy"]
+    for seed in range(10):
+        pose = estimate_flower(_disc(np.array([0.0, 0.0, 1.0]), face.mean(0), 0.02, seed=seed), None, line)
+        assert pose.axis[2] > 0.99 and pose.plucking_point[2] > pose.top[2] + 0.04
+    frame, truth, _ = _truth_frame(34)
+    pipeline = Pipeline(PipelineConfig(profile="flower"))
+    pipeline.segmenter = _Masks([inst for inst, _ in truth_instances(truth)])
+    posed = pipeline.process(frame).targets
+    unposed = pipeline.process(dataclasses.replace(frame, T_world_camera=None)).targets
+    assert len(unposed) == len(posed) > 5
+    # the camera looks down 20 deg from vertical: every axis points away from it
+    assert all(t.axis @ t.axis_point > 0 for t in unposed)
+    # with the pose, world down signs them: the same way on all but a flower leaning away
+    agree = [float(a.axis @ b.axis) > 0.999 for a, b in zip(posed, unposed, strict=True)]
+    assert sum(agree) >= 0.8 * len(agree)
+
+
+def test_height_lines_that_would_cut_at_or_above_the_top_are_refused():
+    for bad, what in (
+        ({"a": 0.0, "b_mm": -10.0}, "b_mm"),
+        ({"a": 0.0, "b_mm": 0.0}, "both 0"),
+        ({"a": -0.1, "b_mm": 5.0}, "a"),
+    ):
+        with pytest.raises(ValidationError, match=what):
+            PipelineConfig(profile="flower", flower={"heights": {"pansy": bad}})
+
+
+def test_a_tea_instance_without_depth_is_counted_too():
+    cam = SimCamera(profile="tea", seed=31, realtime=False)
+    frame, truth = cam.frame_at(0), cam.ground_truth(0)
+    found = [inst for inst, _ in truth_instances(truth)]
+    depth = frame.depth.copy()
+    x0, y0, x1, y1 = found[0].box
+    depth[y0:y1, x0:x1][found[0].mask] = 0  # no depth on the first shoot
+    pipeline = Pipeline(PipelineConfig())
+    pipeline.segmenter = _Masks(found)
+    result = pipeline.process(dataclasses.replace(frame, depth=depth))
+    assert pipeline.poses_rejected >= 1
+    assert len(result.targets) == len(found) - pipeline.poses_rejected
 
 
 def test_eval_flower_reports_every_species_against_the_truth():
@@ -248,6 +326,8 @@ def test_eval_flower_cli(capsys):
     assert report["benchmark"]["seed"] == 33
     assert main(["eval", "flower", "--scenes", "0"]) == 2
     assert "--scenes" in capsys.readouterr().err
+    assert main(["eval", "flower", "--scenes", "1", "--segmenter", "grabcut"]) == 2  # gt masks: none runs
+    assert "--masks model" in capsys.readouterr().err
 
 
 def test_eval_flower_takes_the_crop_s_scene(tmp_path, capsys):
@@ -310,4 +390,5 @@ def test_the_service_publishes_plucking_targets_with_the_flower_example(zenoh_pa
     # the simulated flowers are 22-60 mm across; a mask that holds part of one is smaller
     d = [t["quality"]["diameter_mm"] for m in messages for t in m["targets"]]
     assert 22.0 < np.median(d) < 60.0 and max(d) < 90.0
-    assert "poses_rejected" in summary["counters"]
+    # the status counts what the pipeline gave no target (read after the last frame)
+    assert service.summary()["counters"]["poses_rejected"] == pipeline.poses_rejected
