@@ -521,13 +521,17 @@ def test_an_idle_arm_goes_back_to_its_observe_pose_once_and_after_a_pick_again(r
     moves = r.movels()
     assert len(moves) == 1 + 3 + 1  # the return, pre-approach -> approach -> retreat, the return
     np.testing.assert_allclose(moves[-1].pose.position, there.position, atol=1e-12)
-    assert wait_until(lambda: r.events_of("observe"))
+    # the return after the pick is announced after the pick's events (the first return's
+    # event may already be here: wait for the order, not for an observe event)
+
+    def order() -> list[str]:
+        return [e["event"] for e in r.events if e["event"] in ("accepted", "executed", "observe")]
+
+    assert wait_until(lambda: order()[-3:] == ["accepted", "executed", "observe"]), order()
     event = r.events_of("observe")[-1]
     validate(event, "harvestd.arm_event/1")
     assert event["target"] is None and [p["name"] for p in event["poses"]] == ["observe"]
     np.testing.assert_allclose(event["poses"][0]["position"], there.position, atol=1e-9)
-    order = [e["event"] for e in r.events if e["event"] in ("accepted", "executed", "observe")]
-    assert order[-3:] == ["accepted", "executed", "observe"]
     assert_every_message_counted(r.client.counters)
 
 
