@@ -1,6 +1,6 @@
 # The pipeline section. Unknown keys are refused with a one-line error.
 pipeline:
-  profile: tea
+  profile: tea             # tea | flower (its own section, deploy/examples/flower-sim.yaml)
   segmenter:
     # The embedded default is the bundled model (type: yolo, model: bundled); with it,
     # mask_nms_iou: 0.5 keeps the best-scored of masks that overlap by more (any class:
