@@ -539,8 +539,9 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
     if _on_arm(cfg):
         _mount(camera, arm)
     harvest = None
-    if getattr(getattr(camera, "profile", None), "name", None) == "tea" and hasattr(camera, "cut"):
-        from sim_drivers.harvest import Harvest  # the simulated tea row: grade the picks, cut
+    profile = getattr(getattr(camera, "profile", None), "name", None)
+    if profile in ("tea", "flower") and hasattr(camera, "cut"):
+        from sim_drivers.harvest import Harvest  # the simulated row or bench: grade the picks, cut
 
         harvest = Harvest(camera, cfg.pipeline.pick_offset_m, cut=not args.no_cut)
     monitor = _DemoMonitor(started, out, None if harvest is None else harvest.pick)
@@ -592,14 +593,16 @@ def _harvest_lines(h: dict[str, Any]) -> list[str]:
     if not h["picks"]:
         return []
     off = h["off_mm"]
+    kind = h.get("kind", "shoot")  # shoot (tea) or flower
+    point = "plucking" if kind == "flower" else "picking"
     lines = [
-        f"  picks:    {h['picks']} executed on {h['shoots']} shoot(s); the cutter's approach point was "
-        f"{off['median']:.1f} mm (median), {off['max']:.1f} mm (max) from the nearest shoot's true "
-        "picking point (simulator truth)"
+        f"  picks:    {h['picks']} executed on {h['shoots']} {kind}(s); the cutter's approach point was "
+        f"{off['median']:.1f} mm (median), {off['max']:.1f} mm (max) from the nearest {kind}'s true "
+        f"{point} point (simulator truth)"
     ]
     if h["cut"] is not None:  # the shoots were cut (not --no-cut)
         lines.append(
-            f"  harvest:  {h['cut']} shoot(s) cut from the scene (a stem within {h['cut_radius_mm']:g} mm "
+            f"  harvest:  {h['cut']} {kind}(s) cut from the scene (a stem within {h['cut_radius_mm']:g} mm "
             "of the cutter), "
             f"{h['missed']} pick(s) cut nothing"
         )

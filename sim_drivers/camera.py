@@ -278,7 +278,8 @@ class SimCamera(RGBDCamera):
         ``point_world`` (the nearest, where several do) is cut off and gone from the
         scene -- from every later frame and its truth; returns its instance id, or None
         when no stem is that near (nothing changes). For a profile whose targets have
-        stems (tea); ``ValueError`` for another. Frames already read stay what they
+        stems (tea; flowers, whose head goes and whose stem stays on the plant);
+        ``ValueError`` for another. Frames already read stay what they
         were; ``frame_at`` and ``ground_truth`` of an earlier ``seq`` render the scene as it
         is now."""
         point = np.asarray(point_world, dtype=np.float64).reshape(3)
@@ -286,7 +287,7 @@ class SimCamera(RGBDCamera):
             raise ValueError("cut: point_world must be finite and radius_m positive")
         with self._lock:
             scene = self.scene
-        if scene.targets and not hasattr(scene.targets[0], "stem_axis"):
+        if scene.targets and getattr(scene.targets[0], "stem_axis", None) is None:
             raise ValueError(f"cut: the {self.profile.name} profile's targets have no stems to cut")
         best, best_d = None, radius_m
         for g in scene.targets:

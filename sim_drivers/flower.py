@@ -343,6 +343,9 @@ class FlowerGeometry:
             point (part STEM, not in the instance mask: the seed segments flowers).
         head_meshes: indices of its head meshes (PETAL, FLOWER_CENTRE, BUD).
         plant: index of the pot it grows in.
+        stem_axis: ``(K, 3)`` the stem's centre line from inside the calyx down: straight
+            along the axis through the plucking point, then on to the plant (the piece a
+            cutter must meet: :meth:`sim_drivers.camera.SimCamera.cut`).
     """
 
     instance_id: int
@@ -359,6 +362,7 @@ class FlowerGeometry:
     stem_mesh: int
     head_meshes: tuple[int, ...]
     plant: int
+    stem_axis: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -1407,6 +1411,8 @@ class _FlowerBuilder:
         curve = (1 - q) ** 2 * start + 2 * q * (1 - q) * ctrl + q**2 * end
         v, t = tube(curve, np.full(len(curve), 0.93 * r_stem), 6)
         self.meshes.append(Mesh(v, t, Part.STEM, stem_mat, 0, "stem"))
+        straight = top[None] + np.linspace(s[0], h + 0.004, 4)[:, None] * axis[None]
+        stem_axis = np.vstack([straight, curve[1:]])  # curve[0] is the straight piece's end
         diameter = 2.0 * r_head
         tilt = float(np.degrees(np.arccos(np.clip(axis @ np.array([0.0, 0.0, -1.0]), -1.0, 1.0))))
         self.targets.append(
@@ -1425,6 +1431,7 @@ class _FlowerBuilder:
                 stem_mesh=stem_mesh,
                 head_meshes=tuple(head_meshes),
                 plant=pl.index,
+                stem_axis=stem_axis,
             )
         )
 
@@ -1502,7 +1509,7 @@ def flower_frame_truth(
     rules = rules or FlowerLabelRules()
     K, T = buffers.intrinsics, buffers.T_world_camera
     T_camera_world = np.linalg.inv(T)
-    n = len(scene.targets)
+    n = max((g.instance_id for g in scene.targets), default=0)  # a plucked flower leaves a gap
     inst, part = buffers.instance_ids, buffers.part_ids
     head = np.isin(part, [int(x) for x in HEAD_PARTS])
     visible_head = np.bincount(inst[head], minlength=n + 1)

@@ -1,13 +1,15 @@
-"""Picks on a simulated tea row, graded and carried out: where the arm's cutter went
-against where the shoot's stem truly was, and the shoot gone once it is cut.
+"""Picks on a simulated tea row (or flower bench), graded and carried out: where the
+arm's cutter went against where the shoot's (the flower's) stem truly was, and the
+shoot gone once it is cut.
 
 :class:`Harvest` takes each executed pick's approach point (the arm's base frame) from
-any thread, and on its own thread, in order: finds the shoot whose true picking point
-(``pick_offset_m`` up its stem's centre line from C, as the pipeline places it) is
-nearest, records how far off the cutter was, then, with ``cut``, asks the camera to
-cut the stem within ``cut_radius_m`` (:meth:`SimCamera.cut`): that shoot is gone from
-every later frame. A cutter further than that from every stem cuts nothing (a miss,
-counted). ``harvestd demo`` reports its :meth:`summary`.
+any thread, and on its own thread, in order: finds the target whose true action point
+is nearest (tea: ``pick_offset_m`` up its stem's centre line from C, as the pipeline
+places it; a flower: its plucking point), records how far off the cutter was, then,
+with ``cut``, asks the camera to cut the stem within ``cut_radius_m``
+(:meth:`SimCamera.cut`): that shoot (flower head) is gone from every later frame. A
+cutter further than that from every stem cuts nothing (a miss, counted). ``harvestd
+demo`` reports its :meth:`summary`.
 """
 
 from __future__ import annotations
@@ -61,17 +63,28 @@ class Pick:
     cut: int | None
 
 
+def true_action_point(target: object, pick_offset_m: float) -> np.ndarray:
+    """Where a simulated target should be cut, world frame: a flower's plucking point
+    (its ``points.plucking_point``), else (tea) ``pick_offset_m`` up its stem from C."""
+    points = getattr(target, "points", None)
+    if points is not None and hasattr(points, "plucking_point"):
+        return np.asarray(points.plucking_point, dtype=np.float64)
+    return picking_point(target.stem_axis, pick_offset_m)
+
+
 class Harvest:
     """Grades (and, with ``cut``, carries out) the picks of an arm on a simulated
-    tea camera's scene. ``T_world_base``: the arm's base in the scene (the camera
+    camera's scene (tea, or flowers). ``T_world_base``: the arm's base in the scene (the camera
     path's, else the identity: the static camera's world is the arm's base)."""
 
     def __init__(
         self, camera: Any, pick_offset_m: float, cut: bool = True, cut_radius_m: float = CUT_RADIUS_M
     ) -> None:
         targets = camera.scene.targets
-        if targets and not hasattr(targets[0], "stem_axis"):
+        if targets and getattr(targets[0], "stem_axis", None) is None:
             raise ValueError(f"Harvest: the {camera.profile.name} profile's targets have no stems")
+        #: what a target is called in the report
+        self.kind = "flower" if camera.profile.name == "flower" else "shoot"
         self.camera = camera
         self.pick_offset_m = float(pick_offset_m)
         self.cut = bool(cut)
@@ -99,7 +112,7 @@ class Harvest:
             nearest, off_mm = None, None
             targets = self.camera.scene.targets
             if targets:
-                pts = np.stack([picking_point(g.stem_axis, self.pick_offset_m) for g in targets])
+                pts = np.stack([true_action_point(g, self.pick_offset_m) for g in targets])
                 d = np.linalg.norm(pts - p, axis=1)
                 i = int(np.argmin(d))
                 nearest, off_mm = int(targets[i].instance_id), float(d[i] * 1e3)
@@ -108,9 +121,9 @@ class Harvest:
                 self.picks.append(Pick(tuple(float(v) for v in p), nearest, off_mm, cut))
 
     def summary(self) -> dict[str, Any]:
-        """``picks``; ``shoots`` (distinct nearest shoots); ``off_mm`` median and max;
-        ``cut`` (shoots cut) and ``missed`` (picks that cut nothing), with ``cut`` on;
-        ``cut_radius_mm``."""
+        """``picks``; ``shoots`` (distinct nearest targets: shoots, or flowers); ``off_mm``
+        median and max; ``cut`` (targets cut) and ``missed`` (picks that cut nothing),
+        with ``cut`` on; ``cut_radius_mm``; ``kind`` (``shoot`` or ``flower``)."""
         with self._lock:
             picks = list(self.picks)
         off = [p.off_mm for p in picks if p.off_mm is not None]
@@ -121,4 +134,5 @@ class Harvest:
             "cut": sum(p.cut is not None for p in picks) if self.cut else None,
             "missed": sum(p.cut is None for p in picks) if self.cut else None,
             "cut_radius_mm": self.cut_radius_m * 1e3,
+            "kind": self.kind,
         }

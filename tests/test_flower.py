@@ -392,3 +392,19 @@ def test_the_service_publishes_plucking_targets_with_the_flower_example(zenoh_pa
     assert 22.0 < np.median(d) < 60.0 and max(d) < 90.0
     # the status counts what the pipeline gave no target (read after the last frame)
     assert service.summary()["counters"]["poses_rejected"] == pipeline.poses_rejected
+
+
+def test_the_demo_report_names_flowers_and_their_plucking_points():
+    from service.cli import _harvest_lines
+
+    h = {"picks": 3, "shoots": 3, "off_mm": {"median": 21.1, "max": 33.9}, "cut": 2, "missed": 1}
+    flower = _harvest_lines({**h, "cut_radius_mm": 10.0, "kind": "flower"})
+    assert flower == [
+        "  picks:    3 executed on 3 flower(s); the cutter's approach point was 21.1 mm (median), 33.9 mm "
+        "(max) from the nearest flower's true plucking point (simulator truth)",
+        "  harvest:  2 flower(s) cut from the scene (a stem within 10 mm of the cutter), "
+        "1 pick(s) cut nothing",
+    ]
+    tea = _harvest_lines({**h, "cut_radius_mm": 10.0, "kind": "shoot"})
+    assert tea[0].startswith("  picks:    3 executed on 3 shoot(s);") and "true picking point" in tea[0]
+    assert _harvest_lines({**h, "cut_radius_mm": 10.0}) == tea  # a summary without a kind: tea's

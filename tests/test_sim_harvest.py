@@ -53,11 +53,33 @@ def test_cut_wants_a_finite_point_and_a_radius(point, radius):
 
 
 def test_only_a_profile_with_stems_is_cut():
-    cam = SimCamera(profile="flower", seed=SEED, realtime=False)
+    cam = SimCamera(profile="corn", seed=SEED, realtime=False)
     with pytest.raises(ValueError, match="no stems"):
         cam.cut((0.0, 0.45, 0.0))
     with pytest.raises(ValueError, match="no stems"):
         Harvest(cam, 0.005)
+
+
+def test_a_flower_plucked_at_its_plucking_point_loses_its_head_and_keeps_its_stem():
+    from sim_drivers.flower import Part
+
+    cam = SimCamera(profile="flower", seed=SEED, realtime=False)
+    g, before = _seen_shoot(cam)
+    pp = np.asarray(g.points.plucking_point)
+    assert distance_to_stem(g.stem_axis, pp) == pytest.approx(0.0, abs=1e-9)  # on its stem
+    stem_px = (before.part_ids == Part.STEM).sum()
+    h = Harvest(cam, 0.005)
+    h.pick(pp)
+    h.pick(pp + 0.03 * np.asarray(g.points.axis))  # 30 mm further down the same stem: gone
+    h.close()
+    first, second = h.picks
+    assert first.nearest == g.instance_id and first.off_mm == pytest.approx(0.0, abs=1e-9)
+    assert first.cut == g.instance_id and second.nearest != g.instance_id
+    after = cam.ground_truth(0)
+    assert not np.any(after.instance_ids == g.instance_id)  # the head is gone ...
+    assert (after.part_ids == Part.STEM).sum() >= 0.9 * stem_px  # ... the stems stay
+    s = h.summary()
+    assert s["kind"] == "flower" and s["picks"] == 2 and s["cut"] + s["missed"] == 2
 
 
 def test_the_picking_point_walks_up_the_stem():
