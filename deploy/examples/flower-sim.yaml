@@ -3,8 +3,9 @@
 # simulated greenhouse bench (marigold, snapdragon, pansy), by the flower seed's method:
 # the PCA pose of the flower's points, its diameter d from their convex hull, and the
 # plucking point h = a * d + b below its top centre (docs/flower.md). One view.
-# `harvestd demo --config deploy/examples/flower-sim.yaml` runs it with the mock arm too,
-# without grading the picks (the demo grades a pick by cutting a tea shoot's stem).
+# `harvestd demo --config deploy/examples/flower-sim.yaml` runs it with the mock arm too
+# and grades each pick against the simulator's truth (the flower plucked where the
+# cutter meets its stem; docs/flower.md, "The loop, in the simulator").
 robot: robot1
 
 camera:
