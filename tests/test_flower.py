@@ -55,18 +55,21 @@ def test_a_flat_face_gives_its_normal_its_width_and_its_centre(tilt_deg):
     pts = _disc(axis, centre, 0.020)
     line = SEED_UPPER_MM["pansy"]
     pose = estimate_flower(pts, DOWN, line)
-    assert np.degrees(np.arccos(pose.axis @ axis)) < 1.0
-    assert pose.axis @ DOWN > 0
+    assert np.degrees(np.arccos(pose.axis @ axis)) < 1.0  # signed too: ``axis`` points down
     assert abs(pose.diameter_m - 0.040) < 0.0012  # the hull of 1,500 points nearly reaches the rim
     assert abs(pose.inscribed_m - 0.040) < 0.003
     assert np.linalg.norm(pose.top - centre) < 0.001
     h = pose.height_m
     assert h == pytest.approx((0.36 * 1e3 * pose.diameter_m + 43.20) * 1e-3)  # the seed's pansy line
-    np.testing.assert_allclose(pose.plucking_point, pose.top + h * pose.axis, atol=1e-12)
-    assert abs(pose.approach @ pose.axis) < 1e-9  # across the stem
-    assert pose.approach @ pose.plucking_point > 0  # from the camera's side
+    # where the seed's line puts it on the true face: 57.6 mm below its centre
+    true_pp = centre + (0.36 * 40.0 + 43.20) * 1e-3 * axis
+    assert np.linalg.norm(pose.plucking_point - true_pp) < 0.0015
+    # across the true stem from the camera's side, at the true plucking point
+    ray = true_pp / np.linalg.norm(true_pp)
+    across = ray - (ray @ axis) * axis
+    assert np.degrees(np.arccos(pose.approach @ (across / np.linalg.norm(across)))) < 2.0
     assert pose.residual_m < 5e-4
-    np.testing.assert_allclose(pose.axes @ pose.axes.T, np.eye(3), atol=1e-9)
+    assert abs(pose.axes[1] @ axis) < 0.02 and abs(pose.axes[2] @ axis) < 0.02  # the face's directions
 
 
 def test_a_streak_of_flying_pixels_off_the_rim_is_cut_away_before_the_pose():
@@ -81,7 +84,7 @@ def test_a_streak_of_flying_pixels_off_the_rim_is_cut_away_before_the_pose():
     streak = centre + np.array([0.018, 0.0, 0.0]) + t * ray
     cloud = np.vstack([face, streak])
     np.testing.assert_array_equal(largest_cluster(cloud, 0.003, 5), face)
-    assert largest_cluster(cloud, 0.0, 5) is not None and len(largest_cluster(cloud, 0.0, 5)) == len(cloud)
+    np.testing.assert_array_equal(largest_cluster(cloud, 0.0, 5), cloud)  # off: the whole cloud
     sparse = np.arange(30)[:, None] * np.array([0.01, 0.0, 0.0])  # no point has a neighbour
     assert len(largest_cluster(sparse, 0.003, 5)) == 30
     line = SEED_UPPER_MM["pansy"]
@@ -260,14 +263,18 @@ def test_a_frame_without_a_pose_signs_the_axis_away_from_the_camera():
     for seed in range(10):
         pose = estimate_flower(_disc(np.array([0.0, 0.0, 1.0]), face.mean(0), 0.02, seed=seed), None, line)
         assert pose.axis[2] > 0.99 and pose.plucking_point[2] > pose.top[2] + 0.04
-    frame, truth, _ = _truth_frame(34)
+    frame, truth, byid = _truth_frame(34)
+    found = truth_instances(truth)
     pipeline = Pipeline(PipelineConfig(profile="flower"))
-    pipeline.segmenter = _Masks([inst for inst, _ in truth_instances(truth)])
+    pipeline.segmenter = _Masks([inst for inst, _ in found])
     posed = pipeline.process(frame).targets
     unposed = pipeline.process(dataclasses.replace(frame, T_world_camera=None)).targets
     assert len(unposed) == len(posed) > 5
-    # the camera looks down 20 deg from vertical: every axis points away from it
-    assert all(t.axis @ t.axis_point > 0 for t in unposed)
+    # the camera looks down 20 deg from vertical: away from it is down the flat faces' stems
+    ids = {id(inst): k for inst, k in found}
+    flat = [t for t in unposed if t.class_name in ("pansy", "marigold")]
+    assert len(flat) >= 6
+    assert all(t.axis @ byid[ids[id(t.extras["instance"])]].camera.axis > 0.5 for t in flat)
     # with the pose, world down signs them: the same way on all but a flower leaning away
     agree = [float(a.axis @ b.axis) > 0.999 for a, b in zip(posed, unposed, strict=True)]
     assert sum(agree) >= 0.8 * len(agree)

@@ -75,11 +75,12 @@ def test_a_flower_plucked_at_its_plucking_point_loses_its_head_and_keeps_its_ste
     first, second = h.picks
     assert first.nearest == g.instance_id and first.off_mm == pytest.approx(0.0, abs=1e-9)
     assert first.cut == g.instance_id and second.nearest != g.instance_id
+    assert second.cut is None  # the plucked flower's stem is no target now: nothing more to cut
     after = cam.ground_truth(0)
     assert not np.any(after.instance_ids == g.instance_id)  # the head is gone ...
     assert (after.part_ids == Part.STEM).sum() >= 0.9 * stem_px  # ... the stems stay
     s = h.summary()
-    assert s["kind"] == "flower" and s["picks"] == 2 and s["cut"] + s["missed"] == 2
+    assert s["kind"] == "flower" and s["picks"] == 2 and s["cut"] == 1 and s["missed"] == 1
 
 
 def test_the_picking_point_walks_up_the_stem():
