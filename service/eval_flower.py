@@ -71,7 +71,7 @@ class FlowerBenchmark:
     scene: dict = field(default_factory=dict)
 
 
-class _TruthSegmenter:
+class TruthSegmenter:
     """The simulator's masks of the frame being processed (set before each frame)."""
 
     def __init__(self) -> None:
@@ -101,7 +101,7 @@ def _pipeline(b: FlowerBenchmark) -> Any:
     pcfg = type(pcfg).model_validate({**pcfg.model_dump(), **{k: _dump(v) for k, v in update.items()}})
     pipeline = Pipeline(pcfg)
     if b.masks == "gt":
-        pipeline.segmenter = _TruthSegmenter()
+        pipeline.segmenter = TruthSegmenter()
     return pipeline
 
 

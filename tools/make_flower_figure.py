@@ -28,17 +28,9 @@ from make_pose_figure import BLUE, PANEL, RED, panel, write_grid  # noqa: E402
 from pipeline.config import PipelineConfig  # noqa: E402
 from pipeline.core import Pipeline  # noqa: E402
 from pipeline.flower import SEED_FIT_MM, pluck_height_m  # noqa: E402
-from service.eval_flower import flower_errors  # noqa: E402
+from service.eval_flower import TruthSegmenter, flower_errors  # noqa: E402
 from service.eval_tea import match_instances, truth_instances  # noqa: E402
 from sim_drivers.camera import SimCamera  # noqa: E402
-
-
-class _Masks:
-    def __init__(self, instances):
-        self.instances = instances
-
-    def segment(self, color, depth_m):
-        return list(self.instances)
 
 
 def _world(T: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -55,7 +47,8 @@ def main(argv: list[str] | None = None) -> None:
     cam = SimCamera(profile="flower", seed=args.seed, realtime=False)
     frame, truth = cam.frame_at(0), cam.ground_truth(0)
     byid = {t.instance_id: t for t in truth.targets}
-    pipeline.segmenter = _Masks([inst for inst, _ in truth_instances(truth)])
+    pipeline.segmenter = TruthSegmenter()
+    pipeline.segmenter.instances = [inst for inst, _ in truth_instances(truth)]
     result = pipeline.process(frame)
     T = frame.T_world_camera
     posed = []
