@@ -6,6 +6,7 @@ the pipeline itself only ever sees the validated object.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -248,6 +249,86 @@ class FlowerConfig(_Strict):
         return {**_seed_upper_lines(), **given}
 
 
+class CornConfig(_Strict):
+    """The corn profile's rolling angles and grasp points (``pipeline.corn``, the corn
+    seed's steps; docs/corn.md)."""
+
+    #: ``harvestd`` (ours: the mask's points, twists and noise tails dropped, a segment's
+    #: angle its own points' median) or ``seed`` (the seed's steps as it gives them: the
+    #: box's points, one cluster, each mixture component's mean); ``pipeline.corn.METHODS``
+    method: Literal["seed", "harvestd"] = "harvestd"
+    #: the leaf's depth points: ``box`` (every point in its box, the seed), ``mask`` (its
+    #: mask's); null: the method's
+    points: Literal["box", "mask"] | None = None
+    #: the voxel grid the points are evened on (the leaf is 50-90 cm long: 4 mm keeps a
+    #: leaf seen whole to a few thousand points)
+    voxel_m: float = Field(0.004, ge=0)
+    #: DBSCAN's radius and core count (the leaf's clusters, and each component's)
+    cluster_m: float = Field(0.012, gt=0)
+    cluster_min_points: int = Field(10, ge=1)
+    #: a point's normal: from its neighbours within this radius, at most this many
+    normal_radius_m: float = Field(0.02, gt=0)
+    normal_max_nn: int = Field(30, ge=3)
+    #: G-means stops at this many groups (a leaf's segments and its twists)
+    max_segments: int = Field(6, ge=1, le=12)
+    #: the fewest points (after the voxel grid) of a G-means split's side and of a segment
+    min_segment_points: int = Field(80, ge=3)
+    #: G-means' critical value of the adjusted Anderson-Darling statistic (1.8692: alpha 1e-4)
+    gmeans_critical: float = Field(1.8692, gt=0)
+    #: harvestd: a mixture component wider than this (standard deviation, degrees) is a
+    #: twist or noise, not a segment; null: every component is
+    max_sd_deg: float | None = Field(15.0, gt=0)
+    #: harvestd: components whose means are closer than this (degrees) are one segment
+    merge_deg: float = Field(8.0, ge=0, le=90)
+    #: the seed's reference vector, robot (world) frame: rolling angle = arccos(n . r)
+    reference_axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    #: the robot frame's up: the normals are the upper face's
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+
+    @model_validator(mode="after")
+    def _axes(self) -> CornConfig:
+        r, u = self.reference_axis, self.up
+        nr, nu = math.hypot(*r), math.hypot(*u)
+        if not (math.isfinite(nr) and nr > 0):
+            raise ValueError(f"reference_axis must be a non-zero vector, got {list(r)}")
+        if not (math.isfinite(nu) and nu > 0):
+            raise ValueError(f"up must be a non-zero vector, got {list(u)}")
+        if abs(sum(a * b for a, b in zip(r, u, strict=True))) / (nr * nu) > 0.99:
+            raise ValueError(
+                "reference_axis is along up: the rolling angle is measured from a horizontal "
+                "vector across the row (the seed's [0, 1, 0] with z up)"
+            )
+        return self
+
+    @property
+    def points_from(self) -> str:
+        """``box`` or ``mask``: ``points``, or the method's."""
+        from pipeline.corn import METHOD_POINTS
+
+        return self.points or METHOD_POINTS[self.method]
+
+    def params(self) -> Any:
+        """The :class:`pipeline.corn.CornParams` of this config (the method's settings
+        over these numbers; the points are voxelled before, so ``voxel_m`` is 0 there)."""
+        from pipeline.corn import CornParams, method_params
+
+        base = CornParams(
+            voxel_m=0.0,
+            cluster_m=self.cluster_m,
+            cluster_min_points=self.cluster_min_points,
+            normal_radius_m=self.normal_radius_m,
+            normal_max_nn=self.normal_max_nn,
+            max_segments=self.max_segments,
+            min_segment_points=self.min_segment_points,
+            gmeans_critical=self.gmeans_critical,
+            max_sd_deg=self.max_sd_deg,
+            merge_deg=self.merge_deg,
+            reference_axis=self.reference_axis,
+            up=self.up,
+        )
+        return method_params(self.method, base)
+
+
 class FlyingPixelConfig(_Strict):
     """Image-space flying-pixel rejection before isolation (``pipeline.isolate.flying_pixels``):
     a pixel is dropped when fewer than ``min_support`` of its 8 neighbours have a depth
@@ -368,9 +449,11 @@ class FuseConfig(_Strict):
 
 
 class PipelineConfig(_Strict):
-    #: ``tea`` (bud-leaf shoots: the pose line D->C and the picking point) or ``flower``
-    #: (edible flowers: the PCA pose and the plucking point, ``flower:``; one view)
-    profile: Literal["tea", "flower"] = "tea"
+    #: ``tea`` (bud-leaf shoots: the pose line D->C and the picking point), ``flower``
+    #: (edible flowers: the PCA pose and the plucking point, ``flower:``; one view) or
+    #: ``corn`` (leaves: rolling angles and grasp points, ``corn:``; one view, and frames
+    #: that carry the camera's pose)
+    profile: Literal["tea", "flower", "corn"] = "tea"
     #: default: the bundled YOLO-seg model (docs/models.md); ``type: color`` needs no model
     segmenter: SegmenterConfig = YoloSegmenterConfig()
     depth_range_m: tuple[float, float] = (0.07, 0.50)
@@ -386,6 +469,7 @@ class PipelineConfig(_Strict):
     estimator: Literal["pca", "lsq", "pso-wls", "harvestd"] = "harvestd"
     harvestd: HarvestdConfig = HarvestdConfig()
     flower: FlowerConfig = FlowerConfig()
+    corn: CornConfig = CornConfig()
     see_through: SeeThroughConfig = SeeThroughConfig()
     fuse: FuseConfig = FuseConfig()
     #: picking point: this far up the stem from its lowest point, metres
@@ -421,14 +505,16 @@ class PipelineConfig(_Strict):
         lo, hi = self.depth_range_m
         if not 0 <= lo < hi:
             raise ValueError(f"depth_range_m must be 0 <= near < far, got {self.depth_range_m}")
-        if self.profile == "flower":
+        if self.profile in ("flower", "corn"):
+            what = {"flower": "flowers", "corn": "corn leaves"}[self.profile]
             if self.fuse.views > 1:
                 raise ValueError(
-                    f"fuse.views: the flower profile poses each view alone, expected 1, got {self.fuse.views}"
+                    f"fuse.views: the {self.profile} profile poses each view alone, expected 1, "
+                    f"got {self.fuse.views}"
                 )
             if self.segmenter.type == "color":
                 raise ValueError(
-                    "segmenter.type: color finds tea's young tissue, not flowers; "
-                    "the flower profile takes yolo, grabcut or sam"
+                    f"segmenter.type: color finds tea's young tissue, not {what}; "
+                    f"the {self.profile} profile takes yolo, grabcut or sam"
                 )
         return self

@@ -24,6 +24,7 @@ import numpy as np
 from drivers.types import RGBDFrame
 from pipeline.clean import clean, largest_cluster, voxel_down
 from pipeline.config import PipelineConfig
+from pipeline.corn import CornLeafError, estimate_corn_leaf
 from pipeline.flower import MIN_POINTS as FLOWER_MIN_POINTS
 from pipeline.flower import FlowerPoseError, estimate_flower
 from pipeline.fuse import FusionWindow, ViewPiece, patch_points, seen_through, to_camera, to_world
@@ -242,6 +243,8 @@ class Pipeline:
         #: the cap ``max_targets`` aside; the service's status counter ``poses_rejected``
         self.poses_rejected = 0
         self._unknown_classes: set[str] = set()
+        self._warned_no_pose = False
+        self._corn_params = self.config.corn.params() if self.config.profile == "corn" else None
         self.risk = load_configured(self.config.pose_risk) if harvestd else None
         self.risk_fused = load_configured(self.config.pose_risk_fused, fused=True) if harvestd else None
         if harvestd:
@@ -420,6 +423,68 @@ class Pipeline:
             )
         return out
 
+    def _corn_targets(self, fused: list, T_world_camera: np.ndarray | None) -> list[Target]:
+        """The corn profile's targets (``pipeline.corn``: a target per leaf segment, its
+        grasp point and rolling angle), best-scored leaves first; a leaf that gives no
+        segment, or any leaf of a frame without a camera pose (the rolling angle is the
+        robot frame's), is counted in :attr:`poses_rejected`."""
+        cfg = self.config
+        if T_world_camera is None:
+            if fused and not self._warned_no_pose:
+                self._warned_no_pose = True
+                _log.warning(
+                    "corn: a frame carries no camera pose, and rolling angles are measured in the "
+                    "robot frame: its leaves are not published (service.camera_pose: fixed with "
+                    "arm_client.T_base_camera for a camera on the robot's body, arm for one on the arm)"
+                )
+            self.poses_rejected += len(fused)
+            return []
+        R = np.asarray(T_world_camera, dtype=np.float64)[:3, :3]
+        params = self._corn_params
+        out: list[Target] = []
+        for inst, pts, n_views, *_ in fused:
+            if len(out) >= cfg.max_targets:
+                break
+            try:
+                leaf = estimate_corn_leaf(pts, R, params)
+            except CornLeafError as e:
+                _log.debug(
+                    "corn: %s %.2f at %s: no rolling angle: %s", inst.class_name, inst.score, inst.box, e
+                )
+                self.poses_rejected += 1
+                continue
+            if not leaf.segments:
+                self.poses_rejected += 1
+                continue
+            for j, seg in enumerate(leaf.segments[: cfg.max_targets - len(out)]):
+                approach = -seg.normal  # onto the face the camera sees
+                out.append(
+                    Target(
+                        class_name=inst.class_name,
+                        score=inst.score,
+                        box_xyxy=tuple(float(v) for v in inst.box),
+                        action="grasp",
+                        action_point=seg.grasp_point,
+                        approach=approach,
+                        axis=seg.axis,
+                        axis_point=seg.grasp_point,
+                        tool_rotation=tool_rotation(approach, seg.axis),
+                        n_points=seg.n_points,
+                        n_views=n_views,
+                        residual_mm=seg.residual_m * 1e3,
+                        rolling_angle_deg=seg.rolling_angle_deg,
+                        rolling_sd_deg=seg.sd_deg,
+                        leaf_segments=len(leaf.segments),
+                        extras={
+                            "method": cfg.corn.method,
+                            "leaf": leaf,
+                            "segment_index": j,
+                            "instance": inst,
+                        },
+                    )
+                )
+        return out
+
     def _surroundings(
         self, depth_m: np.ndarray, frame: RGBDFrame, inst, pts: np.ndarray
     ) -> np.ndarray | None:
@@ -460,8 +525,15 @@ class Pipeline:
             if fp.min_support > 0:  # after segmentation: the segmenter sees the depth as it came
                 depth_m = depth_m.copy()
                 depth_m[flying_pixels(depth_m, fp.tol_m, fp.tol_rel, fp.min_support)] = np.nan
+            whole_box = cfg.profile == "corn" and cfg.corn.points_from == "box"
             for inst in instances:
-                pts, _ = backproject_instance(depth_m, frame.intrinsics, inst, cfg.depth_range_m)
+                # corn's seed takes every depth point in the leaf's box, not only its mask's
+                src = (
+                    Instance(inst.class_name, inst.score, inst.box, np.ones_like(inst.mask))
+                    if whole_box
+                    else inst
+                )
+                pts, _ = backproject_instance(depth_m, frame.intrinsics, src, cfg.depth_range_m)
                 if len(pts) >= cfg.min_points:
                     clouds.append((inst, pts))
                 else:
@@ -475,6 +547,13 @@ class Pipeline:
                     (inst, pts, 1, self._surroundings(depth_m, frame, inst, pts), None, None, None)
                     for inst, pts in clouds
                 ]
+        if cfg.profile == "corn":  # the seed evens the points and lets DBSCAN find what is apart
+            with timer.stage("clean"):
+                fused = [(inst, voxel_down(pts, cfg.corn.voxel_m), *rest) for inst, pts, *rest in fused]
+            with timer.stage("estimate"):
+                result.targets = self._corn_targets(fused, frame.T_world_camera)
+            result.timings_ms = timer.total()
+            return result
         with timer.stage("clean"):
             fused = [
                 (inst, clean(pts, cfg.voxel_m, cfg.sor.neighbors, cfg.sor.std_ratio), *rest)

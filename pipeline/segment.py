@@ -129,6 +129,7 @@ def model_path(model: str) -> Path:
 PROFILE_CLASSES: dict[str, tuple[str, ...]] = {
     "tea": ("tea_Y", "tea_I", "tea_V", "tea_shoot"),
     "flower": ("marigold", "snapdragon", "pansy"),
+    "corn": ("corn_leaf",),
 }
 
 

@@ -94,6 +94,12 @@ class Target:
     #: centre the plucking point lies (``h``, from ``d`` by its species' line)
     diameter_mm: float | None = None
     pluck_depth_mm: float | None = None
+    #: corn: the rolling angle of the leaf's segment this target grasps (degrees, 0-180,
+    #: ``arccos(n . [0, 1, 0])`` of its upper face's normal in the robot frame), the spread
+    #: of its points' angles, and how many segments its leaf gave (its targets share its box)
+    rolling_angle_deg: float | None = None
+    rolling_sd_deg: float | None = None
+    leaf_segments: int | None = None
     extras: dict = field(default_factory=dict)
 
     def to_dict(
@@ -138,6 +144,17 @@ class Target:
                 **({} if self.pose_risk is None else {"pose_risk": float(np.clip(self.pose_risk, 0.0, 1.0))}),
                 **({} if self.diameter_mm is None else {"diameter_mm": float(max(self.diameter_mm, 0.0))}),
                 **({} if self.pluck_depth_mm is None else {"pluck_depth_mm": float(self.pluck_depth_mm)}),
+                **(
+                    {}
+                    if self.rolling_angle_deg is None
+                    else {"rolling_angle_deg": float(np.clip(self.rolling_angle_deg, 0.0, 180.0))}
+                ),
+                **(
+                    {}
+                    if self.rolling_sd_deg is None
+                    else {"rolling_sd_deg": float(max(self.rolling_sd_deg, 0.0))}
+                ),
+                **({} if self.leaf_segments is None else {"leaf_segments": int(self.leaf_segments)}),
             },
             **(
                 {}
