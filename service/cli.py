@@ -37,7 +37,7 @@ from typing import Any, NoReturn
 from pydantic import ValidationError
 
 from drivers.errors import ConfigError, DriverError
-from service import eval_flower, eval_seg, eval_tea
+from service import eval_corn, eval_flower, eval_seg, eval_tea
 from service.config import Config, DeviceSection, ZenohSection, load
 
 log = logging.getLogger("harvestd")
@@ -174,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     evsub = eval_seg.add_parser(sub)
     eval_tea.add_parser(evsub)
     eval_flower.add_parser(evsub)
+    eval_corn.add_parser(evsub)
     return parser
 
 
@@ -876,6 +877,7 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
     "eval": lambda args, shutdown: {
         "tea": eval_tea.cmd_eval_tea,
         "flower": eval_flower.cmd_eval_flower,
+        "corn": eval_corn.cmd_eval_corn,
     }.get(args.eval_command, eval_seg.cmd_eval)(args),
 }
 
