@@ -3,10 +3,11 @@ the design's budget (DESIGN.md: 2 CPU cores, 848x480, 20 targets).
 
     python benchmarks/bench_pipeline.py [--frames 30] [--seed 0] [--masks model|gt]
                                         [--views 1] [--warmup 3] [--no-look-again]
-                                        [--profile tea|flower] [--json]
+                                        [--profile tea|flower|corn] [--json]
 
 Frames come from the simulated D405 over a tea scene (``--profile flower``: a greenhouse
-bench of flowers, posed by the flower profile, one view; ``--views N`` > 1: an arc of N
+bench of flowers, posed by the flower profile, one view; ``--profile corn``: maize rows,
+the corn profile's rolling angles and grasp points, one view; ``--views N`` > 1: an arc of N
 views, fused as ``pipeline.fuse.views: N`` would), made before the clock starts. Each
 is run through ``Pipeline.process`` with the embedded default's pipeline (the bundled
 model; ``--masks gt`` swaps in the simulator's masks, so the stages after segmentation
@@ -102,7 +103,7 @@ def run(
         pcfg = pcfg.model_copy(update={"fuse": pcfg.fuse.model_copy(update={"views": views})})
     if not look_again:
         pcfg = pcfg.model_copy(update={"look_again_elevation_deg": None})
-    if profile != "tea":  # revalidated: the profile's own checks (flower: one view)
+    if profile != "tea":  # revalidated: the profile's own checks (flower, corn: one view)
         pcfg = type(pcfg).model_validate({**pcfg.model_dump(), "profile": profile})
     pipeline = Pipeline(pcfg)
     cam = _camera(seed, views, profile)
@@ -261,14 +262,14 @@ def main(argv: list[str] | None = None) -> int:
         help="targets without look_again (pipeline.look_again_elevation_deg: null), to time what it costs",
     )
     ap.add_argument(
-        "--profile", choices=("tea", "flower"), default="tea", help="the scene and pipeline profile"
+        "--profile", choices=("tea", "flower", "corn"), default="tea", help="the scene and pipeline profile"
     )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     if args.frames < 1 or args.warmup < 1 or args.views < 1:
         ap.error("--frames, --warmup and --views must be at least 1")
-    if args.profile == "flower" and args.views > 1:
-        ap.error("--profile flower poses each view alone: --views 1")
+    if args.profile in ("flower", "corn") and args.views > 1:
+        ap.error(f"--profile {args.profile} poses each view alone: --views 1")
     r = run(
         args.frames,
         args.seed,

@@ -244,7 +244,8 @@ class Pipeline:
         self.poses_rejected = 0
         self._unknown_classes: set[str] = set()
         self._warned_no_pose = False
-        self._corn_params = self.config.corn.params() if self.config.profile == "corn" else None
+        #: corn: the estimator's settings (``pipeline.corn``'s; a study may put others here)
+        self.corn_params = self.config.corn.params() if self.config.profile == "corn" else None
         self.risk = load_configured(self.config.pose_risk) if harvestd else None
         self.risk_fused = load_configured(self.config.pose_risk_fused, fused=True) if harvestd else None
         if harvestd:
@@ -440,7 +441,7 @@ class Pipeline:
             self.poses_rejected += len(fused)
             return []
         R = np.asarray(T_world_camera, dtype=np.float64)[:3, :3]
-        params = self._corn_params
+        params = self.corn_params
         out: list[Target] = []
         for inst, pts, n_views, *_ in fused:
             if len(out) >= cfg.max_targets:

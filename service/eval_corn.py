@@ -32,6 +32,7 @@ was tuned on seeds 0-5 (docs/corn.md); the bundled model was trained on corn sce
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -166,9 +167,15 @@ def _stats(x: list[float]) -> dict[str, float] | None:
     }
 
 
-def run(b: CornBenchmark, log: Any = None) -> dict[str, Any]:
+def run(
+    b: CornBenchmark, log: Any = None, variants: dict[str, tuple[str, Any]] | None = None
+) -> dict[str, Any]:
     """Run the benchmark; the JSON-ready report (``benchmark``, ``methods``, ``counts``)
-    and ``_per_target`` (each method's judged targets, with ``seed/leaf`` ids)."""
+    and ``_per_target`` (each method's judged targets, with ``seed/leaf`` ids).
+
+    ``variants``: instead of ``b.methods``, named settings of the steps to compare, each
+    ``(points, pipeline.corn.CornParams)`` with points ``box`` or ``mask``
+    (``tools/corn_steps.py``)."""
     from pipeline.core import Pipeline
     from pipeline.segment import make_segmenter
     from service.eval_tea import truth_instances
@@ -183,15 +190,23 @@ def run(b: CornBenchmark, log: Any = None) -> dict[str, Any]:
     if b.masks == "gt" and b.segmenter != "configured":
         raise ValueError(f"--segmenter {b.segmenter}: with --masks gt no segmenter runs (add --masks model)")
     unknown = [m for m in b.methods if m not in METHODS]
-    if unknown or not b.methods:
+    if variants is None and (unknown or not b.methods):
         raise ValueError(
             f"--methods: expected some of {', '.join(METHODS)}, got {', '.join(b.methods) or 'none'}"
         )
     pipelines = {}
-    for m in b.methods:
-        p = Pipeline(_config(b, m))
+    if variants is None:
+        for m in b.methods:
+            pipelines[m] = Pipeline(_config(b, m))
+    else:
+        for name, (points, params) in variants.items():
+            cfg = _config(b)
+            cfg = cfg.model_copy(update={"corn": cfg.corn.model_copy(update={"points": points})})
+            pipelines[name] = Pipeline(cfg)
+            pipelines[name].corn_params = params
+        b = dataclasses.replace(b, methods=tuple(variants))
+    for p in pipelines.values():
         p.segmenter = FixedSegmenter()
-        pipelines[m] = p
     segmenter = None
     if b.masks == "model":
         cfg = _config(b)

@@ -383,3 +383,24 @@ def test_the_service_publishes_grasp_targets_with_the_corn_example(zenoh_pair, p
             assert t["action"] == "grasp" and t["class"] == "corn_leaf"
             assert 30.0 <= t["quality"]["rolling_angle_deg"] <= 150.0  # the simulator's range, 40-140
     assert service.summary()["counters"]["poses_rejected"] == pipeline.poses_rejected
+
+
+def test_the_steps_from_the_seed_s_method_to_ours_run_as_the_benchmark_does():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "corn_steps.py"
+    spec = importlib.util.spec_from_file_location("corn_steps", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    variants = tool.steps()
+    names = list(variants)
+    assert names[0] == "seed" and variants["seed"] == ("box", method_params("seed", CornParams(voxel_m=0.0)))
+    assert variants[names[-2]] == ("mask", method_params("harvestd", CornParams(voxel_m=0.0)))
+    # the variants' first and ours give what the methods give on the same scene
+    pick = {k: variants[k] for k in ("seed", names[-2])}
+    report = run(CornBenchmark(seed=42, scenes=1), variants=pick)
+    methods = run(CornBenchmark(seed=42, scenes=1))["methods"]
+    for name, method in (("seed", "seed"), (names[-2], "harvestd")):
+        got, want = report["methods"][name], methods[method]
+        assert got["segments"] == want["segments"] and got["targets"] == want["targets"]
