@@ -278,16 +278,17 @@ def gmm_1d(
     tol: float = 1e-8,
     bin_width: float = 0.05,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A ``k``-component Gaussian mixture fitted to ``x`` by EM, started from the groups
-    ``labels`` (0..k-1): ``(means, variances, weights, responsibilities (n, k))``, each
-    variance at least ``min_var``. EM runs on the values binned ``bin_width`` wide (each
-    bin its count's weight: a mean moves by well under ``bin_width / 2``); the
-    responsibilities are each value's own."""
+    """A Gaussian mixture of up to ``k`` components fitted to ``x`` by EM, started from
+    the groups ``labels`` (0..k-1; an empty one starts none): ``(means, variances,
+    weights, responsibilities (n, components))``, each variance at least ``min_var``.
+    EM runs on the values binned ``bin_width`` wide (each bin its count's weight: a mean
+    moves by well under ``bin_width / 2``); the responsibilities are each value's own."""
     x = np.asarray(x, dtype=np.float64)
     n = len(x)
-    mu = np.array([x[labels == j].mean() for j in range(k)])
-    var = np.array([max(x[labels == j].var(), min_var) for j in range(k)])
-    w = np.array([np.count_nonzero(labels == j) / n for j in range(k)])
+    groups = [j for j in range(k) if np.any(labels == j)]  # an empty group starts no component
+    mu = np.array([x[labels == j].mean() for j in groups])
+    var = np.array([max(x[labels == j].var(), min_var) for j in groups])
+    w = np.array([np.count_nonzero(labels == j) / n for j in groups])
     lo = math.floor(x.min() / bin_width)
     b = np.floor(x / bin_width).astype(np.int64) - lo
     cnt = np.bincount(b)
@@ -343,15 +344,18 @@ def choose_cluster(points: np.ndarray, labels: np.ndarray) -> int | None:
 
 def upper_normals(
     points: np.ndarray, R_world_camera: np.ndarray, up_world: np.ndarray, radius_m: float, max_nn: int
-):
+) -> tuple[np.ndarray, np.ndarray]:
     """``(N, 3)`` unit normals of ``points`` (camera frame) from their neighbourhoods'
     covariance (Open3D), in the camera frame, each signed so that its world direction
-    has a non-negative component along ``up_world``."""
+    has a non-negative component along ``up_world``; and ``(N,)`` bool, whether the
+    point had a normal (Open3D gives a point with fewer than three neighbours within
+    ``radius_m`` the normal ``(0, 0, 1)``, which is no normal of the surface)."""
     pc = to_o3d(points)
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=max_nn))
     n = np.asarray(pc.normals)
+    ok = ~((n[:, 0] == 0.0) & (n[:, 1] == 0.0) & (n[:, 2] == 1.0))
     up_cam = R_world_camera.T @ up_world
-    return np.where((n @ up_cam < 0)[:, None], -n, n)
+    return np.where((n @ up_cam < 0)[:, None], -n, n), ok
 
 
 def estimate_corn_leaf(
@@ -397,7 +401,10 @@ def estimate_corn_leaf(
     leaf = pts[labels == pick] if p.one_cluster else pts[labels >= 0]
     if len(leaf) < MIN_POINTS:
         raise CornLeafError(f"corn leaf: its cluster has {len(leaf)} points, at least {MIN_POINTS} needed")
-    normals = upper_normals(leaf, R, up, p.normal_radius_m, p.normal_max_nn)
+    normals, has_normal = upper_normals(leaf, R, up, p.normal_radius_m, p.normal_max_nn)
+    leaf, normals = leaf[has_normal], normals[has_normal]
+    if len(leaf) < MIN_POINTS:
+        raise CornLeafError(f"corn leaf: {len(leaf)} points have a normal, at least {MIN_POINTS} needed")
     ref_cam = R.T @ ref
     angles = np.degrees(np.arccos(np.clip(normals @ ref_cam, -1.0, 1.0)))
     centres, groups = gmeans_1d(angles, p.max_segments, p.min_segment_points, p.gmeans_critical)

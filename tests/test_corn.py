@@ -188,6 +188,18 @@ def test_a_leaf_seen_in_two_pieces_at_one_angle_gives_two_places_to_grasp():
     assert len(estimate_corn_leaf(cam, R_WC, SEED).segments) == 1
 
 
+def test_points_without_a_neighbourhood_have_no_normal_not_open3d_s_default():
+    from pipeline.corn import upper_normals
+
+    cam, _ = _blade([(0.10, 60.0)])
+    lonely = np.array([[0.3, 0.3, 0.9], [0.3, 0.305, 0.9]])  # two points 5 mm apart, far from the blade
+    normals, ok = upper_normals(np.vstack([cam, lonely]), R_WC, np.array([0.0, 0.0, 1.0]), 0.02, 30)
+    assert ok[: len(cam)].all() and not ok[len(cam) :].any()
+    world = normals[: len(cam)] @ R_WC.T
+    assert (world[:, 2] >= 0).all()  # the upper face's
+    assert np.degrees(np.arccos(np.median(world[:, 1]))) == pytest.approx(60.0, abs=0.5)
+
+
 def test_the_seed_s_cluster_choice_is_points_over_distance():
     rng = np.random.default_rng(6)
     far = rng.normal([0.0, 0.0, 0.5], 0.01, (100, 3))  # 100 / 0.5 m = 200

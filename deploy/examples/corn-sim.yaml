@@ -43,3 +43,9 @@ pipeline:
     merge_deg: 8.0        # harvestd: components closer than this are one segment
     reference_axis: [0.0, 1.0, 0.0] # the seed's: across the row, robot frame
     up: [0.0, 0.0, 1.0]
+
+arm_client:
+  # a frame of maize rows takes about 1 s on 2 CPU cores (1.0-1.2 s p50 in `harvestd
+  # demo` with this file), more than the default 0.5 s a target may age before the arm
+  # takes it; with a GPU for the model, set it back
+  max_age_s: 3.0
