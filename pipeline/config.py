@@ -448,6 +448,10 @@ class FuseConfig(_Strict):
         return self.model_copy(update={"mask_vote": self.mask_vote.resolved(segmenter_type)})
 
 
+#: per profile, the widest an instance may span (``PipelineConfig.max_extent_m``)
+MAX_EXTENT_M = {"tea": 0.25, "flower": 0.25, "corn": 1.5}
+
+
 class PipelineConfig(_Strict):
     #: ``tea`` (bud-leaf shoots: the pose line D->C and the picking point), ``flower``
     #: (edible flowers: the PCA pose and the plucking point, ``flower:``; one view) or
@@ -464,6 +468,12 @@ class PipelineConfig(_Strict):
     #: (the canopy under it) let it put C where the stem meets the surface; 0: off
     surroundings_m: float = Field(0.03, ge=0)
     min_points: int = Field(30, ge=3)
+    #: an instance whose box spans more than this (metres, at the median depth of its
+    #: points) is no one shoot, flower or leaf -- a mask of the canopy, a segmenter gone
+    #: wrong -- and is not posed (counted in ``poses_rejected``; cleaning and posing a
+    #: whole-frame mask took 3 s and published a target); null: the profile's
+    #: (:data:`MAX_EXTENT_M`: tea and flower 0.25 m, corn 1.5 m, a leaf being up to 0.9 m)
+    max_extent_m: float | None = Field(None, gt=0)
     max_targets: int = Field(20, ge=1)
     #: tea pose method: ``pca`` (principal axis), or a pipeline.tea method (docs/tea-pose.md)
     estimator: Literal["pca", "lsq", "pso-wls", "harvestd"] = "harvestd"
@@ -499,6 +509,11 @@ class PipelineConfig(_Strict):
     #: (``pipeline.plan.look_again_pose``: opposite the views that saw it, at their mean
     #: distance, this many degrees above C's horizontal plane, looking at C); null: none
     look_again_elevation_deg: float | None = Field(45.0, gt=0, le=90)
+
+    @property
+    def extent_limit_m(self) -> float:
+        """``max_extent_m``, or the profile's."""
+        return self.max_extent_m if self.max_extent_m is not None else MAX_EXTENT_M[self.profile]
 
     @model_validator(mode="after")
     def _check_range(self) -> PipelineConfig:

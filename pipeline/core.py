@@ -244,6 +244,7 @@ class Pipeline:
         self.poses_rejected = 0
         self._unknown_classes: set[str] = set()
         self._warned_no_pose = False
+        self._warned_wide = False
         #: corn: the estimator's settings (``pipeline.corn``'s; a study may put others here)
         self.corn_params = self.config.corn.params() if self.config.profile == "corn" else None
         self.risk = load_configured(self.config.pose_risk) if harvestd else None
@@ -506,6 +507,32 @@ class Pipeline:
         )
         return voxel_down(around, 0.002)
 
+    def _too_wide(self, inst: Instance, pts: np.ndarray, frame: RGBDFrame) -> bool:
+        """Whether ``inst``'s box spans more than ``pipeline.max_extent_m`` (or the
+        profile's) at the median depth of its points: no one organ (said once)."""
+        K, limit = frame.intrinsics, self.config.extent_limit_m
+        x0, y0, x1, y1 = inst.box
+        z = float(np.median(pts[:, 2]))
+        extent = max((x1 - x0) / K.fx, (y1 - y0) / K.fy) * z
+        if extent <= limit:
+            return False
+        if not self._warned_wide:
+            self._warned_wide = True
+            _log.warning(
+                "%s: an instance (%s %.2f, box %s) spans %.2f m at %.2f m, more than "
+                "pipeline.max_extent_m (%.2f m): not posed, counted in poses_rejected (a mask "
+                "of more than one %s; said once)",
+                self.config.profile,
+                inst.class_name,
+                inst.score,
+                inst.box,
+                extent,
+                z,
+                limit,
+                {"tea": "shoot", "flower": "flower", "corn": "leaf"}[self.config.profile],
+            )
+        return True
+
     def forget_views(self) -> None:
         """Empty the fusion window: the scene changed (a pick took a shoot), and the
         views taken before show what is no longer there. Not while ``process`` runs."""
@@ -535,7 +562,7 @@ class Pipeline:
                     else inst
                 )
                 pts, _ = backproject_instance(depth_m, frame.intrinsics, src, cfg.depth_range_m)
-                if len(pts) >= cfg.min_points:
+                if len(pts) >= cfg.min_points and not self._too_wide(inst, pts, frame):
                     clouds.append((inst, pts))
                 else:
                     self.poses_rejected += 1
