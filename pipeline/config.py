@@ -7,9 +7,12 @@ the pipeline itself only ever sees the validated object.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+if TYPE_CHECKING:
+    from pipeline.corn import CornParams
 
 
 class _Strict(BaseModel):
@@ -300,6 +303,17 @@ class CornConfig(_Strict):
             )
         return self
 
+    @model_validator(mode="after")
+    def _scales(self) -> CornConfig:
+        if self.voxel_m > 0:
+            for name in ("cluster_m", "normal_radius_m"):
+                if getattr(self, name) <= self.voxel_m:
+                    raise ValueError(
+                        f"{name} ({getattr(self, name)} m) must be larger than voxel_m ({self.voxel_m} m): "
+                        "on a grid that coarse no point has a neighbour within it"
+                    )
+        return self
+
     @property
     def points_from(self) -> str:
         """``box`` or ``mask``: ``points``, or the method's."""
@@ -307,7 +321,7 @@ class CornConfig(_Strict):
 
         return self.points or METHOD_POINTS[self.method]
 
-    def params(self) -> Any:
+    def params(self) -> CornParams:
         """The :class:`pipeline.corn.CornParams` of this config (the method's settings
         over these numbers; the points are voxelled before, so ``voxel_m`` is 0 there)."""
         from pipeline.corn import CornParams, method_params
@@ -448,8 +462,12 @@ class FuseConfig(_Strict):
         return self.model_copy(update={"mask_vote": self.mask_vote.resolved(segmenter_type)})
 
 
-#: per profile, the widest an instance may span (``PipelineConfig.max_extent_m``)
-MAX_EXTENT_M = {"tea": 0.25, "flower": 0.25, "corn": 1.5}
+#: per profile, the widest an instance may span (``PipelineConfig.max_extent_m``; None:
+#: no limit). The widest on the tuning scenes (tea 0-17, flower 0-19, corn 0-5; the
+#: simulator's masks and the bundled model's): tea 0.076 m, flower 0.064 m, corn 0.575 m,
+#: and a whole-frame mask of the corn view is 0.98 m at most (848 px / fx 434 x the
+#: D405's 0.50 m): no limit tells it from a leaf across the view
+MAX_EXTENT_M: dict[str, float | None] = {"tea": 0.25, "flower": 0.25, "corn": None}
 
 
 class PipelineConfig(_Strict):
@@ -472,7 +490,8 @@ class PipelineConfig(_Strict):
     #: points) is no one shoot, flower or leaf -- a mask of the canopy, a segmenter gone
     #: wrong -- and is not posed (counted in ``poses_rejected``; cleaning and posing a
     #: whole-frame mask took 3 s and published a target); null: the profile's
-    #: (:data:`MAX_EXTENT_M`: tea and flower 0.25 m, corn 1.5 m, a leaf being up to 0.9 m)
+    #: (:data:`MAX_EXTENT_M`: tea and flower 0.25 m; corn none, since one leaf can be as
+    #: wide as the view, and its points go on a 4 mm grid before anything else)
     max_extent_m: float | None = Field(None, gt=0)
     max_targets: int = Field(20, ge=1)
     #: tea pose method: ``pca`` (principal axis), or a pipeline.tea method (docs/tea-pose.md)
@@ -511,8 +530,8 @@ class PipelineConfig(_Strict):
     look_again_elevation_deg: float | None = Field(45.0, gt=0, le=90)
 
     @property
-    def extent_limit_m(self) -> float:
-        """``max_extent_m``, or the profile's."""
+    def extent_limit_m(self) -> float | None:
+        """``max_extent_m``, or the profile's (None: no limit)."""
         return self.max_extent_m if self.max_extent_m is not None else MAX_EXTENT_M[self.profile]
 
     @model_validator(mode="after")

@@ -511,6 +511,8 @@ class Pipeline:
         """Whether ``inst``'s box spans more than ``pipeline.max_extent_m`` (or the
         profile's) at the median depth of its points: no one organ (said once)."""
         K, limit = frame.intrinsics, self.config.extent_limit_m
+        if limit is None:
+            return False
         x0, y0, x1, y1 = inst.box
         z = float(np.median(pts[:, 2]))
         extent = max((x1 - x0) / K.fx, (y1 - y0) / K.fy) * z

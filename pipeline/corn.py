@@ -61,7 +61,7 @@ from typing import Any, Literal
 
 import numpy as np
 import open3d as o3d
-from scipy.special import ndtr
+from scipy.special import log_ndtr
 
 from pipeline.clean import to_o3d, voxel_down
 
@@ -151,13 +151,15 @@ class CornSegment:
             median of the segment's own points' angles (``median``).
         sd_deg: the component's standard deviation (``mixture``) or that of the
             segment's own points' angles (``median``).
-        weight: its component's share of the mixture.
-        grasp_point: ``(3,)`` the mean of its largest cluster's points.
-        normal: ``(3,)`` unit mean normal of those points, towards the camera (the face
-            it sees).
-        axis: ``(3,)`` unit direction of the cluster's largest spread (along the blade).
-        n_points: the points of its largest cluster.
-        residual_m: RMS distance of those points from their best plane.
+        weight: its component's share of the mixture (of merged ones, their sum).
+        grasp_point: ``(3,)`` the mean of its points: the cluster of its component's
+            points it is (the largest, or with ``all_pieces`` each large enough one).
+        normal: ``(3,)`` unit normal of those points' best plane, towards the camera
+            (the face it sees; the tool approaches along its opposite).
+        axis: ``(3,)`` unit direction of the points' largest spread (along the blade for
+            a piece longer than the blade is wide, across it for a shorter one).
+        n_points: its points.
+        residual_m: RMS distance of its points from their best plane.
     """
 
     rolling_angle_deg: float
@@ -177,13 +179,14 @@ class CornLeafPose:
     Attributes:
         segments: one per mixture component that kept enough points (``all_pieces``: one
             per large enough cluster of each), by rolling angle, ascending.
-        n_points: the chosen cluster's points (after the range and voxel steps).
+        n_points: the leaf's points the steps after clustering read (the chosen
+            cluster's, or with ``one_cluster`` off every cluster's; with a normal).
         n_clusters: the DBSCAN clusters the leaf's points fell into.
         k: the number of groups G-means chose.
-        points: ``(N, 3)`` the chosen cluster (camera frame).
+        points: ``(N, 3)`` those points (camera frame).
         angles_deg: ``(N,)`` each point's rolling angle.
-        labels: ``(N,)`` each point's mixture component (index into ``segments``, -1
-            for a component that was dropped).
+        labels: ``(N,)`` the segment each point is in (an index into ``segments``), -1
+            for a point in none (a dropped component, a piece too small, DBSCAN's noise).
     """
 
     segments: tuple[CornSegment, ...]
@@ -208,9 +211,9 @@ def anderson_darling(x: np.ndarray) -> float:
     if n < 8 or sd <= 0:
         return 0.0
     z = np.sort((x - x.mean()) / sd)
-    f = np.clip(ndtr(z), 1e-300, 1.0 - 1e-16)
     i = np.arange(1, n + 1)
-    a2 = -n - np.mean((2 * i - 1) * (np.log(f) + np.log1p(-f[::-1])))
+    # log F(z_i) + log(1 - F(z_{n+1-i})), both tails exact (1 - F(z) = F(-z))
+    a2 = -n - np.mean((2 * i - 1) * (log_ndtr(z) + log_ndtr(-z[::-1])))
     return float(a2 * (1.0 + 4.0 / n - 25.0 / (n * n)))
 
 
@@ -232,7 +235,8 @@ def kmeans_1d(x: np.ndarray, centres: np.ndarray, iters: int = 100) -> tuple[np.
         c = new
     if len(c) == 1:
         return c, np.zeros(len(x), dtype=np.int64)
-    return c, np.searchsorted(0.5 * (c[1:] + c[:-1]), x).astype(np.int64)
+    # a value on a midpoint goes to the upper group, as in the loop's cuts
+    return c, np.searchsorted(0.5 * (c[1:] + c[:-1]), x, side="right").astype(np.int64)
 
 
 def gmeans_1d(
@@ -247,7 +251,9 @@ def gmeans_1d(
     x = np.asarray(x, dtype=np.float64)
     centres = np.array([x.mean()])
     labels = np.zeros(len(x), dtype=np.int64)
-    while len(centres) < max_k:
+    for _ in range(4 * max_k):  # k grows each round or the loop ends; bounded all the same
+        if len(centres) >= max_k:
+            break
         splits = []  # (A*^2, group, its two halves)
         for j, c in enumerate(centres):
             xj = x[labels == j]
@@ -441,10 +447,9 @@ def estimate_corn_leaf(
             sel = leaf[sub]
             c = sel.mean(axis=0)
             ev, evec = np.linalg.eigh(np.cov((sel - c).T))
-            nrm = normals[sub].mean(axis=0)
-            if nrm @ c > 0:  # towards the camera (the origin): the face it sees
-                nrm = -nrm
-            nrm = nrm / max(np.linalg.norm(nrm), 1e-12)
+            # the piece's own plane (not the mean of the up-signed normals, which cancel
+            # on a blade near upright, where their signs flip), towards the camera
+            nrm = evec[:, 0] if evec[:, 0] @ c < 0 else -evec[:, 0]
             out_labels[sub] = len(segments)
             own = angles[sub]
             segments.append(
@@ -459,8 +464,12 @@ def estimate_corn_leaf(
                     residual_m=float(math.sqrt(max(ev[0], 0.0))),
                 )
             )
+    order = sorted(range(len(segments)), key=lambda j: segments[j].rolling_angle_deg)
+    remap = np.full(len(segments) + 1, -1, dtype=np.int64)  # the last entry maps -1 to -1
+    remap[order] = np.arange(len(order))
+    out_labels = remap[out_labels]
     return CornLeafPose(
-        segments=tuple(segments),
+        segments=tuple(segments[j] for j in order),
         n_points=len(leaf),
         n_clusters=n_clusters,
         k=k,

@@ -10,16 +10,17 @@ Every method (``pipeline.corn.METHODS``: ``seed``, ``harvestd``) runs on the sam
 instances, through the pipeline as the service runs it (``pipeline.profile: corn``).
 
 A target is judged on the surface its points lie on: the true segment (a leaf's part of
-one rolling angle, :class:`sim_drivers.corn.CornSegmentTruth`) that most of its points
-see in the simulator's per-pixel ids, of whichever leaf -- a box's points may be a
-neighbour's, and a grasp there is judged as a grasp of that leaf. A target whose points
-mostly see a twist between segments, a stalk or the soil is *off* a segment.
+one rolling angle, :class:`sim_drivers.corn.CornSegmentTruth`) that more than half of
+its points see in the simulator's per-pixel ids, of whichever leaf -- a box's points
+may be a neighbour's, and a grasp there is judged as a grasp of that leaf. A target
+with no such segment (its points mostly on a twist between segments, a stalk, the
+soil, or spread over several surfaces) is *off* a segment.
 
 * **segments**: the true segments of the labelled leaves seen by at least ``--min-px``
   pixels (default 1,500: about 13 cm^2 of leaf at 0.4 m, a gripper's pad and more); one
   is *found* when a target lies on it, and its error is that of the target with the
   most points on it. The seed reports the RMSE of its angles (6.53 deg, 46 angles of
-  24 plastic leaves).
+  24 plastic leaves). ``common`` is the same over the segments every method found.
 * **targets**: every target; of those on a segment, the absolute rolling-angle error
   (degrees) and the grasp point's distance from the segment's visible surface (mm; the
   seed's grasp point is its points' mean, which lies off a curved surface).
@@ -43,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.corn import METHODS
+from pipeline.metrics import bootstrap_mean_ci
 
 #: seeds of the default benchmark (held out: nothing was chosen on them)
 DEFAULT_SEED = 2000
@@ -97,7 +99,7 @@ def _config(b: CornBenchmark, method: str | None = None) -> Any:
     return type(pcfg).model_validate({**pcfg.model_dump(), **update})
 
 
-def _pixels(points: np.ndarray, K: Any) -> tuple[np.ndarray, np.ndarray]:
+def pixels_of(points: np.ndarray, K: Any) -> tuple[np.ndarray, np.ndarray]:
     """Pixel ``(u, v)`` of camera-frame points (clipped to the image)."""
     z = np.maximum(points[:, 2], 1e-9)
     u = np.clip(np.round(points[:, 0] / z * K.fx + K.cx).astype(np.int64), 0, K.width - 1)
@@ -129,18 +131,19 @@ class _Surfaces:
 
 def judge_target(target: Any, truth: Any, surfaces: _Surfaces) -> dict[str, Any]:
     """Where one corn ``target``'s points lie (module docstring) and its errors there:
-    ``on`` ((leaf id, segment index) or None), ``share`` (of its points), ``angle_deg``,
-    ``surface_mm``."""
+    ``on`` ((leaf id, segment index), or None: no segment holds more than half of its
+    points), ``share`` (of its points on the segment most of them see), ``n_on`` (its
+    points on ``on``), ``angle_deg``, ``surface_mm``."""
     leaf, j = target.extras["leaf"], target.extras["segment_index"]
     pts = leaf.points[leaf.labels == j]
-    u, v = _pixels(pts, truth.intrinsics)
+    u, v = pixels_of(pts, truth.intrinsics)
     inst = truth.instance_ids[v, u].astype(np.int64)
     seg = truth.segment_ids[v, u].astype(np.int64)
     key = np.where((inst > 0) & (seg >= 0), inst * 8 + seg, -1)
     vals, counts = np.unique(key, return_counts=True)
     top = int(vals[np.argmax(counts)])
     share = float(counts.max() / len(key))
-    if top < 0:
+    if top < 0 or share <= 0.5:
         return {"on": None, "share": share, "n_points": len(pts)}
     k, s = divmod(top, 8)
     true_angle = truth.targets[k - 1].segments[s].rolling_angle_deg
@@ -148,6 +151,7 @@ def judge_target(target: Any, truth: Any, surfaces: _Surfaces) -> dict[str, Any]
         "on": (k, s),
         "share": share,
         "n_points": len(pts),
+        "n_on": int(counts.max()),
         "angle_deg": abs(target.rolling_angle_deg - true_angle),
         "surface_mm": 1e3 * surfaces.distance_m((k, s), target.action_point),
     }
@@ -158,8 +162,10 @@ def _stats(x: list[float]) -> dict[str, float] | None:
     a = a[np.isfinite(a)]
     if not len(a):
         return None
+    lo, hi = bootstrap_mean_ci(a * a)  # of the mean square: its square root is monotone
     return {
         "rmse": float(np.sqrt(np.mean(a * a))),
+        "rmse_ci95": [float(np.sqrt(lo)), float(np.sqrt(hi))],
         "mean": float(a.mean()),
         "median": float(np.median(a)),
         "p90": float(np.percentile(a, 90)),
@@ -245,8 +251,8 @@ def run(
                     k, s = j["on"]
                     sid = f"{seed}/{k}/{s}"
                     row["on"] = sid
-                    if sid not in best or j["n_points"] > best[sid][0]:
-                        best[sid] = (j["n_points"], j["angle_deg"])
+                    if sid not in best or j["n_on"] > best[sid][0]:
+                        best[sid] = (j["n_on"], j["angle_deg"])
                 per_target[m].append(row)
             found[m].update({sid: err for sid, (_, err) in best.items()})
         if log:
@@ -261,6 +267,7 @@ def run(
 
     methods = {}
     wanted = set(true_segments)
+    common = set.intersection(wanted, *(set(found[m]) for m in b.methods))
     for m in b.methods:
         rows = per_target[m]
         on = [r for r in rows if r["on"] is not None]
@@ -272,6 +279,7 @@ def run(
                 "found": len(hit),
                 "recall": len(hit) / len(wanted) if wanted else None,
                 "angle_deg": _stats(list(hit.values())),
+                "common": {"n": len(common), "angle_deg": _stats([found[m][sid] for sid in sorted(common)])},
             },
             "targets": {
                 "n": len(rows),
@@ -306,6 +314,9 @@ def format_tables(report: dict[str, Any]) -> str:
     def cell(s: dict | None, keys=("rmse", "mean", "median", "max")) -> str:
         return "-" if s is None else " / ".join(f"{s[k]:.1f}" for k in keys)
 
+    def ci(s: dict | None) -> str:
+        return "-" if s is None else "{:.1f} - {:.1f}".format(*s["rmse_ci95"])
+
     rows = [
         (
             "segments found (recall)",
@@ -315,6 +326,11 @@ def format_tables(report: dict[str, Any]) -> str:
             ),
         ),
         ("  angle, deg: rmse/mean/med/max", lambda m: cell(m["segments"]["angle_deg"])),
+        ("  rmse 95 % interval", lambda m: ci(m["segments"]["angle_deg"])),
+        (
+            "  on the segments all found",
+            lambda m: f"{m['segments']['common']['n']}: " + cell(m["segments"]["common"]["angle_deg"]),
+        ),
         ("targets (off a segment)", lambda m: f"{m['targets']['n']} ({m['targets']['off_segment']})"),
         ("  angle, deg: rmse/mean/med/max", lambda m: cell(m["targets"]["angle_deg"])),
         ("  more than 10 deg off", lambda m: str(m["targets"]["over_10_deg"])),

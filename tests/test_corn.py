@@ -159,7 +159,11 @@ def test_two_segments_and_the_twist_between_them(method):
         if seg not in flat:
             assert 72.0 < seg.rolling_angle_deg < 118.0
             assert seg.n_points < min(f.n_points for f in flat) / 3
-    assert leaf.segments == tuple(sorted(leaf.segments, key=lambda s: s.rolling_angle_deg))
+    angles = [s.rolling_angle_deg for s in leaf.segments]
+    assert angles == sorted(angles)
+    # each point's label names the segment whose grasp point is its points' mean
+    for j, seg in enumerate(leaf.segments):
+        assert np.allclose(leaf.points[leaf.labels == j].mean(axis=0), seg.grasp_point)
 
 
 def test_one_noisy_flat_blade_is_one_segment_where_the_seed_s_g_means_splits_it():
@@ -170,8 +174,7 @@ def test_one_noisy_flat_blade_is_one_segment_where_the_seed_s_g_means_splits_it(
     assert seed.k > 1 and len(seed.segments) > 1
     assert all(80.0 < s.rolling_angle_deg < 100.0 for s in seed.segments)
     ours = estimate_corn_leaf(cam, R_WC, CornParams(voxel_m=0.004))
-    assert ours.k == seed.k  # the same groups ...
-    assert len(ours.segments) == 1  # ... merged: one segment, all its points
+    assert len(ours.segments) == 1  # the groups merged: one segment, nearly all its points
     assert ours.segments[0].rolling_angle_deg == pytest.approx(90.0, abs=0.5)
     assert ours.segments[0].n_points > 0.9 * ours.n_points
 
@@ -281,8 +284,22 @@ def test_the_pipeline_grasps_simulated_leaves_at_their_rolling_angles(corn_view)
         q = t["quality"]
         assert t["action"] == "grasp" and t["class"] == "corn_leaf"
         assert q["rolling_angle_deg"] == pytest.approx(target.rolling_angle_deg)
-        assert q["leaf_segments"] == target.extras["leaf"].segments.__len__()
-        assert np.dot(t["approach"], t["action_point"]) > 0  # onto the face the camera sees
+        assert q["leaf_segments"] == len(target.extras["leaf"].segments)
+    # the approach is along the leaf's normal: near the true normal at the segment's grasp
+    # point (the blade arches, and the piece seen is not the whole segment: 5-7 deg median
+    # apart on scenes 0, 1, 41), and its own rolling angle is the segment's
+    off, rolled = [], []
+    R = frame.T_world_camera[:3, :3]
+    for t, j in zip(result.targets, judged, strict=True):
+        if j["on"] is not None:
+            k, s = j["on"]
+            seg = truth.targets[k - 1].segments[s]
+            off.append(np.degrees(np.arccos(min(abs(float(np.dot(t.approach, seg.normal_camera))), 1.0))))
+            n = R @ -t.approach
+            n = n if n[2] >= 0 else -n  # the upper face's
+            rolled.append(abs(np.degrees(np.arccos(np.clip(n[1], -1.0, 1.0))) - seg.rolling_angle_deg))
+    assert np.median(off) < 10.0
+    assert np.median(rolled) < 2.0
     # targets of one leaf share its box; every labelled leaf is a target's or counted
     boxes = {t.box_xyxy for t in result.targets}
     assert len(boxes) + p.poses_rejected == len(p.segmenter.instances)
@@ -383,7 +400,7 @@ def test_the_service_publishes_grasp_targets_with_the_corn_example(zenoh_pair, p
             )
             summary = service.summary()
         finally:
-            service.stop()
+            service.stop(timeout_s=30.0)  # a corn frame takes ~1 s: let the last one finish
     assert got, f"no corn targets arrived; the service said {summary}"
     schema = json.loads(resources.files("service").joinpath("schemas", "targets.schema.json").read_text())
     validator = jsonschema.Draft202012Validator(schema)

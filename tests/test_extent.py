@@ -49,6 +49,19 @@ def test_a_whole_frame_mask_is_counted_not_posed_and_said_once(profile, cls, cap
 def test_the_profiles_limits_leave_their_organs_room():
     assert PipelineConfig().extent_limit_m == 0.25
     assert PipelineConfig(profile="flower").extent_limit_m == 0.25
-    assert PipelineConfig(profile="corn").extent_limit_m == 1.5
+    assert PipelineConfig(profile="corn").extent_limit_m is None
     with pytest.raises(ValueError, match="max_extent_m"):
         PipelineConfig(max_extent_m=0)
+
+
+def test_corn_has_no_limit_by_default_and_takes_one():
+    cam = SimCamera(profile="corn", seed=41, realtime=False, width=424, height=240)
+    frame = cam.frame_at(0)
+    h, w = frame.depth_m().shape
+    whole = Instance("corn_leaf", 0.9, (0, 0, w, h), np.ones((h, w), bool))
+    # a leaf can cross the whole view: by default nothing is refused for its width
+    assert PipelineConfig(profile="corn").extent_limit_m is None
+    p = Pipeline(PipelineConfig(profile="corn", max_extent_m=0.5))
+    p.segmenter = FixedSegmenter()
+    p.segmenter.instances = [whole]
+    assert p.process(frame).targets == [] and p.poses_rejected == 1

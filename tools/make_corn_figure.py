@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipeline.config import PipelineConfig  # noqa: E402
 from pipeline.core import Pipeline  # noqa: E402
-from service.eval_corn import FixedSegmenter, _pixels  # noqa: E402
+from service.eval_corn import FixedSegmenter, pixels_of  # noqa: E402
 from service.eval_tea import truth_instances  # noqa: E402
 from sim_drivers.camera import SimCamera  # noqa: E402
 
@@ -83,7 +83,7 @@ def _method_tile(bg, crop, target_list, K, name):
         _label(tile, f"{name}: no segment")
         return tile
     leaf = target_list[0].extras["leaf"]
-    u, v = _pixels(leaf.points, K)
+    u, v = pixels_of(leaf.points, K)
     colours = [colour_of(seg.rolling_angle_deg) for seg in leaf.segments]
     for k in range(len(leaf.points)):
         j = leaf.labels[k]
@@ -91,7 +91,7 @@ def _method_tile(bg, crop, target_list, K, name):
         cv2.circle(tile, (int(u[k] * s + ox), int(v[k] * s + oy)), 2, c, -1)
     for t in target_list:
         j = t.extras["segment_index"]
-        gu, gv = _pixels(t.action_point[None], K)
+        gu, gv = pixels_of(t.action_point[None], K)
         p = (int(gu[0] * s + ox), int(gv[0] * s + oy))
         cv2.drawMarker(tile, p, (0, 0, 0), cv2.MARKER_CROSS, 14, 3)
         cv2.drawMarker(tile, p, colours[j], cv2.MARKER_CROSS, 12, 1)
