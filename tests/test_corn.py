@@ -151,8 +151,9 @@ def test_two_segments_and_the_twist_between_them(method):
     for seg, (angle, centre) in zip(flat, truth, strict=True):
         assert seg.rolling_angle_deg == pytest.approx(angle, abs=1.0)
         assert np.linalg.norm(seg.grasp_point - centre) < 0.012
-        # the normal is the face the camera sees; the approach (its opposite) goes onto it
-        assert seg.normal @ seg.grasp_point < 0
+        # the normal is the blade's, (0, cos phi, sin phi) in the robot frame, either face
+        n_true = R_WC.T @ [0.0, math.cos(math.radians(angle)), math.sin(math.radians(angle))]
+        assert abs(seg.normal @ n_true) > math.cos(math.radians(2.0))
         assert abs(seg.axis @ R_WC[0]) > 0.98  # along the blade: the robot's x
     # what else is found lies in the twist: between the two angles, fewer points
     for seg in leaf.segments:
