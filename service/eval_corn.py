@@ -34,9 +34,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -45,6 +43,7 @@ import numpy as np
 
 from pipeline.corn import METHODS
 from pipeline.metrics import bootstrap_mean_ci
+from service.eval_cli import add_scene_options, run_benchmark
 
 #: seeds of the default benchmark (held out: nothing was chosen on them)
 DEFAULT_SEED = 2000
@@ -363,17 +362,13 @@ def add_parser(evsub: Any) -> None:
         "ours) on every labelled leaf and print their rolling-angle errors per segment and per "
         "target, and how far their grasp points lie from the leaf.",
     )
-    p.add_argument(
-        "--seed", type=int, default=CornBenchmark.seed, metavar="S", help="first scene seed (2000)"
-    )
-    p.add_argument("--scenes", type=int, default=CornBenchmark.scenes, metavar="N", help="scenes (12)")
-    p.add_argument("--masks", choices=("gt", "model"), default="gt", help="ground-truth or segmenter masks")
-    p.add_argument(
-        "--segmenter",
-        choices=("configured", "yolo", "grabcut"),
-        default="configured",
-        help="with --masks model: the config's segmenter (default), the bundled YOLO-seg, or GrabCut "
-        "on its boxes",
+    add_scene_options(
+        p,
+        seed=CornBenchmark.seed,
+        scenes=CornBenchmark.scenes,
+        grabcut="",
+        scene_help="the corn scene's parameters (a YAML mapping, or a service config whose camera.scene "
+        "holds it; docs/simulator.md)",
     )
     p.add_argument(
         "--methods",
@@ -388,44 +383,13 @@ def add_parser(evsub: Any) -> None:
         metavar="PX",
         help="a true segment counts when seen by at least this many pixels (1500)",
     )
-    p.add_argument("--sensor", default="d405", help="simulated sensor model (d405)")
-    p.add_argument(
-        "--config", default=None, metavar="FILE", help="service config whose pipeline section to use"
-    )
-    p.add_argument(
-        "--scene",
-        default=None,
-        metavar="FILE",
-        help="the corn scene's parameters (a YAML mapping, or a service config whose camera.scene holds it)",
-    )
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
 
 
 def cmd_eval_corn(args: argparse.Namespace) -> int:
     """Run ``harvestd eval corn``; 0, or 2 with a one-line error for a bad argument."""
-    from drivers.errors import ConfigError
-    from sim_drivers.scene import load_scene_file
 
-    log = None if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
-    try:
-        b = CornBenchmark(
-            scene=load_scene_file(args.scene) if args.scene else {},
-            seed=args.seed,
-            scenes=args.scenes,
-            masks=args.masks,
-            segmenter=args.segmenter,
-            sensor=args.sensor,
-            min_px=args.min_px,
-            methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
-            config=args.config,
-        )
-        report = run(b, log)
-    except (ValueError, ConfigError) as e:
-        print(f"harvestd eval corn: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    report.pop("_per_target")
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print(format_tables(report))
-    return 0
+    def make(**common: Any) -> CornBenchmark:
+        methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+        return CornBenchmark(min_px=args.min_px, methods=methods, **common)
+
+    return run_benchmark("corn", args, make, run, format_tables, "_per_target")

@@ -32,8 +32,6 @@ trained on flower scenes 200000-200299; tests use 31-34.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -41,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.flower import SEED_FIT_MM, pluck_height_m
+from service.eval_cli import add_scene_options, run_benchmark
 
 SPECIES = ("marigold", "snapdragon", "pansy")
 #: the per-flower figures, in the order the tables print them
@@ -279,55 +278,16 @@ def add_parser(evsub: Any) -> None:
         "flower profile (the seed's PCA pose, diameter and plucking point) and print its axis, top, "
         "diameter and plucking-point errors per species.",
     )
-    p.add_argument(
-        "--seed", type=int, default=FlowerBenchmark.seed, metavar="S", help="first scene seed (2000)"
-    )
-    p.add_argument("--scenes", type=int, default=FlowerBenchmark.scenes, metavar="N", help="scenes (20)")
-    p.add_argument("--masks", choices=("gt", "model"), default="gt", help="ground-truth or segmenter masks")
-    p.add_argument(
-        "--segmenter",
-        choices=("configured", "yolo", "grabcut"),
-        default="configured",
-        help="with --masks model: the config's segmenter (default), the bundled YOLO-seg, or GrabCut "
-        "on its boxes (the seed's box-prompted masks)",
-    )
-    p.add_argument("--sensor", default="d405", help="simulated sensor model (d405)")
-    p.add_argument(
-        "--config", default=None, metavar="FILE", help="service config whose pipeline section to use"
-    )
-    p.add_argument(
-        "--scene",
-        default=None,
-        metavar="FILE",
-        help="the flower scene's parameters (your species' sizes; a YAML mapping, or a service config "
+    add_scene_options(
+        p,
+        seed=FlowerBenchmark.seed,
+        scenes=FlowerBenchmark.scenes,
+        grabcut=" (the seed's box-prompted masks)",
+        scene_help="the flower scene's parameters (your species' sizes; a YAML mapping, or a service config "
         "whose camera.scene holds it; docs/simulator.md)",
     )
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
 
 
 def cmd_eval_flower(args: argparse.Namespace) -> int:
     """Run ``harvestd eval flower``; 0, or 2 with a one-line error for a bad argument."""
-    from drivers.errors import ConfigError
-    from sim_drivers.scene import load_scene_file
-
-    log = None if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
-    try:
-        b = FlowerBenchmark(
-            scene=load_scene_file(args.scene) if args.scene else {},
-            seed=args.seed,
-            scenes=args.scenes,
-            masks=args.masks,
-            segmenter=args.segmenter,
-            sensor=args.sensor,
-            config=args.config,
-        )
-        report = run(b, log)
-    except (ValueError, ConfigError) as e:
-        print(f"harvestd eval flower: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    report.pop("_per_flower")
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print(format_tables(report))
-    return 0
+    return run_benchmark("flower", args, FlowerBenchmark, run, format_tables, "_per_flower")

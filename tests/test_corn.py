@@ -371,48 +371,26 @@ def test_eval_corn_cli(capsys):
 
 
 def test_the_service_publishes_grasp_targets_with_the_corn_example(zenoh_pair, plain_subscriber):
-    from importlib import resources
-    from pathlib import Path
+    from helpers_sim import serve_example
 
-    import jsonschema
-    import yaml
-
-    import drivers
-    from service.bus import Bus
-    from service.config import parse
-    from service.runner import PerceptionService, node_name
-
-    path = Path(__file__).resolve().parents[1] / "deploy" / "examples" / "corn-sim.yaml"
-    raw = yaml.safe_load(path.read_text())
-    raw["camera"].update(width=424, height=240, seed=41)  # a smaller frame: a quicker test
-    raw["service"] = {"read_timeout_s": 0.2, "status_period_s": 0.1, "max_frame_age_s": 5.0}
-    listener, _ = zenoh_pair
-    cfg = parse(raw, str(path)).model_copy(update={"zenoh": listener})
+    # a smaller frame: a quicker test; a corn frame takes ~1 s: the last one may finish
+    cfg, pipeline, messages, summary = serve_example(
+        "corn-sim.yaml",
+        {"width": 424, "height": 240, "seed": 41},
+        zenoh_pair[0],
+        plain_subscriber,
+        90.0,
+        30.0,
+    )
     assert cfg.pipeline.profile == "corn" and cfg.camera.params()["profile"] == "corn"
-    sub = plain_subscriber(listener.listen, f"harvestd/{cfg.robot}/**")
-    camera = drivers.create("camera", cfg.camera.params(), name=cfg.camera.name)
-    pipeline = Pipeline(cfg.pipeline)
-    with Bus(cfg.zenoh, cfg.robot, node_name(cfg.camera.name)) as bus:
-        service = PerceptionService(cfg, bus, camera, pipeline)
-        service.start()
-        try:
-            got = sub.wait_for(
-                lambda ms: sum(1 for m in ms if m["targets"]) >= 2, timeout_s=90.0, key_suffix="/targets"
-            )
-            summary = service.summary()
-        finally:
-            service.stop(timeout_s=30.0)  # a corn frame takes ~1 s: let the last one finish
-    assert got, f"no corn targets arrived; the service said {summary}"
-    schema = json.loads(resources.files("service").joinpath("schemas", "targets.schema.json").read_text())
-    validator = jsonschema.Draft202012Validator(schema)
-    messages = [m for m in sub.messages("/targets") if m["targets"]]
+    assert len(messages) >= 2, f"no corn targets arrived; the service said {summary}"
     for m in messages:
-        validator.validate(m)
+        validate(m, "harvestd.targets/1")
         assert m["profile"] == "corn" and m["T_base_frame"] is not None
         for t in m["targets"]:
             assert t["action"] == "grasp" and t["class"] == "corn_leaf"
             assert 30.0 <= t["quality"]["rolling_angle_deg"] <= 150.0  # the simulator's range, 40-140
-    assert service.summary()["counters"]["poses_rejected"] == pipeline.poses_rejected
+    assert summary["counters"]["poses_rejected"] == pipeline.poses_rejected
 
 
 def test_the_steps_from_the_seed_s_method_to_ours_run_as_the_benchmark_does():

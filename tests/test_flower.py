@@ -352,44 +352,16 @@ def test_eval_flower_takes_the_crop_s_scene(tmp_path, capsys):
 
 
 def test_the_service_publishes_plucking_targets_with_the_flower_example(zenoh_pair, plain_subscriber):
-    from pathlib import Path
+    from helpers_sim import serve_example
 
-    import jsonschema
-    import yaml
-
-    import drivers
-    from service.bus import Bus
-    from service.config import parse
-    from service.runner import PerceptionService, node_name
-
-    path = Path(__file__).resolve().parents[1] / "deploy" / "examples" / "flower-sim.yaml"
-    raw = yaml.safe_load(path.read_text())
-    raw["camera"].update(width=424, height=240, seed=31)  # a smaller frame: a quicker test
-    raw["service"] = {"read_timeout_s": 0.2, "status_period_s": 0.1, "max_frame_age_s": 2.0}
-    listener, _ = zenoh_pair
-    cfg = parse(raw, str(path)).model_copy(update={"zenoh": listener})
+    # a smaller frame: a quicker test
+    cfg, pipeline, messages, summary = serve_example(
+        "flower-sim.yaml", {"width": 424, "height": 240, "seed": 31}, zenoh_pair[0], plain_subscriber, 60.0
+    )
     assert cfg.pipeline.profile == "flower" and cfg.camera.params()["profile"] == "flower"
-    sub = plain_subscriber(listener.listen, f"harvestd/{cfg.robot}/**")
-    camera = drivers.create("camera", cfg.camera.params(), name=cfg.camera.name)
-    pipeline = Pipeline(cfg.pipeline)
-    with Bus(cfg.zenoh, cfg.robot, node_name(cfg.camera.name)) as bus:
-        service = PerceptionService(cfg, bus, camera, pipeline)
-        service.start()
-        try:
-            got = sub.wait_for(
-                lambda ms: sum(1 for m in ms if m["targets"]) >= 2, timeout_s=60.0, key_suffix="/targets"
-            )
-            summary = service.summary()
-        finally:
-            service.stop()
-    assert got, f"no flower targets arrived; the service said {summary}"
-    from importlib import resources
-
-    schema = json.loads(resources.files("service").joinpath("schemas", "targets.schema.json").read_text())
-    validator = jsonschema.Draft202012Validator(schema)
-    messages = [m for m in sub.messages("/targets") if m["targets"]]
+    assert len(messages) >= 2, f"no flower targets arrived; the service said {summary}"
     for m in messages:
-        validator.validate(m)
+        validate(m, "harvestd.targets/1")
         assert m["profile"] == "flower"
         for t in m["targets"]:
             assert t["action"] == "pluck" and t["class"] in ("marigold", "snapdragon", "pansy")
@@ -398,7 +370,7 @@ def test_the_service_publishes_plucking_targets_with_the_flower_example(zenoh_pa
     d = [t["quality"]["diameter_mm"] for m in messages for t in m["targets"]]
     assert 22.0 < np.median(d) < 60.0 and max(d) < 90.0
     # the status counts what the pipeline gave no target (read after the last frame)
-    assert service.summary()["counters"]["poses_rejected"] == pipeline.poses_rejected
+    assert summary["counters"]["poses_rejected"] == pipeline.poses_rejected
 
 
 def test_the_demo_report_names_flowers_and_their_plucking_points():
