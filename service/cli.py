@@ -541,7 +541,7 @@ def cmd_demo(args: argparse.Namespace, shutdown: _Shutdown) -> int:
         _mount(camera, arm)
     harvest = None
     profile = getattr(getattr(camera, "profile", None), "name", None)
-    if profile in ("tea", "flower") and hasattr(camera, "cut"):
+    if profile in ("tea", "flower", "corn") and hasattr(camera, "cut"):
         from sim_drivers.harvest import Harvest  # the simulated row or bench: grade the picks, cut
 
         harvest = Harvest(camera, cfg.pipeline.pick_offset_m, cut=not args.no_cut)
@@ -594,7 +594,15 @@ def _harvest_lines(h: dict[str, Any]) -> list[str]:
     if not h["picks"]:
         return []
     off = h["off_mm"]
-    kind = h.get("kind", "shoot")  # shoot (tea) or flower
+    kind = h.get("kind", "shoot")  # shoot (tea), flower or leaf (corn)
+    if kind == "leaf":
+        return [
+            f"  grasps:   {h['picks']} executed on {h['shoots']} leaf(s); the gripper's approach point was "
+            f"{off['median']:.1f} mm (median), {off['max']:.1f} mm (max) from the nearest leaf's surface "
+            "(simulator truth)",
+            f"  on leaf:  {h['on_leaf']} within {h['cut_radius_mm']:g} mm of a leaf's surface, "
+            f"{h['on_segment']} of them on a segment of one rolling angle (not a twist)",
+        ]
     point = "plucking" if kind == "flower" else "picking"
     lines = [
         f"  picks:    {h['picks']} executed on {h['shoots']} {kind}(s); the cutter's approach point was "

@@ -1,6 +1,8 @@
 """Picks on a simulated tea row (or flower bench), graded and carried out: where the
 arm's cutter went against where the shoot's (the flower's) stem truly was, and the
-shoot gone once it is cut.
+shoot gone once it is cut. Grasps on simulated maize rows, graded: how far the
+gripper's point was from the nearest leaf's surface, and whether that part of the leaf
+is a segment of one rolling angle (a grasp cuts nothing).
 
 :class:`Harvest` takes each executed pick's approach point (the arm's base frame) from
 any thread, and on its own thread, in order: finds the target whose true action point
@@ -55,12 +57,15 @@ def picking_point(stem_axis: np.ndarray, offset_m: float) -> np.ndarray:
 @dataclass(frozen=True)
 class Pick:
     """One executed pick: its approach point (world), the nearest shoot's instance id
-    and how far its true picking point was, mm; ``cut`` the shoot cut (None: none)."""
+    and how far its true picking point was, mm; ``cut`` the shoot cut (None: none).
+    A corn grasp: the nearest leaf, how far its surface was, and ``segment`` the
+    0-based segment of that leaf the nearest surface point is on (-1: a twist)."""
 
     point_world: tuple[float, float, float]
     nearest: int | None
     off_mm: float | None
     cut: int | None
+    segment: int | None = None
 
 
 def true_action_point(target: object, pick_offset_m: float) -> np.ndarray:
@@ -81,13 +86,15 @@ class Harvest:
         self, camera: Any, pick_offset_m: float, cut: bool = True, cut_radius_m: float = CUT_RADIUS_M
     ) -> None:
         targets = camera.scene.targets
-        if targets and getattr(targets[0], "stem_axis", None) is None:
+        corn = camera.profile.name == "corn"
+        if targets and not corn and getattr(targets[0], "stem_axis", None) is None:
             raise ValueError(f"Harvest: the {camera.profile.name} profile's targets have no stems")
         #: what a target is called in the report
-        self.kind = "flower" if camera.profile.name == "flower" else "shoot"
+        self.kind = {"flower": "flower", "corn": "leaf"}.get(camera.profile.name, "shoot")
         self.camera = camera
         self.pick_offset_m = float(pick_offset_m)
-        self.cut = bool(cut)
+        self.cut = bool(cut) and not corn  # a grasp takes no leaf away
+        self._leaves = _LeafSurfaces(camera.scene) if corn else None
         self.cut_radius_m = float(cut_radius_m)
         T = getattr(camera.path, "T_world_base", None)
         self.T_world_base = np.eye(4) if T is None else np.reshape(T, (4, 4)).astype(np.float64)
@@ -109,6 +116,11 @@ class Harvest:
 
     def _run(self) -> None:
         while (p := self._queue.get()) is not None:
+            if self._leaves is not None:
+                leaf, segment, off_m = self._leaves.nearest(p)
+                with self._lock:
+                    self.picks.append(Pick(tuple(float(v) for v in p), leaf, off_m * 1e3, None, segment))
+                continue
             nearest, off_mm = None, None
             targets = self.camera.scene.targets
             if targets:
@@ -123,10 +135,17 @@ class Harvest:
     def summary(self) -> dict[str, Any]:
         """``picks``; ``shoots`` (distinct nearest targets: shoots, or flowers); ``off_mm``
         median and max; ``cut`` (targets cut) and ``missed`` (picks that cut nothing),
-        with ``cut`` on; ``cut_radius_mm``; ``kind`` (``shoot`` or ``flower``)."""
+        with ``cut`` on; ``cut_radius_mm``; ``kind`` (``shoot``, ``flower`` or ``leaf``).
+        Corn's ``off_mm`` is to the nearest leaf's surface, and it adds ``on_leaf`` (grasps
+        within ``cut_radius_mm`` of a leaf) and ``on_segment`` (of those, on a segment of
+        one rolling angle, not a twist)."""
         with self._lock:
             picks = list(self.picks)
         off = [p.off_mm for p in picks if p.off_mm is not None]
+        extra: dict[str, Any] = {}
+        if self._leaves is not None:
+            near = [p for p in picks if p.off_mm is not None and p.off_mm <= self.cut_radius_m * 1e3]
+            extra = {"on_leaf": len(near), "on_segment": sum(1 for p in near if (p.segment or 0) >= 0)}
         return {
             "picks": len(picks),
             "shoots": len({p.nearest for p in picks if p.nearest is not None}),
@@ -135,4 +154,38 @@ class Harvest:
             "missed": sum(p.cut is None for p in picks) if self.cut else None,
             "cut_radius_mm": self.cut_radius_m * 1e3,
             "kind": self.kind,
+            **extra,
         }
+
+
+class _LeafSurfaces:
+    """The leaf meshes of a corn scene in one Open3D raycasting scene: the nearest leaf
+    surface point to a point, its leaf and its segment."""
+
+    def __init__(self, scene: Any) -> None:
+        import open3d as o3d
+
+        from sim_drivers.corn import segment_of_mesh
+
+        seg = segment_of_mesh(scene)
+        self._rc = o3d.t.geometry.RaycastingScene()
+        self._ids: list[tuple[int, int]] = []
+        for k, m in enumerate(scene.meshes):
+            if m.instance_id > 0 and m.category == "leaf":
+                self._rc.add_triangles(
+                    o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+                    o3d.core.Tensor(np.asarray(m.triangles, np.uint32)),
+                )
+                self._ids.append((int(m.instance_id), int(seg[k])))
+
+    def nearest(self, point: np.ndarray) -> tuple[int | None, int | None, float]:
+        """``(leaf instance id, segment (-1: a twist), distance m)``; no leaves: None, None, inf."""
+        import open3d as o3d
+
+        if not self._ids:
+            return None, None, float("inf")
+        q = o3d.core.Tensor(np.asarray(point, np.float32).reshape(1, 3))
+        ans = self._rc.compute_closest_points(q)
+        closest = ans["points"].numpy()[0]
+        leaf, segment = self._ids[int(ans["geometry_ids"].numpy()[0])]
+        return leaf, segment, float(np.linalg.norm(closest - np.asarray(point, np.float64)))

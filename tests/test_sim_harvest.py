@@ -56,8 +56,10 @@ def test_only_a_profile_with_stems_is_cut():
     cam = SimCamera(profile="corn", seed=SEED, realtime=False)
     with pytest.raises(ValueError, match="no stems"):
         cam.cut((0.0, 0.45, 0.0))
-    with pytest.raises(ValueError, match="no stems"):
-        Harvest(cam, 0.005)
+    # a Harvest of corn grades grasps and cuts nothing (the test below)
+    h = Harvest(cam, 0.005, cut=True)
+    assert h.cut is False
+    h.close()
 
 
 def test_a_flower_plucked_at_its_plucking_point_loses_its_head_and_keeps_its_stem():
@@ -126,3 +128,38 @@ def test_a_harvest_grades_each_pick_then_cuts_and_a_second_pick_there_cuts_nothi
     (p,) = keep.picks
     assert p.nearest == g.instance_id and p.off_mm < 1e-9 and p.cut is None and cam2.cuts == []
     assert keep.summary()["cut"] is None
+
+
+def test_a_corn_grasp_is_graded_against_the_nearest_leaf_surface_and_takes_nothing():
+    cam = SimCamera(profile="corn", seed=SEED, realtime=False)
+    leaves = [g for g in cam.scene.targets if len(g.segments) >= 2]
+    leaf = leaves[0]
+    seg = leaf.segments[1]
+    up = np.array([0.0, 0.0, 1.0])
+    h = Harvest(cam, 0.005)
+    assert h.kind == "leaf" and h.cut is False  # a grasp cuts no leaf
+    h.pick(seg.grasp_world)  # on the segment's surface
+    h.pick(seg.grasp_world + 0.004 * seg.normal_world)  # 4 mm off it, along its normal
+    h.pick(np.array([0.0, -5.0, 0.5]))  # far from every leaf
+    h.close()
+    on, off4, far = h.picks
+    assert (on.nearest, on.segment) == (leaf.instance_id, 1) and on.off_mm < 0.5
+    assert off4.nearest == leaf.instance_id and 3.5 < off4.off_mm < 4.5
+    assert far.off_mm > 1000.0 and far.cut is None
+    s = h.summary()
+    assert (s["picks"], s["on_leaf"], s["on_segment"], s["cut"], s["missed"]) == (3, 2, 2, None, None)
+    assert s["kind"] == "leaf" and cam.cuts == []
+    assert up @ seg.normal_world > 0  # the truth's normal is the upper face's
+
+
+def test_the_demo_report_names_leaves_and_their_surfaces():
+    from service.cli import _harvest_lines
+
+    h = {"picks": 8, "shoots": 5, "off_mm": {"median": 0.8, "max": 6.4}, "cut": None, "missed": None}
+    lines = _harvest_lines({**h, "cut_radius_mm": 10.0, "kind": "leaf", "on_leaf": 8, "on_segment": 6})
+    assert lines == [
+        "  grasps:   8 executed on 5 leaf(s); the gripper's approach point was 0.8 mm (median), 6.4 mm "
+        "(max) from the nearest leaf's surface (simulator truth)",
+        "  on leaf:  8 within 10 mm of a leaf's surface, 6 of them on a segment of one rolling angle "
+        "(not a twist)",
+    ]
