@@ -400,11 +400,10 @@ def estimate_corn_leaf(
     if len(pts) < MIN_POINTS:
         raise CornLeafError(f"corn leaf: {len(pts)} points, at least {MIN_POINTS} needed")
     labels = dbscan_labels(pts, p.cluster_m, p.cluster_min_points)
-    pick = choose_cluster(pts, labels)
-    if pick is None:
+    if not (labels >= 0).any():
         raise CornLeafError("corn leaf: DBSCAN found no cluster in the leaf's points")
     n_clusters = int(labels.max()) + 1
-    leaf = pts[labels == pick] if p.one_cluster else pts[labels >= 0]
+    leaf = pts[labels == choose_cluster(pts, labels)] if p.one_cluster else pts[labels >= 0]
     if len(leaf) < MIN_POINTS:
         raise CornLeafError(f"corn leaf: its cluster has {len(leaf)} points, at least {MIN_POINTS} needed")
     normals, has_normal = upper_normals(leaf, R, up, p.normal_radius_m, p.normal_max_nn)

@@ -1,6 +1,7 @@
-"""What the simulator benchmarks' commands share (``harvestd eval flower``, ``harvestd eval
-corn``): their scene options and their runner (a one-line error and exit 2 for a bad
-argument, JSON or tables)."""
+"""What the simulator benchmarks share (``harvestd eval tea``, ``flower``, ``corn``): a
+segmenter that gives the instances it is set to, the scene options of flower's and
+corn's commands, and their runner (a one-line error and exit 2 for a bad argument, JSON
+or tables)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,17 @@ import json
 import sys
 from collections.abc import Callable
 from typing import Any
+
+
+class FixedSegmenter:
+    """Gives the instances it is set to for the frame being processed: the simulator's
+    masks, or one segmenter run shared by several pipelines."""
+
+    def __init__(self) -> None:
+        self.instances: list = []
+
+    def segment(self, color: Any, depth_m: Any) -> list:
+        return list(self.instances)
 
 
 def add_scene_options(

@@ -43,7 +43,7 @@ import numpy as np
 
 from pipeline.corn import METHODS
 from pipeline.metrics import bootstrap_mean_ci
-from service.eval_cli import add_scene_options, run_benchmark
+from service.eval_cli import FixedSegmenter, add_scene_options, run_benchmark
 
 #: seeds of the default benchmark (held out: nothing was chosen on them)
 DEFAULT_SEED = 2000
@@ -63,17 +63,6 @@ class CornBenchmark:
     config: str | None = None
     #: the corn scene's parameters (``camera.scene``)
     scene: dict = field(default_factory=dict)
-
-
-class FixedSegmenter:
-    """Gives the instances it is set to (the truth's, or one segmenter run shared by every
-    method) for the frame being processed."""
-
-    def __init__(self) -> None:
-        self.instances: list = []
-
-    def segment(self, color: np.ndarray, depth_m: np.ndarray) -> list:
-        return list(self.instances)
 
 
 def _config(b: CornBenchmark, method: str | None = None) -> Any:

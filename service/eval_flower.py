@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.flower import SEED_FIT_MM, pluck_height_m
-from service.eval_cli import add_scene_options, run_benchmark
+from service.eval_cli import FixedSegmenter, add_scene_options, run_benchmark
 
 SPECIES = ("marigold", "snapdragon", "pansy")
 #: the per-flower figures, in the order the tables print them
@@ -70,16 +70,6 @@ class FlowerBenchmark:
     scene: dict = field(default_factory=dict)
 
 
-class TruthSegmenter:
-    """The simulator's masks of the frame being processed (set before each frame)."""
-
-    def __init__(self) -> None:
-        self.instances: list = []
-
-    def segment(self, color: np.ndarray, depth_m: np.ndarray) -> list:
-        return list(self.instances)
-
-
 def _pipeline(b: FlowerBenchmark) -> Any:
     from pipeline.config import GrabCutSegmenterConfig, YoloSegmenterConfig
     from pipeline.core import Pipeline
@@ -100,7 +90,7 @@ def _pipeline(b: FlowerBenchmark) -> Any:
     pcfg = type(pcfg).model_validate({**pcfg.model_dump(), **{k: _dump(v) for k, v in update.items()}})
     pipeline = Pipeline(pcfg)
     if b.masks == "gt":
-        pipeline.segmenter = TruthSegmenter()
+        pipeline.segmenter = FixedSegmenter()  # the simulator's masks, set before each frame
     return pipeline
 
 

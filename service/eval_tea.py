@@ -61,8 +61,6 @@ were chosen on seeds 0-17; the tests use 31-34 and the method benchmark 100-111)
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -1228,37 +1226,21 @@ def add_parser(evsub: Any) -> None:
 
 def cmd_eval_tea(args: argparse.Namespace) -> int:
     """Run ``harvestd eval tea``; 0, or 2 with a one-line error for a bad argument."""
-    from drivers.errors import ConfigError
-    from sim_drivers.scene import load_scene_file
+    from service.eval_cli import run_benchmark
 
-    log = None if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
-    try:
-        b = Benchmark(
-            scene=load_scene_file(args.scene) if args.scene else {},
-            seed=args.seed,
-            scenes=args.scenes,
+    def make(**common: Any) -> Benchmark:
+        return Benchmark(
             views=args.views,
-            masks=args.masks,
-            sensor=args.sensor,
             scenario=args.scenario,
             pose_noise_mm=args.pose_noise_mm,
             pose_noise_deg=args.pose_noise_deg,
             icp=args.icp,
             icp_scope=args.icp_scope,
             frame=args.frame,
-            segmenter=args.segmenter,
             tilt_deg=args.tilt_deg,
-            config=args.config,
             look_again=args.look_again,
             look_again_elevation_deg=args.look_again_elevation,
+            **common,
         )
-        report = run(b, log)
-    except (ValueError, ConfigError) as e:
-        print(f"harvestd eval tea: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    report.pop("_per_shoot")
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print(format_tables(report))
-    return 0
+
+    return run_benchmark("tea", args, make, run, format_tables, "_per_shoot")

@@ -33,7 +33,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipeline.config import PipelineConfig  # noqa: E402
 from pipeline.core import Pipeline  # noqa: E402
-from service.eval_corn import FixedSegmenter, pixels_of  # noqa: E402
+from service.eval_cli import FixedSegmenter  # noqa: E402
+from service.eval_corn import pixels_of  # noqa: E402
 from service.eval_tea import truth_instances  # noqa: E402
 from sim_drivers.camera import SimCamera  # noqa: E402
 

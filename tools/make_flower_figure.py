@@ -28,7 +28,8 @@ from make_pose_figure import BLUE, PANEL, RED, panel, write_grid  # noqa: E402
 from pipeline.config import PipelineConfig  # noqa: E402
 from pipeline.core import Pipeline  # noqa: E402
 from pipeline.flower import SEED_FIT_MM, pluck_height_m  # noqa: E402
-from service.eval_flower import TruthSegmenter, flower_errors  # noqa: E402
+from service.eval_cli import FixedSegmenter  # noqa: E402
+from service.eval_flower import flower_errors  # noqa: E402
 from service.eval_tea import match_instances, truth_instances  # noqa: E402
 from sim_drivers.camera import SimCamera  # noqa: E402
 
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
     cam = SimCamera(profile="flower", seed=args.seed, realtime=False)
     frame, truth = cam.frame_at(0), cam.ground_truth(0)
     byid = {t.instance_id: t for t in truth.targets}
-    pipeline.segmenter = TruthSegmenter()
+    pipeline.segmenter = FixedSegmenter()
     pipeline.segmenter.instances = [inst for inst, _ in truth_instances(truth)]
     result = pipeline.process(frame)
     T = frame.T_world_camera
