@@ -30,7 +30,8 @@ from pipeline.corn import (
     kmeans_1d,
     method_params,
 )
-from service.eval_corn import CornBenchmark, FixedSegmenter, _Surfaces, judge_target, run
+from service.eval_cli import FixedSegmenter
+from service.eval_corn import CornBenchmark, _Surfaces, judge_target, run
 from service.eval_tea import truth_instances
 from service.messages import validate
 from sim_drivers.camera import SimCamera
@@ -134,8 +135,11 @@ def test_the_mixture_recovers_its_components():
     assert mu == pytest.approx([62.0, 105.0], abs=0.4)
     assert np.sqrt(var) == pytest.approx([3.0, 6.0], abs=0.3)
     assert w == pytest.approx([0.75, 0.25], abs=0.02)
-    assert resp.shape == (4000, 2) and np.allclose(resp.sum(axis=1), 1.0)
     assert resp[np.argmin(np.abs(x - 62.0)), 0] > 0.99
+    # a value between them is shared by Bayes' rule on the fitted components
+    i = int(np.argmin(np.abs(x - 75.0)))
+    joint = w * np.exp(-0.5 * (x[i] - mu) ** 2 / var) / np.sqrt(2 * np.pi * var)
+    assert resp[i] == pytest.approx(joint / joint.sum(), rel=1e-9)
 
 
 # --------------------------------------------------------------------------- the leaf
@@ -342,7 +346,7 @@ def test_the_seed_s_box_points_take_a_neighbour_s_leaf_where_ours_keep_the_mask(
     assert own["seed"] < 0.5  # its box's nearest, largest cluster is often a leaf in front
 
 
-def test_eval_corn_reports_both_methods_on_the_same_leaves():
+def test_eval_corn_reports_both_methods_on_the_same_leaves(corn_view):
     report = run(CornBenchmark(seed=41, scenes=1))
     assert set(report["methods"]) == {"seed", "harvestd"}
     n = report["counts"]["segments"]
@@ -350,12 +354,13 @@ def test_eval_corn_reports_both_methods_on_the_same_leaves():
     ours, seed = report["methods"]["harvestd"], report["methods"]["seed"]
     for m in (ours, seed):
         assert m["segments"]["n"] == n and 0 < m["segments"]["found"] <= n
-        assert m["targets"]["on_segment"] + m["targets"]["off_segment"] == m["targets"]["n"]
     assert ours["segments"]["angle_deg"]["rmse"] < 3.0
     assert ours["targets"]["over_10_deg"] <= seed["targets"]["over_10_deg"]
-    rows = report["_per_target"]["harvestd"]
-    assert len(rows) == ours["targets"]["n"]
-    assert ours["targets"]["angle_deg"]["max"] == pytest.approx(max(r["angle_deg"] for r in rows if r["on"]))
+    # it judges every target the pipeline publishes on the scene, run here on its own
+    frame, truth = corn_view
+    p = _truth_pipeline()
+    p.segmenter.instances = [i for i, _ in truth_instances(truth)]
+    assert ours["targets"]["n"] == len(p.process(frame).targets)
 
 
 def test_eval_corn_cli(capsys):

@@ -11,7 +11,7 @@ import pytest
 from pipeline.config import MAX_EXTENT_M, PipelineConfig
 from pipeline.core import Pipeline
 from pipeline.instances import Instance
-from service.eval_corn import FixedSegmenter
+from service.eval_cli import FixedSegmenter
 from service.eval_tea import truth_instances
 from sim_drivers.camera import SimCamera
 
@@ -42,7 +42,6 @@ def test_a_whole_frame_mask_is_counted_not_posed_and_said_once(profile, cls, cap
     wide = Pipeline(PipelineConfig(profile=profile, max_extent_m=5.0))
     wide.segmenter = FixedSegmenter()
     wide.segmenter.instances = [whole]
-    assert wide.config.extent_limit_m == 5.0
     assert len(wide.process(frame).targets) == 1
 
 

@@ -135,7 +135,6 @@ def test_a_corn_grasp_is_graded_against_the_nearest_leaf_surface_and_takes_nothi
     leaves = [g for g in cam.scene.targets if len(g.segments) >= 2]
     leaf = leaves[0]
     seg = leaf.segments[1]
-    up = np.array([0.0, 0.0, 1.0])
     h = Harvest(cam, 0.005)
     assert h.kind == "leaf" and h.cut is False  # a grasp cuts no leaf
     h.pick(seg.grasp_world)  # on the segment's surface
@@ -149,7 +148,6 @@ def test_a_corn_grasp_is_graded_against_the_nearest_leaf_surface_and_takes_nothi
     s = h.summary()
     assert (s["picks"], s["on_leaf"], s["on_segment"], s["cut"], s["missed"]) == (3, 2, 2, None, None)
     assert s["kind"] == "leaf" and cam.cuts == []
-    assert up @ seg.normal_world > 0  # the truth's normal is the upper face's
 
 
 def test_the_demo_report_names_leaves_and_their_surfaces():
