@@ -130,6 +130,19 @@ class ArmState:
 class Arm(Device):
     """A robot arm that takes Cartesian linear moves of its tool in the ``base`` frame."""
 
+    def open_read_only(self) -> None:
+        """Connect only to read the arm's state: nothing is sent that could change what
+        the arm does (no program upload, no tool or payload settings, no stop on close),
+        and :meth:`move_linear` is refused until the arm is closed and opened normally.
+        ``harvestd devices`` opens arms this way. A model whose :meth:`open` already
+        changes nothing on the robot (the mock) needs no override."""
+        if not self._open:
+            self._do_open_read_only()
+            self._open = True
+
+    def _do_open_read_only(self) -> None:
+        self._do_open()
+
     def read_state(self, timeout_s: float = 1.0) -> ArmState:
         self._require_open()
         return self._read_state(timeout_s)

@@ -19,7 +19,11 @@ KINDS = ("camera", "lidar", "arm")
 _GROUPS = {"camera": "harvestd.cameras", "lidar": "harvestd.lidars", "arm": "harvestd.arms"}
 
 # Real drivers in this package, "module:Class", imported only when chosen.
-_BUILTIN: dict[str, dict[str, str]] = {"camera": {}, "lidar": {}, "arm": {}}
+_BUILTIN: dict[str, dict[str, str]] = {
+    "camera": {},
+    "lidar": {},
+    "arm": {},
+}
 
 _registered: dict[str, dict[str, type]] = {k: {} for k in KINDS}
 
@@ -39,6 +43,22 @@ def available(kind: str) -> list[str]:
     """Every type name that :func:`create` accepts for ``kind``."""
     names = set(_registered[kind]) | set(_BUILTIN[kind]) | set(_entry_points(kind))
     return sorted(names)
+
+
+def origin(kind: str, type_name: str) -> str:
+    """Where model ``type_name`` comes from: ``registered``, the module of a built-in
+    real driver (``drivers.realsense``), or ``entry point <module>``; ``ConfigError``
+    if unknown. Nothing is imported."""
+    if type_name in _registered[kind]:
+        return "registered"
+    if type_name in _BUILTIN[kind]:
+        return _BUILTIN[kind][type_name].partition(":")[0]
+    eps = _entry_points(kind)
+    if type_name in eps:
+        return f"entry point {eps[type_name].value.partition(':')[0]}"
+    raise ConfigError(
+        f"{kind}.type", f"unknown {kind} model {type_name!r} (available: {', '.join(available(kind))})"
+    )
 
 
 def resolve(kind: str, type_name: str) -> type:

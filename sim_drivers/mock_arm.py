@@ -38,7 +38,7 @@ ROTATION_RADIUS_M = 0.1
 
 # Fixed, well-conditioned map from the pose change since home (dx, dy, dz, drx, dry,
 # drz) to the joint change; any invertible matrix keeps "same pose, same joints".
-_JOINT_MAP = np.array(
+JOINT_MAP = np.array(
     [
         [-2.0, 1.0, 0.0, 0.0, 0.0, 0.2],
         [0.0, -1.5, 2.0, 0.1, 0.0, 0.0],
@@ -69,7 +69,7 @@ class ArmCommand:
     outcome: str
 
 
-class _Trapezoid:
+class Trapezoid:
     """Path length ``s(t)`` of a rest-to-rest move of ``length`` m at speed ``v`` and
     acceleration ``a`` (a triangle when the move is too short to reach ``v``)."""
 
@@ -188,7 +188,7 @@ class MockArm(Arm):
     def _joints(self, pose: Pose) -> np.ndarray:
         drot = Rotation.from_matrix(self._home.rotation.T @ pose.rotation).as_rotvec()
         delta = np.concatenate([pose.position - self._home.position, drot])
-        return self._home_joints + _JOINT_MAP @ delta
+        return self._home_joints + JOINT_MAP @ delta
 
     def _read_state(self, timeout_s: float) -> ArmState:
         with self._lock:
@@ -275,7 +275,7 @@ class MockArm(Arm):
         if length == 0 or self.time_scale == 0:
             place(length)
             return True
-        profile = _Trapezoid(length, v, a)
+        profile = Trapezoid(length, v, a)
         t0 = time.monotonic()
         braking: tuple[float, float, float, float] | None = None  # t, s, v, decel at stop
         while True:
