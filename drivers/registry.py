@@ -21,7 +21,7 @@ _GROUPS = {"camera": "harvestd.cameras", "lidar": "harvestd.lidars", "arm": "har
 # Real drivers in this package, "module:Class", imported only when chosen.
 _BUILTIN: dict[str, dict[str, str]] = {
     "camera": {},
-    "lidar": {},
+    "lidar": {"hokuyo": "drivers.hokuyo:HokuyoLidar"},
     "arm": {},
 }
 
