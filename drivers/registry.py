@@ -20,7 +20,9 @@ _GROUPS = {"camera": "harvestd.cameras", "lidar": "harvestd.lidars", "arm": "har
 
 # Real drivers in this package, "module:Class", imported only when chosen.
 _BUILTIN: dict[str, dict[str, str]] = {
-    "camera": {},
+    "camera": {
+        "realsense": "drivers.realsense:RealSenseCamera",
+    },
     "lidar": {"hokuyo": "drivers.hokuyo:HokuyoLidar"},
     "arm": {},
 }

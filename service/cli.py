@@ -5,10 +5,11 @@ the arm client, ``demo`` both in one process on the embedded default config with
 live summary, and ``echo`` a plain Zenoh subscriber that prints every message as
 one JSON line. These take Zenoh's usual options (``--zenoh-config``, ``--connect``,
 ``--listen``, ``--mode``), which override the config's ``zenoh`` section.
-``sim export`` writes a YOLO-seg / COCO dataset from the simulator and ``sim
-snapshot`` a picture of one simulated frame; they are the only commands that use
-``sim_drivers`` directly (imported inside them), the others reach every device
-through the driver registry.
+``sim export`` writes a YOLO-seg / COCO dataset from the simulator, ``sim
+snapshot`` a picture of one simulated frame and ``sim record`` a RealSense
+recording of simulated frames; they are the only commands that use ``sim_drivers``
+directly (imported inside them), the others reach every device through the driver
+registry.
 
 A configuration problem prints one line, ``harvestd: config error: <field>:
 <problem>``, and exits with status 2; so does a bad command line (``<prog>: error:
@@ -181,9 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_sim_parser(sub: Any) -> None:
     sim = sub.add_parser(
         "sim",
-        help="simulator tools: export a dataset, snapshot a frame",
+        help="simulator tools: export a dataset, snapshot a frame, record a RealSense .db3",
         description="Tools on the simulator (sim_drivers): `sim export` writes a YOLO-seg and "
-        "COCO dataset of fresh simulated scenes, `sim snapshot` a picture of one frame.",
+        "COCO dataset of fresh simulated scenes, `sim snapshot` a picture of one frame, `sim "
+        "record` a RealSense recording (.db3) that the realsense camera plays back.",
     )
     simsub = sim.add_subparsers(dest="sim_command", metavar="SIMCOMMAND", required=True)
 
@@ -239,6 +241,21 @@ def _add_sim_parser(sub: Any) -> None:
     p.add_argument("--out", required=True, metavar="FILE", help="image file, e.g. frame.png")
     camera_options(p)
     p.add_argument("--seq", type=int, default=0, metavar="N", help="frame sequence number (0)")
+
+    p = simsub.add_parser(
+        "record",
+        help="write a RealSense recording (.db3) of simulated frames",
+        description="Record N frames of a simulated camera with librealsense's software device "
+        "and recorder to OUT.db3 (rosbag2, what librealsense 2.59 writes). The camera type "
+        "realsense plays it back (camera.playback: OUT.db3) through the real librealsense pipeline.",
+    )
+    p.add_argument("out", metavar="OUT.db3", help="the recording to write")
+    p.add_argument("--profile", default="tea", metavar="P", help="scene profile (tea)")
+    p.add_argument("--frames", type=int, default=30, metavar="N", help="number of frames (30)")
+    p.add_argument("--fps", type=int, default=30, metavar="HZ", help="frame rate of the streams (30)")
+    camera_options(p)
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
 
 
 def apply_zenoh_options(
@@ -866,9 +883,50 @@ def cmd_sim_snapshot(args: argparse.Namespace, shutdown: _Shutdown) -> int:
     return EXIT_OK
 
 
+def cmd_sim_record(args: argparse.Namespace, shutdown: _Shutdown) -> int:
+    from sim_drivers import rs_recording
+
+    _check_profile(args.profile, allow_all=False)
+    if args.frames < 1:
+        raise ConfigError("--frames", f"must be at least 1 frame, got {args.frames}")
+    if not 1 <= args.fps <= 1000:
+        raise ConfigError("--fps", f"must be a whole frame rate in 1..1000, got {args.fps}")
+    out = Path(args.out)
+    if out.suffix != ".db3":
+        raise ConfigError("OUT", f"{out} must end with .db3 (librealsense 2.59 writes rosbag2 only)")
+    if not out.parent.is_dir():
+        raise ConfigError("OUT", f"{out.parent} is not a directory")
+    kwargs = {"profile": args.profile, "seed": args.seed, "fps": args.fps, **_sim_camera_kwargs(args)}
+    try:
+        summary = rs_recording.record(
+            out,
+            kwargs,
+            args.frames,
+            progress=not args.quiet,
+            overwrite=args.overwrite,
+            cancel=shutdown.event.is_set,
+        )
+    except ConfigError as e:
+        raise _sim_config_error(e) from None
+    except FileExistsError:
+        raise ConfigError("OUT", f"{out} exists; choose another file or pass --overwrite") from None
+    except (ImportError, ValueError) as e:  # no pyrealsense2; record()'s "<argument>: <problem>"
+        raise ConfigError("sim record", str(e)) from None
+    k = summary.intrinsics
+    ended = f" (stopped early: {summary.ended})" if summary.ended else ""
+    print(
+        f"harvestd sim record: {summary.n_frames} frames {k.width}x{k.height} @ {summary.fps} fps of "
+        f"{args.profile} seed {args.seed}{ended}, depth scale {summary.depth_scale:g} m, serial "
+        f"{summary.serial}; {summary.bytes / 1e6:.1f} MB in {summary.seconds:.1f} s -> {summary.path}",
+        flush=True,
+    )
+    return EXIT_OK
+
+
 _SIM_COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
     "export": cmd_sim_export,
     "snapshot": cmd_sim_snapshot,
+    "record": cmd_sim_record,
 }
 
 
