@@ -24,7 +24,7 @@ _BUILTIN: dict[str, dict[str, str]] = {
         "realsense": "drivers.realsense:RealSenseCamera",
     },
     "lidar": {"hokuyo": "drivers.hokuyo:HokuyoLidar"},
-    "arm": {},
+    "arm": {"ur": "drivers.ur:URArm"},
 }
 
 _registered: dict[str, dict[str, type]] = {k: {} for k in KINDS}
