@@ -22,6 +22,8 @@ _GROUPS = {"camera": "harvestd.cameras", "lidar": "harvestd.lidars", "arm": "har
 _BUILTIN: dict[str, dict[str, str]] = {
     "camera": {
         "realsense": "drivers.realsense:RealSenseCamera",
+        "zed": "drivers.zed:ZedCamera",
+        "oak": "drivers.oak:OakCamera",
     },
     "lidar": {"hokuyo": "drivers.hokuyo:HokuyoLidar"},
     "arm": {"ur": "drivers.ur:URArm"},

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up harvestd in ./.venv on a Debian/Ubuntu machine with Python >= 3.10.
 #   bash scripts/setup.sh          the service and the simulator
-#   bash scripts/setup.sh --dev    also what the tests need (ur-rtde, pyserial, pyrealsense2, pytest, ruff)
+#   bash scripts/setup.sh --dev    also what the tests need (ur-rtde, pyserial, pyrealsense2, depthai, pytest, ruff)
 # System libraries that the wheels link against (Open3D: EGL/GL/X11/udev/usb/gomp;
 # pyrealsense2: libusb-1.0) are installed with apt-get when missing (as root or via sudo).
 set -euo pipefail
