@@ -1,5 +1,5 @@
 """``python -m service``: the same as the ``harvestd`` console script."""
 
-from service.cli import main
+from service.cli import console_main
 
-raise SystemExit(main())
+console_main()

@@ -23,6 +23,7 @@ import argparse
 import base64
 import json
 import logging
+import os
 import queue
 import signal
 import socket
@@ -948,8 +949,28 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
 }
 
 
+def console_main() -> None:
+    """The ``harvestd`` console script: :func:`main`, then exit with its status.
+
+    The process ends with ``os._exit`` after flushing, not through the interpreter's
+    shutdown, so that the exit status is the command's own. At static destruction
+    Open3D's memory statistics exit with status 1 when a tensor is still allocated,
+    and one still is when a daemon thread (a camera read or a Zenoh callback that
+    outlived its bounded join) holds a rendered image: the eye-in-hand demo once
+    ended with its report printed and status 1 that way.
+    """
+    rc = main()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing left to flush to
+            pass
+    os._exit(rc)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``harvestd`` console script; returns the exit status."""
+    """The ``harvestd`` command line; returns the exit status (tests call it in-process)."""
     args = build_parser().parse_args(argv)
     level = getattr(args, "log_level", None) or (
         "info" if args.command in ("run", "arm") else "warning"
