@@ -37,6 +37,12 @@ class DeviceSection(BaseModel):
         return {"type": self.type, **(self.model_extra or {})}
 
 
+class LidarSection(DeviceSection):
+    """A 2D LiDAR; ``name`` defaults to ``lidar``."""
+
+    name: str = Field("lidar", min_length=1)
+
+
 class ZenohSection(_Strict):
     """Zenoh session settings; keys set here override those of ``config_file``."""
 
@@ -219,6 +225,9 @@ class Config(_Strict):
     zenoh: ZenohSection = ZenohSection()
     arm: DeviceSection = DeviceSection(name="arm", type="mock")
     arm_client: ArmClientSection = ArmClientSection()
+    #: a 2D LiDAR (``type: hokuyo | sim``). No pipeline stage reads it yet: ``harvestd
+    #: devices --config`` opens and checks it beside the camera and the arm
+    lidar: LidarSection | None = None
 
     @model_validator(mode="after")
     def _pose_source(self) -> Config:
@@ -227,10 +236,10 @@ class Config(_Strict):
             raise ValueError(f"service.camera_pose: {self.service.camera_pose} needs arm_client.{need}")
         return self
 
-    @field_validator("camera", "arm")
+    @field_validator("camera", "arm", "lidar")
     @classmethod
-    def _key_safe(cls, v: DeviceSection) -> DeviceSection:
-        if any(c in v.name for c in "/*$?# "):
+    def _key_safe(cls, v: DeviceSection | None) -> DeviceSection | None:
+        if v is not None and any(c in v.name for c in "/*$?# "):
             raise ValueError(f"name {v.name!r} must not contain '/', '*', '$', '?', '#' or spaces")
         return v
 

@@ -2,7 +2,8 @@
 robot: robot1
 arm:
   name: arm
-  type: mock                 # mock UR arm that records every command
+  type: mock                 # mock UR arm that records every command; a real one:
+                             #   type: ur, host: <controller IP> (docs/drivers/ur.md)
   time_scale: 1.0            # 0 = moves complete instantly
 arm_client:
   cameras: ["*"]             # consume targets of every camera of this robot

@@ -1,6 +1,8 @@
 # The camera section: `type` picks the model from the registry; every other key is
-# that model's own parameter. Models: `sim` (built in). Third parties add models with
-# the entry-point group `harvestd.cameras`. `harvestd run --config` accepts this file
+# that model's own parameter. Models: `sim` (the simulator, below), `realsense`,
+# `zed`, `oak` (docs/drivers/; deploy/examples/robot.yaml has a real robot's config);
+# `harvestd devices` lists them. Third parties add models with the entry-point group
+# `harvestd.cameras`. `harvestd run --config` accepts this file
 # (every section it leaves out keeps its default).
 camera:
   name: d405              # used in bus keys: harvestd/<robot>/<name>/targets
