@@ -108,29 +108,36 @@ def _sdk_state(module: str, hint: str) -> str:
     return f"{module} {version}" if version else f"{module} ok"
 
 
-def check_camera(camera, frames: int, timeout_s: float) -> Check:
-    """Open ``camera``, read ``frames`` frames and describe them; closes it again."""
-    c = Check("camera", camera.name, camera.type_name)
+def _open_and_read(device, n: int, timeout_s: float, c: Check, what: str) -> list[Any]:
+    """Open ``device``, read up to ``n`` frames or scans, close it; counts and errors
+    go into ``c`` (``c.figures`` gets ``<what>s``, ``timeouts``, ``rejected``)."""
     got: list[Any] = []
     timeouts = rejected = 0
     try:
-        camera.open()
-        c.info = camera.info()
-        t_end = time.monotonic() + frames * timeout_s
-        # Bounded: at most `frames` good frames, and no longer than a timeout per frame.
-        while len(got) < frames and time.monotonic() < t_end:
+        device.open()
+        c.info = device.info()
+        # Bounded: at most n good reads, and no longer than a timeout per read.
+        t_end = time.monotonic() + n * timeout_s
+        while len(got) < n and time.monotonic() < t_end:
             try:
-                got.append(camera.read(timeout_s))
+                got.append(device.read(timeout_s))
             except FrameTimeout:
                 timeouts += 1
             except FrameRejected as e:
                 rejected += 1
-                c.warnings.append(f"frame rejected: {e}")
+                c.warnings.append(f"{what} rejected: {e}")
     except Exception as e:  # a missing vendor library (ImportError) too: the next device still runs
         c.error = f"{type(e).__name__}: {e}"
     finally:
-        _close(camera, c)
-    c.figures = {"frames": len(got), "timeouts": timeouts, "rejected": rejected}
+        _close(device, c)
+    c.figures = {f"{what}s": len(got), "timeouts": timeouts, "rejected": rejected}
+    return got
+
+
+def check_camera(camera, frames: int, timeout_s: float) -> Check:
+    """Open ``camera``, read ``frames`` frames and describe them; closes it again."""
+    c = Check("camera", camera.name, camera.type_name)
+    got = _open_and_read(camera, frames, timeout_s, c, "frame")
     if got:
         c.figures.update(_frame_figures(got))
         cov = c.figures["depth_coverage_median"]
@@ -185,25 +192,7 @@ def _frame_figures(got: list[Any]) -> dict[str, Any]:
 def check_lidar(lidar, scans: int, timeout_s: float) -> Check:
     """Open ``lidar``, read ``scans`` scans and describe them; closes it again."""
     c = Check("lidar", lidar.name, lidar.type_name)
-    got: list[Any] = []
-    timeouts = rejected = 0
-    try:
-        lidar.open()
-        c.info = lidar.info()
-        t_end = time.monotonic() + scans * timeout_s
-        while len(got) < scans and time.monotonic() < t_end:
-            try:
-                got.append(lidar.read(timeout_s))
-            except FrameTimeout:
-                timeouts += 1
-            except FrameRejected as e:
-                rejected += 1
-                c.warnings.append(f"scan rejected: {e}")
-    except Exception as e:  # a missing vendor library (ImportError) too: the next device still runs
-        c.error = f"{type(e).__name__}: {e}"
-    finally:
-        _close(lidar, c)
-    c.figures = {"scans": len(got), "timeouts": timeouts, "rejected": rejected}
+    got = _open_and_read(lidar, scans, timeout_s, c, "scan")
     if got:
         s0 = got[0]
         returns = [float(np.mean(np.isfinite(s.ranges_m))) for s in got]
