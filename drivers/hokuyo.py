@@ -157,7 +157,10 @@ class ScanFormat:
         return self.n_values * RANGE_CHARS * (2 if self.intensities else 1)
 
     def command(self, n_scans: int = 0) -> bytes:
-        """The MD/ME command line without its LF (``n_scans`` 0: until QT; interval 0)."""
+        """The MD/ME command line without its LF (``n_scans`` 0: until QT, at most 99;
+        interval 0)."""
+        if not 0 <= n_scans <= 99:
+            raise ValueError(f"SCIP scan count is two digits (0: until QT), got {n_scans}")
         name = "ME" if self.intensities else "MD"
         return f"{name}{self.start_step:04d}{self.end_step:04d}{self.cluster:02d}0{n_scans:02d}".encode()
 
