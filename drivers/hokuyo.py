@@ -25,6 +25,7 @@ link or an unplugged RS-232 line never raises an error of its own.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -43,6 +44,8 @@ from drivers.errors import (
 )
 from drivers.interfaces import Lidar2D
 from drivers.types import LaserScan
+
+log = logging.getLogger(__name__)
 
 #: SCIP characters carry 6 bits each, sent as that value + 0x30 ("0" .. "o")
 CHAR_OFFSET = 0x30
@@ -480,7 +483,16 @@ class HokuyoLidar(Lidar2D):
     # ------------------------------------------------------------------ the stream
 
     def _reader(self) -> None:
-        """Read the stream until stopped; a port error ends it as a disconnect."""
+        """Read the stream until stopped; a port error ends it as a disconnect, and so
+        does anything unexpected: a reader thread that died quietly would leave every
+        read to time out, and the silence check with it."""
+        try:
+            self._read_stream()
+        except Exception as e:
+            log.exception("%s: the reader thread failed", self.name)
+            self._fail(f"{self.name}: the reader of {self.port!r} failed: {type(e).__name__}: {e}")
+
+    def _read_stream(self) -> None:
         ser, fmt = self._serial, self._fmt
         assert ser is not None and fmt is not None
         message_bytes = fmt.message_bytes()

@@ -527,3 +527,21 @@ def test_the_same_client_runs_over_a_socket_url(sim, emulator, lidar):
         np.testing.assert_array_equal(scan.ranges_m[np.isfinite(want)], want[np.isfinite(want)])
     device.close()
     assert emu.wait_for(lambda: emu.commands[-1:] == ["QT"] and not emu.streaming, 3.0)
+
+
+def test_a_reader_thread_that_fails_unexpectedly_is_a_disconnect_not_endless_timeouts(emulator, lidar, caplog):
+    emu = emulator(flat(2.0))
+    dev = lidar(emu.slave_path, disconnect_after_s=None)
+    dev.open()
+    dev.read(3.0)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug in the decoder")
+
+    dev._on_message = broken  # the next scan message the reader hands on fails
+    with pytest.raises(DeviceDisconnected, match="reader .* failed: RuntimeError: a bug in the decoder"):
+        for _ in range(40):  # a scan every 25 ms: the failure comes within a few reads
+            dev.read(3.0)
+    assert "the reader thread failed" in caplog.text
+    with pytest.raises(DeviceDisconnected):
+        dev.read(0.1)  # it stays failed until reopened
