@@ -132,7 +132,8 @@ class FrameFilter:
       USB reset the device counts from about 0 again, and those frames are new. ``seq``
       still increases across sessions (an offset is added where the counter went back);
       ``stamp_ns`` is the device's (its clock may start again too). Within a session a
-      colour number below the last one is the counter starting again, likewise.
+      colour number below the last one, or (where numbers need not be equal) a depth
+      number below the last one, is that counter starting again, likewise.
     """
 
     def __init__(self, *, carry: bool, loop: bool = False) -> None:
@@ -162,9 +163,16 @@ class FrameFilter:
             return "unpaired"
         raw = (color_no, stamp_ns)
         new_pass = False
-        if not self.carry and self.last is not None and color_no < self.last[0]:
+        if (
+            not self.carry
+            and self.last is not None
+            and (color_no < self.last[0] or (not self.paired and depth_no < self.last[1]))
+        ):
             # live: librealsense hands a camera's frame out once, so a lower number is its
-            # counter starting again (a firmware or USB reset without a reopen)
+            # counter starting again (a firmware or USB reset without a reopen). Either one:
+            # a D435/D455's depth and colour sensors count apart and may restart apart, and a
+            # depth counter that went back would otherwise make every frameset "unpaired"
+            # until it passed its old number (FrameTimeout for as long)
             self.last = None
         if self.last is not None:
             last_c, last_d, last_stamp = self.last

@@ -43,6 +43,13 @@ sensor's distortion), which ``isAlignedTo`` tells apart from the undistorted out
 ``misalign_depth_at`` (depth frames with the calibration's transformation),
 ``transformations=False`` (frames with none, as an ``ImgFrame`` made on the host has),
 ``depth_seq_offset`` (the depth counter offset from the colour one: nothing pairs).
+
+Pacing: the device thread sends at most ``fps`` frames a second. By default it sends the
+next frame only once every output queue has room (``drop_when_full=False``): a host that
+stalls (a loaded CI machine) loses no frame, so tests can expect exact seq lists, while
+the driver's own queues, reads and pairing stay the real ones. ``drop_when_full=True`` is
+a real OAK: it sends on its clock whatever the host does, and a full non-blocking queue
+drops its oldest message (depthai's ``MessageQueue`` does that itself).
 """
 
 from __future__ import annotations
@@ -106,6 +113,9 @@ class VirtualOak:
     #: frames carry an ImgTransformation (False: none, as older firmware gives)
     transformations: bool = True
     depth_seq_offset: int = 0
+    #: send on the device clock even into a full queue (its oldest is dropped), as a real
+    #: OAK does; False: wait for room, so a stalled host loses nothing
+    drop_when_full: bool = False
     connected: bool = True
     delivered: int = 0
     #: the SimCamera of the running pipeline (a fresh one per start: a reboot)
@@ -133,6 +143,7 @@ def plug(
     misalign_depth_at: tuple[int, ...] | list[int] = (),
     transformations: bool = True,
     depth_seq_offset: int = 0,
+    drop_when_full: bool = False,
 ) -> VirtualOak:
     """Connect a simulated OAK with ``device_id`` (its mxid) on USB port ``name`` (the
     faults and geometry options are described in the module docstring)."""
@@ -149,6 +160,7 @@ def plug(
         misalign_depth_at=frozenset(misalign_depth_at),
         transformations=bool(transformations),
         depth_seq_offset=int(depth_seq_offset),
+        drop_when_full=bool(drop_when_full),
     )
     with _lock:
         _bus[device_id] = vo
@@ -541,6 +553,13 @@ class Pipeline:
                         return
                 self._lose(vo)
                 return
+            if not vo.drop_when_full and any(q.isFull() for q in self._queues):
+                # the next frame is made only when the host has made room for it (one
+                # producer: room does not go away again); pacing goes on from then
+                while any(q.isFull() and not q.isClosed() for q in self._queues):
+                    if self._stop.wait(0.002):
+                        return
+                t0 = time.monotonic() - (k - 1) / fps
             try:
                 f = sim.read(1.0)
             except (DeviceDisconnected, FrameTimeout):

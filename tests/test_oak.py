@@ -27,6 +27,8 @@ from sim_drivers import fake_depthai  # noqa: E402 -- it imports depthai itself
 
 SIM = {"profile": "tea", "seed": 0, "sensor": "oakd"}
 W, H, FPS = 640, 400, 30
+#: a read that must give a frame: generous, as the CI machine is shared (2 cores, 600 tests)
+READ_S = 3.0
 
 
 @pytest.fixture
@@ -53,7 +55,8 @@ def truth() -> SimCamera:
 
 
 def oak(cameras, **config) -> OakCamera:
-    # deep queues: a test thread that the shared CPUs stall for a while still loses no frame
+    # the fake sends a frame only when the driver's queues have room (drop_when_full=False),
+    # so a test thread that the shared CPUs stall loses no frame and seq lists are exact
     cam = create("camera", {"type": "oak", "width": W, "height": H, "fps": FPS, "queue_size": 16, **config})
     assert isinstance(cam, OakCamera)
     cameras.append(cam)
@@ -113,7 +116,7 @@ def test_frames_are_the_simulators_frames(fake, cameras, truth):
     vo = plug(fake)
     cam = oak(cameras, device_id="14442C10D13EABCE00")
     cam.open()
-    frames = [cam.read(1.0) for _ in range(5)]
+    frames = [cam.read(READ_S) for _ in range(5)]
     seqs = [f.seq for f in frames]
     assert seqs == sorted(set(seqs)) and seqs[0] == 0  # in order, none twice
     for f in frames:
@@ -140,7 +143,7 @@ def test_device_is_chosen_by_id_or_usb_name_and_a_wrong_id_names_those_found(fak
     other = SimCamera(name="truth1", **{**SIM, "seed": 1}, width=W, height=H, fps=float(FPS), realtime=False)
     cam = oak(cameras, device_id="B2")
     cam.open()
-    assert_is_sim_frame(cam.read(1.0), other)
+    assert_is_sim_frame(cam.read(READ_S), other)
     cam.close()
     by_port = oak(cameras, device_id="1.2")
     by_port.open()
@@ -154,21 +157,61 @@ def test_colour_and_depth_pair_by_sequence_number_never_mismatched(fake, cameras
     plug(fake, drop_depth_at=[2], drop_color_at=[4])
     cam = oak(cameras)
     cam.open()
-    frames = [cam.read(1.0) for _ in range(4)]
+    frames = [cam.read(READ_S) for _ in range(4)]
     assert [f.seq for f in frames] == [0, 1, 3, 5]
     for f in frames:
         assert_is_sim_frame(f, truth)
     assert cam.unpaired == 2  # colour 2 and depth 4 had no partner
 
 
+def test_a_stalled_host_loses_no_frame_from_the_default_fake(fake, cameras, truth):
+    # queues of 2 and a stall of 12 frame periods: a device sending on its own clock would
+    # drop frames 3.. here (see the next test); the default fake waits for room instead
+    vo = plug(fake)
+    cam = oak(cameras, queue_size=2)
+    cam.open()
+    assert cam.read(READ_S).seq == 0
+    time.sleep(12 / FPS)
+    frames = [cam.read(READ_S) for _ in range(6)]
+    assert [f.seq for f in frames] == [1, 2, 3, 4, 5, 6]
+    for f in frames:
+        assert_is_sim_frame(f, truth)
+    # handed out + at most 2 * queue_size pending in the driver + queue_size queued: held back
+    assert cam.unpaired == 0 and vo.delivered <= 7 + 2 * 2 + 2
+
+
+def test_a_real_time_device_and_a_slow_reader_get_newer_frames_never_stale_or_twice(fake, cameras, truth):
+    # a real OAK: it sends on its clock, and a full non-blocking queue drops its oldest.
+    # No exact seq list (what is dropped depends on timing); what must hold whatever the load:
+    vo = plug(fake, drop_when_full=True)
+    cam = oak(cameras, queue_size=2)
+    cam.open()
+    first = cam.read(READ_S)
+    # the reader stalls until the device has sent 20 frames more than it read
+    deadline = time.monotonic() + 20.0
+    while vo.delivered < first.seq + 21 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sent = vo.delivered
+    assert sent >= first.seq + 21, f"the fake device sent only {sent} frames in 20 s"
+    after = [cam.read(READ_S) for _ in range(3)]
+    frames = [first, *after]
+    seqs = [f.seq for f in frames]
+    assert seqs == sorted(set(seqs)), seqs  # in order, none twice
+    for f in frames:
+        assert_is_sim_frame(f, truth)  # colour and depth of the same frame, never mixed
+    # each queue kept only its newest 2 (seq >= sent - 2), and at most 2 older pairs the
+    # driver had taken before the stall are handed out first: the third read is new
+    assert after[-1].seq >= sent - 2 > seqs[0] + 3, (seqs, sent)
+
+
 def test_truncated_depth_is_rejected_and_the_stream_goes_on(fake, cameras, truth):
     plug(fake, corrupt_at=[1])
     cam = oak(cameras)
     cam.open()
-    assert cam.read(1.0).seq == 0
+    assert cam.read(READ_S).seq == 0
     with pytest.raises(FrameRejected, match="frame 1 rejected: .*enough data"):
-        cam.read(1.0)
-    after = cam.read(1.0)
+        cam.read(READ_S)
+    after = cam.read(READ_S)
     assert after.seq == 2 and cam.is_open
     assert_is_sim_frame(after, truth)
 
@@ -188,15 +231,15 @@ def test_device_lost_mid_stream_is_a_disconnect_and_it_comes_back_rebooted(fake,
     plug(fake, "D4", lose_after=3)
     cam = oak(cameras)
     cam.open()
-    assert [cam.read(1.0).seq for _ in range(3)] == [0, 1, 2]
+    assert [cam.read(READ_S).seq for _ in range(3)] == [0, 1, 2]
     with pytest.raises(DeviceDisconnected, match="OAK D4"):
-        cam.read(1.0)
+        cam.read(READ_S)
     cam.close()
     with pytest.raises(DeviceNotFound, match=r"^camera\.device_id: no OAK device found$"):
         cam.open()
     fake.replug("D4")
     cam.open()
-    again = cam.read(1.0)
+    again = cam.read(READ_S)
     assert again.seq == 0  # a reconnected OAK boots again: its counter starts over
     assert_is_sim_frame(again, truth)
 
@@ -206,7 +249,7 @@ def test_intrinsics_are_the_delivered_frames_not_the_calibrations(fake, cameras,
     vo = plug(fake, crop_offset=(6.0, -4.0))
     cam = oak(cameras)
     cam.open()
-    frame = cam.read(1.0)
+    frame = cam.read(READ_S)
     assert_is_sim_frame(frame, truth)
     k, want = frame.intrinsics, truth.intrinsics
     np.testing.assert_allclose([k.fx, k.fy, k.cx, k.cy], [want.fx, want.fy, want.cx, want.cy], atol=1e-3)
@@ -215,14 +258,14 @@ def test_intrinsics_are_the_delivered_frames_not_the_calibrations(fake, cameras,
     calib = info["intrinsics_calibration"]
     np.testing.assert_allclose([calib["cx"], calib["cy"]], [want.cx + 6.0, want.cy - 4.0], atol=1e-3)
     assert vo.stream["align"] == "inputAlignTo"
-    assert cam.read(1.0).intrinsics == k  # taken once, from the first frame
+    assert cam.read(READ_S).intrinsics == k  # taken once, from the first frame
 
 
 def test_without_a_frame_transformation_the_calibration_is_used_and_info_says_so(fake, cameras, truth):
     plug(fake, crop_offset=(6.0, -4.0), transformations=False)
     cam = oak(cameras)
     cam.open()
-    frames = [cam.read(1.0) for _ in range(2)]  # depthai cannot tell alignment: not rejected
+    frames = [cam.read(READ_S) for _ in range(2)]  # depthai cannot tell alignment: not rejected
     for f in frames:
         assert_is_sim_frame(f, truth)
     k, want = frames[0].intrinsics, truth.intrinsics
@@ -234,10 +277,10 @@ def test_depth_not_aligned_to_its_colour_frame_is_rejected(fake, cameras, truth)
     plug(fake, misalign_depth_at=[1])
     cam = oak(cameras)
     cam.open()
-    assert cam.read(1.0).seq == 0
+    assert cam.read(READ_S).seq == 0
     with pytest.raises(FrameRejected, match="frame 1 rejected: depth not aligned to the colour frame"):
-        cam.read(1.0)
-    after = cam.read(1.0)
+        cam.read(READ_S)
+    after = cam.read(READ_S)
     assert after.seq == 2 and cam.is_open
     assert_is_sim_frame(after, truth)
 

@@ -433,7 +433,7 @@ def test_the_frame_filter_keeps_live_sessions_apart_and_recordings_together():
     live.new_session(paired=False, period_ns=33_333_333)
     assert [live.take(c, c - 500, c * 10) for c in (900, 901)] == [(900, 9000), (901, 9010)]
     assert live.take(901, 401, 9010) == "repeated"
-    assert live.take(902, 401, 9020) == "unpaired"  # a new colour beside an old depth
+    assert live.take(902, 401, 9020) == "unpaired"  # a new colour beside the same depth
     # reopened: each session starts afresh, even where only one counter went back
     live.new_session(paired=False, period_ns=33_333_333)
     assert live.take(950, 2, 30) == (950, 30)
@@ -447,6 +447,29 @@ def test_the_frame_filter_keeps_live_sessions_apart_and_recordings_together():
     assert played.take(0, 0, 0) == (0, 0) and played.take(1, 1, 10) == (1, 10)
     played.new_session(paired=True, period_ns=10)  # a reopened recording plays its start again
     assert played.take(0, 0, 0) == "repeated" and played.take(2, 2, 20) == (2, 20)
+
+
+def test_a_live_depth_counter_starting_again_alone_is_a_restart_not_endless_unpaired():
+    # a D435/D455: depth and colour sensors count apart; here only depth starts again
+    # (colour 1000.., depth 0..). Before the fix every frameset was "unpaired" until depth
+    # passed 401 again: hundreds of frames of FrameTimeout.
+    live = realsense.FrameFilter(carry=False)
+    live.new_session(paired=False, period_ns=33_333_333)
+    assert live.take(1000, 400, 10_000) == (1000, 10_000)
+    assert live.take(1001, 401, 10_010) == (1001, 10_010)
+    assert live.take(1002, 0, 10_020) == (1002, 10_020)  # depth started again: new
+    assert live.take(1003, 1, 10_030) == (1003, 10_030)
+    assert live.take(1003, 1, 10_030) == "repeated"
+    assert live.take(1004, 1, 10_040) == "unpaired"  # a new colour beside the same depth
+    assert live.take(1005, 2, 10_050) == (1005, 10_050)
+    # both counters start again: seq goes on upwards past the last one
+    assert live.take(3, 0, 30) == (1006, 30)
+    # playback keeps its memory across sessions: a lower depth number there is a frame
+    # already handed out (or not yet matched), never a restart
+    played = realsense.FrameFilter(carry=True)
+    played.new_session(paired=False, period_ns=10)
+    assert played.take(1000, 5, 0) == (1000, 0)
+    assert played.take(1001, 4, 10) == "unpaired"
 
 
 # -- errors ----------------------------------------------------------------------------------
