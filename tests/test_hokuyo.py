@@ -529,7 +529,9 @@ def test_the_same_client_runs_over_a_socket_url(sim, emulator, lidar):
     assert emu.wait_for(lambda: emu.commands[-1:] == ["QT"] and not emu.streaming, 3.0)
 
 
-def test_a_reader_thread_that_fails_unexpectedly_is_a_disconnect_not_endless_timeouts(emulator, lidar, caplog):
+def test_a_reader_thread_that_fails_unexpectedly_is_a_disconnect_not_endless_timeouts(
+    emulator, lidar, caplog
+):
     emu = emulator(flat(2.0))
     dev = lidar(emu.slave_path, disconnect_after_s=None)
     dev.open()
