@@ -19,7 +19,11 @@ imported only in :meth:`open`. Its constructors hold the GIL while they wait and
 TCP connects have no timeout of their own, so :meth:`open` first checks with a plain,
 bounded socket connect that the controller's ports answer at all.
 :meth:`open_read_only` (``harvestd devices``) starts only the state stream: no control
-script, no tool settings, no stop on close, and :meth:`move_linear` is refused.
+script, no tool settings, no stop on close, and :meth:`move_linear` is refused. Every
+ur_rtde command runs under one lock taken with a bound, in a helper thread the caller
+waits for with a bound (ur_rtde's own wait is 300 s), and only through a stream that
+still delivers; :meth:`stop` raises ``DriverError`` unless a newer state shows the arm
+at rest, and :meth:`close` is bounded to a few seconds.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -102,6 +107,24 @@ ROTATION_RADIUS_M = 0.1
 MOVE_MARGIN_S = 5.0
 #: how long the async operation may take to show up in the state stream, s
 ASYNC_START_S = 0.5
+#: a stream that brings no newer state within this is stale: no command goes out
+#: through it (ur_rtde would wait up to its 300 s UR_EXECUTION_TIMEOUT for the answer), s
+STALE_S = 0.5
+#: how long stop() waits for another command's handshake to finish (ur_rtde takes
+#: one command at a time), and for the controller to take its stopl (a real one answers
+#: within a few cycles), s
+STOP_LOCK_S = 1.0
+STOP_ANSWER_S = 1.0
+#: beyond its braking time (TCP speed / deceleration), how long a stop may take to
+#: show the arm at rest in a state newer than the stopl's answer, s
+STOP_REST_MARGIN_S = 1.0
+#: the same bounds for the other commands (moveL, setTcp, setPayload, reuploadScript), s
+COMMAND_LOCK_S = 2.0
+COMMAND_ANSWER_S = 2.0
+#: close(): its stopl and stopScript together, s (ur_rtde's destructors add about 1 s)
+CLOSE_S = 2.5
+#: close(): how long it waits for a disconnect left to a helper thread (a stale stream), s
+DISCONNECT_S = 1.5
 
 
 def _ur_pose(value: Any, field: str) -> list[float]:
@@ -202,11 +225,14 @@ class URArm(Arm):
         self._rtde_r: Any = None
         self._info_cache: dict[str, Any] = {}
         #: serialises commands to the control script (ur_rtde's command handshake is
-        #: not made for two threads at once); state reads need no lock
+        #: not made for two threads at once); state reads need no lock. Only ever taken
+        #: with a bound (_acquire), and held by the helper thread that runs the command
+        #: until ur_rtde returns (_send); replaced on disconnect.
         self._cmd_lock = threading.Lock()
         self._state_lock = threading.Lock()
         self._stop_requested = threading.Event()
-        #: a move_linear call is under way (from its checks to its end), guarded by _cmd_lock
+        #: a move_linear call is under way (from its checks to its end), guarded by _move_lock
+        self._move_lock = threading.Lock()
         self._move_active = False
         self._moving = False
         self._last_stamp = -math.inf
@@ -362,24 +388,43 @@ class URArm(Arm):
             raise DriverError(f"{self._where()}: {doing}: the robot is in {what}: {advice}")
 
     def _configure_tool(self) -> None:
-        if self.tcp_offset is not None and not self._c.setTcp(self.tcp_offset):
-            raise DriverError(f"{self._where()}: the controller refused the TCP offset {self.tcp_offset}")
-        if self.payload_kg is not None and not self._c.setPayload(self.payload_kg, []):
-            raise DriverError(f"{self._where()}: the controller refused the payload {self.payload_kg} kg")
+        """``setTcp`` / ``setPayload`` as configured, each a command under the lock."""
+        offset, payload = self.tcp_offset, self.payload_kg
+        if offset is not None and not self._command("setTcp", lambda c: c.setTcp(offset)):
+            raise DriverError(f"{self._where()}: the controller refused the TCP offset {offset}")
+        if payload is not None and not self._command("setPayload", lambda c: c.setPayload(payload, [])):
+            raise DriverError(f"{self._where()}: the controller refused the payload {payload} kg")
 
     def _do_close(self) -> None:
         # A UR keeps running its program after the client leaves: stop the arm and the
-        # script so the next client starts clean (as the mock arm stops on close).
-        if self._rtde_c is not None and self._rtde_c.isConnected():
+        # script so the next client starts clean (as the mock arm stops on close). All
+        # of it within CLOSE_S: on a stale stream or a controller that does not answer
+        # nothing is sent (or waited for) beyond that, and the interfaces go anyway.
+        fresh = False
+        if self._connection_problem() is None:
+            deadline = time.monotonic() + CLOSE_S
             try:
-                with self._cmd_lock:
-                    self._c.stopL(2.0)
-                    self._c.stopScript()
-            except RuntimeError:
+                self._await_fresh("close", min(STALE_S, CLOSE_S))
+                fresh = True
+            except (DriverError, RuntimeError):
                 pass
-        self._disconnect()
+            if fresh and not self._read_only:
+                try:
+                    self._stop_by(2.0, deadline)
+                except (DriverError, RuntimeError):
+                    pass  # stopScript below stops the arm too
+                try:
+                    lock = self._acquire("stopScript", _left(deadline))
+                    self._send(lock, "stopScript", lambda c: c.stopScript(), _left(deadline))
+                except (DriverError, RuntimeError):
+                    pass
+        self._disconnect(stale=not fresh)
 
-    def _disconnect(self) -> None:
+    def _disconnect(self, stale: bool = False) -> None:
+        """Drop both interfaces. ``stale``: the stream had stalled (or the connection was
+        lost), where ur_rtde's disconnect tries to reconnect until the controller delivers
+        again (measured with the emulator: it never ends while the stall lasts)."""
+        later: list[Any] = []
         for attr in ("_rtde_c", "_rtde_r"):
             iface = getattr(self, attr)
             setattr(self, attr, None)
@@ -387,15 +432,24 @@ class URArm(Arm):
                 continue
             # ur_rtde's destructor disconnects (and waits 0.5 s, holding the GIL), so
             # dropping the last reference closes everything now; an explicit
-            # disconnect() would only make that wait twice. Only when something else
-            # still holds the interface (a traceback's frame, another thread) would the
-            # destructor come late: then disconnect now, so no socket outlives close().
-            if sys.getrefcount(iface) > 2:  # this local and getrefcount's argument
-                try:
-                    iface.disconnect()
-                except RuntimeError:
-                    pass
+            # disconnect() would only make that wait twice. Where that could hang (a
+            # stale stream) or come late (something else still holds the interface: a
+            # traceback's frame, a command's helper thread), a helper thread disconnects
+            # it instead (disconnect() lets go of the GIL) and drops it, and close()
+            # waits for that at most DISCONNECT_S.
+            if stale or sys.getrefcount(iface) > 2:  # this local and getrefcount's argument
+                later.append(iface)
             del iface
+        if later:
+            reaper = threading.Thread(
+                target=_disconnect_all, args=(later,), name=f"{self.name}-disconnect", daemon=True
+            )
+            del later  # the helper's list is the last reference
+            reaper.start()
+            reaper.join(DISCONNECT_S)
+        # A command the controller never answered keeps its helper thread, and the lock
+        # it holds, until ur_rtde gives up; a later open() must not wait for that.
+        self._cmd_lock = threading.Lock()
 
     def _info(self) -> dict[str, Any]:
         return {
@@ -416,6 +470,13 @@ class URArm(Arm):
         (names such as ``"RUNNING"``, ``"PROTECTIVE_STOP"``) and ``program_running``
         (ur_rtde's control script); ``DeviceDisconnected`` when the stream is gone."""
         self._require_open()
+        try:
+            return self._status()
+        except RuntimeError as e:
+            failure = str(e)
+        raise self._failure("status", failure)
+
+    def _status(self) -> dict[str, Any]:
         self._require_connected()
         mode, safety = int(self._r.getRobotMode()), int(self._r.getSafetyMode())
         if self._read_only:  # any program (not only ur_rtde's): robot_status_bits bit 1
@@ -429,8 +490,10 @@ class URArm(Arm):
             "program_running": running,
         }
 
-    # No method keeps ur_rtde's interfaces in a local: a traceback kept by a caller
-    # would keep them (and their sockets and threads) alive after close().
+    # No method keeps ur_rtde's interfaces in a local that is alive when it raises: a
+    # traceback kept by a caller would keep them (and their sockets and threads) alive
+    # after close(). Each use reads the attribute once (close() from another thread may
+    # set it None at any time), through these properties or in _connection_problem.
     @property
     def _c(self) -> Any:
         c = self._rtde_c
@@ -445,18 +508,36 @@ class URArm(Arm):
             raise DeviceDisconnected(f"{self._where()}: not connected (closed)")
         return r
 
+    def _connection_problem(self) -> str | None:
+        """Why nothing can be read or sent now, or None. Each interface is read once, and
+        the answer is returned, not raised, so no traceback holds them."""
+        r, c = self._rtde_r, self._rtde_c
+        if r is None or (c is None and not self._read_only):
+            return "not connected (closed)"
+        try:
+            if not r.isConnected():
+                return (
+                    "lost the RTDE connection to the controller (network, or the robot was switched "
+                    "off); close and open again"
+                )
+            if c is not None and not c.isConnected():
+                return "lost the control connection to the controller; close and open again"
+        except RuntimeError as e:
+            return f"ur_rtde cannot tell whether it is connected: {e}"
+        return None
+
     def _require_connected(self) -> None:
-        if (
-            self._rtde_r is None
-            or (self._rtde_c is None and not self._read_only)
-            or not self._rtde_r.isConnected()
-        ):
-            raise DeviceDisconnected(
-                f"{self._where()}: lost the RTDE connection to the controller (network, or the robot "
-                "was switched off); close and open again"
-            )
-        if self._rtde_c is not None and not self._rtde_c.isConnected():
-            raise DeviceDisconnected(f"{self._where()}: lost the control connection to the controller")
+        problem = self._connection_problem()
+        if problem is not None:
+            raise DeviceDisconnected(f"{self._where()}: {problem}")
+
+    def _failure(self, doing: str, failure: str) -> DriverError:
+        """The error for a ``RuntimeError`` from ur_rtde: a disconnect when the connection
+        is gone, else a ``DriverError`` saying what failed."""
+        problem = self._connection_problem()
+        if problem is not None:
+            return DeviceDisconnected(f"{self._where()}: {doing}: {problem}")
+        return DriverError(f"{self._where()}: {doing}: ur_rtde failed: {failure}")
 
     def _sample(self) -> tuple[float, list[float], list[float], list[float]]:
         """``(timestamp s, pose, q, tcp speed)`` of one RTDE package: the getters read the
@@ -469,6 +550,13 @@ class URArm(Arm):
         return ts, pose, q, speed
 
     def _read_state(self, timeout_s: float) -> ArmState:
+        try:
+            return self._read_fresh_state(timeout_s)
+        except RuntimeError as e:  # raised below, outside this block: no chained traceback
+            failure = str(e)
+        raise self._failure("read_state", failure)
+
+    def _read_fresh_state(self, timeout_s: float) -> ArmState:
         deadline = time.monotonic() + max(float(timeout_s), 0.0)
         period = 1.0 / self._rate_hz
         while True:
@@ -488,17 +576,86 @@ class URArm(Arm):
                     f"{ts:.3f} s)"
                 )
             time.sleep(min(period / 2.0, max(deadline - time.monotonic(), 0.0)))
-        at_rest = (
-            float(np.linalg.norm(speed[:3])) < REST_SPEED_MPS
-            and float(np.linalg.norm(speed[3:])) < REST_SPEED_RADPS
-        )
         return ArmState(
             tcp_pose=Pose.from_ur(pose),
             joints_rad=np.asarray(q, dtype=np.float64),
             stamp_ns=int(round(ts * 1e9)),
             host_stamp_ns=time.time_ns(),
-            moving=self._moving or not at_rest,
+            moving=self._moving or not _at_rest(speed),
         )
+
+    def _await_fresh(self, doing: str, timeout_s: float) -> float:
+        """The controller timestamp (s) of a state newer than the latest one now, within
+        ``timeout_s``: a command goes out only through a stream that still delivers.
+        ``DriverError`` (``DeviceDisconnected`` when the connection is gone) otherwise."""
+        period = 1.0 / self._rate_hz
+        deadline = time.monotonic() + timeout_s
+        ts0 = self._r.getTimestamp()
+        while True:
+            ts = self._r.getTimestamp()
+            if ts > ts0:
+                return ts
+            if time.monotonic() >= deadline:
+                self._require_connected()
+                raise DriverError(
+                    f"{self._where()}: {doing} not sent: no new state from the controller within "
+                    f"{timeout_s:g} s (the stream stalls: a hung controller or network), so nothing is "
+                    "known to have stopped: the arm may still be moving"
+                )
+            time.sleep(min(period / 4.0, max(deadline - time.monotonic(), 0.0)))
+
+    # -- commands: ur_rtde's handshake, one at a time, always bounded --------------------
+
+    def _acquire(self, doing: str, timeout_s: float) -> threading.Lock:
+        """The command lock within ``timeout_s``; ``DriverError`` when another command's
+        handshake (one the controller has not answered) still holds it."""
+        lock = self._cmd_lock
+        if not lock.acquire(timeout=max(timeout_s, 0.0)):
+            raise DriverError(
+                f"{self._where()}: {doing} not sent: the controller has not answered the previous "
+                f"command for over {timeout_s:g} s (ur_rtde takes one command at a time); the arm may "
+                "still be moving"
+            )
+        return lock
+
+    def _send(self, lock: threading.Lock, doing: str, call: Callable[[Any], Any], answer_s: float) -> Any:
+        """Run ``call(control interface)`` (one ur_rtde command) and return its result,
+        waiting at most ``answer_s``. ``lock`` is held (acquired by the caller) and
+        handed over: a helper thread makes the call and releases it when ur_rtde returns,
+        which for a command the controller never answers is ur_rtde's own 300 s later.
+        The caller only waits ``answer_s`` and gets a ``DriverError``."""
+        box: dict[str, Any] = {}
+        done = threading.Event()
+
+        def run() -> None:
+            try:
+                box["value"] = call(self._c)
+            except (RuntimeError, DriverError) as e:
+                box["error"] = str(e)
+            finally:
+                lock.release()
+                done.set()
+
+        worker = threading.Thread(target=run, name=f"{self.name}-{doing}", daemon=True)
+        try:
+            worker.start()
+        except BaseException:
+            lock.release()
+            raise
+        if not done.wait(max(answer_s, 0.0)):
+            raise DriverError(
+                f"{self._where()}: {doing}: the controller did not answer within {answer_s:g} s (the "
+                "command may still be carried out; check the teach pendant)"
+            )
+        worker.join(1.0)
+        if "error" in box:
+            raise self._failure(doing, box["error"])
+        return box.get("value")
+
+    def _command(self, doing: str, call: Callable[[Any], Any]) -> Any:
+        """One command through a stream that delivers, under the lock, bounded."""
+        self._await_fresh(doing, STALE_S)
+        return self._send(self._acquire(doing, COMMAND_LOCK_S), doing, call, COMMAND_ANSWER_S)
 
     # -- motion ---------------------------------------------------------------------------
 
@@ -507,15 +664,40 @@ class URArm(Arm):
             return  # no control interface, nothing of ours moves: nothing to send
         self._stop_requested.set()
         decel = float(decel_mps2) if math.isfinite(decel_mps2) and decel_mps2 > 0 else 10.0
-        with self._cmd_lock:
-            # On a lost connection ur_rtde would try to reconnect inside stopL, for as
-            # long as a TCP connect takes: there is nothing to send the stop through.
-            if self._rtde_c is None or not self._rtde_c.isConnected():
-                return
-            try:
-                self._c.stopL(decel)  # synchronous: returns once the arm is at rest
-            except (RuntimeError, DeviceDisconnected) as e:
-                raise DriverError(f"{self._where()}: stopL failed: {e}") from None
+        try:
+            self._stop_by(decel, math.inf)
+        except RuntimeError as e:
+            failure = str(e)
+        else:
+            return
+        raise self._failure("stopl", failure)
+
+    def _stop_by(self, decel: float, deadline: float) -> None:
+        """An asynchronous ``stopL(decel)``, then a state newer than its answer that shows
+        the arm at rest; every wait bounded (and all of it by ``deadline``, monotonic s).
+        ``DriverError`` when the stop was not sent, not answered or not seen to work."""
+        self._stop_requested.set()
+        problem = self._connection_problem()
+        if problem is not None:
+            # ur_rtde would try to reconnect inside stopL, for as long as a TCP connect
+            # takes: there is nothing to send the stop through.
+            raise DeviceDisconnected(
+                f"{self._where()}: stopl not sent: {problem}; the arm may still be moving"
+            )
+        self._await_fresh("stopl", min(STALE_S, _left(deadline)))
+        lock = self._acquire("stopl", min(STOP_LOCK_S, _left(deadline)))
+        # asynchronous: ur_rtde returns once the script has taken it, not at rest (a
+        # synchronous stopl waits for the arm inside ur_rtde, unbounded by this driver)
+        self._send(lock, "stopl", lambda c: c.stopL(decel, True), min(STOP_ANSWER_S, _left(deadline)))
+        ts_taken, _, _, speed = self._sample()
+        brake_s = max(float(np.linalg.norm(speed[:3])), float(np.linalg.norm(speed[3:])) * ROTATION_RADIUS_M)
+        limit_s = min(brake_s / decel + STOP_REST_MARGIN_S, _left(deadline))
+        if not self._wait_at_rest(time.monotonic() + limit_s, after_ts=ts_taken):
+            self._require_connected()
+            raise DriverError(
+                f"{self._where()}: stopl sent, but no state within {limit_s:.1f} s shows the arm at rest "
+                "(the stream stalled, or the controller did not stop): the arm may still be moving"
+            )
 
     def _ensure_program(self) -> None:
         """Before a move: connected, a moving-capable mode, ur_rtde's program running
@@ -524,8 +706,11 @@ class URArm(Arm):
         self._check_modes("move refused")
         if self._c.isProgramRunning():
             return
-        with self._cmd_lock:
-            self._c.reuploadScript()
+        if not self._command("reuploadScript", lambda c: c.reuploadScript()):
+            raise DriverError(
+                f"{self._where()}: ur_rtde could not upload its control script again (script port 30003): "
+                "check the network and the teach pendant, then close and open the arm"
+            )
         deadline = time.monotonic() + 5.0
         while not self._c.isProgramRunning():
             if time.monotonic() > deadline:
@@ -566,7 +751,7 @@ class URArm(Arm):
                 f"{self.name}.max_accel_mps2 {self.max_accel_mps2}"
             )
         target = Pose(p1, R1)
-        with self._cmd_lock:
+        with self._move_lock:
             if self._move_active:
                 raise DriverError(f"{self.name}: movel refused: another motion is running")
             self._move_active = True
@@ -575,38 +760,43 @@ class URArm(Arm):
             self._stop_requested.clear()
         try:
             return self._start_and_follow(target, float(speed_mps), float(accel_mps2))
+        except RuntimeError as e:  # raised below, outside this block: no chained traceback
+            failure = str(e)
         finally:
+            self._moving = False
             self._move_active = False
+        raise self._failure("movel", failure)
 
     def _start_and_follow(self, target: Pose, speed_mps: float, accel_mps2: float) -> bool:
         self._ensure_program()
         start = Pose.from_ur(self._sample()[1])
         angle = float(np.linalg.norm(Rotation.from_matrix(start.rotation.T @ target.rotation).as_rotvec()))
         length = max(float(np.linalg.norm(target.position - start.position)), angle * ROTATION_RADIUS_M)
-        with self._cmd_lock:
+        ur_target = target.to_ur()
+        self._await_fresh("movel", STALE_S)
+        lock = self._acquire("movel", COMMAND_LOCK_S)
+        try:
             # stop() sets the flag before it takes this lock: one that came while the move
             # was prepared (its stopL went to an arm at rest) cancels it here, unsent; one
             # that comes later finds the movel sent and stops it.
             if self._stop_requested.is_set():
                 self.last_stop_reason = "stop()"
+                lock.release()
                 return False
             self._moving = True
-            try:
-                op_before = self._c.getAsyncOperationProgressEx().operationId()
-                sent = self._c.moveL(target.to_ur(), speed_mps, accel_mps2, True)
-            except RuntimeError as e:
-                self._moving = False
-                self._require_connected()
-                raise DriverError(f"{self._where()}: moveL failed: {e}") from None
-        try:
-            if not sent:
-                self._require_connected()
-                self._check_modes("move refused")
-                raise DriverError(f"{self._where()}: the controller did not accept the movel")
-            limit_s = 2.0 * move_duration_s(length, speed_mps, accel_mps2) + MOVE_MARGIN_S
-            return self._follow(target, op_before, limit_s)
-        finally:
-            self._moving = False
+            op_before = self._c.getAsyncOperationProgressEx().operationId()
+        except BaseException:
+            lock.release()
+            raise
+        sent = self._send(
+            lock, "movel", lambda c: c.moveL(ur_target, speed_mps, accel_mps2, True), COMMAND_ANSWER_S
+        )
+        if not sent:
+            self._require_connected()
+            self._check_modes("move refused")
+            raise DriverError(f"{self._where()}: the controller did not accept the movel")
+        limit_s = 2.0 * move_duration_s(length, speed_mps, accel_mps2) + MOVE_MARGIN_S
+        return self._follow(target, op_before, limit_s)
 
     def _follow(self, target: Pose, op_before: int, limit_s: float) -> bool:
         """Follow a sent async movel until the arm is at rest; True when at ``target``."""
@@ -628,7 +818,10 @@ class URArm(Arm):
             ):
                 break  # finished (or so short it came and went between two looks)
             if time.monotonic() - t0 > limit_s:
-                self._stop(2.0)
+                try:
+                    self._stop(2.0)
+                except DriverError:
+                    pass  # the error below says the move failed either way
                 raise DriverError(f"{self._where()}: the move did not finish within {limit_s:.1f} s: stopped")
             if not self._stop_requested.wait(period):
                 continue
@@ -647,17 +840,40 @@ class URArm(Arm):
         self.last_stop_reason = reason
         return reason is None
 
-    def _wait_at_rest(self, deadline: float) -> None:
-        """Until a state newer than now shows the TCP at rest (a stop brakes along the path)."""
+    def _wait_at_rest(self, deadline: float, after_ts: float | None = None) -> bool:
+        """Until a state newer than ``after_ts`` (default: the latest now) shows the TCP
+        at rest (a stop brakes along the path), at most until ``deadline`` (monotonic s);
+        whether one did."""
         period = 1.0 / self._rate_hz
-        ts0 = self._r.getTimestamp()
+        ts0 = self._r.getTimestamp() if after_ts is None else after_ts
         while time.monotonic() < deadline:
             self._require_connected()
             ts, _, _, speed = self._sample()
-            if (
-                ts > ts0
-                and float(np.linalg.norm(speed[:3])) < REST_SPEED_MPS
-                and float(np.linalg.norm(speed[3:])) < REST_SPEED_RADPS
-            ):
-                return
+            if ts > ts0 and _at_rest(speed):
+                return True
             time.sleep(period)
+        return False
+
+
+def _at_rest(speed: Any) -> bool:
+    """Whether a TCP speed ``[vx, vy, vz, wx, wy, wz]`` (m/s, rad/s) is a standstill."""
+    return (
+        float(np.linalg.norm(speed[:3])) < REST_SPEED_MPS
+        and float(np.linalg.norm(speed[3:])) < REST_SPEED_RADPS
+    )
+
+
+def _disconnect_all(ifaces: list[Any]) -> None:
+    """Disconnect and drop ur_rtde interfaces (a helper thread of close())."""
+    while ifaces:
+        iface = ifaces.pop()
+        try:
+            iface.disconnect()
+        except RuntimeError:
+            pass
+        del iface  # the destructor, once nothing else holds it
+
+
+def _left(deadline: float) -> float:
+    """Seconds to ``deadline`` (monotonic; math.inf for none), never negative."""
+    return max(deadline - time.monotonic(), 0.0)

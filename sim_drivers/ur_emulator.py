@@ -19,7 +19,8 @@ point ``ROTATION_RADIUS_M`` from the TCP, joints a fixed linear map of the pose
 (:mod:`sim_drivers.mock_arm`). Poses are UR's ``[x, y, z, rx, ry, rz]`` (metres,
 rotation vector in radians) in ``base``; ``timestamp`` is seconds since the emulator
 started. Faults on request: a protective stop (mid-move or not), dropping every
-connection (and refusing new ones), a stream that stalls with its connections open,
+connection (and refusing new ones), a stream that stalls with its connections open
+(now, or just after a given command was answered), a script that takes no command,
 ports that refuse connections from the start, a robot that is not running, a safety
 mode other than normal, local instead of remote control.
 
@@ -146,6 +147,9 @@ UR_CONTROLLER_DONE_WITH_CMD = 2
 SAFETY_DECEL_MPS2 = 5.0
 #: seconds between the end of a script upload and the program running ("compiling")
 SCRIPT_START_DELAY_S = 0.03
+#: stall_after_command(): packages still streamed after the command's answer (ur_rtde
+#: has to see the answer; what comes after it does not show the command's effect)
+STALL_AFTER_PACKAGES = 3
 
 _STRUCT = {
     "DOUBLE": ">d",
@@ -428,6 +432,17 @@ class URControllerEmulator:
         """Listen again after :meth:`drop_connections`."""
         self._call("restore")
 
+    def hold_commands(self, held: bool = True) -> None:
+        """The control script takes no new command (or takes them again): a client's
+        command stays unanswered, as when the program hangs, while the stream goes on."""
+        self._call("hold", bool(held))
+
+    def stall_after_command(self, kind: str | None) -> None:
+        """Stall the stream (as :meth:`stall_stream`) a few packages after the control
+        script answers the next command of ``kind`` (e.g. ``"stopl"``): the client gets
+        the answer, then no state. None cancels it."""
+        self._call("stall_after", kind)
+
     def set_modes(
         self,
         robot_mode: int | None = None,
@@ -602,6 +617,11 @@ class _Controller:
         self.script: dict[socket.socket, bytes] = {}
         self.dropped = False
         self.stalled = False
+        #: the control script takes no new command (hold_commands())
+        self.held = False
+        #: stall the stream this many packages after the next command of this kind
+        self.stall_after: str | None = None
+        self.stall_in: int | None = None
 
         # controller registers, shared by every RTDE session
         self.in_regs: dict[str, Any] = {}
@@ -784,6 +804,12 @@ class _Controller:
         if what == "stall":
             self.stalled = bool(arg)
             return None
+        if what == "hold":
+            self.held = bool(arg)
+            return None
+        if what == "stall_after":
+            self.stall_after = None if arg is None else str(arg)
+            return None
         if what == "restore":
             self.dropped = False
             self.listen()
@@ -905,6 +931,8 @@ class _Controller:
     def script_cycle(self) -> None:
         if self.pending_done is not None:
             return  # the script is blocked in a synchronous movel / stopl
+        if self.held:
+            return  # hangs: the command register is not read, nothing is answered
         cmd = self.reg_int(0)
         if cmd in REALTIME_CMDS:
             self.signal_ready()
@@ -930,6 +958,9 @@ class _Controller:
         }
         self.log.append(entry)
         index = len(self.log) - 1
+        if self.stall_after == kind:
+            self.stall_after = None
+            self.stall_in = STALL_AFTER_PACKAGES  # the answer (and a few states) still go out
         if cmd in (CMD_MOVEL, CMD_MOVEJ):
             entry["outcome"] = "running"
             target = Pose.from_ur(args[:6]) if cmd == CMD_MOVEL else self.pose_of_joints(args[:6])
@@ -1163,6 +1194,11 @@ class _Controller:
         return 0
 
     def publish(self, cycle: int) -> None:
+        if self.stall_in is not None:
+            self.stall_in -= 1
+            if self.stall_in < 0:
+                self.stall_in = None
+                self.stalled = True
         if self.stalled:
             return
         for sock, session in list(self.rtde.items()):

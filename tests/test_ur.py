@@ -24,6 +24,7 @@ import pytest
 from helpers_messages import look_down, targets_message
 from scipy.spatial.transform import Rotation
 
+import drivers.ur
 from drivers.errors import ConfigError, DeviceDisconnected, DeviceNotFound, DriverError, FrameTimeout
 from drivers.registry import create
 from drivers.types import Pose
@@ -192,6 +193,8 @@ def test_stop_from_another_thread_returns_false_short_of_the_target(emulator, ar
     kinds = [c.kind for c in emulator.commands()]
     assert kinds[-2:] == ["movel", "stopl"]
     assert emulator.commands()[-1].args == (1.0,)  # the deceleration asked for
+    # asynchronous: ur_rtde returns once the script took it; the driver waits for rest itself
+    assert emulator.commands()[-1].asynchronous is True
     assert movels(emulator)[-1].outcome == "stopped"
     assert not arm.read_state().moving
 
@@ -369,6 +372,237 @@ def test_a_stalled_stream_is_a_timeout_never_the_old_state(emulator, arm):
     emulator.stall_stream(False)
     st = arm.read_state(timeout_s=3.0)
     assert st.stamp_ns / 1e9 > stalled_until  # fresh again: a package sent after the stall
+
+
+# -- stop() and close() are bounded, and a stop that cannot be confirmed says so -------------
+
+
+def test_a_stop_on_a_stalled_stream_sends_nothing_and_raises_within_a_bound(emulator, arm):
+    arm.read_state()
+    emulator.stall_stream()  # the controller hangs: sockets open, no states
+    time.sleep(0.05)
+    try:
+        stopper, out = run_in_thread(arm.stop, 1.0)
+        stopper.join(5.0)
+        assert not stopper.is_alive(), "stop() still blocked after 5 s"
+        # nothing is known to have stopped: an error, not a quiet return
+        assert isinstance(out.get("error"), DriverError), out
+        assert "stopl not sent: no new state from the controller" in str(out["error"])
+        assert out["elapsed_s"] < 3.0
+    finally:
+        emulator.stall_stream(False)
+    assert "stopl" not in [c.kind for c in emulator.commands()]  # nothing went out
+    arm.stop(1.0)  # the stream delivers again: the stop goes out and is seen to work
+    assert [c.kind for c in emulator.commands()][-1] == "stopl"
+
+
+def test_close_on_a_stalled_stream_is_bounded_and_leaves_nothing_open(emulator):
+    sockets = open_sockets()
+    arm = URArm(host=HOST, connect_timeout_s=1.0)
+    arm.open()
+    arm.read_state()
+    emulator.stall_stream()
+    try:
+        closer, out = run_in_thread(arm.close)
+        closer.join(8.0)
+        assert not closer.is_alive(), "close() still blocked after 8 s"
+        assert "error" not in out, out
+        # no command goes out on a stale stream; ur_rtde's disconnect, which retries until
+        # the stream delivers, is left to a helper thread: <= 3 s + ur_rtde's ~1 s of destructors
+        assert out["elapsed_s"] < 3.0 + 1.0, out
+        assert "stopl" not in [c.kind for c in emulator.commands()]
+    finally:
+        emulator.stall_stream(False)
+    assert not arm.is_open
+    # once the stream delivers again, that helper finishes: nothing is left behind
+    assert wait_for(lambda: not any(t.name == "arm-disconnect" for t in threading.enumerate()), 5.0)
+    assert wait_for(lambda: emulator.state().rtde_sessions == 0, 3.0)
+    assert wait_for(lambda: open_sockets() == sockets, 3.0)
+
+
+def test_a_stop_the_controller_does_not_answer_raises_within_a_bound_and_others_do_not_queue(
+    emulator, arm, monkeypatch
+):
+    monkeypatch.setattr(drivers.ur, "STOP_ANSWER_S", 0.3, raising=False)
+    monkeypatch.setattr(drivers.ur, "STOP_LOCK_S", 0.3, raising=False)
+    arm.read_state()
+    emulator.hold_commands()  # the script hangs: the stopl is never answered (ur_rtde: 300 s)
+    try:
+        first, out1 = run_in_thread(arm.stop, 1.0)
+        first.join(5.0)
+        assert not first.is_alive(), "stop() still blocked after 5 s"
+        assert isinstance(out1.get("error"), DriverError), out1
+        assert "stopl: the controller did not answer within 0.3 s" in str(out1["error"])
+        assert 0.3 <= out1["elapsed_s"] < 3.0
+        # ur_rtde still waits for that answer: a second stop is refused after its bound
+        second, out2 = run_in_thread(arm.stop, 1.0)
+        second.join(5.0)
+        assert not second.is_alive(), "the second stop() queued behind the first"
+        assert isinstance(out2.get("error"), DriverError), out2
+        assert "stopl not sent: the controller has not answered the previous command" in str(out2["error"])
+        assert out2["elapsed_s"] < 3.0
+    finally:
+        emulator.hold_commands(False)
+    # the first stopl is taken now; the second was never sent; the next stop works again
+    assert wait_for(lambda: [c.kind for c in emulator.commands()].count("stopl") == 1, 3.0)
+    assert wait_for(lambda: not arm._cmd_lock.locked(), 3.0)  # its handshake is over
+    arm.stop(1.0)
+    stops = [c for c in emulator.commands() if c.kind == "stopl"]
+    assert len(stops) == 2 and all(c.asynchronous for c in stops)
+
+
+def test_a_stop_after_which_no_state_shows_the_arm_at_rest_raises(emulator, arm, monkeypatch):
+    monkeypatch.setattr(drivers.ur, "STOP_REST_MARGIN_S", 0.3, raising=False)
+    start = arm.read_state().tcp_pose
+    target = Pose(start.position + [0.0, 0.2, 0.0], start.rotation)
+    mover, out = run_in_thread(arm.move_linear, target, 0.1, 0.5)
+    try:
+        assert wait_for(lambda: emulator.state().pose.position[1] > start.position[1] + 0.02, 3.0)
+        # the stopl is answered, then the network stops delivering: the arm brakes unseen
+        emulator.stall_after_command("stopl")
+        stopper, stop_out = run_in_thread(arm.stop, 1.0)
+        stopper.join(5.0)
+        assert not stopper.is_alive(), "stop() still blocked after 5 s"
+        assert isinstance(stop_out.get("error"), DriverError), stop_out
+        assert "stopl sent, but no state within" in str(stop_out["error"])
+        # braking from 0.1 m/s at 1 m/s^2 takes 0.1 s, + the 0.3 s margin
+        assert stop_out["elapsed_s"] < 3.0
+        assert emulator.commands()[-1].kind == "stopl"  # it did go out
+    finally:
+        emulator.stall_stream(False)
+    mover.join(5.0)
+    assert not mover.is_alive() and out.get("result") is False, out
+    assert arm.last_stop_reason == "stop()"
+    assert not emulator.state().moving
+
+
+def test_a_stop_during_the_tool_setup_waits_its_turn_and_never_interleaves_with_it(
+    emulator, arm, monkeypatch
+):
+    monkeypatch.setattr(drivers.ur, "STOP_LOCK_S", 0.3, raising=False)
+    sent = len(emulator.commands())
+    emulator.hold_commands()  # setTcp stays in ur_rtde's handshake until released
+    try:
+        setup, setup_out = run_in_thread(arm._configure_tool)  # what a move does after a re-upload
+        wait_for(lambda: arm._cmd_lock.locked(), 1.0)  # setTcp is in ur_rtde's handshake
+        stopper, stop_out = run_in_thread(arm.stop, 1.0)
+        stopper.join(5.0)
+        assert not stopper.is_alive(), "stop() still blocked after 5 s"
+    finally:
+        emulator.hold_commands(False)
+    # it waited its turn (at most STOP_LOCK_S) and said so; nothing went out
+    assert isinstance(stop_out.get("error"), DriverError), stop_out
+    assert "stopl not sent: the controller has not answered the previous command" in str(stop_out["error"])
+    setup.join(5.0)
+    assert not setup.is_alive() and "error" not in setup_out, setup_out
+    # ur_rtde's one command register carried setTcp then setPayload, no stopl in between
+    assert [(c.kind, c.args) for c in emulator.commands()[sent:]] == [
+        ("set_tcp", (0.0, 0.0, 0.12, 0.0, 0.0, 0.0)),
+        ("set_payload", (0.8, 0.0, 0.0, 0.0)),
+    ]
+
+
+class Faulty:
+    """A real ur_rtde interface with some methods replaced: failures ur_rtde reports
+    (a False return, a RuntimeError) that the emulator cannot provoke on its own."""
+
+    def __init__(self, real, **replaced) -> None:
+        self.real = real
+        self.replaced = replaced
+
+    def __getattr__(self, name: str):
+        return self.replaced[name] if name in self.replaced else getattr(self.real, name)
+
+
+def _raise(text: str):
+    def fn(*_args):
+        raise RuntimeError(text)
+
+    return fn
+
+
+def test_ur_rtde_failures_in_a_move_and_a_read_are_driver_errors(emulator, arm):
+    start = arm.read_state().tcp_pose
+    target = Pose(start.position + [0.01, 0.0, 0.0], start.rotation)
+    emulator.protective_stop()  # ends ur_rtde's program: the next move uploads it again
+    assert wait_for(lambda: not arm.status()["program_running"], 3.0)
+    emulator.unlock_protective_stop()
+    assert wait_for(lambda: arm.status()["safety_mode"] == "NORMAL", 3.0)
+
+    arm._rtde_c = Faulty(arm._rtde_c, reuploadScript=lambda: False)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(DriverError, match="could not upload its control script again"):
+            arm.move_linear(target, 0.1, 0.5)
+        assert time.monotonic() - t0 < 3.0  # said at once, not after waiting 5 s for a program
+    finally:
+        arm._rtde_c = arm._rtde_c.real
+    assert emulator.state().script_uploads == 1
+
+    arm._rtde_c = Faulty(arm._rtde_c, setTcp=_raise("RTDEControlInterface: boom"))
+    try:
+        with pytest.raises(DriverError, match="setTcp: ur_rtde failed: RTDEControlInterface: boom"):
+            arm.move_linear(target, 0.1, 0.5)  # the upload works, the tool setup fails
+    finally:
+        arm._rtde_c = arm._rtde_c.real
+    assert movels(emulator) == []
+
+    arm._rtde_r = Faulty(arm._rtde_r, getTimestamp=_raise("unable to get state data for specified key"))
+    try:
+        with pytest.raises(DriverError, match="read_state: ur_rtde failed: unable to get state data"):
+            arm.read_state()
+    finally:
+        arm._rtde_r = arm._rtde_r.real
+    assert arm.move_linear(target, 0.1, 0.5) is True  # and all is well again
+
+
+class CloseRacingArm(URArm):
+    """A URArm on which another thread's close() lands after the n-th read of its
+    ur_rtde interfaces: from then on they read None, as close() leaves them."""
+
+    def __init__(self, **kwargs) -> None:
+        self._ifaces: dict = {}
+        self._reads_left: int | None = None
+        super().__init__(**kwargs)
+
+    def close_after_reads(self, n: int | None) -> None:
+        self._reads_left = n
+
+    def _read(self, name: str):
+        if self._reads_left is not None:
+            if self._reads_left <= 0:
+                return None
+            self._reads_left -= 1
+        return self._ifaces.get(name)
+
+    _rtde_c = property(
+        lambda self: self._read("_rtde_c"), lambda self, v: self._ifaces.__setitem__("_rtde_c", v)
+    )
+    _rtde_r = property(
+        lambda self: self._read("_rtde_r"), lambda self, v: self._ifaces.__setitem__("_rtde_r", v)
+    )
+
+
+def test_a_close_from_another_thread_between_two_reads_is_a_disconnect_never_an_attribute_error(emulator):
+    arm = CloseRacingArm(host=HOST, connect_timeout_s=1.0)
+    arm.open()
+    try:
+        ops = {"read_state": lambda: arm.read_state(0.5), "stop": lambda: arm.stop(1.0), "status": arm.status}
+        for what, op in ops.items():
+            raced = 0
+            for n in range(6):
+                arm.close_after_reads(n)
+                try:
+                    op()
+                except DeviceDisconnected as e:  # an AttributeError fails the test
+                    assert str(e).startswith("arm.host: 127.0.0.1: "), (what, n, e)
+                    raced += 1
+                finally:
+                    arm.close_after_reads(None)
+            assert raced >= 2, what  # the close did land inside the call
+    finally:
+        arm.close_after_reads(None)
+        arm.close()
 
 
 def test_a_dropped_connection_is_device_disconnected_mid_move_and_after(emulator, arm):
