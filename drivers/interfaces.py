@@ -151,12 +151,24 @@ class Arm(Device):
         """Move the tool in a straight line to ``pose`` (``T_base_tool``); blocks.
 
         Returns True when the pose was reached, False when the motion was stopped
-        (by :meth:`stop` from another thread, or by the controller).
+        (by :meth:`stop` from another thread, or by the controller). A non-positive or
+        non-finite speed or acceleration, a non-finite pose or a rotation that is not one
+        is refused with ``DriverError`` before anything is sent; the model's
+        :meth:`_move_linear` gets a checked copy of the pose.
         """
         self._require_open()
         if not (speed_mps > 0 and accel_mps2 > 0):
             raise DriverError(f"{self.name}: speed and acceleration must be positive")
-        return self._move_linear(pose, speed_mps, accel_mps2)
+        # Pose's arrays are mutable after construction, so check (and hand on) what is there now.
+        p = np.array(pose.position, dtype=np.float64)
+        R = np.array(pose.rotation, dtype=np.float64)
+        if p.shape != (3,) or R.shape != (3, 3) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(R))):
+            raise DriverError(f"{self.name}: movel refused: target pose is not finite")
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) <= 0:
+            raise DriverError(f"{self.name}: movel refused: target rotation is not a rotation")
+        if not (np.isfinite(speed_mps) and np.isfinite(accel_mps2)):
+            raise DriverError(f"{self.name}: movel refused: speed/acceleration not finite")
+        return self._move_linear(Pose(p, R), float(speed_mps), float(accel_mps2))
 
     def stop(self, decel_mps2: float = 1.0) -> None:
         """Decelerate to a standstill; safe to call from any thread, and when idle."""

@@ -727,19 +727,7 @@ class URArm(Arm):
                 f"{self.name}: movel refused: opened read-only (open_read_only(), as `harvestd devices` "
                 "does): close and open() it to move"
             )
-        # Pose's arrays are mutable after construction, so check what is there now.
-        p1 = np.array(pose.position, dtype=np.float64)
-        R1 = np.array(pose.rotation, dtype=np.float64)
-        if (
-            p1.shape != (3,)
-            or R1.shape != (3, 3)
-            or not (np.all(np.isfinite(p1)) and np.all(np.isfinite(R1)))
-        ):
-            raise DriverError(f"{self.name}: movel refused: target pose is not finite")
-        if not np.allclose(R1 @ R1.T, np.eye(3), atol=1e-6) or np.linalg.det(R1) <= 0:
-            raise DriverError(f"{self.name}: movel refused: target rotation is not a rotation")
-        if not (math.isfinite(speed_mps) and math.isfinite(accel_mps2)):
-            raise DriverError(f"{self.name}: movel refused: speed/acceleration not finite")
+        # Arm.move_linear checked the pose (finite, a rotation) and the numbers (finite).
         if speed_mps > self.max_speed_mps:
             raise DriverError(
                 f"{self.name}: movel refused: speed {speed_mps} m/s exceeds {self.name}.max_speed_mps "
@@ -750,7 +738,7 @@ class URArm(Arm):
                 f"{self.name}: movel refused: acceleration {accel_mps2} m/s^2 exceeds "
                 f"{self.name}.max_accel_mps2 {self.max_accel_mps2}"
             )
-        target = Pose(p1, R1)
+        target = pose
         with self._move_lock:
             if self._move_active:
                 raise DriverError(f"{self.name}: movel refused: another motion is running")
@@ -759,7 +747,7 @@ class URArm(Arm):
             # while the move is still being prepared (below) and nothing moves yet.
             self._stop_requested.clear()
         try:
-            return self._start_and_follow(target, float(speed_mps), float(accel_mps2))
+            return self._start_and_follow(target, speed_mps, accel_mps2)
         except RuntimeError as e:  # raised below, outside this block: no chained traceback
             failure = str(e)
         finally:

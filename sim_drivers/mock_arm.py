@@ -227,16 +227,7 @@ class MockArm(Arm):
             return True
 
     def _move_linear(self, pose: Pose, speed_mps: float, accel_mps2: float) -> bool:
-        # Pose's arrays are mutable after construction, so check what is here now.
-        p1 = np.array(pose.position, dtype=np.float64)
-        R1 = np.array(pose.rotation, dtype=np.float64)
-        if not (np.all(np.isfinite(p1)) and np.all(np.isfinite(R1))):
-            raise DriverError(f"{self.name}: movel refused: target pose is not finite")
-        if not np.allclose(R1 @ R1.T, np.eye(3), atol=1e-6) or np.linalg.det(R1) <= 0:
-            raise DriverError(f"{self.name}: movel refused: target rotation is not a rotation")
-        if not (math.isfinite(speed_mps) and math.isfinite(accel_mps2)):
-            raise DriverError(f"{self.name}: movel refused: speed/acceleration not finite")
-        target = Pose(p1, R1)
+        target = pose  # Arm.move_linear checked it and made it a copy of its own
         with self._lock:
             if self._moving:
                 raise DriverError(f"{self.name}: movel refused: another motion is running")
