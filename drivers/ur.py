@@ -245,45 +245,40 @@ class URArm(Arm):
         return f"{self.name}.host: {self.host}"
 
     def _do_open(self) -> None:
-        try:
-            import dashboard_client
-            import rtde_control
-            import rtde_receive
-        except ImportError as e:
-            raise ImportError("drivers.ur needs ur_rtde: pip install 'harvestd[ur]'") from e
-        self._read_only = False
-        try:
-            self._start_stream(dashboard_client, rtde_receive, refuse_local=True)
-            self._check_modes("cannot start")
-            try:
-                self._rtde_c = rtde_control.RTDEControlInterface(self.host, self._requested_hz())
-            except RuntimeError as e:
-                if "remote control" in str(e).lower():
-                    raise DriverError(self._remote_advice()) from None
-                self._check_modes("cannot start")
-                raise DriverError(
-                    f"{self._where()}: ur_rtde could not start its control script: {e} (is another program "
-                    "or an RTDE client using the robot's input registers?)"
-                ) from None
-            self._configure_tool()
-            self._last_stamp = -math.inf
-        except BaseException:
-            self._disconnect()
-            raise
+        self._open_session(read_only=False)
 
     def _do_open_read_only(self) -> None:
         """The connection checks, the dashboard's queries and the state stream only: no
         control script goes up (it would stop the program the robot runs), no TCP or
         payload is set, and a robot in local control, stopped or powered off is reported
         (``info()``, ``status()``), not refused."""
+        self._open_session(read_only=True)
+
+    def _open_session(self, read_only: bool) -> None:
         try:
             import dashboard_client
             import rtde_receive
+
+            if not read_only:
+                import rtde_control
         except ImportError as e:
             raise ImportError("drivers.ur needs ur_rtde: pip install 'harvestd[ur]'") from e
-        self._read_only = True
+        self._read_only = read_only
         try:
-            self._start_stream(dashboard_client, rtde_receive, refuse_local=False)
+            self._start_stream(dashboard_client, rtde_receive, refuse_local=not read_only)
+            if not read_only:
+                self._check_modes("cannot start")
+                try:
+                    self._rtde_c = rtde_control.RTDEControlInterface(self.host, self._requested_hz())
+                except RuntimeError as e:
+                    if "remote control" in str(e).lower():
+                        raise DriverError(self._remote_advice()) from None
+                    self._check_modes("cannot start")
+                    raise DriverError(
+                        f"{self._where()}: ur_rtde could not start its control script: {e} (is another "
+                        "program or an RTDE client using the robot's input registers?)"
+                    ) from None
+                self._configure_tool()
             self._last_stamp = -math.inf
         except BaseException:
             self._disconnect()
