@@ -192,6 +192,20 @@ class Pose:
         v = np.asarray(xyz_rotvec, dtype=np.float64).reshape(6)
         return cls(v[:3], Rotation.from_rotvec(v[3:]).as_matrix())
 
+    @staticmethod
+    def ur_from_config(value, field: str) -> list[float]:
+        """A config value as UR's ``[x, y, z, rx, ry, rz]`` (m, rad), six finite floats;
+        ``ConfigError`` naming ``field`` otherwise."""
+        from drivers.errors import ConfigError
+
+        try:
+            v = np.asarray(value, dtype=np.float64).reshape(6)
+        except (TypeError, ValueError):
+            raise ConfigError(field, f"expected [x, y, z, rx, ry, rz] (m, rad), got {value!r}") from None
+        if not np.all(np.isfinite(v)):
+            raise ConfigError(field, f"must be finite, got {value!r}")
+        return [float(x) for x in v]
+
     def to_ur(self) -> list[float]:
         return [*map(float, self.position), *map(float, Rotation.from_matrix(self.rotation).as_rotvec())]
 

@@ -127,16 +127,6 @@ CLOSE_S = 2.5
 DISCONNECT_S = 1.5
 
 
-def _ur_pose(value: Any, field: str) -> list[float]:
-    try:
-        v = np.asarray(value, dtype=np.float64).reshape(6)
-    except (TypeError, ValueError):
-        raise ConfigError(field, f"expected [x, y, z, rx, ry, rz] (m, rad), got {value!r}") from None
-    if not np.all(np.isfinite(v)):
-        raise ConfigError(field, f"must be finite, got {value!r}")
-    return [float(x) for x in v]
-
-
 def _positive(value: Any, field: str, upper: float | None = None) -> float:
     try:
         v = float(value)
@@ -206,7 +196,9 @@ class URArm(Arm):
         #: opened with open_read_only(): the state stream only, no control interface
         self._read_only = False
         self.connect_timeout_s = _positive(connect_timeout_s, f"{name}.connect_timeout_s")
-        self.tcp_offset = None if tcp_offset is None else _ur_pose(tcp_offset, f"{name}.tcp_offset")
+        self.tcp_offset = (
+            None if tcp_offset is None else Pose.ur_from_config(tcp_offset, f"{name}.tcp_offset")
+        )
         if payload_kg is None:
             self.payload_kg = None
         else:

@@ -94,16 +94,6 @@ class Trapezoid:
         return self.length, 0.0
 
 
-def _ur_pose(value: Any, field: str) -> Pose:
-    try:
-        v = np.asarray(value, dtype=np.float64).reshape(6)
-    except (TypeError, ValueError):
-        raise ConfigError(field, f"expected [x, y, z, rx, ry, rz], got {value!r}") from None
-    if not np.all(np.isfinite(v)):
-        raise ConfigError(field, f"must be finite, got {value!r}")
-    return Pose.from_ur(v)
-
-
 class MockArm(Arm):
     """A simulated UR arm (model ``type: mock``).
 
@@ -129,7 +119,7 @@ class MockArm(Arm):
         step_s: float = 0.004,
     ) -> None:
         super().__init__(name)
-        self._home = _ur_pose(home, f"{name}.home")
+        self._home = Pose.from_ur(Pose.ur_from_config(home, f"{name}.home"))
         j = np.asarray(joints, dtype=np.float64).reshape(-1)
         if j.size != 6 or not np.all(np.isfinite(j)):
             raise ConfigError(f"{name}.joints", f"expected 6 finite angles (rad), got {joints!r}")
