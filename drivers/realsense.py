@@ -623,7 +623,8 @@ class RealSenseCamera(RGBDCamera):
             color = color[..., :3]
         self.counts["delivered"] += 1
         return RGBDFrame(
-            color=np.ascontiguousarray(color, dtype=np.uint8).copy(),  # librealsense reuses its buffers
+            # one copy out of librealsense's buffers (it reuses them), also of a BGR view
+            color=np.array(color, dtype=np.uint8, order="C", copy=True),
             depth=np.array(depth, dtype=np.uint16, copy=True),
             depth_scale=self._depth_scale,
             intrinsics=k,
