@@ -30,12 +30,13 @@ import numpy as np
 from drivers.errors import ConfigError, DeviceDisconnected, DeviceNotFound, FrameRejected, FrameTimeout
 from drivers.interfaces import RGBDCamera
 from drivers.types import Intrinsics, RGBDFrame
-from sim_drivers import corn, flower, tea
+from sim_drivers import board, corn, flower, tea
 from sim_drivers.faults import ContentFaults, FaultInjector, faults_from_config
 from sim_drivers.harvest import CUT_RADIUS_M, distance_to_stem
 from sim_drivers.paths import (
     ArcPath,
     ArmPath,
+    BoardOnArmPath,
     CameraPath,
     StaticView,
     SweepPath,
@@ -75,6 +76,7 @@ def scene_profiles() -> Mapping[str, SceneProfile]:
         "tea": tea.PROFILE,
         "corn": corn.PROFILE,
         "flower": flower.PROFILE,
+        "board": board.PROFILE,
     }
 
 
@@ -271,6 +273,8 @@ class SimCamera(RGBDCamera):
             scene = self.profile.build(self.seed, self.scene_params)
             self._renderer = Renderer(scene)
             self._path = self._path.with_target(scene.look_at)
+            if hasattr(self._path, "with_scene"):  # a path that needs more of the scene
+                self._path = self._path.with_scene(scene)
             self._scene = scene
 
     def cut(self, point_world: np.ndarray, radius_m: float = CUT_RADIUS_M) -> int | None:
@@ -376,7 +380,13 @@ class SimCamera(RGBDCamera):
         return f"SIM-{self.profile.name}-{self.seed:06d}"
 
     def _info(self) -> dict[str, Any]:
-        path_type = {StaticView: "static", ArcPath: "arc", SweepPath: "sweep", ArmPath: "arm"}.get(
+        path_type = {
+            StaticView: "static",
+            ArcPath: "arc",
+            SweepPath: "sweep",
+            ArmPath: "arm",
+            BoardOnArmPath: "board_on_arm",
+        }.get(
             type(self._path), "custom"
         )
         return {

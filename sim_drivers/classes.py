@@ -32,6 +32,7 @@ PROFILE_CLASSES: Mapping[str, tuple[str, ...]] = MappingProxyType(
         "tea": ("tea_Y", "tea_I", "tea_V"),
         "flower": ("marigold", "snapdragon", "pansy"),
         "corn": ("corn_leaf",),
+        "board": (),  # a calibration board: nothing to label, so never exported
     }
 )
 

@@ -3,8 +3,10 @@
 Image ``i`` of an export is frame 0 of a fresh scene built from seed ``seed + i`` (so
 no two images share a scene), seen from a camera pose drawn for that image within
 the profile's :data:`POSE_RANGES`. With ``profile="all"`` images cycle through every
-profile of :func:`~sim_drivers.camera.scene_profiles`. Everything is a pure function
-of the arguments: the same call writes the same bytes, whatever ``workers`` is.
+profile of :func:`~sim_drivers.camera.scene_profiles` that has classes (not the
+calibration board, which has nothing to label and is never exported). Everything is
+a pure function of the arguments: the same call writes the same bytes, whatever
+``workers`` is.
 
 Layout under ``out_dir`` (``NNNNNN`` = the image index ``i``, split = train/val/test)::
 
@@ -57,12 +59,12 @@ import cv2
 import numpy as np
 from scipy.ndimage import find_objects
 
-from sim_drivers.classes import CLASSES, class_index, coco_categories, coco_category_id
+from sim_drivers.classes import CLASSES, PROFILE_CLASSES, class_index, coco_categories, coco_category_id
 
 SPLITS = ("train", "val", "test")
 FORMATS = ("yolo", "coco")
 
-#: ``profile="all"``: every profile of ``scene_profiles()``, one image each in turn
+#: ``profile="all"``: every profile of ``scene_profiles()`` with classes, one image each in turn
 ALL_PROFILES = "all"
 
 #: default smallest visible mask (pixels) that is exported as an instance
@@ -489,16 +491,24 @@ class ProgressBar:
 
 
 def export_profiles(profile: str) -> list[str]:
-    """The profiles an export of ``profile`` cycles through (``"all"``: every one);
-    ``ValueError`` naming the available ones."""
+    """The profiles an export of ``profile`` cycles through (``"all"``: every one with
+    classes to label, so a profile without any, such as the calibration board, never
+    changes what "all" exports); ``ValueError`` naming the exportable ones for an
+    unknown profile or one without classes."""
     from sim_drivers.camera import scene_profiles
 
     names = list(scene_profiles())
+    labelled = [name for name in names if PROFILE_CLASSES.get(name)]
     if profile == ALL_PROFILES:
-        return names
+        return labelled
     if profile not in names:
         raise ValueError(
-            f"profile: unknown profile {profile!r} (available: {', '.join([*names, ALL_PROFILES])})"
+            f"profile: unknown profile {profile!r} (available: {', '.join([*labelled, ALL_PROFILES])})"
+        )
+    if profile not in labelled:
+        raise ValueError(
+            f"profile: the {profile} profile has no classes to label, so there is no dataset to export "
+            f"(exportable: {', '.join([*labelled, ALL_PROFILES])}); `harvestd sim snapshot` shows its frames"
         )
     return [profile]
 
@@ -520,7 +530,7 @@ def export_dataset(
 
     Args:
         profile: a scene profile (``"tea"``, ...) or ``"all"`` (images cycle through
-            every profile of ``scene_profiles()``).
+            every profile of ``scene_profiles()`` with classes; see :func:`export_profiles`).
         n: number of images, >= 1.
         out_dir: dataset root; created, and it must hold none of :data:`OUTPUTS`
             unless ``overwrite`` (which removes those first, nothing else).

@@ -11,7 +11,7 @@ frame in the world (z up, metres):
   reported pose; ground truth carries both, which is what makes registration
   refinement measurable.
 
-Four paths:
+Five paths:
 
 - :class:`StaticView`: a fixed view ``height_m`` above a target, tilted ``tilt_deg``
   from straight down towards +y (the camera stands on the -y side of the row and looks
@@ -24,6 +24,8 @@ Four paths:
 - :class:`ArmPath`: the camera on an arm (eye-in-hand): each frame is rendered from
   where the arm it is mounted on (:meth:`ArmPath.mount`, an in-process mock arm) is
   when the frame is made, through the hand-eye ``T_tool_camera``.
+- :class:`BoardOnArmPath`: a fixed camera and a calibration board carried by the arm
+  (eye-to-hand calibration; the ``board`` scene profile).
 
 Every random draw comes from :func:`sim_drivers.streams.frame_rng` of the frame, so a
 pose is a pure function of ``(path settings, seed, seq)`` (the arm path's, of where the
@@ -51,7 +53,7 @@ from drivers.errors import ConfigError
 from sim_drivers.streams import STREAM_PATH, STREAM_POSE_NOISE, frame_rng
 from sim_drivers.validate import check_bool, check_int, check_mapping, check_number, check_vector
 
-PATH_TYPES = ("static", "arc", "sweep", "arm")
+PATH_TYPES = ("static", "arc", "sweep", "arm", "board_on_arm")
 
 
 class CameraPath(Protocol):
@@ -344,18 +346,66 @@ class ArmPath(_PathBase):
                     "`harvestd demo --config FILE` mounts it on the mock arm)"
                 )
             stamp = time.time_ns()
-            T_base_tool = rigid(m.source(), "the arm's tool pose")
-            T = np.reshape(self.T_world_base, (4, 4)) @ T_base_tool @ np.reshape(self.T_tool_camera, (4, 4))
+            T = self._camera_in_world(rigid(m.source(), "the arm's tool pose"))
             m.poses[seq] = (T, stamp)
             while len(m.poses) > ARM_POSES_KEPT:
                 m.poses.popitem(last=False)
             return T, stamp
+
+    def _camera_in_world(self, T_base_tool: np.ndarray) -> np.ndarray:
+        return np.reshape(self.T_world_base, (4, 4)) @ T_base_tool @ np.reshape(self.T_tool_camera, (4, 4))
 
     def __call__(self, seq: int) -> np.ndarray:
         return self._pose(seq)[0]
 
     def host_stamp_ns(self, seq: int) -> int | None:
         return self._pose(seq)[1]
+
+
+_IDENTITY16 = tuple(float(v) for v in np.eye(4).reshape(16))
+
+
+@dataclass(frozen=True)
+class BoardOnArmPath(ArmPath):
+    """A fixed camera at ``T_base_camera`` and a calibration board on the arm's tool at
+    ``T_tool_board`` (eye-to-hand calibration, scene profile ``board``; mounted like
+    :class:`ArmPath`).
+
+    The renderer's scenes stand still, so the board stays where the scene put it
+    (``T_world_board``, from the scene: :meth:`with_scene`) and the camera is rendered
+    from where it stands relative to the board: ``T_world_board @ inv(T_camera_board)``
+    with ``T_camera_board = inv(T_base_camera) @ T_base_tool @ T_tool_board``. What the
+    camera sees of the board, and the truth's ``T_camera_board``, are as if the arm
+    carried it; the table under it moves with it. A frame reports the fixed camera's
+    pose (``T_world_base @ T_base_camera``, with the path's pose noise).
+    ``T_tool_camera`` is unused."""
+
+    T_tool_camera: tuple[float, ...] = _IDENTITY16
+    T_base_camera: tuple[float, ...] = _IDENTITY16
+    T_tool_board: tuple[float, ...] = _IDENTITY16
+    T_world_board: tuple[float, ...] | None = None
+
+    def with_scene(self, scene: Any) -> BoardOnArmPath:
+        """The path with the board's pose from ``scene`` (its one target's
+        ``T_world_board``); ``ConfigError`` for a scene with no board."""
+        T = getattr(scene.targets[0], "T_world_board", None) if scene.targets else None
+        if T is None:
+            raise ConfigError(
+                "camera.path.type",
+                f"board_on_arm: the {scene.profile} scene has no calibration board (camera.profile: board)",
+            )
+        return replace(self, T_world_board=tuple(float(v) for v in np.reshape(T, 16)))
+
+    def _camera_in_world(self, T_base_tool: np.ndarray) -> np.ndarray:
+        if self.T_world_board is None:
+            raise RuntimeError("BoardOnArmPath: no board pose yet (with_scene)")
+        T_base_camera = np.reshape(self.T_base_camera, (4, 4))
+        T_camera_board = np.linalg.inv(T_base_camera) @ T_base_tool @ np.reshape(self.T_tool_board, (4, 4))
+        return np.reshape(self.T_world_board, (4, 4)) @ np.linalg.inv(T_camera_board)
+
+    def reported(self, seq: int) -> np.ndarray:
+        fixed = np.reshape(self.T_world_base, (4, 4)) @ np.reshape(self.T_base_camera, (4, 4))
+        return self.as_reported(fixed, seq)
 
 
 def path_from_config(
@@ -384,6 +434,7 @@ def path_from_config(
                 frames_per_view, pingpong
         sweep:  height_m, tilt_deg, length_m, speed_mps, direction_deg, pingpong
         arm:    T_tool_camera (required), T_world_base   16 numbers each, row-major
+        board_on_arm: T_base_camera, T_tool_board (required), T_world_base
     """
     common = ("type", "target", "pose_noise_m", "pose_noise_deg")
     per_type = {
@@ -399,6 +450,7 @@ def path_from_config(
         ),
         "sweep": ("height_m", "tilt_deg", "length_m", "speed_mps", "direction_deg", "pingpong"),
         "arm": ("T_tool_camera", "T_world_base"),
+        "board_on_arm": ("T_base_camera", "T_tool_board", "T_world_base"),
     }
     if d is not None and not isinstance(d, Mapping):
         raise ConfigError(field, f"expected a mapping with a 'type' ({', '.join(PATH_TYPES)}), got {d!r}")
@@ -442,6 +494,23 @@ def path_from_config(
                 except ValueError as e:
                     raise ConfigError(f"{field}.{key}", str(e).removeprefix(f"{key}: ")) from None
         return ArmPath(seed=seed, **mats, **noise)
+    if kind == "board_on_arm":
+        if target is not None:
+            raise ConfigError(f"{field}.target", "a board_on_arm camera looks where it is fixed: no target")
+        mats = {}
+        for key, what in (
+            ("T_base_camera", "where the fixed camera is in the arm's base frame"),
+            ("T_tool_board", "where the board is on the tool"),
+        ):
+            if key not in p:
+                raise ConfigError(f"{field}.{key}", f"required: {what} (16 numbers, row-major)")
+        for key in ("T_base_camera", "T_tool_board", "T_world_base"):
+            if key in p:
+                try:
+                    mats[key] = tuple(float(v) for v in rigid(p[key], key).reshape(16))
+                except ValueError as e:
+                    raise ConfigError(f"{field}.{key}", str(e).removeprefix(f"{key}: ")) from None
+        return BoardOnArmPath(seed=seed, **mats, **noise)
     if kind == "arc":
         distance = height_m / math.cos(math.radians(tilt_deg))
         return ArcPath(

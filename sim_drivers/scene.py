@@ -46,6 +46,8 @@ class Part(IntEnum):
     CALYX = 12  # the green calyx (marigold involucre) under a flower's head
     POT = 13  # a plant pot
     BENCH = 14  # a greenhouse bench
+    BOARD = 15  # a calibration board (board profile)
+    TABLE = 16  # the table a calibration board lies on
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,8 @@
 truth overlay (instance masks tinted by class, boxes; tea: keypoints A, B, C, D and the
 pose line D->C; flower: the main axis from the top centre (yellow) to the plucking
 point (red); corn: each leaf's segments tinted apart, their grasp points and
-rolling angles). For a person to look at the simulator's output; it will back
+rolling angles; board: the board frame's axes and its inner corners where the truth
+projects them). For a person to look at the simulator's output; it will back
 ``harvestd sim snapshot``.
 """
 
@@ -56,6 +57,10 @@ def overlay(frame: RGBDFrame, truth: FrameTruth) -> np.ndarray:
     """``(H, W, 3)`` uint8 RGB: the colour image with each labelled target's mask
     tinted by class, its box, class name, keypoints and pose line (tea profile)."""
     img = (frame.color.astype(np.float32) * 0.6).astype(np.uint8)
+    if any(getattr(t, "T_camera_board", None) is not None for t in truth.targets):
+        bgr = np.ascontiguousarray(img[..., ::-1])
+        _draw_board(bgr, truth)  # a calibration board: no instances, its pose instead
+        return bgr[..., ::-1].copy()
     tint = np.zeros_like(frame.color)
     labelled = np.zeros(truth.instance_ids.shape, bool)
     for t in truth.targets:
@@ -131,6 +136,22 @@ def _draw_corn(bgr: np.ndarray, truth: FrameTruth) -> None:
         cv2.putText(
             bgr, text, (x0 + 2, y0 + th + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA
         )
+
+
+def _draw_board(bgr: np.ndarray, truth: FrameTruth) -> None:
+    """On a BGR image: each board's true frame (x red, y green, z blue, two squares
+    long; z points into the board) and its inner corners (id 0 ringed), from the truth."""
+    K = truth.intrinsics.K
+    for t in truth.targets:
+        rvec, _ = cv2.Rodrigues(t.T_camera_board[:3, :3])
+        tvec = t.T_camera_board[:3, 3]
+        if tvec[2] <= 0:
+            continue  # behind the camera
+        for i, (u, v) in enumerate(t.corners_uv):
+            if np.isfinite(u) and np.isfinite(v):
+                p = (round(u), round(v))
+                cv2.circle(bgr, p, 5 if i == 0 else 2, (0, 255, 255), 1 if i == 0 else -1, cv2.LINE_AA)
+        cv2.drawFrameAxes(bgr, K, np.zeros(5), rvec, tvec, 2 * t.square_m, 2)
 
 
 def snapshot_image(frame: RGBDFrame, truth: FrameTruth) -> np.ndarray:

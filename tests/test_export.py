@@ -31,6 +31,7 @@ from sim_drivers.export import (
     assign_splits,
     camera_kwargs_for,
     export_dataset,
+    export_profiles,
     mask_polygon,
     polygon_iou,
     rasterise_polygon,
@@ -246,7 +247,7 @@ def test_the_same_seed_writes_the_same_bytes_with_any_number_of_workers(dataset,
 
 
 def test_all_cycles_through_every_profile_with_the_global_class_list(tmp_path):
-    profiles = list(scene_profiles())
+    profiles = export_profiles("all")
     n = len(profiles) + 1
     export_dataset("all", n, tmp_path / "all", camera_kwargs=SMALL, progress=False, split=(1, 0, 0))
     doc = json.loads((tmp_path / "all" / "annotations" / "instances_train.json").read_text())
