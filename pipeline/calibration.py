@@ -1,0 +1,475 @@
+"""Hand-eye calibration: where the camera is on the arm (eye-in-hand, ``T_tool_camera``)
+or in the arm's base frame (a fixed mount, ``T_base_camera``), from views of a ChArUco
+board (docs/calibration.md).
+
+The board is OpenCV's ChArUco board (:class:`BoardSpec`): a chessboard whose white
+squares hold ArUco markers, so that every inner corner it shows is identified even
+when the board is seen in part. Its frame is OpenCV's: origin at the pattern's outer
+top-left corner, x along its columns, y along its rows, z into the board; a corner is
+``(x, y, 0)``.
+
+Each view pairs the arm's tool pose ``T_base_tool`` (forward kinematics at rest) with
+the board's corners the camera found in its image (:func:`detect_board`). With the
+camera on the tool and the board fixed in the base frame, every view ``i`` satisfies
+
+    T_camera_board_i = inv(X) @ inv(T_base_tool_i) @ B      X = T_tool_camera, B = T_base_board
+
+and with the camera fixed and the board on the tool
+
+    T_camera_board_i = inv(X) @ T_base_tool_i @ B           X = T_base_camera, B = T_tool_board.
+
+:func:`solve_hand_eye` starts from OpenCV's closed-form solutions of ``AX = XB``
+(``cv2.calibrateHandEye``; Tsai, Park, Horaud, Andreff, Daniilidis: the one whose
+answer reprojects the corners best), then refines ``X`` and ``B`` together by least
+squares on every corner's reprojection error in pixels (a robust loss, so that a
+corner found wrong pulls little), drops views whose error stands out and solves again.
+The result says how well the data pin it down: the corners' error per view, how far
+the board seems to move between views when each is posed with the answer, and the
+answer's standard deviation from the fit's covariance. A set of poses that turns the
+tool about one axis only cannot fix ``X`` (its translation along that axis is free):
+it is refused by name before anything is solved.
+
+Pure: numpy, OpenCV and scipy; no I/O. Metres, radians inside, degrees in reports.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Literal
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from drivers.types import Intrinsics
+
+Mode = Literal["eye_in_hand", "eye_to_hand"]
+MODES: tuple[str, ...] = ("eye_in_hand", "eye_to_hand")
+
+#: OpenCV's closed-form hand-eye methods, tried in turn for the starting point
+_INIT_METHODS = {
+    "tsai": cv2.CALIB_HAND_EYE_TSAI,
+    "park": cv2.CALIB_HAND_EYE_PARK,
+    "horaud": cv2.CALIB_HAND_EYE_HORAUD,
+    "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
+    "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS,
+}
+
+#: a view whose corners reproject worse than this many times the views' median RMS
+#: (and worse than :data:`OUTLIER_MIN_PX`) is dropped and the rest solved again
+OUTLIER_FACTOR = 3.0
+OUTLIER_MIN_PX = 1.0
+#: the tool's rotations must span more than one axis: the second largest singular
+#: value of the relative rotations' axis vectors (each scaled by its angle) at least this
+MIN_SECOND_ROTATION_DEG = 5.0
+
+
+class CalibrationError(ValueError):
+    """Views that give no calibration (no board in an image, too few views, motions
+    that cannot fix the answer), with what to do about it."""
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A ChArUco board as printed: ``squares_x`` x ``squares_y`` squares of
+    ``square_m``, markers of ``marker_m`` from ``cv2.aruco`` dictionary ``dictionary``
+    (a ``DICT_*`` name). Measure the printed squares: the scale of the answer's
+    translation is the scale of ``square_m``."""
+
+    squares_x: int = 7
+    squares_y: int = 5
+    square_m: float = 0.030
+    marker_m: float = 0.0225
+    dictionary: str = "DICT_4X4_50"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.squares_x, int) and isinstance(self.squares_y, int)):
+            raise ValueError(f"board: squares must be integers, got {self.squares_x!r} x {self.squares_y!r}")
+        if not (2 <= self.squares_x <= 50 and 2 <= self.squares_y <= 50):
+            raise ValueError(f"board: squares must be 2..50 each, got {self.squares_x} x {self.squares_y}")
+        if not (math.isfinite(self.square_m) and 0.001 <= self.square_m <= 1.0):
+            raise ValueError(f"board: square_m must be 0.001..1 m, got {self.square_m}")
+        if not (math.isfinite(self.marker_m) and 0 < self.marker_m < self.square_m):
+            raise ValueError(
+                f"board: marker_m must be > 0 and < square_m ({self.square_m}), got {self.marker_m}"
+            )
+        if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
+            raise ValueError(
+                f"board: unknown ArUco dictionary {self.dictionary!r} (e.g. DICT_4X4_50, DICT_5X5_100, "
+                "DICT_6X6_250; cv2.aruco's DICT_* names)"
+            )
+        n_markers = (self.squares_x * self.squares_y) // 2
+        size = int(self.dictionary.rsplit("_", 1)[1]) if self.dictionary.rsplit("_", 1)[1].isdigit() else None
+        if size is not None and n_markers > size:
+            raise ValueError(
+                f"board: {self.squares_x} x {self.squares_y} squares need {n_markers} markers, "
+                f"{self.dictionary} has {size}"
+            )
+
+    @cached_property
+    def cv_board(self) -> cv2.aruco.CharucoBoard:
+        """The OpenCV board object."""
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard(
+            (self.squares_x, self.squares_y), self.square_m, self.marker_m, dictionary
+        )
+
+    @cached_property
+    def corners(self) -> np.ndarray:
+        """``(N, 3)`` the inner chessboard corners in the board frame, metres, by id."""
+        return np.asarray(self.cv_board.getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+
+    @property
+    def n_corners(self) -> int:
+        return (self.squares_x - 1) * (self.squares_y - 1)
+
+
+@dataclass(frozen=True)
+class BoardView:
+    """The board as one image shows it.
+
+    Attributes:
+        ids: ``(K,)`` the corners found (indices into :attr:`BoardSpec.corners`).
+        image_points: ``(K, 2)`` their pixels (sub-pixel; the top-left pixel's centre
+            is (0, 0)).
+        T_camera_board: ``(4, 4)`` the board's pose in the camera optical frame from
+            these corners alone (PnP).
+        rms_px: the corners' RMS reprojection error under that pose.
+        n_markers: markers found.
+    """
+
+    ids: np.ndarray
+    image_points: np.ndarray
+    T_camera_board: np.ndarray
+    rms_px: float
+    n_markers: int
+
+
+def camera_model(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """``(K (3, 3), dist (5,))`` for OpenCV from a stream's intrinsics. Brown-Conrady's
+    coefficients are OpenCV's (k1, k2, p1, p2, k3); the inverse model and the fisheye
+    one are accepted only with zero coefficients (then there is nothing to undo)."""
+    coeffs = np.zeros(5)
+    c = np.asarray(intrinsics.coeffs, dtype=np.float64)
+    if intrinsics.model in ("none", "") or not np.any(c):
+        pass
+    elif intrinsics.model == "brown_conrady":
+        coeffs[: min(5, len(c))] = c[:5]
+    else:
+        raise CalibrationError(
+            f"camera intrinsics: distortion model {intrinsics.model!r} with non-zero coefficients is not "
+            "supported for calibration (brown_conrady or none; a RealSense colour stream is brown_conrady)"
+        )
+    return intrinsics.K, coeffs
+
+
+def _rt_to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.asarray(rvec, dtype=np.float64).reshape(3)).as_matrix()
+    T[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
+    return T
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    R = T[:3, :3]
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+def detect_board(
+    color_rgb: np.ndarray, intrinsics: Intrinsics, board: BoardSpec, min_corners: int = 6
+) -> BoardView:
+    """Find ``board`` in an ``(H, W, 3)`` uint8 RGB image and pose it.
+
+    Raises:
+        CalibrationError: no marker of the board's dictionary in the image, fewer than
+            ``min_corners`` corners (a board too far, too oblique, or mostly outside),
+            or corners on one line (no pose).
+    """
+    img = np.asarray(color_rgb)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise CalibrationError(
+            f"detect_board: expected an (H, W, 3) uint8 image, got {img.shape} {img.dtype}"
+        )
+    if (img.shape[1], img.shape[0]) != (intrinsics.width, intrinsics.height):
+        raise CalibrationError(
+            f"detect_board: image {img.shape[1]}x{img.shape[0]} "
+            f"but intrinsics {intrinsics.width}x{intrinsics.height}"
+        )
+    K, dist = camera_model(intrinsics)
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    detector = cv2.aruco.CharucoDetector(board.cv_board)
+    ch_corners, ch_ids, mk_corners, mk_ids = detector.detectBoard(gray)
+    n_markers = 0 if mk_ids is None else len(mk_ids)
+    if n_markers == 0:
+        raise CalibrationError(f"no {board.dictionary} marker of the board in the image")
+    k = 0 if ch_ids is None else len(ch_ids)
+    if k < min_corners:
+        raise CalibrationError(
+            f"{k} board corners found ({n_markers} markers), at least {min_corners} needed: "
+            "bring the board nearer or into the middle of the view"
+        )
+    ids = np.asarray(ch_ids, dtype=np.int64).reshape(-1)
+    pix = np.asarray(ch_corners, dtype=np.float64).reshape(-1, 2)
+    obj = board.corners[ids]
+    if np.linalg.matrix_rank(obj[:, :2] - obj[:, :2].mean(axis=0), tol=1e-9) < 2:
+        raise CalibrationError(f"the {k} board corners found lie on one line: no pose from them")
+    ok, rvec, tvec = cv2.solvePnP(obj, pix, K, dist, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        raise CalibrationError("solvePnP found no pose for the board's corners")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, pix, K, dist, rvec, tvec)
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - pix) ** 2, axis=1))))
+    return BoardView(ids, pix, _rt_to_T(rvec, tvec), rms, n_markers)
+
+
+@dataclass(frozen=True)
+class HandEyeResult:
+    """What :func:`solve_hand_eye` found.
+
+    Attributes:
+        mode: ``eye_in_hand`` (``X`` = ``T_tool_camera``, ``B`` = ``T_base_board``) or
+            ``eye_to_hand`` (``X`` = ``T_base_camera``, ``B`` = ``T_tool_board``).
+        X: ``(4, 4)`` the camera's pose on the tool (or in base).
+        B: ``(4, 4)`` the board's pose in base (or on the tool).
+        rms_px: every kept corner's RMS reprojection error.
+        view_rms_px: per view given (in order), its corners' RMS under the answer.
+        used: per view, whether it was kept (False: dropped as an outlier).
+        board_spread_mm, board_spread_deg: how far the board seems to move between the
+            kept views when each view's own PnP pose is put in base (or tool) with
+            ``X``: the RMS distance of those poses' origins from ``B``'s, and their RMS
+            angle from ``B``.
+        sigma_mm, sigma_deg: standard deviation of ``X``'s translation (norm of the
+            three) and rotation from the fit's covariance.
+        init_method: the closed-form method whose answer the refinement started from.
+        n_views: views kept.
+    """
+
+    mode: str
+    X: np.ndarray
+    B: np.ndarray
+    rms_px: float
+    view_rms_px: tuple[float, ...]
+    used: tuple[bool, ...]
+    board_spread_mm: float
+    board_spread_deg: float
+    sigma_mm: float
+    sigma_deg: float
+    init_method: str
+    n_views: int
+    notes: tuple[str, ...] = field(default=())
+
+
+def _motions(T_base_tool: Sequence[np.ndarray], mode: str) -> list[np.ndarray]:
+    """``A_i`` with ``T_camera_board_i = inv(X) A_i B``."""
+    return [_inv(T) if mode == "eye_in_hand" else np.asarray(T, dtype=np.float64) for T in T_base_tool]
+
+
+def rotation_spread_deg(T_base_tool: Sequence[np.ndarray]) -> np.ndarray:
+    """The singular values (degrees, descending) of the tool's rotations relative to
+    the first pose, as axis x angle vectors: how many independent axes the tool was
+    turned about, and by how much. Hand-eye needs two of them well above zero."""
+    R0 = Rotation.from_matrix(np.asarray(T_base_tool[0])[:3, :3])
+    vecs = [(R0.inv() * Rotation.from_matrix(np.asarray(T)[:3, :3])).as_rotvec() for T in T_base_tool[1:]]
+    if not vecs:
+        return np.zeros(3)
+    return np.degrees(np.linalg.svd(np.asarray(vecs), compute_uv=False))
+
+
+def _pack(X: np.ndarray, B: np.ndarray) -> np.ndarray:
+    return np.concatenate(
+        [
+            Rotation.from_matrix(X[:3, :3]).as_rotvec(),
+            X[:3, 3],
+            Rotation.from_matrix(B[:3, :3]).as_rotvec(),
+            B[:3, 3],
+        ]
+    )
+
+
+def _unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return _rt_to_T(p[0:3], p[3:6]), _rt_to_T(p[6:9], p[9:12])
+
+
+def _residuals(
+    p: np.ndarray,
+    A: list[np.ndarray],
+    views: list[BoardView],
+    board: BoardSpec,
+    K: np.ndarray,
+    dist: np.ndarray,
+) -> np.ndarray:
+    X, B = _unpack(p)
+    Xi = _inv(X)
+    out = []
+    for Ai, v in zip(A, views, strict=True):
+        T = Xi @ Ai @ B
+        rvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+        proj, _ = cv2.projectPoints(board.corners[v.ids], rvec, T[:3, 3], K, dist)
+        out.append((proj.reshape(-1, 2) - v.image_points).ravel())
+    return np.concatenate(out)
+
+
+def _view_rms(p: np.ndarray, A, views, board, K, dist) -> np.ndarray:
+    r = _residuals(p, A, views, board, K, dist)
+    out, i = [], 0
+    for v in views:
+        n = 2 * len(v.ids)
+        out.append(math.sqrt(float(np.mean(r[i : i + n] ** 2)) * 2.0))
+        i += n
+    return np.asarray(out)
+
+
+def _initial(A: list[np.ndarray], views: list[BoardView], board, K, dist) -> tuple[np.ndarray, str]:
+    """The closed-form start with the smallest reprojection error, as packed params."""
+    # cv2.calibrateHandEye's "gripper2base" is our inv(A_i) (T_base_tool for eye-in-hand;
+    # its inverse for eye-to-hand, which then returns T_base_camera)
+    G = [_inv(Ai) for Ai in A]
+    Rg = [g[:3, :3] for g in G]
+    tg = [g[:3, 3] for g in G]
+    Rc = [v.T_camera_board[:3, :3] for v in views]
+    tc = [v.T_camera_board[:3, 3] for v in views]
+    best: tuple[float, np.ndarray, str] | None = None
+    for name, method in _INIT_METHODS.items():
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # a method's own
+        try:  # complaint ("not enough informative motions") is not ours: the others may do
+            R, t = cv2.calibrateHandEye(Rg, tg, Rc, tc, method=method)
+        except cv2.error:
+            continue
+        finally:
+            cv2.utils.logging.setLogLevel(level)
+        if R is None or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)) or np.linalg.det(R) <= 0:
+            continue  # on data that fit no hand-eye (the wrong mode) a method can give a reflection
+        X = np.eye(4)
+        X[:3, :3] = Rotation.from_matrix(R).as_matrix()  # re-orthonormalised
+        X[:3, 3] = np.asarray(t).reshape(3)
+        # B from every view, averaged: B_i = inv(A_i) X T_camera_board_i
+        Bs = [_inv(Ai) @ X @ v.T_camera_board for Ai, v in zip(A, views, strict=True)]
+        B = np.eye(4)
+        B[:3, :3] = Rotation.from_matrix(np.stack([b[:3, :3] for b in Bs])).mean().as_matrix()
+        B[:3, 3] = np.mean([b[:3, 3] for b in Bs], axis=0)
+        p = _pack(X, B)
+        err = float(np.sqrt(np.mean(_residuals(p, A, views, board, K, dist) ** 2)))
+        if best is None or err < best[0]:
+            best = (err, p, name)
+    if best is None:
+        raise CalibrationError("no closed-form hand-eye solution (OpenCV's five methods all failed)")
+    return best[1], best[2]
+
+
+def _refine(p0: np.ndarray, A, views, board, K, dist) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares on the corners' pixels (soft-L1 beyond 1 px); ``(params,
+    covariance (12, 12))``."""
+    fit = least_squares(
+        _residuals,
+        p0,
+        args=(A, views, board, K, dist),
+        loss="soft_l1",
+        f_scale=1.0,
+        x_scale="jac",
+        method="trf",
+    )
+    r = fit.fun
+    J = fit.jac
+    dof = max(len(r) - len(p0), 1)
+    s2 = float(np.sum(r**2)) / dof
+    try:
+        cov = np.linalg.inv(J.T @ J) * s2
+    except np.linalg.LinAlgError:
+        cov = np.full((12, 12), np.inf)
+    return fit.x, cov
+
+
+def solve_hand_eye(
+    T_base_tool: Sequence[np.ndarray],
+    views: Sequence[BoardView],
+    board: BoardSpec,
+    intrinsics: Intrinsics,
+    mode: Mode = "eye_in_hand",
+    min_views: int = 5,
+) -> HandEyeResult:
+    """``X`` and ``B`` (module docstring) from paired tool poses and board views.
+
+    Args:
+        T_base_tool: ``(4, 4)`` tool poses in base, one per view (the arm at rest).
+        views: the board as each pose's image shows it (:func:`detect_board`).
+        board: the board.
+        intrinsics: the camera's (the images').
+        mode: ``eye_in_hand`` (camera on the tool) or ``eye_to_hand`` (camera fixed,
+            board on the tool).
+        min_views: fewer views than this (after outliers) is an error.
+
+    Raises:
+        CalibrationError: too few views, motions about one axis only, or no solution.
+    """
+    if mode not in MODES:
+        raise CalibrationError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    poses = [np.asarray(T, dtype=np.float64).reshape(4, 4) for T in T_base_tool]
+    views = list(views)
+    if len(poses) != len(views):
+        raise CalibrationError(f"{len(poses)} tool poses but {len(views)} board views")
+    if len(views) < max(min_views, 3):
+        raise CalibrationError(f"{len(views)} views with the board, at least {max(min_views, 3)} needed")
+    spread = rotation_spread_deg(poses)
+    if spread[1] < MIN_SECOND_ROTATION_DEG:
+        raise CalibrationError(
+            f"the tool was turned about one axis only (rotation spread {spread[0]:.1f} / {spread[1]:.1f} / "
+            f"{spread[2]:.1f} deg): tilt the camera about two different axes by "
+            f"{MIN_SECOND_ROTATION_DEG:.0f} deg or more between views, or the camera's offset along "
+            "the turning axis cannot be found"
+        )
+    K, dist = camera_model(intrinsics)
+    A_all = _motions(poses, mode)
+    keep = np.ones(len(views), dtype=bool)
+    notes: list[str] = []
+    p, init = _initial(A_all, views, board, K, dist)
+    cov = np.full((12, 12), np.inf)
+    for _ in range(3):  # solve, drop outlying views, solve again (at most twice)
+        A = [a for a, k in zip(A_all, keep, strict=True) if k]
+        V = [v for v, k in zip(views, keep, strict=True) if k]
+        p, cov = _refine(p, A, V, board, K, dist)
+        rms = _view_rms(p, A_all, views, board, K, dist)
+        limit = max(OUTLIER_FACTOR * float(np.median(rms[keep])), OUTLIER_MIN_PX)
+        bad = keep & (rms > limit)
+        if not bad.any() or keep.sum() - bad.sum() < max(min_views, 3):
+            break
+        for i in np.flatnonzero(bad):
+            notes.append(f"view {i}: {rms[i]:.2f} px, more than {limit:.2f}: dropped")
+        keep &= ~bad
+    X, B = _unpack(p)
+    A = [a for a, k in zip(A_all, keep, strict=True) if k]
+    V = [v for v, k in zip(views, keep, strict=True) if k]
+    r = _residuals(p, A, V, board, K, dist)
+    rms_all = math.sqrt(float(np.mean(r**2)) * 2.0)
+    # each kept view's own board pose, carried into B's frame with X
+    Bs = [_inv(Ai) @ X @ v.T_camera_board for Ai, v in zip(A, V, strict=True)]
+    d_t = [np.linalg.norm(b[:3, 3] - B[:3, 3]) for b in Bs]
+    d_r = [
+        np.linalg.norm((Rotation.from_matrix(B[:3, :3]).inv() * Rotation.from_matrix(b[:3, :3])).as_rotvec())
+        for b in Bs
+    ]
+    var = np.diag(cov)
+    sigma_mm = 1e3 * math.sqrt(float(np.sum(var[3:6]))) if np.all(np.isfinite(var[:6])) else math.inf
+    sigma_deg = math.degrees(math.sqrt(float(np.sum(var[0:3])))) if np.all(np.isfinite(var[:6])) else math.inf
+    return HandEyeResult(
+        mode=mode,
+        X=X,
+        B=B,
+        rms_px=rms_all,
+        view_rms_px=tuple(float(x) for x in _view_rms(p, A_all, views, board, K, dist)),
+        used=tuple(bool(k) for k in keep),
+        board_spread_mm=1e3 * math.sqrt(float(np.mean(np.square(d_t)))),
+        board_spread_deg=math.degrees(math.sqrt(float(np.mean(np.square(d_r))))),
+        sigma_mm=sigma_mm,
+        sigma_deg=sigma_deg,
+        init_method=init,
+        n_views=int(keep.sum()),
+        notes=tuple(notes),
+    )
