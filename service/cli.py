@@ -1,4 +1,5 @@
-"""The ``harvestd`` command line: ``run``, ``arm``, ``demo``, ``echo``, ``devices``, ``sim`` and ``eval``.
+"""The ``harvestd`` command line: ``run``, ``arm``, ``demo``, ``echo``, ``devices``, ``calibrate``,
+``sim`` and ``eval``.
 
 ``run`` is the perception service (camera → pipeline → targets on Zenoh), ``arm``
 the arm client, ``demo`` both in one process on the embedded default config with a
@@ -7,6 +8,8 @@ one JSON line. These take Zenoh's usual options (``--zenoh-config``, ``--connect
 ``--listen``, ``--mode``), which override the config's ``zenoh`` section.
 ``devices`` lists the device models and, with ``--config``, opens the config's
 camera, LiDAR and arm and reports what they deliver (service/devices.py).
+``calibrate hand-eye`` finds the camera's pose on the arm from views of a ChArUco
+board (service/calibrate.py).
 ``sim export`` writes a YOLO-seg / COCO dataset from the simulator, ``sim
 snapshot`` a picture of one simulated frame and ``sim record`` a RealSense
 recording of simulated frames; they are the only commands that use ``sim_drivers``
@@ -41,7 +44,7 @@ from typing import Any, NoReturn
 from pydantic import ValidationError
 
 from drivers.errors import ConfigError, DriverError
-from service import devices, eval_corn, eval_flower, eval_seg, eval_tea
+from service import calibrate, devices, eval_corn, eval_flower, eval_seg, eval_tea
 from service.config import Config, DeviceSection, ZenohSection, load
 
 log = logging.getLogger("harvestd")
@@ -175,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop after S seconds")
 
     devices.add_parser(sub)
+    calibrate.add_parser(sub)
     _add_sim_parser(sub)
     evsub = eval_seg.add_parser(sub)
     eval_tea.add_parser(evsub)
@@ -944,6 +948,7 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
     "demo": cmd_demo,
     "echo": cmd_echo,
     "devices": lambda args, shutdown: devices.cmd_devices(args),
+    "calibrate": calibrate.cmd_calibrate,
     "sim": cmd_sim,
     "eval": lambda args, shutdown: {
         "tea": eval_tea.cmd_eval_tea,

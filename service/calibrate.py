@@ -1,0 +1,615 @@
+"""``harvestd calibrate hand-eye``: find where the camera is on the arm
+(``arm_client.T_tool_camera``, eye-in-hand) or in the arm's base frame
+(``arm_client.T_base_camera``, a fixed mount) from views of a ChArUco board
+(docs/calibration.md; the solver is :mod:`pipeline.calibration`).
+
+Eye-in-hand the board lies still in the robot's reach and the camera looks at it from
+the arm's start pose; eye-to-hand (``--mode eye_to_hand``) the camera is fixed and
+the tool holds the board in its view. The command then moves the arm itself:
+
+1. **Start**: one view from where the arm is.
+2. **Bootstrap**: small turns of the tool about its own x, y and z axes
+   (``BOOTSTRAP_DEG``), a view after each, and a first solution from them.
+3. **Views**: ``--views`` turns of the start pose about the board's centre (by the
+   first solution), ``--tilt-deg`` (every other one 0.6 of it) about axes across the
+   line of sight from the camera to that centre, spread round it, and rolled 10 deg
+   about it in turn (:func:`pivot_poses`): eye-in-hand the camera goes round the
+   board still looking at its centre, eye-to-hand the board tilts before the camera.
+   At least half of them must be taken with the board in sight.
+4. **Back** to the start pose, and the solution from every view.
+
+Every commanded pose and the straight segment to it must lie inside
+``arm_client.workspace`` and turn the tool no more than ``--max-turn-deg`` from the
+start; one that does not is skipped (counted). Moves run at ``arm_client.speed_mps`` and
+``accel_mps2`` (refused above their maxima). A view is taken once the arm has been at
+rest ``--settle-s``, from the first frame captured after that, with the tool pose read
+before and after the frame (a pose that changed in between is taken again).
+
+``--manual`` opens the arm read-only and takes a view each time you press Enter,
+having moved the arm (freedrive or the pendant) yourself: nothing is sent to the arm.
+
+The answer is printed with its figures and, with ``--out FILE``, written as a YAML
+snippet to merge into the service config; a calibration whose corners reproject worse
+than ``--max-rms-px`` or whose board seems to move more than ``--max-spread-mm``
+between views is reported and not written (exit 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from drivers.errors import ConfigError, DriverError, FrameRejected, FrameTimeout
+from drivers.types import Pose
+from pipeline.calibration import (
+    MODES,
+    BoardSpec,
+    BoardView,
+    CalibrationError,
+    HandEyeResult,
+    detect_board,
+    solve_hand_eye,
+)
+
+#: the bootstrap's turns of the tool about its own x, y, z (degrees)
+BOOTSTRAP_DEG = (6.0, 6.0, 10.0)
+#: a frame and its tool pose agree when the tool moved less than this meanwhile (m, rad)
+STILL_M = 1e-4
+STILL_RAD = math.radians(0.02)
+
+
+class Interrupted(CalibrationError):
+    """A stop was asked for (SIGINT / SIGTERM): the arm was stopped where it was."""
+
+
+@dataclass
+class Sample:
+    """One view: the tool pose, the board as its frame shows it (or why not)."""
+
+    label: str
+    T_base_tool: np.ndarray
+    view: BoardView | None
+    error: str | None = None
+
+
+def _rotation(axis: np.ndarray, deg: float) -> np.ndarray:
+    return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis, dtype=np.float64)).as_matrix()
+
+
+def _turn_deg(R0: np.ndarray, R1: np.ndarray) -> float:
+    return math.degrees(float(np.linalg.norm(Rotation.from_matrix(R0.T @ R1).as_rotvec())))
+
+
+def bootstrap_poses(T0: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """Tool poses turned from ``T0`` about the tool's own x, y and z by
+    :data:`BOOTSTRAP_DEG`, each way, the tool centre point kept where it is."""
+    out = []
+    for axis, deg in zip(np.eye(3), BOOTSTRAP_DEG, strict=True):
+        for sign in (1.0, -1.0):
+            T = np.array(T0, dtype=np.float64)
+            T[:3, :3] = T0[:3, :3] @ _rotation(axis, sign * deg)
+            out.append((f"bootstrap {'xyz'[int(np.argmax(axis))]}{'+' if sign > 0 else '-'}", T))
+    return out
+
+
+def pivot_poses(
+    T0: np.ndarray, centre: np.ndarray, eye: np.ndarray, n: int, tilt_deg: float, roll_deg: float = 10.0
+) -> list[tuple[str, np.ndarray]]:
+    """``n`` tool poses: the start pose ``T0`` turned about ``centre`` (the board's
+    centre, base) by ``tilt_deg`` (every other one 0.6 of it) about axes across the
+    line of sight from ``centre`` to ``eye`` (the camera, base), spread round it, and
+    rolled ``+-roll_deg`` about that line in turn.
+
+    Eye-in-hand the turn carries the camera round the board, still looking at its
+    centre from the same distance; eye-to-hand it tilts the board on the tool, its
+    centre kept where the fixed camera sees it."""
+    v0 = np.asarray(eye, dtype=np.float64) - centre
+    v0 = v0 / np.linalg.norm(v0)
+    # two directions across the line of sight
+    a = np.eye(3)[int(np.argmin(np.abs(v0)))]
+    e1 = a - (a @ v0) * v0
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(v0, e1)
+    out = []
+    for i in range(n):
+        phi = 2.0 * math.pi * i / n
+        tilt = tilt_deg * (1.0 if i % 2 == 0 else 0.6)
+        R = _rotation(v0, roll_deg if i % 2 == 0 else -roll_deg) @ _rotation(
+            math.cos(phi) * e1 + math.sin(phi) * e2, tilt
+        )
+        P = np.eye(4)
+        P[:3, :3] = R
+        P[:3, 3] = centre - R @ centre
+        out.append((f"view {i + 1}/{n}", P @ T0))
+    return out
+
+
+class HandEye:
+    """The views and the solution; the camera and arm are open, the caller closes them."""
+
+    def __init__(
+        self,
+        camera: Any,
+        arm: Any,
+        board: BoardSpec,
+        mode: str,
+        cfg: Any,
+        settle_s: float = 0.5,
+        read_timeout_s: float = 2.0,
+        log: Callable[[str], None] | None = None,
+        stop_event: threading.Event | None = None,
+    ) -> None:
+        self.camera, self.arm, self.board, self.mode = camera, arm, board, mode
+        self.section = cfg.arm_client
+        self.settle_s = settle_s
+        self.read_timeout_s = read_timeout_s
+        self.log = log or (lambda s: None)
+        self.samples: list[Sample] = []
+        self.skipped: list[str] = []
+        self.intrinsics = None
+        self.stop_event = stop_event or threading.Event()
+
+    def _check_stop(self) -> None:
+        if self.stop_event.is_set():
+            raise Interrupted("stopped on request: the arm stays where it is, nothing was calibrated")
+
+    # -- one view ---------------------------------------------------------------------
+
+    def _state(self) -> np.ndarray:
+        return self.arm.read_state(self.read_timeout_s).tcp_pose
+
+    def capture(self, label: str) -> Sample:
+        """A view from where the arm stands now (module docstring)."""
+        self._check_stop()
+        for _ in range(5):
+            deadline = time.monotonic() + 10.0
+            while self.arm.read_state(self.read_timeout_s).moving:
+                if time.monotonic() > deadline:
+                    raise DriverError("calibrate: the arm did not come to rest within 10 s")
+                time.sleep(0.02)
+            time.sleep(self.settle_s)
+            before = self._state()
+            t_rest = time.time_ns()
+            frame = None
+            failed = 0
+            for _ in range(50):  # the first frame captured after the arm stood still
+                self._check_stop()
+                try:
+                    f = self.camera.read(self.read_timeout_s)
+                except (FrameTimeout, FrameRejected) as e:
+                    failed += 1
+                    self.log(f"  {label}: {type(e).__name__}: {e}")
+                    if failed >= 3:
+                        raise FrameTimeout(f"calibrate: no frame 3 times in a row ({e})") from e
+                    continue
+                failed = 0
+                if f.host_stamp_ns >= t_rest:
+                    frame = f
+                    break
+            if frame is None:
+                raise FrameTimeout("calibrate: no frame captured after the arm came to rest (50 reads)")
+            after = self._state()
+            moved = float(np.linalg.norm(after.position - before.position))
+            turned = math.radians(_turn_deg(before.rotation, after.rotation))
+            if moved <= STILL_M and turned <= STILL_RAD:
+                break
+            self.log(f"  {label}: the tool moved {1e3 * moved:.2f} mm while the frame was taken; again")
+        else:
+            raise DriverError("calibrate: the tool would not stand still for a frame (5 tries)")
+        self.intrinsics = frame.intrinsics
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = after.rotation, after.position
+        try:
+            view = detect_board(frame.color, frame.intrinsics, self.board)
+        except CalibrationError as e:
+            s = Sample(label, T, None, str(e))
+        else:
+            s = Sample(label, T, view)
+        self.samples.append(s)
+        self.log(
+            f"  {label}: "
+            + (f"{len(s.view.ids)} corners, {s.view.rms_px:.2f} px" if s.view else f"no board ({s.error})")
+        )
+        return s
+
+    # -- moving -----------------------------------------------------------------------
+
+    def _check(self, T0: np.ndarray, T: np.ndarray, here: np.ndarray, max_turn_deg: float) -> str | None:
+        from service.planning import Box
+
+        box = Box(np.array(self.section.workspace.min), np.array(self.section.workspace.max))
+        if not box.contains_segment(here, T[:3, 3]):
+            return f"outside arm_client.workspace ({np.round(T[:3, 3], 3).tolist()})"
+        turn = _turn_deg(T0[:3, :3], T[:3, :3])
+        if turn > max_turn_deg:
+            return f"turns the tool {turn:.1f} deg from the start (--max-turn-deg {max_turn_deg:g})"
+        return None
+
+    def move_and_capture(
+        self, label: str, T0: np.ndarray, T: np.ndarray, max_turn_deg: float
+    ) -> Sample | None:
+        s = self.section
+        if not (0 < s.speed_mps <= s.max_speed_mps and 0 < s.accel_mps2 <= s.max_accel_mps2):
+            raise ConfigError("arm_client.speed_mps", "speed or acceleration beyond arm_client's maxima")
+        self._check_stop()
+        here = self._state().position
+        why = self._check(T0, T, here, max_turn_deg)
+        if why:
+            self.skipped.append(f"{label}: {why}")
+            self.log(f"  {label}: skipped, {why}")
+            return None
+        if not self.arm.move_linear(Pose.from_matrix(T), s.speed_mps, s.accel_mps2):
+            self._check_stop()
+            raise DriverError(f"calibrate: the arm stopped before {label} (a stop or a protective stop)")
+        return self.capture(label)
+
+    def solve(self, min_views: int) -> HandEyeResult:
+        good = [s for s in self.samples if s.view is not None]
+        if self.intrinsics is None:
+            raise CalibrationError("no frame was taken")
+        return solve_hand_eye(
+            [s.T_base_tool for s in good],
+            [s.view for s in good],
+            self.board,
+            self.intrinsics,
+            self.mode,
+            min_views,
+        )
+
+    def run_auto(self, n_views: int, tilt_deg: float, max_turn_deg: float) -> HandEyeResult:
+        """The arm moved by the command (module docstring)."""
+        first = self.capture("start")
+        if first.view is None:
+            raise CalibrationError(
+                f"the camera does not see the board from the start pose ({first.error}): "
+                "point it at the board, 0.25-0.5 m away, and start again"
+            )
+        T0 = first.T_base_tool
+        try:
+            for label, T in bootstrap_poses(T0):
+                self.move_and_capture(label, T0, T, max_turn_deg)
+            pre = self.solve(min_views=5)
+            self.log(
+                f"  first solution ({pre.n_views} views): corners {pre.rms_px:.2f} px, "
+                f"board spread {pre.board_spread_mm:.2f} mm"
+            )
+            centre_board = np.append(
+                [
+                    0.5 * self.board.squares_x * self.board.square_m,
+                    0.5 * self.board.squares_y * self.board.square_m,
+                    0.0,
+                ],
+                1.0,
+            )
+            if self.mode == "eye_in_hand":  # X = T_tool_camera, B = T_base_board
+                centre, eye = (pre.B @ centre_board)[:3], (T0 @ pre.X)[:3, 3]
+            else:  # X = T_base_camera, B = T_tool_board
+                centre, eye = (T0 @ pre.B @ centre_board)[:3], pre.X[:3, 3]
+            taken = 0
+            for label, T in pivot_poses(T0, centre, eye, n_views, tilt_deg):
+                s = self.move_and_capture(label, T0, T, max_turn_deg)
+                taken += s is not None and s.view is not None
+        finally:
+            if not self.stop_event.is_set():
+                self._back(T0)
+        if taken < max(3, n_views // 2):  # the bootstrap's small turns alone fix X poorly
+            raise CalibrationError(
+                f"only {taken} of the {n_views} views round the board were taken with it in sight "
+                f"({len(self.skipped)} poses skipped: {self.skipped[0] if self.skipped else 'none'}"
+                f"{', ...' if len(self.skipped) > 1 else ''}): widen arm_client.workspace or "
+                "--max-turn-deg, lower --tilt-deg, or start nearer the board's middle"
+            )
+        return self.solve(min_views=5)
+
+    def _back(self, T0: np.ndarray) -> None:
+        s = self.section
+        try:
+            if not self.arm.move_linear(Pose.from_matrix(T0), s.speed_mps, s.accel_mps2):
+                self.log("the arm stopped on its way back to the start pose")
+        except Exception as e:  # noqa: BLE001 - report, the views are what matter now
+            self.log(f"the arm did not go back to the start pose: {e}")
+
+    def run_manual(self, n_views: int, ask: Callable[[str], str]) -> HandEyeResult:
+        """The views where the arm is put by hand: Enter takes one, ``q`` ends."""
+        i = 0
+        while i < n_views:
+            answer = ask(f"view {i + 1}/{n_views}: move the arm, then Enter (q: done) ")
+            if answer.strip().lower() in ("q", "quit", "done"):
+                break
+            if self.capture(f"view {i + 1}").view is not None:
+                i += 1
+        return self.solve(min_views=5)
+
+
+# -- the command ----------------------------------------------------------------------
+
+
+def board_from_args(args: argparse.Namespace, camera_section: Any) -> BoardSpec:
+    """The board: the options, else a simulated board camera's scene, else the default."""
+    base: dict[str, Any] = {}
+    extra = camera_section.model_extra or {}
+    if camera_section.type == "sim" and extra.get("profile") == "board":
+        scene = extra.get("scene") or {}
+        for k, key in (("squares_x", "squares_x"), ("squares_y", "squares_y"), ("dictionary", "dictionary")):
+            if key in scene:
+                base[k] = scene[key]
+        if "square_mm" in scene:
+            base["square_m"] = float(scene["square_mm"]) * 1e-3
+        if "marker_mm" in scene:
+            base["marker_m"] = float(scene["marker_mm"]) * 1e-3
+    if args.board:
+        try:
+            sx, sy = (int(v) for v in args.board.lower().split("x"))
+        except ValueError:
+            raise ConfigError("--board", f"expected COLSxROWS such as 7x5, got {args.board!r}") from None
+        base["squares_x"], base["squares_y"] = sx, sy
+    if args.square_mm is not None:
+        base["square_m"] = args.square_mm * 1e-3
+    if args.marker_mm is not None:
+        base["marker_m"] = args.marker_mm * 1e-3
+    if args.dictionary:
+        base["dictionary"] = args.dictionary
+    try:
+        return BoardSpec(**base)
+    except ValueError as e:
+        raise ConfigError("--board", str(e)) from None
+
+
+def _matrix_list(T: np.ndarray) -> list[float]:
+    return [float(f"{v:.7f}") + 0.0 for v in np.asarray(T).reshape(16)]
+
+
+def _difference(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
+    return 1e3 * float(np.linalg.norm(A[:3, 3] - B[:3, 3])), _turn_deg(A[:3, :3], B[:3, :3])
+
+
+def report(result: HandEyeResult, h: HandEye, configured: np.ndarray | None, field: str) -> dict[str, Any]:
+    """The JSON-ready report of a solution."""
+    out: dict[str, Any] = {
+        "mode": result.mode,
+        "field": f"arm_client.{field}",
+        "matrix": _matrix_list(result.X),
+        "position_m": [float(v) for v in result.X[:3, 3]],
+        "rotation_xyz_deg": [
+            float(v) for v in Rotation.from_matrix(result.X[:3, :3]).as_euler("xyz", degrees=True)
+        ],
+        "views_used": result.n_views,
+        "views_taken": len(h.samples),
+        "views_without_board": sum(1 for s in h.samples if s.view is None),
+        "views_dropped": [
+            s.label for s, u in zip([s for s in h.samples if s.view], result.used, strict=True) if not u
+        ],
+        "poses_skipped": list(h.skipped),
+        "rms_px": result.rms_px,
+        "board_spread_mm": result.board_spread_mm,
+        "board_spread_deg": result.board_spread_deg,
+        "sigma_mm": result.sigma_mm,
+        "sigma_deg": result.sigma_deg,
+        "init_method": result.init_method,
+        "board_pose": _matrix_list(result.B),
+    }
+    if configured is not None:
+        dmm, ddeg = _difference(result.X, configured)
+        out["configured_differs_mm"], out["configured_differs_deg"] = dmm, ddeg
+    return out
+
+
+def yaml_snippet(rep: dict[str, Any], board: BoardSpec, camera: str) -> str:
+    m = rep["matrix"]
+    rows = ",\n".join("    " + ", ".join(f"{v: .7f}" for v in m[i : i + 4]) for i in range(0, 16, 4))
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return (
+        f"# harvestd calibrate hand-eye ({rep['mode']}), {stamp}, camera {camera}\n"
+        f"# board {board.squares_x}x{board.squares_y}, {1e3 * board.square_m:g} mm squares, "
+        f"{1e3 * board.marker_m:g} mm markers, {board.dictionary}\n"
+        f"# {rep['views_used']} views, corners {rep['rms_px']:.3f} px RMS, board spread "
+        f"{rep['board_spread_mm']:.2f} mm / {rep['board_spread_deg']:.3f} deg, "
+        f"sigma {rep['sigma_mm']:.3f} mm / {rep['sigma_deg']:.4f} deg\n"
+        f"arm_client:\n  {rep['field'].split('.', 1)[1]}: [\n{rows}]\n"
+    )
+
+
+def add_parser(sub: Any) -> None:
+    cal = sub.add_parser(
+        "calibrate",
+        help="calibrate the camera's pose on the arm (hand-eye) from views of a ChArUco board",
+        description="Calibration tools. `calibrate hand-eye` finds arm_client.T_tool_camera "
+        "(the camera on the tool) or arm_client.T_base_camera (a fixed camera, the board on the "
+        "tool) from views of a ChArUco board (docs/calibration.md).",
+    )
+    calsub = cal.add_subparsers(dest="calibrate_command", metavar="WHAT", required=True)
+    p = calsub.add_parser(
+        "hand-eye",
+        help="T_tool_camera / T_base_camera from views of a ChArUco board",
+        description="Eye-in-hand: put the board in reach, point the camera at it from 0.25-0.5 m and "
+        "run this; it moves the arm through small turns and then --views poses round the board, "
+        "inside arm_client.workspace, and back. --manual: you move the arm and press Enter per "
+        "view. Exit 0: calibrated (and --out written); 1: no calibration or one worse than the "
+        "limits; 2: a config or option error.",
+    )
+    p.add_argument(
+        "--config", required=True, metavar="FILE", help="the service config (camera, arm, arm_client)"
+    )
+    p.add_argument(
+        "--mode", choices=MODES, default="eye_in_hand", help="eye_in_hand (default) or eye_to_hand"
+    )
+    p.add_argument(
+        "--manual", action="store_true", help="you move the arm (opened read-only); Enter per view"
+    )
+    p.add_argument("--views", type=int, default=12, metavar="N", help="views round the board (12)")
+    p.add_argument(
+        "--tilt-deg", type=float, default=25.0, metavar="DEG", help="cone round the line of sight (25)"
+    )
+    p.add_argument(
+        "--max-turn-deg",
+        type=float,
+        default=40.0,
+        metavar="DEG",
+        help="most the tool turns from the start (40)",
+    )
+    p.add_argument("--settle-s", type=float, default=0.5, metavar="S", help="rest before a view (0.5)")
+    p.add_argument("--board", default=None, metavar="COLSxROWS", help="squares of the board (7x5)")
+    p.add_argument("--square-mm", type=float, default=None, metavar="MM", help="square size as printed (30)")
+    p.add_argument(
+        "--marker-mm", type=float, default=None, metavar="MM", help="marker size as printed (22.5)"
+    )
+    p.add_argument("--dictionary", default=None, metavar="NAME", help="ArUco dictionary (DICT_4X4_50)")
+    p.add_argument(
+        "--max-rms-px", type=float, default=1.0, metavar="PX", help="worst corners' RMS accepted (1.0)"
+    )
+    p.add_argument(
+        "--max-spread-mm", type=float, default=2.0, metavar="MM", help="worst board spread accepted (2.0)"
+    )
+    p.add_argument("--out", metavar="FILE", help="write the YAML snippet here")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+
+
+def _open_devices(cfg: Any, manual: bool) -> tuple[Any, Any]:
+    from drivers import registry
+
+    devices = []
+    for kind, section in (("camera", cfg.camera), ("arm", cfg.arm)):
+        if section is None:
+            raise ConfigError(kind, "calibrate hand-eye needs a camera and an arm section")
+        try:
+            devices.append(registry.create(kind, section.params(), name=section.name))
+        except ConfigError:
+            raise
+        except (ValueError, TypeError) as e:
+            raise ConfigError(kind, f"{section.type}: {e}") from None
+    return devices[0], devices[1]
+
+
+def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[[str], str] = input) -> int:
+    from service.config import load
+
+    if args.calibrate_command != "hand-eye":  # argparse allows only hand-eye today
+        raise ConfigError("calibrate", f"unknown {args.calibrate_command!r}")
+    if args.views < 3:
+        raise ConfigError("--views", f"must be at least 3, got {args.views}")
+    if not (0 < args.tilt_deg <= 60):
+        raise ConfigError("--tilt-deg", f"must be in (0, 60], got {args.tilt_deg}")
+    if not (0 <= args.settle_s <= 10):
+        raise ConfigError("--settle-s", f"must be in [0, 10] s, got {args.settle_s}")
+    cfg = load(args.config)
+    board = board_from_args(args, cfg.camera)
+    camera, arm = _open_devices(cfg, args.manual)
+    err: TextIO = sys.stderr
+    log = (lambda s: print(s, file=err, flush=True)) if not args.json else (lambda s: None)
+    field = "T_tool_camera" if args.mode == "eye_in_hand" else "T_base_camera"
+    configured_list = getattr(cfg.arm_client, field)
+    configured = (
+        None if configured_list is None else np.asarray(configured_list, dtype=np.float64).reshape(4, 4)
+    )
+    try:
+        if args.manual:
+            arm.open_read_only()
+        else:
+            arm.open()
+        path = (cfg.camera.model_extra or {}).get("path")
+        on_arm = isinstance(path, dict) and path.get("type") in ("arm", "board_on_arm")
+        if cfg.camera.type == "sim" and on_arm:
+            # a simulated camera on the arm, or a board on it: rendered from where the arm is
+            pose_now = getattr(arm, "pose_now", None)
+            camera.mount(
+                (lambda: pose_now().matrix) if pose_now else (lambda: arm.read_state(1.0).tcp_pose.matrix)
+            )
+        camera.open()
+        stop = shutdown.event if shutdown is not None else threading.Event()
+        h = HandEye(camera, arm, board, args.mode, cfg, args.settle_s, cfg.service.read_timeout_s, log, stop)
+        log(f"calibrate hand-eye ({args.mode}): board {board.squares_x}x{board.squares_y}, {args.config}")
+        done = threading.Event()
+
+        def stop_on_signal() -> None:  # SIGINT / SIGTERM stop the arm mid-move
+            while not done.is_set():
+                if stop.wait(0.1):
+                    try:
+                        arm.stop()
+                    except Exception as e:  # noqa: BLE001 - say so; the move itself reports too
+                        print(f"harvestd calibrate: stopping the arm: {e}", file=sys.stderr)
+                    return
+
+        watcher = None
+        if not args.manual:
+            watcher = threading.Thread(target=stop_on_signal, name="calibrate-stop", daemon=True)
+            watcher.start()
+        elif shutdown is not None:
+            shutdown.restore()  # nothing moves by our hand: Ctrl-C may break the prompt
+        try:
+            result = (
+                h.run_manual(args.views, ask)
+                if args.manual
+                else h.run_auto(args.views, args.tilt_deg, args.max_turn_deg)
+            )
+        except CalibrationError as e:
+            print(f"harvestd calibrate hand-eye: no calibration: {e}", file=sys.stderr)
+            return 1
+        except (KeyboardInterrupt, EOFError):
+            print("harvestd calibrate hand-eye: interrupted: nothing was calibrated", file=sys.stderr)
+            return 1
+        finally:
+            done.set()
+            if watcher is not None:
+                watcher.join(timeout=2.0)
+    finally:
+        for dev in (camera, arm):
+            try:
+                dev.close()
+            except Exception as e:  # noqa: BLE001 - closing both matters more
+                print(f"harvestd calibrate: closing {dev.name}: {e}", file=sys.stderr)
+    rep = report(result, h, configured, field)
+    ok = result.rms_px <= args.max_rms_px and result.board_spread_mm <= args.max_spread_mm
+    rep["accepted"] = ok
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        print(format_report(rep))
+    if not ok:
+        print(
+            f"harvestd calibrate hand-eye: not accepted: corners {result.rms_px:.2f} px "
+            f"(limit {args.max_rms_px:g}), "
+            f"board spread {result.board_spread_mm:.2f} mm (limit {args.max_spread_mm:g}); nothing written",
+            file=sys.stderr,
+        )
+        return 1
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(yaml_snippet(rep, board, cfg.camera.name))
+        if not args.json:
+            print(f"written: {args.out}")
+    return 0
+
+
+def format_report(rep: dict[str, Any]) -> str:
+    m = rep["matrix"]
+    lines = [
+        f"{rep['field']} ({rep['mode']}):",
+        *("  [" + ", ".join(f"{v: .6f}" for v in m[i : i + 4]) + "]" for i in range(0, 16, 4)),
+        f"  position {np.round(np.asarray(rep['position_m']) * 1e3, 2).tolist()} mm, rotation xyz "
+        f"{np.round(rep['rotation_xyz_deg'], 3).tolist()} deg",
+        f"views: {rep['views_used']} used of {rep['views_taken']} taken "
+        f"({rep['views_without_board']} without the board, "
+        f"{len(rep['views_dropped'])} dropped as outliers, {len(rep['poses_skipped'])} poses skipped)",
+        f"corners: {rep['rms_px']:.3f} px RMS; the board seems to move {rep['board_spread_mm']:.2f} mm / "
+        f"{rep['board_spread_deg']:.3f} deg between views; "
+        f"sigma {rep['sigma_mm']:.3f} mm / {rep['sigma_deg']:.4f} deg",
+    ]
+    if "configured_differs_mm" in rep:
+        lines.append(
+            f"the config's {rep['field']} is {rep['configured_differs_mm']:.2f} mm / "
+            f"{rep['configured_differs_deg']:.3f} deg from this"
+        )
+    for s in rep["poses_skipped"]:
+        lines.append(f"  skipped {s}")
+    return "\n".join(lines)

@@ -1,0 +1,278 @@
+"""``harvestd calibrate hand-eye`` end to end on the simulator: a simulated D405 on the
+mock arm (and on the real ur_rtde client against the UR controller emulator) over the
+simulator's ChArUco board, with the real OpenCV detector, against the simulator's
+truth (where the camera truly is: ``camera.path.T_tool_camera`` / ``T_base_camera``).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from drivers.types import Pose
+from pipeline.calibration import BoardSpec, CalibrationError
+from service.calibrate import HandEye, Interrupted, pivot_poses
+from service.cli import main
+from service.config import load
+from sim_drivers.camera import SimCamera
+from sim_drivers.mock_arm import MockArm
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "deploy" / "examples"
+IN_HAND = EXAMPLES / "calibrate-sim.yaml"
+FIXED = EXAMPLES / "calibrate-sim-fixed.yaml"
+
+
+def matrix(values) -> np.ndarray:
+    return np.asarray(values, dtype=np.float64).reshape(4, 4)
+
+
+def off(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
+    """(mm, deg) between two poses."""
+    turn = np.degrees(np.linalg.norm(Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).as_rotvec()))
+    return 1e3 * float(np.linalg.norm(A[:3, 3] - B[:3, 3])), float(turn)
+
+
+def fast_copy(src: Path, tmp_path: Path, **changes) -> tuple[Path, dict]:
+    """The example config with instant moves, and ``changes`` merged in per section."""
+    doc = yaml.safe_load(src.read_text())
+    doc["arm"]["time_scale"] = 0.0
+    for section, update in changes.items():
+        doc.setdefault(section, {}).update(update)
+    out = tmp_path / src.name
+    out.write_text(yaml.safe_dump(doc))
+    return out, doc
+
+
+def run_json(capsys, *args: str) -> tuple[int, dict | None, str]:
+    rc = main(["calibrate", "hand-eye", *args, "--json"])
+    out, err = capsys.readouterr()
+    return rc, (json.loads(out.strip().splitlines()[-1]) if out.strip() else None), err
+
+
+def test_eye_in_hand_finds_where_the_camera_truly_is_on_the_tool_and_writes_it(tmp_path, capsys):
+    cfg_path, doc = fast_copy(IN_HAND, tmp_path)
+    out = tmp_path / "hand-eye.yaml"
+    rc, rep, err = run_json(capsys, "--config", str(cfg_path), "--settle-s", "0", "--out", str(out))
+    assert rc == 0, err
+    truth = matrix(doc["camera"]["path"]["T_tool_camera"])
+    mm, deg = off(matrix(rep["matrix"]), truth)
+    # measured: 0.40 mm / 0.08 deg (sigma 0.26 mm / 0.05 deg); the renderer has no anti-aliasing
+    assert mm < 1.0 and deg < 0.2
+    assert rep["accepted"] and rep["views_used"] >= 15 and rep["views_without_board"] == 0
+    assert rep["rms_px"] < 0.5 and rep["sigma_mm"] < 1.0
+    assert mm < 4 * rep["sigma_mm"]  # the reported uncertainty is of the right size
+    # the config had the drawing's mount, 4.2 mm / 1.5 deg from the truth
+    assert abs(rep["configured_differs_mm"] - off(truth, matrix(doc["arm_client"]["T_tool_camera"]))[0]) < 1.0
+    # the file is a config snippet the loader takes, with this very matrix
+    snippet = yaml.safe_load(out.read_text())
+    merged = dict(doc)
+    merged["arm_client"] = {**doc["arm_client"], **snippet["arm_client"]}
+    (tmp_path / "merged.yaml").write_text(yaml.safe_dump(merged))
+    cfg = load(str(tmp_path / "merged.yaml"))
+    assert np.allclose(matrix(cfg.arm_client.T_tool_camera), matrix(rep["matrix"]), atol=1e-6)
+    assert "corners" in out.read_text().splitlines()[2]
+
+
+def test_eye_to_hand_finds_the_fixed_camera_in_the_base_frame(tmp_path, capsys):
+    cfg_path, doc = fast_copy(FIXED, tmp_path)
+    rc, rep, err = run_json(capsys, "--config", str(cfg_path), "--mode", "eye_to_hand", "--settle-s", "0")
+    assert rc == 0, err
+    assert rep["field"] == "arm_client.T_base_camera"
+    mm, deg = off(matrix(rep["matrix"]), matrix(doc["camera"]["path"]["T_base_camera"]))
+    # measured: 0.40 mm / 0.07 deg (sigma 0.93 mm / 0.27 deg) at 0.48 m from the board
+    assert mm < 2.0 and deg < 0.3
+    # the board's pose on the tool comes out too
+    mm_b, deg_b = off(matrix(rep["board_pose"]), matrix(doc["camera"]["path"]["T_tool_board"]))
+    assert mm_b < 2.0 and deg_b < 0.3
+
+
+def tight_setup(tmp_path, **arm_client):
+    cfg_path, _ = fast_copy(IN_HAND, tmp_path, arm_client=arm_client)
+    cfg = load(str(cfg_path))
+    extra = cfg.camera.model_extra
+    camera = SimCamera(
+        name="d405",
+        profile="board",
+        seed=0,
+        realtime=False,
+        scene=extra["scene"],
+        path=extra["path"],
+    )
+    arm = MockArm(time_scale=0.0)
+    camera.mount(lambda: arm.pose_now().matrix)
+    board = BoardSpec()
+    return cfg, camera, arm, board
+
+
+def test_no_commanded_pose_leaves_the_workspace_and_the_arm_ends_where_it_started(tmp_path):
+    # a workspace 10 cm either side of the start: the views that swing wider are skipped
+    cfg, camera, arm, board = tight_setup(
+        tmp_path, workspace={"min": [-0.10, 0.15, -0.10], "max": [0.10, 0.75, 0.45]}
+    )
+    lo, hi = np.array(cfg.arm_client.workspace.min), np.array(cfg.arm_client.workspace.max)
+    with camera, arm:
+        start = arm.read_state().tcp_pose
+        h = HandEye(camera, arm, board, "eye_in_hand", cfg, settle_s=0.0)
+        res = h.run_auto(12, 25.0, 40.0)
+        end = arm.read_state().tcp_pose
+        commands = list(arm.commands)
+    assert h.skipped and all("outside arm_client.workspace" in s for s in h.skipped)
+    moves = [c.pose.position for c in commands if c.kind == "movel"]
+    assert len(moves) == 6 + 12 - len(h.skipped) + 1  # bootstrap, views, back
+    assert all(np.all(p >= lo) and np.all(p <= hi) for p in moves)
+    assert np.allclose(end.position, start.position, atol=1e-9) and np.allclose(end.rotation, start.rotation)
+    assert res.n_views >= 10
+
+
+def test_a_turn_limit_skips_the_poses_that_turn_the_tool_further(tmp_path):
+    cfg, camera, arm, board = tight_setup(tmp_path)
+    with camera, arm:
+        h = HandEye(camera, arm, board, "eye_in_hand", cfg, settle_s=0.0)
+        with pytest.raises(CalibrationError, match="only 0 of the 12 views round the board were taken"):
+            h.run_auto(12, 25.0, 12.0)  # the bootstrap (<= 10 deg) passes, the 15-25 deg views do not
+    assert len(h.skipped) >= 6 and all("--max-turn-deg 12" in s for s in h.skipped)
+
+
+def test_a_board_out_of_sight_at_the_start_is_refused_before_the_arm_moves(tmp_path, capsys):
+    cfg_path, doc = fast_copy(IN_HAND, tmp_path)
+    doc["camera"]["scene"]["center_xy"] = [0.6, 1.5]  # the board is not where the camera looks
+    cfg_path.write_text(yaml.safe_dump(doc))
+    rc, rep, err = run_json(capsys, "--config", str(cfg_path), "--settle-s", "0")
+    assert rc == 1 and rep is None
+    assert "does not see the board from the start pose" in err and "point it at the board" in err
+
+
+def test_manual_views_with_the_arm_read_only(tmp_path):
+    cfg, camera, arm, board = tight_setup(tmp_path)
+    with camera:
+        arm.open_read_only()
+        try:
+            T0 = arm.read_state().tcp_pose.matrix
+            centre = np.array([0.0, 0.45, 0.0])
+            eye = (T0 @ matrix(cfg.arm_client.T_tool_camera))[:3, 3]
+            poses = iter([T for _, T in pivot_poses(T0, centre, eye, 8, 20.0)])
+
+            moved = []
+
+            def ask(prompt: str) -> str:
+                # the person at the pendant moves the arm between views (here: the mock
+                # itself, so the test can count that every motion was the person's)
+                T = next(poses, None)
+                if T is None:
+                    return "q"
+                assert arm.move_linear(Pose.from_matrix(T), 0.25, 0.5)
+                moved.append(T)
+                return ""
+
+            h = HandEye(camera, arm, board, "eye_in_hand", cfg, settle_s=0.0)
+            res = h.run_manual(20, ask)
+        finally:
+            arm.close()
+    truth = matrix(cfg.camera.model_extra["path"]["T_tool_camera"])
+    mm, deg = off(res.X, truth)
+    assert res.n_views == 8 and mm < 1.5 and deg < 0.3
+    assert len(arm.commands) == len(moved) == 8  # the calibration itself sent the arm nothing
+
+
+def test_a_calibration_worse_than_the_limits_is_reported_and_not_written(tmp_path, capsys):
+    cfg_path, _ = fast_copy(IN_HAND, tmp_path)
+    out = tmp_path / "never.yaml"
+    rc, rep, err = run_json(
+        capsys, "--config", str(cfg_path), "--settle-s", "0", "--max-rms-px", "0.05", "--out", str(out)
+    )
+    assert rc == 1 and rep["accepted"] is False
+    assert "not accepted: corners" in err and "nothing written" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "args, field",
+    [
+        (["--views", "2"], "--views"),
+        (["--board", "7by5"], "--board"),
+        (["--square-mm", "20", "--marker-mm", "25"], "--board"),
+        (["--tilt-deg", "75"], "--tilt-deg"),
+    ],
+)
+def test_bad_options_are_config_errors_naming_the_option(tmp_path, capsys, args, field):
+    cfg_path, _ = fast_copy(IN_HAND, tmp_path)
+    rc = main(["calibrate", "hand-eye", "--config", str(cfg_path), *args])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"config error: {field}" in err
+
+
+def test_on_a_ur_arm_through_ur_rtde_against_the_controller_emulator(tmp_path, capsys):
+    pytest.importorskip("rtde_control", reason="ur_rtde is not installed")
+    from sim_drivers.ur_emulator import URControllerEmulator
+
+    doc = yaml.safe_load(IN_HAND.read_text())
+    doc["arm"] = {"name": "arm", "type": "ur", "host": "127.0.0.1", "connect_timeout_s": 2.0}
+    doc["arm_client"].update({"speed_mps": 0.5, "accel_mps2": 1.5})
+    cfg_path = tmp_path / "ur.yaml"
+    cfg_path.write_text(yaml.safe_dump(doc))
+    with URControllerEmulator() as emu:
+        rc, rep, err = run_json(capsys, "--config", str(cfg_path), "--settle-s", "0.1", "--views", "8")
+        movels = [c for c in emu.commands() if c.kind == "movel"]
+    assert rc == 0, err
+    mm, deg = off(matrix(rep["matrix"]), matrix(doc["camera"]["path"]["T_tool_camera"]))
+    assert mm < 1.5 and deg < 0.3
+    assert len(movels) == 6 + 8 + 1
+
+
+def test_a_stop_request_stops_the_arm_mid_run_and_it_stays_where_it_is(tmp_path):
+    cfg, camera, arm, board = tight_setup(tmp_path)
+    arm.time_scale = 1.0  # moves take their real time, so the stop lands during one
+    stop = threading.Event()
+    with camera, arm:
+        start = arm.read_state().tcp_pose
+        h = HandEye(camera, arm, board, "eye_in_hand", cfg, settle_s=0.0, stop_event=stop)
+
+        def stop_soon() -> None:  # what the command's watcher does on SIGINT
+            time.sleep(1.0)
+            stop.set()
+            arm.stop()
+
+        t = threading.Thread(target=stop_soon)
+        t.start()
+        t0 = time.monotonic()
+        with pytest.raises(Interrupted, match="stays where it is"):
+            h.run_auto(12, 25.0, 40.0)
+        took = time.monotonic() - t0
+        t.join()
+        end = arm.read_state().tcp_pose
+        commands = list(arm.commands)
+    assert took < 5.0
+    moves = [c for c in commands if c.kind == "movel"]
+    assert moves and moves[-1].outcome in ("stopped", "reached")
+    # no move back to the start after the stop: the arm is left where the stop put it
+    assert not np.allclose(moves[-1].pose.position, start.position) or not np.allclose(
+        moves[-1].pose.rotation, start.rotation
+    )
+    assert not (np.allclose(end.position, start.position) and np.allclose(end.rotation, start.rotation))
+
+
+def test_the_command_stops_the_arm_on_a_signal_and_says_nothing_was_calibrated(tmp_path, capsys):
+    from service.calibrate import cmd_calibrate
+    from service.cli import _Shutdown, build_parser
+
+    cfg_path, _ = fast_copy(IN_HAND, tmp_path)
+    doc = yaml.safe_load(cfg_path.read_text())
+    doc["arm"]["time_scale"] = 1.0
+    cfg_path.write_text(yaml.safe_dump(doc))
+    args = build_parser().parse_args(["calibrate", "hand-eye", "--config", str(cfg_path), "--settle-s", "0"])
+    shutdown = _Shutdown()  # what SIGINT sets (not installed: the test sets it itself)
+    timer = threading.Timer(1.0, shutdown.event.set)
+    timer.start()
+    t0 = time.monotonic()
+    rc = cmd_calibrate(args, shutdown)
+    took = time.monotonic() - t0
+    timer.join()
+    err = capsys.readouterr().err
+    assert rc == 1 and "stopped on request" in err and took < 6.0
