@@ -338,8 +338,8 @@ class HandEye:
 def board_from_args(args: argparse.Namespace, camera_section: Any) -> BoardSpec:
     """The board: the options, else a simulated board camera's scene, else the default."""
     base: dict[str, Any] = {}
-    extra = camera_section.model_extra or {}
-    if camera_section.type == "sim" and extra.get("profile") == "board":
+    extra = (camera_section.model_extra or {}) if camera_section is not None else {}
+    if camera_section is not None and camera_section.type == "sim" and extra.get("profile") == "board":
         scene = extra.get("scene") or {}
         for k, key in (("squares_x", "squares_x"), ("squares_y", "squares_y"), ("dictionary", "dictionary")):
             if key in scene:
@@ -432,11 +432,12 @@ def add_parser(sub: Any) -> None:
     p = calsub.add_parser(
         "hand-eye",
         help="T_tool_camera / T_base_camera from views of a ChArUco board",
-        description="Eye-in-hand: put the board in reach, point the camera at it from 0.25-0.5 m and "
-        "run this; it moves the arm through small turns and then --views poses round the board, "
-        "inside arm_client.workspace, and back. --manual: you move the arm and press Enter per "
-        "view. Exit 0: calibrated (and --out written); 1: no calibration or one worse than the "
-        "limits; 2: a config or option error.",
+        description="Eye-in-hand: put the board in reach and point the camera at it from 0.25-0.5 m; "
+        "eye-to-hand (--mode eye_to_hand): fix the board to the tool and hold it in the camera's view. "
+        "Then run this: it moves the arm through small turns and --views turns about the board's "
+        "centre, inside arm_client.workspace, and back (SIGINT stops the arm where it is). "
+        "--manual: you move the arm and press Enter per view. Exit 0: calibrated (and --out "
+        "written); 1: no calibration or one worse than the limits; 2: a config or option error.",
     )
     p.add_argument(
         "--config", required=True, metavar="FILE", help="the service config (camera, arm, arm_client)"
@@ -474,6 +475,20 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--out", metavar="FILE", help="write the YAML snippet here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
 
+    b = calsub.add_parser(
+        "board",
+        help="write the ChArUco board as an image to print",
+        description="Write the board (the same options as hand-eye) as a PNG at --dpi, with a line "
+        "saying what it is. Print it at 100 %% (no fit-to-page), measure a square with calipers and "
+        "give hand-eye that --square-mm (and --marker-mm scaled alike).",
+    )
+    b.add_argument("--out", required=True, metavar="FILE.png", help="the image to write")
+    b.add_argument("--dpi", type=int, default=300, metavar="N", help="printer dots per inch (300)")
+    b.add_argument("--board", default=None, metavar="COLSxROWS", help="squares of the board (7x5)")
+    b.add_argument("--square-mm", type=float, default=None, metavar="MM", help="square size (30)")
+    b.add_argument("--marker-mm", type=float, default=None, metavar="MM", help="marker size (22.5)")
+    b.add_argument("--dictionary", default=None, metavar="NAME", help="ArUco dictionary (DICT_4X4_50)")
+
 
 def _open_devices(cfg: Any, manual: bool) -> tuple[Any, Any]:
     from drivers import registry
@@ -491,10 +506,63 @@ def _open_devices(cfg: Any, manual: bool) -> tuple[Any, Any]:
     return devices[0], devices[1]
 
 
+def _with_dpi(png: bytes, px_per_m: float) -> bytes:
+    """``png`` with a ``pHYs`` chunk (pixels per metre) after its header, so that a
+    printer prints it at its size and not at 72 dpi."""
+    import struct
+    import zlib
+
+    body = b"pHYs" + struct.pack(">IIB", round(px_per_m), round(px_per_m), 1)
+    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+    end_of_ihdr = 8 + 8 + 13 + 4  # signature, IHDR length + type, its 13 bytes, its CRC
+    return png[:end_of_ihdr] + chunk + png[end_of_ihdr:]
+
+
+def write_board(args: argparse.Namespace) -> int:
+    """``calibrate board``: the board as a PNG to print at ``--dpi``."""
+    import cv2
+
+    if not 72 <= args.dpi <= 2400:
+        raise ConfigError("--dpi", f"must be 72..2400, got {args.dpi}")
+    board = board_from_args(args, None)
+    px_per_m = args.dpi / 0.0254
+    sq = max(8, round(board.square_m * px_per_m))  # whole pixels a square, so every square is alike
+    w, h = board.squares_x * sq, board.squares_y * sq
+    margin = round(0.01 * px_per_m)  # 1 cm of white round it, and the caption below
+    img = board.cv_board.generateImage((w, h), marginSize=0, borderBits=1)
+    caption = round(0.008 * px_per_m)
+    page = np.full((h + 2 * margin + caption, w + 2 * margin), 255, np.uint8)
+    page[margin : margin + h, margin : margin + w] = img
+    printed_mm = 1e3 * sq / px_per_m
+    text = (
+        f"harvestd ChArUco {board.squares_x}x{board.squares_y} {board.dictionary}, squares "
+        f"{printed_mm:.2f} mm at {args.dpi} dpi: print at 100 %, measure a square, pass --square-mm"
+    )
+    cv2.putText(
+        page, text, (margin, h + margin + int(0.8 * caption)), cv2.FONT_HERSHEY_SIMPLEX, caption / 40.0, 0, 1
+    )
+    ok, png = cv2.imencode(".png", page)
+    if not ok:
+        raise ConfigError("--out", "could not encode the board as PNG")
+    try:
+        with open(args.out, "wb") as f:
+            f.write(_with_dpi(png.tobytes(), px_per_m))
+    except OSError as e:
+        raise ConfigError("--out", f"could not write {args.out!r}: {e.strerror}") from None
+    print(
+        f"written: {args.out}, {page.shape[1]}x{page.shape[0]} px at {args.dpi} dpi "
+        f"({1e3 * page.shape[1] / px_per_m:.0f} x {1e3 * page.shape[0] / px_per_m:.0f} mm); squares "
+        f"print {printed_mm:.2f} mm, markers {printed_mm * board.marker_m / board.square_m:.2f} mm"
+    )
+    return 0
+
+
 def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[[str], str] = input) -> int:
     from service.config import load
 
-    if args.calibrate_command != "hand-eye":  # argparse allows only hand-eye today
+    if args.calibrate_command == "board":
+        return write_board(args)
+    if args.calibrate_command != "hand-eye":  # argparse allows only these two
         raise ConfigError("calibrate", f"unknown {args.calibrate_command!r}")
     if args.views < 3:
         raise ConfigError("--views", f"must be at least 3, got {args.views}")

@@ -276,3 +276,28 @@ def test_the_command_stops_the_arm_on_a_signal_and_says_nothing_was_calibrated(t
     timer.join()
     err = capsys.readouterr().err
     assert rc == 1 and "stopped on request" in err and took < 6.0
+
+
+def test_the_board_to_print_is_opencvs_at_its_printed_size(tmp_path, capsys):
+    import struct
+
+    import cv2
+
+    out = tmp_path / "board.png"
+    rc = main(["calibrate", "board", "--out", str(out), "--dpi", "300", "--board", "9x6", "--square-mm", "20",
+               "--marker-mm", "15", "--dictionary", "DICT_5X5_100"])  # fmt: skip
+    said = capsys.readouterr().out
+    assert rc == 0 and "squares print 19.98 mm" in said  # 236 whole pixels at 300 dpi
+    data = out.read_bytes()
+    # the PNG says its resolution (pixels per metre), so it prints at 300 dpi, not 72
+    i = data.index(b"pHYs")
+    ppm_x, ppm_y, unit = struct.unpack(">IIB", data[i + 4 : i + 13])
+    assert (ppm_x, ppm_y, unit) == (11811, 11811, 1)
+    img = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE)
+    board = BoardSpec(9, 6, 0.020, 0.015, "DICT_5X5_100")
+    corners, ids, _, _ = cv2.aruco.CharucoDetector(board.cv_board).detectBoard(img)
+    assert ids is not None and sorted(ids.ravel().tolist()) == list(range(board.n_corners))
+    c = corners.reshape(-1, 2)[np.argsort(ids.ravel())]
+    assert abs(np.linalg.norm(c[1] - c[0]) - 236.0) < 0.5  # one square, in pixels
+    rc = main(["calibrate", "board", "--out", str(out), "--dpi", "10"])
+    assert rc == 2 and "config error: --dpi" in capsys.readouterr().err
