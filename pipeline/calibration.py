@@ -249,6 +249,9 @@ class HandEyeResult:
             three) and rotation from the fit's covariance.
         init_method: the closed-form method whose answer the refinement started from.
         n_views: views kept.
+        X_closed_form: ``(4, 4)`` that method's ``X`` on all views, before refinement
+            (for comparison: OpenCV's answer alone).
+        notes: what was dropped and why.
     """
 
     mode: str
@@ -263,6 +266,7 @@ class HandEyeResult:
     sigma_deg: float
     init_method: str
     n_views: int
+    X_closed_form: np.ndarray = field(default_factory=lambda: np.eye(4))
     notes: tuple[str, ...] = field(default=())
 
 
@@ -430,6 +434,7 @@ def solve_hand_eye(
     keep = np.ones(len(views), dtype=bool)
     notes: list[str] = []
     p, init = _initial(A_all, views, board, K, dist)
+    X_closed_form = _unpack(p)[0]
     cov = np.full((12, 12), np.inf)
     for _ in range(3):  # solve, drop outlying views, solve again (at most twice)
         A = [a for a, k in zip(A_all, keep, strict=True) if k]
@@ -471,5 +476,6 @@ def solve_hand_eye(
         sigma_deg=sigma_deg,
         init_method=init,
         n_views=int(keep.sum()),
+        X_closed_form=X_closed_form,
         notes=tuple(notes),
     )
