@@ -50,7 +50,9 @@ arm_client:
     max: [0.40, 0.75, 0.45]
   speed_mps: 0.25
   accel_mps2: 0.5
-  # the hand-eye calibration: the camera's pose in the tool frame (row-major 4x4)
+  # the hand-eye calibration: the camera's pose in the tool frame (row-major 4x4); here
+  # the bracket's drawing. Measure it: `harvestd calibrate hand-eye --config robot.yaml
+  # --out hand-eye.yaml` (docs/calibration.md) and put its lines here
   T_tool_camera: [1.0, 0.0, 0.0, 0.0,
                   0.0, 0.9396926, -0.3420201, 0.1091910,
                   0.0, 0.3420201, 0.9396926, 0.05,
