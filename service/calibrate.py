@@ -581,10 +581,6 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
         None if configured_list is None else np.asarray(configured_list, dtype=np.float64).reshape(4, 4)
     )
     try:
-        if args.manual:
-            arm.open_read_only()
-        else:
-            arm.open()
         path = (cfg.camera.model_extra or {}).get("path")
         on_arm = isinstance(path, dict) and path.get("type") in ("arm", "board_on_arm")
         if cfg.camera.type == "sim" and on_arm:
@@ -593,7 +589,11 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
             camera.mount(
                 (lambda: pose_now().matrix) if pose_now else (lambda: arm.read_state(1.0).tcp_pose.matrix)
             )
-        camera.open()
+        camera.open()  # first: a camera that is not there ends the run before the robot is touched
+        if args.manual:
+            arm.open_read_only()
+        else:
+            arm.open()
         stop = shutdown.event if shutdown is not None else threading.Event()
         h = HandEye(camera, arm, board, args.mode, cfg, args.settle_s, cfg.service.read_timeout_s, log, stop)
         log(f"calibrate hand-eye ({args.mode}): board {board.squares_x}x{board.squares_y}, {args.config}")

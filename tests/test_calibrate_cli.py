@@ -301,3 +301,16 @@ def test_the_board_to_print_is_opencvs_at_its_printed_size(tmp_path, capsys):
     assert abs(np.linalg.norm(c[1] - c[0]) - 236.0) < 0.5  # one square, in pixels
     rc = main(["calibrate", "board", "--out", str(out), "--dpi", "10"])
     assert rc == 2 and "config error: --dpi" in capsys.readouterr().err
+
+
+def test_a_camera_that_is_not_there_ends_the_run_before_the_robot_is_touched(capsys, monkeypatch):
+    pytest.importorskip("pyrealsense2", reason="librealsense is not installed")
+    import drivers.ur
+
+    opened = []
+    monkeypatch.setattr(drivers.ur.URArm, "_do_open", lambda self: opened.append("open"))
+    monkeypatch.setattr(drivers.ur.URArm, "_do_open_read_only", lambda self: opened.append("read-only"))
+    rc = main(["calibrate", "hand-eye", "--config", str(EXAMPLES / "robot.yaml")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "no RealSense camera attached" in err
+    assert opened == []
