@@ -63,9 +63,11 @@ _INIT_METHODS = {
 #: (and worse than :data:`OUTLIER_MIN_PX`) is dropped and the rest solved again
 OUTLIER_FACTOR = 3.0
 OUTLIER_MIN_PX = 1.0
-#: the tool's rotations must span more than one axis: the second largest singular
-#: value of the relative rotations' axis vectors (each scaled by its angle) at least this
-MIN_SECOND_ROTATION_DEG = 5.0
+#: a fitted board scale whose sigma is above this is not fitted (the views do not tell it)
+MAX_SCALE_SIGMA = 0.002
+#: the tool's rotations must span more than one axis: the second largest RMS turn
+#: (:func:`rotation_spread_deg`) at least this
+MIN_SECOND_ROTATION_DEG = 3.0
 
 
 class CalibrationError(ValueError):
@@ -246,11 +248,16 @@ class HandEyeResult:
             ``X``: the RMS distance of those poses' origins from ``B``'s, and their RMS
             angle from ``B``.
         sigma_mm, sigma_deg: standard deviation of ``X``'s translation (norm of the
-            three) and rotation from the fit's covariance.
+            three) and rotation: the larger of the fit's covariance
+            (``sigma_fit_*``: the corners' pixel noise) and the views' jackknife
+            (``sigma_jackknife_*``: how the answer moves with one view left out, which
+            also sees errors of the tool poses themselves).
         init_method: the closed-form method whose answer the refinement started from.
         n_views: views kept.
         X_closed_form: ``(4, 4)`` that method's ``X`` on all views, before refinement
             (for comparison: OpenCV's answer alone).
+        board_scale, board_scale_sigma: the printed board's size over the one given,
+            fitted (1.0 when not fitted), and its standard deviation.
         notes: what was dropped and why.
     """
 
@@ -267,6 +274,12 @@ class HandEyeResult:
     init_method: str
     n_views: int
     X_closed_form: np.ndarray = field(default_factory=lambda: np.eye(4))
+    sigma_fit_mm: float = math.inf
+    sigma_fit_deg: float = math.inf
+    sigma_jackknife_mm: float = math.inf
+    sigma_jackknife_deg: float = math.inf
+    board_scale: float = 1.0
+    board_scale_sigma: float = 0.0
     notes: tuple[str, ...] = field(default=())
 
 
@@ -277,61 +290,116 @@ def _motions(T_base_tool: Sequence[np.ndarray], mode: str) -> list[np.ndarray]:
 
 def rotation_spread_deg(T_base_tool: Sequence[np.ndarray]) -> np.ndarray:
     """The singular values (degrees, descending) of the tool's rotations relative to
-    the first pose, as axis x angle vectors: how many independent axes the tool was
-    turned about, and by how much. Hand-eye needs two of them well above zero."""
+    the first pose, as axis x angle vectors, over the square root of their number:
+    the RMS turn about each of three independent axes. Hand-eye needs two of them
+    well above zero."""
     R0 = Rotation.from_matrix(np.asarray(T_base_tool[0])[:3, :3])
     vecs = [(R0.inv() * Rotation.from_matrix(np.asarray(T)[:3, :3])).as_rotvec() for T in T_base_tool[1:]]
     if not vecs:
         return np.zeros(3)
-    return np.degrees(np.linalg.svd(np.asarray(vecs), compute_uv=False))
+    # divided by sqrt(n): an RMS turn per axis, the same for 6 views as for 60
+    return np.degrees(np.linalg.svd(np.asarray(vecs), compute_uv=False)) / math.sqrt(len(vecs))
 
 
-def _pack(X: np.ndarray, B: np.ndarray) -> np.ndarray:
-    return np.concatenate(
-        [
-            Rotation.from_matrix(X[:3, :3]).as_rotvec(),
-            X[:3, 3],
-            Rotation.from_matrix(B[:3, :3]).as_rotvec(),
-            B[:3, 3],
-        ]
-    )
+class _Problem:
+    """The least-squares problem of :func:`solve_hand_eye` on a set of views.
+
+    Parameters ``p`` (13,): ``X``'s rotation as a small turn ``dX`` from a reference
+    (``R_X = R0_X exp(dX)``, so that its covariance is in radians about the answer
+    whatever the answer's own angle), ``X``'s translation, the same two for ``B``, and
+    with ``fit_scale`` the log of the board's scale (the printed board's size over the
+    one given: the arm's motions are metric, so a board printed 1 % large is seen and
+    corrected, not taken into ``X``)."""
+
+    def __init__(self, A, views, board: BoardSpec, K, dist, R0X, R0B, fit_scale: bool) -> None:
+        self.A, self.views, self.board, self.K, self.dist = list(A), list(views), board, K, dist
+        self.R0X, self.R0B, self.fit_scale = R0X, R0B, fit_scale
+
+    def unpack(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        X = np.eye(4)
+        X[:3, :3] = self.R0X @ Rotation.from_rotvec(p[0:3]).as_matrix()
+        X[:3, 3] = p[3:6]
+        B = np.eye(4)
+        B[:3, :3] = self.R0B @ Rotation.from_rotvec(p[6:9]).as_matrix()
+        B[:3, 3] = p[9:12]
+        return X, B, float(np.exp(np.clip(p[12], -1.0, 1.0))) if self.fit_scale else 1.0
+
+    def pack(self, X: np.ndarray, B: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        dX = Rotation.from_matrix(self.R0X.T @ X[:3, :3]).as_rotvec()
+        dB = Rotation.from_matrix(self.R0B.T @ B[:3, :3]).as_rotvec()
+        return np.concatenate([dX, X[:3, 3], dB, B[:3, 3], [math.log(scale)]])
+
+    def residuals(self, p: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
+        X, B, scale = self.unpack(p)
+        Xi = _inv(X)
+        out = []
+        for i, (Ai, v) in enumerate(zip(self.A, self.views, strict=True)):
+            if keep is not None and not keep[i]:
+                continue
+            T = Xi @ Ai @ B
+            rvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+            proj, _ = cv2.projectPoints(scale * self.board.corners[v.ids], rvec, T[:3, 3], self.K, self.dist)
+            out.append((proj.reshape(-1, 2) - v.image_points).ravel())
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def view_rms(self, p: np.ndarray) -> np.ndarray:
+        r = self.residuals(p)
+        out, i = [], 0
+        for v in self.views:
+            n = 2 * len(v.ids)
+            out.append(math.sqrt(2.0 * float(np.mean(r[i : i + n] ** 2))))
+            i += n
+        return np.asarray(out)
+
+    def refine(self, p0: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Least squares on the kept views' corner pixels (soft-L1 beyond 1 px);
+        ``(params, covariance)`` (the covariance of the free parameters, the scale's
+        row and column zero when it is not fitted). The last fit's residuals and
+        Jacobian are kept for :meth:`jackknife`."""
+        free = 13 if self.fit_scale else 12
+
+        def f(q: np.ndarray) -> np.ndarray:
+            return self.residuals(np.concatenate([q, p0[free:]]), keep)
+
+        fit = least_squares(f, p0[:free], loss="soft_l1", f_scale=1.0, x_scale="jac", method="trf")
+        r, J = fit.fun, fit.jac
+        self._last = (r, J, keep.copy(), free)
+        s2 = float(np.sum(r**2)) / max(len(r) - free, 1)
+        cov = np.zeros((13, 13))
+        try:
+            cov[:free, :free] = np.linalg.inv(J.T @ J) * s2
+        except np.linalg.LinAlgError:
+            cov[:free, :free] = np.inf
+        return np.concatenate([fit.x, p0[free:]]), cov
+
+    def jackknife(self) -> np.ndarray:
+        """``(n_kept, 13)`` the change of the last fit's parameters with each kept view
+        left out, by one Gauss-Newton step from the fit (``H_i^-1 J_i^T r_i`` with
+        ``H_i`` the normal matrix without view ``i``'s rows): the leave-one-out
+        answers without refitting."""
+        r, J, keep, free = self._last
+        H = J.T @ J
+        g_all = J.T @ r
+        out, row = [], 0
+        for i, v in enumerate(self.views):
+            if not keep[i]:
+                continue
+            rows = slice(row, row + 2 * len(v.ids))
+            row += 2 * len(v.ids)
+            Ji, ri = J[rows], r[rows]
+            d = np.zeros(13)
+            try:
+                d[:free] = -np.linalg.solve(H - Ji.T @ Ji, g_all - Ji.T @ ri)
+            except np.linalg.LinAlgError:
+                d[:free] = np.inf
+            out.append(d)
+        return np.asarray(out)
 
 
-def _unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return _rt_to_T(p[0:3], p[3:6]), _rt_to_T(p[6:9], p[9:12])
-
-
-def _residuals(
-    p: np.ndarray,
-    A: list[np.ndarray],
-    views: list[BoardView],
-    board: BoardSpec,
-    K: np.ndarray,
-    dist: np.ndarray,
-) -> np.ndarray:
-    X, B = _unpack(p)
-    Xi = _inv(X)
-    out = []
-    for Ai, v in zip(A, views, strict=True):
-        T = Xi @ Ai @ B
-        rvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
-        proj, _ = cv2.projectPoints(board.corners[v.ids], rvec, T[:3, 3], K, dist)
-        out.append((proj.reshape(-1, 2) - v.image_points).ravel())
-    return np.concatenate(out)
-
-
-def _view_rms(p: np.ndarray, A, views, board, K, dist) -> np.ndarray:
-    r = _residuals(p, A, views, board, K, dist)
-    out, i = [], 0
-    for v in views:
-        n = 2 * len(v.ids)
-        out.append(math.sqrt(float(np.mean(r[i : i + n] ** 2)) * 2.0))
-        i += n
-    return np.asarray(out)
-
-
-def _initial(A: list[np.ndarray], views: list[BoardView], board, K, dist) -> tuple[np.ndarray, str]:
-    """The closed-form start with the smallest reprojection error, as packed params."""
+def _initial(
+    A: list[np.ndarray], views: list[BoardView], board, K, dist
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """The closed-form start with the smallest reprojection error: ``(X, B, method)``."""
     # cv2.calibrateHandEye's "gripper2base" is our inv(A_i) (T_base_tool for eye-in-hand;
     # its inverse for eye-to-hand, which then returns T_base_camera)
     G = [_inv(Ai) for Ai in A]
@@ -339,7 +407,7 @@ def _initial(A: list[np.ndarray], views: list[BoardView], board, K, dist) -> tup
     tg = [g[:3, 3] for g in G]
     Rc = [v.T_camera_board[:3, :3] for v in views]
     tc = [v.T_camera_board[:3, 3] for v in views]
-    best: tuple[float, np.ndarray, str] | None = None
+    best: tuple[float, np.ndarray, np.ndarray, str] | None = None
     for name, method in _INIT_METHODS.items():
         level = cv2.utils.logging.getLogLevel()
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # a method's own
@@ -359,36 +427,28 @@ def _initial(A: list[np.ndarray], views: list[BoardView], board, K, dist) -> tup
         B = np.eye(4)
         B[:3, :3] = Rotation.from_matrix(np.stack([b[:3, :3] for b in Bs])).mean().as_matrix()
         B[:3, 3] = np.mean([b[:3, 3] for b in Bs], axis=0)
-        p = _pack(X, B)
-        err = float(np.sqrt(np.mean(_residuals(p, A, views, board, K, dist) ** 2)))
+        prob = _Problem(A, views, board, K, dist, X[:3, :3], B[:3, :3], False)
+        err = float(np.sqrt(np.mean(prob.residuals(prob.pack(X, B)) ** 2)))
         if best is None or err < best[0]:
-            best = (err, p, name)
+            best = (err, X, B, name)
     if best is None:
         raise CalibrationError("no closed-form hand-eye solution (OpenCV's five methods all failed)")
-    return best[1], best[2]
+    return best[1], best[2], best[3]
 
 
-def _refine(p0: np.ndarray, A, views, board, K, dist) -> tuple[np.ndarray, np.ndarray]:
-    """Least squares on the corners' pixels (soft-L1 beyond 1 px); ``(params,
-    covariance (12, 12))``."""
-    fit = least_squares(
-        _residuals,
-        p0,
-        args=(A, views, board, K, dist),
-        loss="soft_l1",
-        f_scale=1.0,
-        x_scale="jac",
-        method="trf",
-    )
-    r = fit.fun
-    J = fit.jac
-    dof = max(len(r) - len(p0), 1)
-    s2 = float(np.sum(r**2)) / dof
-    try:
-        cov = np.linalg.inv(J.T @ J) * s2
-    except np.linalg.LinAlgError:
-        cov = np.full((12, 12), np.inf)
-    return fit.x, cov
+def _check_turns(poses: list[np.ndarray], what: str) -> None:
+    spread = rotation_spread_deg(poses)
+    if spread[1] < MIN_SECOND_ROTATION_DEG:
+        raise CalibrationError(
+            f"{what} turned the tool about one axis only (rotation spread {spread[0]:.1f} / "
+            f"{spread[1]:.1f} / {spread[2]:.1f} deg RMS): tilt the camera about two different axes "
+            "by 10 deg or more between views, or the camera's offset along the turning axis cannot "
+            "be found"
+        )
+
+
+def _angle(R: np.ndarray) -> float:
+    return float(np.linalg.norm(Rotation.from_matrix(R).as_rotvec()))
 
 
 def solve_hand_eye(
@@ -398,6 +458,7 @@ def solve_hand_eye(
     intrinsics: Intrinsics,
     mode: Mode = "eye_in_hand",
     min_views: int = 5,
+    fit_scale: bool = True,
 ) -> HandEyeResult:
     """``X`` and ``B`` (module docstring) from paired tool poses and board views.
 
@@ -409,9 +470,11 @@ def solve_hand_eye(
         mode: ``eye_in_hand`` (camera on the tool) or ``eye_to_hand`` (camera fixed,
             board on the tool).
         min_views: fewer views than this (after outliers) is an error.
+        fit_scale: fit the printed board's scale too (``board_scale``).
 
     Raises:
-        CalibrationError: too few views, motions about one axis only, or no solution.
+        CalibrationError: too few views, motions about one axis only (before or after
+            outliers are dropped), or no solution.
     """
     if mode not in MODES:
         raise CalibrationError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -419,63 +482,87 @@ def solve_hand_eye(
     views = list(views)
     if len(poses) != len(views):
         raise CalibrationError(f"{len(poses)} tool poses but {len(views)} board views")
-    if len(views) < max(min_views, 3):
-        raise CalibrationError(f"{len(views)} views with the board, at least {max(min_views, 3)} needed")
-    spread = rotation_spread_deg(poses)
-    if spread[1] < MIN_SECOND_ROTATION_DEG:
-        raise CalibrationError(
-            f"the tool was turned about one axis only (rotation spread {spread[0]:.1f} / {spread[1]:.1f} / "
-            f"{spread[2]:.1f} deg): tilt the camera about two different axes by "
-            f"{MIN_SECOND_ROTATION_DEG:.0f} deg or more between views, or the camera's offset along "
-            "the turning axis cannot be found"
-        )
+    need = max(min_views, 3)
+    if len(views) < need:
+        raise CalibrationError(f"{len(views)} views with the board, at least {need} needed")
+    if not all(np.all(np.isfinite(T)) for T in poses):
+        raise CalibrationError("a tool pose is not finite")
+    _check_turns(poses, "the views")
     K, dist = camera_model(intrinsics)
-    A_all = _motions(poses, mode)
+    A = _motions(poses, mode)
+    X0, B0, init = _initial(A, views, board, K, dist)
+    prob = _Problem(A, views, board, K, dist, X0[:3, :3], B0[:3, :3], fit_scale)
+    p = prob.pack(X0, B0)
     keep = np.ones(len(views), dtype=bool)
     notes: list[str] = []
-    p, init = _initial(A_all, views, board, K, dist)
-    X_closed_form = _unpack(p)[0]
-    cov = np.full((12, 12), np.inf)
-    for _ in range(3):  # solve, drop outlying views, solve again (at most twice)
-        A = [a for a, k in zip(A_all, keep, strict=True) if k]
-        V = [v for v, k in zip(views, keep, strict=True) if k]
-        p, cov = _refine(p, A, V, board, K, dist)
-        rms = _view_rms(p, A_all, views, board, K, dist)
+    p, cov = prob.refine(p, keep)
+    for _ in range(3):  # drop outlying views and solve again, at most three times
+        rms = prob.view_rms(p)
         limit = max(OUTLIER_FACTOR * float(np.median(rms[keep])), OUTLIER_MIN_PX)
         bad = keep & (rms > limit)
-        if not bad.any() or keep.sum() - bad.sum() < max(min_views, 3):
+        if not bad.any() or keep.sum() - bad.sum() < need:
             break
         for i in np.flatnonzero(bad):
             notes.append(f"view {i}: {rms[i]:.2f} px, more than {limit:.2f}: dropped")
         keep &= ~bad
-    X, B = _unpack(p)
-    A = [a for a, k in zip(A_all, keep, strict=True) if k]
-    V = [v for v, k in zip(views, keep, strict=True) if k]
-    r = _residuals(p, A, V, board, K, dist)
-    rms_all = math.sqrt(float(np.mean(r**2)) * 2.0)
+        _check_turns([T for T, k in zip(poses, keep, strict=True) if k], "the views left after outliers")
+        p, cov = prob.refine(p, keep)  # every drop is followed by a solve
+    scale_sigma = math.sqrt(max(cov[12, 12], 0.0))
+    if fit_scale and not scale_sigma <= MAX_SCALE_SIGMA:
+        # the motions do not tell the board's scale (a board a little large and one a
+        # little nearer look alike without steps towards it): take it as given
+        notes.append(
+            f"the board's scale is not determined by these views (sigma {scale_sigma:.4f}): taken as given"
+        )
+        prob.fit_scale = False
+        p[12] = 0.0
+        p, cov = prob.refine(p, keep)
+        fit_scale = False
+    X, B, scale = prob.unpack(p)
+    r = prob.residuals(p, keep)
+    rms_all = math.sqrt(2.0 * float(np.mean(r**2)))
+    kept = np.flatnonzero(keep)
     # each kept view's own board pose, carried into B's frame with X
-    Bs = [_inv(Ai) @ X @ v.T_camera_board for Ai, v in zip(A, V, strict=True)]
-    d_t = [np.linalg.norm(b[:3, 3] - B[:3, 3]) for b in Bs]
-    d_r = [
-        np.linalg.norm((Rotation.from_matrix(B[:3, :3]).inv() * Rotation.from_matrix(b[:3, :3])).as_rotvec())
-        for b in Bs
-    ]
+    Bs = [_inv(A[i]) @ X @ views[i].T_camera_board for i in kept]
+    d_t = [np.linalg.norm(b[:3, 3] - B[:3, 3] / scale) for b in Bs]  # PnP poses use the given size
+    d_r = [_angle(B[:3, :3].T @ b[:3, :3]) for b in Bs]
     var = np.diag(cov)
-    sigma_mm = 1e3 * math.sqrt(float(np.sum(var[3:6]))) if np.all(np.isfinite(var[:6])) else math.inf
-    sigma_deg = math.degrees(math.sqrt(float(np.sum(var[0:3])))) if np.all(np.isfinite(var[:6])) else math.inf
+    finite = bool(np.all(np.isfinite(var[:6])))
+    sigma_fit_mm = 1e3 * math.sqrt(float(np.sum(var[3:6]))) if finite else math.inf
+    sigma_fit_deg = math.degrees(math.sqrt(float(np.sum(var[0:3])))) if finite else math.inf
+    # the views' jackknife: what the answer does with one view left out. It sees what
+    # the pixels' covariance cannot: the tool poses' own errors (a real arm's
+    # kinematics), which are alike for every corner of a view
+    steps = prob.jackknife()
+    jk_t, jk_r = [], []
+    for d in steps:
+        Xi = prob.unpack(p + d)[0]
+        jk_t.append(Xi[:3, 3])
+        jk_r.append(Rotation.from_matrix(X[:3, :3].T @ Xi[:3, :3]).as_rotvec())
+    n = len(kept)
+    jt, jr = np.asarray(jk_t), np.asarray(jk_r)
+    sigma_jk_mm = 1e3 * math.sqrt((n - 1) / n * float(np.sum((jt - jt.mean(axis=0)) ** 2)))
+    sigma_jk_deg = math.degrees(math.sqrt((n - 1) / n * float(np.sum((jr - jr.mean(axis=0)) ** 2))))
+    sigma_scale = math.sqrt(var[12]) if fit_scale and np.isfinite(var[12]) else 0.0
     return HandEyeResult(
         mode=mode,
         X=X,
         B=B,
         rms_px=rms_all,
-        view_rms_px=tuple(float(x) for x in _view_rms(p, A_all, views, board, K, dist)),
+        view_rms_px=tuple(float(x) for x in prob.view_rms(p)),
         used=tuple(bool(k) for k in keep),
         board_spread_mm=1e3 * math.sqrt(float(np.mean(np.square(d_t)))),
         board_spread_deg=math.degrees(math.sqrt(float(np.mean(np.square(d_r))))),
-        sigma_mm=sigma_mm,
-        sigma_deg=sigma_deg,
+        sigma_mm=max(sigma_fit_mm, sigma_jk_mm),
+        sigma_deg=max(sigma_fit_deg, sigma_jk_deg),
         init_method=init,
         n_views=int(keep.sum()),
-        X_closed_form=X_closed_form,
+        X_closed_form=X0,
+        sigma_fit_mm=sigma_fit_mm,
+        sigma_fit_deg=sigma_fit_deg,
+        sigma_jackknife_mm=sigma_jk_mm,
+        sigma_jackknife_deg=sigma_jk_deg,
+        board_scale=scale,
+        board_scale_sigma=sigma_scale,
         notes=tuple(notes),
     )

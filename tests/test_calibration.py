@@ -227,3 +227,61 @@ def test_camera_model_takes_brown_conrady_and_refuses_what_opencv_cannot_undo():
     assert not d0.any()
     with pytest.raises(CalibrationError, match="kannala_brandt4"):
         camera_model(Intrinsics(640, 480, 500.0, 500.0, 320.0, 240.0, "kannala_brandt4", (0.1, 0, 0, 0)))
+
+
+def perturb_pose(T: np.ndarray, rng, mm: float, deg: float) -> np.ndarray:
+    out = T.copy()
+    out[:3, 3] += rng.normal(0.0, mm * 1e-3, 3)
+    out[:3, :3] = out[:3, :3] @ Rotation.from_rotvec(np.radians(rng.normal(0.0, deg, 3))).as_matrix()
+    return out
+
+
+def test_views_left_turning_about_one_axis_after_outliers_go_are_refused():
+    # ten views turned about the camera's z only, and the four tilted ones with tool poses
+    # 2 cm off: once those are dropped, what is left cannot fix X
+    poses, views = eye_in_hand_views(10, seed=7, axes="z")
+    more_poses, more_views = eye_in_hand_views(4, seed=8, axes="x", max_deg=25.0)
+    for T in more_poses:
+        T[:3, 3] += [0.02, 0.0, 0.0]
+    with pytest.raises(
+        CalibrationError, match="the views left after outliers turned the tool about one axis"
+    ):
+        solve_hand_eye(poses + more_poses, views + more_views, BOARD, INTR)
+
+
+def test_the_views_jackknife_sees_the_arms_own_pose_error_the_pixels_do_not():
+    # tool poses off by 0.3 mm / 0.03 deg per axis (a real arm's kinematics): the error
+    # grows to millimetres, the corners' covariance does not notice, the jackknife does
+    rng = np.random.default_rng(11)
+    inside = 0
+    for seed in range(4):
+        poses, views = eye_in_hand_views(15, seed=seed)
+        poses = [perturb_pose(T, rng, 0.3, 0.03) for T in poses]
+        res = solve_hand_eye(poses, views, BOARD, INTR)
+        err = 1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3])
+        assert res.sigma_jackknife_mm > 2.0 * res.sigma_fit_mm
+        assert res.sigma_mm == max(res.sigma_fit_mm, res.sigma_jackknife_mm)
+        inside += err <= 3.0 * res.sigma_mm
+    assert inside == 4  # measured: errors 1.0-2.8 mm, sigmas 1.5-2.5 mm
+
+
+def test_a_board_printed_one_percent_small_is_measured_not_taken_into_x():
+    global BOARD
+    printed = BoardSpec(square_m=0.0297, marker_m=0.022275)  # 99 % of the given 30 / 22.5 mm
+    K, dist = camera_model(INTR)
+    nominal, BOARD = BOARD, printed
+    try:
+        poses, views = eye_in_hand_views(15, seed=2)
+    finally:
+        BOARD = nominal
+    # the views as detect_board gives them: PnP with the size the user gave
+    given = []
+    for v in views:
+        ok, r, t = cv2.solvePnP(BOARD.corners[v.ids], v.image_points, K, dist)
+        given.append(BoardView(v.ids, v.image_points, T_of(r.ravel(), t.ravel()), 0.0, 0))
+    res = solve_hand_eye(poses, given, BOARD, INTR)
+    assert res.board_scale == pytest.approx(0.99, abs=0.001)
+    assert 1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3]) < 0.5
+    # not fitting the scale puts the print's error into X: millimetres
+    fixed = solve_hand_eye(poses, given, BOARD, INTR, fit_scale=False)
+    assert 1e3 * np.linalg.norm(fixed.X[:3, 3] - X_TRUE[:3, 3]) > 2.0
