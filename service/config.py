@@ -266,6 +266,32 @@ def parse(data: Any, source: str = "config") -> Config:
         raise _one_line(e) from None
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping. Plain YAML keeps
+    the last: a second ``arm_client:`` section pasted below the first would silently
+    put the first one's workspace and speeds back to their defaults."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            line = key_node.start_mark.line + 1
+            try:
+                if key in seen:
+                    raise _DuplicateKey(
+                        f"{key!r} is given twice (lines {seen[key]} and {line}); "
+                        "the second would replace the first: merge them"
+                    )
+                seen[key] = line
+            except TypeError:  # an unhashable key: the base class says so
+                break
+        return super().construct_mapping(node, deep=deep)
+
+
 def load(path: str | Path | None = None) -> Config:
     """Load ``path``, or the embedded default when None."""
     if path is None:
@@ -278,7 +304,9 @@ def load(path: str | Path | None = None) -> Config:
         text = p.read_text()
         source = str(p)
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
+    except _DuplicateKey as e:
+        raise ConfigError(source, str(e)) from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark else ""

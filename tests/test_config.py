@@ -58,6 +58,23 @@ def test_a_missing_file_and_bad_yaml_name_the_file(tmp_path):
     assert e.value.field == str(bad) and "not valid YAML" in e.value.problem
 
 
+def test_a_section_or_key_given_twice_is_refused_not_silently_replaced(tmp_path):
+    # a calibration snippet pasted below the config's own arm_client would otherwise
+    # put the first section's workspace and speeds back to their defaults
+    twice = tmp_path / "twice.yaml"
+    twice.write_text(
+        "arm_client:\n  speed_mps: 0.1\n  workspace: {min: [-0.2, 0.3, 0.05], max: [0.2, 0.6, 0.3]}\n"
+        "camera: {type: sim}\n"
+        "arm_client:\n  T_tool_camera: [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]\n"
+    )
+    with pytest.raises(ConfigError, match=r"'arm_client' is given twice \(lines 1 and 5\)"):
+        load(twice)
+    inner = tmp_path / "inner.yaml"
+    inner.write_text("camera: {type: sim, seed: 1, seed: 2}\n")
+    with pytest.raises(ConfigError, match="'seed' is given twice"):
+        load(inner)
+
+
 def endpoints(section: ZenohSection) -> tuple[object, object, object, object]:
     z = zenoh_config(section)
     return (
