@@ -21,9 +21,11 @@ the tool holds the board in its view. The command then moves the arm itself:
 Every commanded pose and the straight segment to it must lie inside
 ``arm_client.workspace`` and turn the tool no more than ``--max-turn-deg`` from the
 start; one that does not is skipped (counted). Moves run at ``arm_client.speed_mps`` and
-``accel_mps2`` (refused above their maxima). A view is taken once the arm has been at
-rest ``--settle-s``, from the first frame captured after that, with the tool pose read
-before and after the frame (a pose that changed in between is taken again).
+``accel_mps2`` (refused above their maxima); the start pose itself must be inside the
+workspace. Once the arm is at rest the frames are read and dropped for ``--settle-s``
+(at least two), so that a camera's queue holds nothing from the motion, and the view is
+taken from the next frame, with the tool pose read before the drop and after the frame
+(a pose that changed in between is taken again).
 
 ``--manual`` opens the arm read-only and takes a view each time you press Enter,
 having moved the arm (freedrive or the pendant) yourself: nothing is sent to the arm.
@@ -40,6 +42,7 @@ import argparse
 import datetime
 import json
 import math
+import os
 import sys
 import threading
 import time
@@ -58,12 +61,21 @@ from pipeline.calibration import (
     BoardView,
     CalibrationError,
     HandEyeResult,
+    camera_model,
     detect_board,
     solve_hand_eye,
 )
 
+#: a fitted board scale further than this from 1 is reported (the print is not the size given)
+BOARD_SCALE_WARN = 0.003
+#: the views' steps along the line of sight (m), so the board's scale can be told
+DISTANCE_STEP_M = 0.04
 #: the bootstrap's turns of the tool about its own x, y, z (degrees)
 BOOTSTRAP_DEG = (6.0, 6.0, 10.0)
+#: frames read and dropped after the arm comes to rest, at least (and for ``settle_s``,
+#: at most MAX_DRAIN_FRAMES): what a camera queued while the arm moved
+DRAIN_FRAMES = 2
+MAX_DRAIN_FRAMES = 500
 #: a frame and its tool pose agree when the tool moved less than this meanwhile (m, rad)
 STILL_M = 1e-4
 STILL_RAD = math.radians(0.02)
@@ -104,16 +116,25 @@ def bootstrap_poses(T0: np.ndarray) -> list[tuple[str, np.ndarray]]:
 
 
 def pivot_poses(
-    T0: np.ndarray, centre: np.ndarray, eye: np.ndarray, n: int, tilt_deg: float, roll_deg: float = 10.0
+    T0: np.ndarray,
+    centre: np.ndarray,
+    eye: np.ndarray,
+    n: int,
+    tilt_deg: float,
+    roll_deg: float = 10.0,
+    step_m: float = DISTANCE_STEP_M,
 ) -> list[tuple[str, np.ndarray]]:
     """``n`` tool poses: the start pose ``T0`` turned about ``centre`` (the board's
     centre, base) by ``tilt_deg`` (every other one 0.6 of it) about axes across the
-    line of sight from ``centre`` to ``eye`` (the camera, base), spread round it, and
-    rolled ``+-roll_deg`` about that line in turn.
+    line of sight from ``centre`` to ``eye`` (the camera, base), spread round it,
+    rolled ``+-roll_deg`` about that line in turn, and moved along it by 0, ``+step_m``
+    and ``-step_m`` in turn.
 
     Eye-in-hand the turn carries the camera round the board, still looking at its
-    centre from the same distance; eye-to-hand it tilts the board on the tool, its
-    centre kept where the fixed camera sees it."""
+    centre; eye-to-hand it tilts the board on the tool, its centre kept in the fixed
+    camera's line of sight. The steps change the distance between them: without them
+    a board printed a little large could not be told from one a little nearer
+    (eye-to-hand, where the turns keep the board's centre in place)."""
     v0 = np.asarray(eye, dtype=np.float64) - centre
     v0 = v0 / np.linalg.norm(v0)
     # two directions across the line of sight
@@ -130,7 +151,7 @@ def pivot_poses(
         )
         P = np.eye(4)
         P[:3, :3] = R
-        P[:3, 3] = centre - R @ centre
+        P[:3, 3] = centre - R @ centre + (0.0, step_m, -step_m)[i % 3] * v0
         out.append((f"view {i + 1}/{n}", P @ T0))
     return out
 
@@ -169,36 +190,41 @@ class HandEye:
     def _state(self) -> np.ndarray:
         return self.arm.read_state(self.read_timeout_s).tcp_pose
 
+    def _read(self, label: str) -> Any:
+        """One frame; a timeout or a rejected frame is logged, three in a row end the run."""
+        for failed in range(1, 4):
+            self._check_stop()
+            try:
+                return self.camera.read(self.read_timeout_s)
+            except (FrameTimeout, FrameRejected) as e:
+                self.log(f"  {label}: {type(e).__name__}: {e}")
+                if failed == 3:
+                    raise FrameTimeout(f"calibrate: no frame 3 times in a row ({e})") from e
+        raise AssertionError("unreachable")
+
     def capture(self, label: str) -> Sample:
-        """A view from where the arm stands now (module docstring)."""
+        """A view from where the arm stands now (module docstring).
+
+        Once the arm is at rest, frames are read and dropped for ``settle_s`` (and at
+        least :data:`DRAIN_FRAMES` of them): a camera that queues frames (an OAK's
+        output queue, a driver's host buffer) hands over every frame it exposed while
+        the arm moved before the one the view is taken from. A frame's host stamp
+        cannot tell: drivers stamp a frame when it is read, not when it was exposed."""
         self._check_stop()
         for _ in range(5):
             deadline = time.monotonic() + 10.0
             while self.arm.read_state(self.read_timeout_s).moving:
+                self._check_stop()
                 if time.monotonic() > deadline:
                     raise DriverError("calibrate: the arm did not come to rest within 10 s")
                 time.sleep(0.02)
-            time.sleep(self.settle_s)
             before = self._state()
-            t_rest = time.time_ns()
-            frame = None
-            failed = 0
-            for _ in range(50):  # the first frame captured after the arm stood still
-                self._check_stop()
-                try:
-                    f = self.camera.read(self.read_timeout_s)
-                except (FrameTimeout, FrameRejected) as e:
-                    failed += 1
-                    self.log(f"  {label}: {type(e).__name__}: {e}")
-                    if failed >= 3:
-                        raise FrameTimeout(f"calibrate: no frame 3 times in a row ({e})") from e
-                    continue
-                failed = 0
-                if f.host_stamp_ns >= t_rest:
-                    frame = f
-                    break
-            if frame is None:
-                raise FrameTimeout("calibrate: no frame captured after the arm came to rest (50 reads)")
+            until = time.monotonic() + self.settle_s
+            drained = 0
+            while drained < DRAIN_FRAMES or (time.monotonic() < until and drained < MAX_DRAIN_FRAMES):
+                self._read(label)
+                drained += 1
+            frame = self._read(label)
             after = self._state()
             moved = float(np.linalg.norm(after.position - before.position))
             turned = math.radians(_turn_deg(before.rotation, after.rotation))
@@ -207,6 +233,13 @@ class HandEye:
             self.log(f"  {label}: the tool moved {1e3 * moved:.2f} mm while the frame was taken; again")
         else:
             raise DriverError("calibrate: the tool would not stand still for a frame (5 tries)")
+        if self.intrinsics is not None and frame.intrinsics != self.intrinsics:
+            raise CalibrationError(
+                f"the camera's intrinsics changed between views ({self.intrinsics} -> {frame.intrinsics}): "
+                "calibrate with one stream setting"
+            )
+        if self.intrinsics is None:
+            camera_model(frame.intrinsics)  # a distortion model we cannot undo: say so now
         self.intrinsics = frame.intrinsics
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = after.rotation, after.position
@@ -225,11 +258,13 @@ class HandEye:
 
     # -- moving -----------------------------------------------------------------------
 
-    def _check(self, T0: np.ndarray, T: np.ndarray, here: np.ndarray, max_turn_deg: float) -> str | None:
+    def _box(self) -> Any:
         from service.planning import Box
 
-        box = Box(np.array(self.section.workspace.min), np.array(self.section.workspace.max))
-        if not box.contains_segment(here, T[:3, 3]):
+        return Box(np.array(self.section.workspace.min), np.array(self.section.workspace.max))
+
+    def _check(self, T0: np.ndarray, T: np.ndarray, here: np.ndarray, max_turn_deg: float) -> str | None:
+        if not self._box().contains_segment(here, T[:3, 3]):
             return f"outside arm_client.workspace ({np.round(T[:3, 3], 3).tolist()})"
         turn = _turn_deg(T0[:3, :3], T[:3, :3])
         if turn > max_turn_deg:
@@ -254,7 +289,7 @@ class HandEye:
             raise DriverError(f"calibrate: the arm stopped before {label} (a stop or a protective stop)")
         return self.capture(label)
 
-    def solve(self, min_views: int) -> HandEyeResult:
+    def solve(self, min_views: int, fit_scale: bool = True) -> HandEyeResult:
         good = [s for s in self.samples if s.view is not None]
         if self.intrinsics is None:
             raise CalibrationError("no frame was taken")
@@ -265,6 +300,7 @@ class HandEye:
             self.intrinsics,
             self.mode,
             min_views,
+            fit_scale,
         )
 
     def run_auto(self, n_views: int, tilt_deg: float, max_turn_deg: float) -> HandEyeResult:
@@ -276,10 +312,16 @@ class HandEye:
                 "point it at the board, 0.25-0.5 m away, and start again"
             )
         T0 = first.T_base_tool
+        if not self._box().contains(T0[:3, 3]):
+            raise CalibrationError(
+                f"the start pose {np.round(T0[:3, 3], 3).tolist()} is outside arm_client.workspace "
+                f"(min {list(self.section.workspace.min)}, max {list(self.section.workspace.max)}): "
+                "move the arm inside it, or widen it"
+            )
         try:
             for label, T in bootstrap_poses(T0):
                 self.move_and_capture(label, T0, T, max_turn_deg)
-            pre = self.solve(min_views=5)
+            pre = self.solve(min_views=5, fit_scale=False)  # small turns in place cannot tell the scale
             self.log(
                 f"  first solution ({pre.n_views} views): corners {pre.rms_px:.2f} px, "
                 f"board spread {pre.board_spread_mm:.2f} mm"
@@ -315,6 +357,10 @@ class HandEye:
     def _back(self, T0: np.ndarray) -> None:
         s = self.section
         try:
+            here = self._state().position
+            if not self._box().contains_segment(here, T0[:3, 3]):  # cannot be: T0 and every pose are inside
+                self.log("not going back to the start pose: the way there leaves arm_client.workspace")
+                return
             if not self.arm.move_linear(Pose.from_matrix(T0), s.speed_mps, s.accel_mps2):
                 self.log("the arm stopped on its way back to the start pose")
         except Exception as e:  # noqa: BLE001 - report, the views are what matter now
@@ -396,8 +442,15 @@ def report(result: HandEyeResult, h: HandEye, configured: np.ndarray | None, fie
         "board_spread_deg": result.board_spread_deg,
         "sigma_mm": result.sigma_mm,
         "sigma_deg": result.sigma_deg,
+        "sigma_fit_mm": result.sigma_fit_mm,
+        "sigma_fit_deg": result.sigma_fit_deg,
+        "sigma_jackknife_mm": result.sigma_jackknife_mm,
+        "sigma_jackknife_deg": result.sigma_jackknife_deg,
+        "board_scale": result.board_scale,
+        "board_scale_sigma": result.board_scale_sigma,
         "init_method": result.init_method,
         "board_pose": _matrix_list(result.B),
+        "notes": list(result.notes),
     }
     if configured is not None:
         dmm, ddeg = _difference(result.X, configured)
@@ -416,6 +469,8 @@ def yaml_snippet(rep: dict[str, Any], board: BoardSpec, camera: str) -> str:
         f"# {rep['views_used']} views, corners {rep['rms_px']:.3f} px RMS, board spread "
         f"{rep['board_spread_mm']:.2f} mm / {rep['board_spread_deg']:.3f} deg, "
         f"sigma {rep['sigma_mm']:.3f} mm / {rep['sigma_deg']:.4f} deg\n"
+        f"# put this key in the config's own arm_client section, in place of the one there\n"
+        f"# (a second arm_client section would replace the first, workspace and all)\n"
         f"arm_client:\n  {rep['field'].split('.', 1)[1]}: [\n{rows}]\n"
     )
 
@@ -471,6 +526,16 @@ def add_parser(sub: Any) -> None:
     )
     p.add_argument(
         "--max-spread-mm", type=float, default=2.0, metavar="MM", help="worst board spread accepted (2.0)"
+    )
+    p.add_argument(
+        "--max-sigma-mm", type=float, default=2.0, metavar="MM", help="largest sigma accepted (2.0)"
+    )
+    p.add_argument(
+        "--max-sigma-deg",
+        type=float,
+        default=0.5,
+        metavar="DEG",
+        help="largest sigma accepted, rotation (0.5)",
     )
     p.add_argument("--out", metavar="FILE", help="write the YAML snippet here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
@@ -570,6 +635,16 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
         raise ConfigError("--tilt-deg", f"must be in (0, 60], got {args.tilt_deg}")
     if not (0 <= args.settle_s <= 10):
         raise ConfigError("--settle-s", f"must be in [0, 10] s, got {args.settle_s}")
+    if not (0 < args.max_turn_deg <= 90):
+        raise ConfigError("--max-turn-deg", f"must be in (0, 90], got {args.max_turn_deg}")
+    if args.manual and args.views < 5:
+        raise ConfigError("--views", f"--manual needs at least 5 views, got {args.views}")
+    if args.out:
+        folder = os.path.dirname(os.path.abspath(args.out))
+        if os.path.isdir(args.out) or not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+            raise ConfigError(
+                "--out", f"cannot write {args.out!r} (a file in a folder that exists and is writable)"
+            )
     cfg = load(args.config)
     board = board_from_args(args, cfg.camera)
     camera, arm = _open_devices(cfg, args.manual)
@@ -602,11 +677,13 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
         def stop_on_signal() -> None:  # SIGINT / SIGTERM stop the arm mid-move
             while not done.is_set():
                 if stop.wait(0.1):
+                    # again and again until the run has ended: a stop that lands just before
+                    # a move starts finds the arm idle, and the next one stops that move
                     try:
                         arm.stop()
                     except Exception as e:  # noqa: BLE001 - say so; the move itself reports too
                         print(f"harvestd calibrate: stopping the arm: {e}", file=sys.stderr)
-                    return
+                    done.wait(0.05)
 
         watcher = None
         if not args.manual:
@@ -636,21 +713,39 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
                 dev.close()
             except Exception as e:  # noqa: BLE001 - closing both matters more
                 print(f"harvestd calibrate: closing {dev.name}: {e}", file=sys.stderr)
+    if stop.is_set():  # a stop during the way back or the solve: nothing is written
+        print("harvestd calibrate hand-eye: stopped on request: nothing was calibrated", file=sys.stderr)
+        return 1
     rep = report(result, h, configured, field)
-    ok = result.rms_px <= args.max_rms_px and result.board_spread_mm <= args.max_spread_mm
-    rep["accepted"] = ok
+    beyond = [
+        f"{what} {value:.{digits}f} (limit {limit:g})"
+        for what, value, limit, digits in (
+            ("corners px", result.rms_px, args.max_rms_px, 2),
+            ("board spread mm", result.board_spread_mm, args.max_spread_mm, 2),
+            ("sigma mm", result.sigma_mm, args.max_sigma_mm, 2),
+            ("sigma deg", result.sigma_deg, args.max_sigma_deg, 3),
+        )
+        if not value <= limit  # NaN and inf are beyond too
+    ]
+    rep["accepted"] = not beyond
+    rep["beyond_limits"] = beyond
     if args.json:
         print(json.dumps(rep))
     else:
         print(format_report(rep))
-    if not ok:
+    if beyond:
         print(
-            f"harvestd calibrate hand-eye: not accepted: corners {result.rms_px:.2f} px "
-            f"(limit {args.max_rms_px:g}), "
-            f"board spread {result.board_spread_mm:.2f} mm (limit {args.max_spread_mm:g}); nothing written",
+            f"harvestd calibrate hand-eye: not accepted: {', '.join(beyond)}; nothing written",
             file=sys.stderr,
         )
         return 1
+    if abs(result.board_scale - 1.0) > BOARD_SCALE_WARN:
+        print(
+            f"harvestd calibrate hand-eye: the board measures {result.board_scale:.4f} of --square-mm "
+            f"({1e3 * board.square_m * result.board_scale:.2f} mm squares): the answer has allowed for it; "
+            "measure the print and give --square-mm next time",
+            file=sys.stderr,
+        )
     if args.out:
         with open(args.out, "w") as f:
             f.write(yaml_snippet(rep, board, cfg.camera.name))
@@ -671,7 +766,10 @@ def format_report(rep: dict[str, Any]) -> str:
         f"{len(rep['views_dropped'])} dropped as outliers, {len(rep['poses_skipped'])} poses skipped)",
         f"corners: {rep['rms_px']:.3f} px RMS; the board seems to move {rep['board_spread_mm']:.2f} mm / "
         f"{rep['board_spread_deg']:.3f} deg between views; "
-        f"sigma {rep['sigma_mm']:.3f} mm / {rep['sigma_deg']:.4f} deg",
+        f"sigma {rep['sigma_mm']:.3f} mm / {rep['sigma_deg']:.4f} deg (corners' noise "
+        f"{rep['sigma_fit_mm']:.3f} mm, views' jackknife {rep['sigma_jackknife_mm']:.3f} mm)",
+        f"board scale {rep['board_scale']:.4f} +- {rep['board_scale_sigma']:.4f} "
+        "(the printed size over the one given)",
     ]
     if "configured_differs_mm" in rep:
         lines.append(
@@ -680,4 +778,6 @@ def format_report(rep: dict[str, Any]) -> str:
         )
     for s in rep["poses_skipped"]:
         lines.append(f"  skipped {s}")
+    for s in rep["notes"]:
+        lines.append(f"  note: {s}")
     return "\n".join(lines)

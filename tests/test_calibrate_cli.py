@@ -188,14 +188,18 @@ def test_a_calibration_worse_than_the_limits_is_reported_and_not_written(tmp_pat
         capsys, "--config", str(cfg_path), "--settle-s", "0", "--max-rms-px", "0.05", "--out", str(out)
     )
     assert rc == 1 and rep["accepted"] is False
-    assert "not accepted: corners" in err and "nothing written" in err
+    assert "not accepted: corners px" in err and "nothing written" in err
     assert not out.exists()
+    rc, rep, err = run_json(capsys, "--config", str(cfg_path), "--settle-s", "0", "--max-sigma-mm", "0.01")
+    assert rc == 1 and rep["beyond_limits"] == [f"sigma mm {rep['sigma_mm']:.2f} (limit 0.01)"]
 
 
 @pytest.mark.parametrize(
     "args, field",
     [
         (["--views", "2"], "--views"),
+        (["--manual", "--views", "4"], "--views"),
+        (["--max-turn-deg", "0"], "--max-turn-deg"),
         (["--board", "7by5"], "--board"),
         (["--square-mm", "20", "--marker-mm", "25"], "--board"),
         (["--tilt-deg", "75"], "--tilt-deg"),
@@ -226,7 +230,7 @@ def test_on_a_ur_arm_through_ur_rtde_against_the_controller_emulator(tmp_path, c
     assert len(movels) == 6 + 8 + 1
 
 
-def test_a_stop_request_stops_the_arm_mid_run_and_it_stays_where_it_is(tmp_path):
+def test_a_stop_request_stops_the_arm_mid_move_and_it_stays_where_it_is(tmp_path):
     cfg, camera, arm, board = tight_setup(tmp_path)
     arm.time_scale = 1.0  # moves take their real time, so the stop lands during one
     stop = threading.Event()
@@ -234,28 +238,53 @@ def test_a_stop_request_stops_the_arm_mid_run_and_it_stays_where_it_is(tmp_path)
         start = arm.read_state().tcp_pose
         h = HandEye(camera, arm, board, "eye_in_hand", cfg, settle_s=0.0, stop_event=stop)
 
-        def stop_soon() -> None:  # what the command's watcher does on SIGINT
-            time.sleep(1.0)
+        def stop_mid_move() -> None:  # what the command's watcher does on SIGINT
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline:  # the first move of the views round the board
+                if any(c.kind == "movel" and c.outcome == "running" for c in arm.commands[6:]):
+                    break
+                time.sleep(0.005)
             stop.set()
             arm.stop()
 
-        t = threading.Thread(target=stop_soon)
+        t = threading.Thread(target=stop_mid_move)
         t.start()
-        t0 = time.monotonic()
         with pytest.raises(Interrupted, match="stays where it is"):
             h.run_auto(12, 25.0, 40.0)
-        took = time.monotonic() - t0
         t.join()
         end = arm.read_state().tcp_pose
         commands = list(arm.commands)
-    assert took < 5.0
     moves = [c for c in commands if c.kind == "movel"]
-    assert moves and moves[-1].outcome in ("stopped", "reached")
-    # no move back to the start after the stop: the arm is left where the stop put it
-    assert not np.allclose(moves[-1].pose.position, start.position) or not np.allclose(
-        moves[-1].pose.rotation, start.rotation
-    )
+    stops = [c for c in commands if c.kind == "stop"]
+    assert stops and stops[0].outcome == "issued"  # it found a motion to stop
+    assert moves[-1].outcome == "stopped" and len(moves) == 7  # six bootstrap turns, one view cut short
+    # nothing after the stop: no way back to the start, the arm short of the view's pose
+    assert not np.allclose(end.position, moves[-1].pose.position, atol=1e-4)
     assert not (np.allclose(end.position, start.position) and np.allclose(end.rotation, start.rotation))
+
+
+def test_a_start_pose_outside_the_workspace_is_refused_by_name_and_nothing_moves(tmp_path):
+    cfg, camera, arm, board = tight_setup(
+        tmp_path, workspace={"min": [-0.40, 0.15, -0.10], "max": [0.40, 0.75, 0.34]}
+    )  # the arm's home is 0.35 m up
+    with camera, arm:
+        h = HandEye(camera, arm, board, "eye_in_hand", cfg, settle_s=0.0)
+        with pytest.raises(
+            CalibrationError, match=r"the start pose \[0.0, 0.45, 0.35\] is outside arm_client"
+        ):
+            h.run_auto(12, 25.0, 40.0)
+        assert arm.commands == []
+
+
+def test_an_out_file_that_cannot_be_written_is_refused_before_the_arm_moves(tmp_path, capsys):
+    cfg_path, _ = fast_copy(IN_HAND, tmp_path)
+    rc = main(
+        ["calibrate", "hand-eye", "--config", str(cfg_path), "--out", str(tmp_path / "no" / "such.yaml")]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and "config error: --out" in err and "cannot write" in err
+    rc = main(["calibrate", "hand-eye", "--config", str(cfg_path), "--out", str(tmp_path)])
+    assert rc == 2 and "config error: --out" in capsys.readouterr().err
 
 
 def test_the_command_stops_the_arm_on_a_signal_and_says_nothing_was_calibrated(tmp_path, capsys):
@@ -314,3 +343,77 @@ def test_a_camera_that_is_not_there_ends_the_run_before_the_robot_is_touched(cap
     err = capsys.readouterr().err
     assert rc == 1 and "no RealSense camera attached" in err
     assert opened == []
+
+
+class QueuedCamera:
+    """A camera that exposes frames at ``fps`` into a queue of ``depth`` (the oldest
+    dropped when full: an OAK's non-blocking output queue) and hands them out oldest
+    first, each with the true pose it was exposed from. Drivers stamp a frame when it
+    is read, so nothing in a frame says it waited in the queue."""
+
+    def __init__(self, camera: SimCamera, fps: float = 10.0, depth: int = 4) -> None:
+        import collections
+
+        self.camera, self.period, self.name = camera, 1.0 / fps, "queued"
+        self.queue: collections.deque = collections.deque(maxlen=depth)
+        self.cond = threading.Condition()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._expose, daemon=True)
+
+    def _expose(self) -> None:
+        seq = 0
+        while not self.stop.is_set():
+            t0 = time.monotonic()
+            frame = self.camera.frame_at(seq)
+            truth = self.camera.ground_truth(seq).targets[0].T_camera_board
+            with self.cond:
+                self.queue.append((frame, truth))
+                self.cond.notify_all()
+            seq += 1
+            self.stop.wait(max(0.0, self.period - (time.monotonic() - t0)))
+
+    def read(self, timeout_s: float = 1.0):
+        with self.cond:
+            if not self.cond.wait_for(lambda: self.queue, timeout_s):
+                raise AssertionError("no frame")
+            frame, truth = self.queue.popleft()
+        self.last_truth = truth
+        return frame
+
+    def __enter__(self):
+        self.camera.open()
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join(5.0)
+        self.camera.close()
+
+
+def test_a_view_is_never_a_frame_the_camera_queued_while_the_arm_moved(tmp_path):
+    cfg, camera, arm, board = tight_setup(tmp_path)
+    arm.time_scale = 1.0
+    X = matrix(cfg.camera.model_extra["path"]["T_tool_camera"])
+    with arm, QueuedCamera(camera) as queued:
+        T_world_board = camera.ground_truth(0).targets[0].T_world_board
+
+        def seen_from(T_base_tool: np.ndarray) -> np.ndarray:  # the board from the camera at rest there
+            return np.linalg.inv(T_base_tool @ X) @ T_world_board
+
+        T0 = arm.read_state().tcp_pose.matrix
+        T1 = T0.copy()
+        T1[:3, 3] += [0.06, 0.0, 0.0]  # 6 cm along base x: about 0.4 s
+        h = HandEye(queued, arm, board, "eye_in_hand", cfg, settle_s=0.3)
+        # a single read right after a move gives a frame exposed during it
+        assert arm.move_linear(Pose.from_matrix(T1), 0.25, 0.5)
+        queued.read()
+        assert off(queued.last_truth, seen_from(T1))[0] > 5.0  # mm
+        assert arm.move_linear(Pose.from_matrix(T0), 0.25, 0.5)
+        sample = h.capture("after the move")
+        fresh = queued.last_truth
+    # the view's frame was exposed from where the arm stands, and its PnP says so
+    assert np.allclose(sample.T_base_tool, T0, atol=1e-9)
+    assert off(fresh, seen_from(T0))[0] < 1e-3
+    mm, deg = off(sample.view.T_camera_board, fresh)
+    assert mm < 1.0 and deg < 0.5
