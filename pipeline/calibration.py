@@ -257,7 +257,8 @@ class HandEyeResult:
         X_closed_form: ``(4, 4)`` that method's ``X`` on all views, before refinement
             (for comparison: OpenCV's answer alone).
         board_scale, board_scale_sigma: the printed board's size over the one given,
-            fitted (1.0 when not fitted), and its standard deviation.
+            as the views measure it, and its standard deviation (with ``fit_scale`` the
+            scale the answer used; a large sigma: the views cannot tell it).
         notes: what was dropped and why.
     """
 
@@ -458,7 +459,7 @@ def solve_hand_eye(
     intrinsics: Intrinsics,
     mode: Mode = "eye_in_hand",
     min_views: int = 5,
-    fit_scale: bool = True,
+    fit_scale: bool = False,
 ) -> HandEyeResult:
     """``X`` and ``B`` (module docstring) from paired tool poses and board views.
 
@@ -470,7 +471,11 @@ def solve_hand_eye(
         mode: ``eye_in_hand`` (camera on the tool) or ``eye_to_hand`` (camera fixed,
             board on the tool).
         min_views: fewer views than this (after outliers) is an error.
-        fit_scale: fit the printed board's scale too (``board_scale``).
+        fit_scale: use the printed board's scale as the views measure it, not the one
+            given (``board``'s): right for a print of unknown size, but on a real arm it
+            takes in some of the arm's own pose error (on the simulator, 0.3 mm / 0.03
+            deg per view: 2.2 mm off against 1.3 mm with the scale given). Either way
+            the views' measure of it is reported (``board_scale``).
 
     Raises:
         CalibrationError: too few views, motions about one axis only (before or after
@@ -522,9 +527,16 @@ def solve_hand_eye(
     r = prob.residuals(p, keep)
     rms_all = math.sqrt(2.0 * float(np.mean(r**2)))
     kept = np.flatnonzero(keep)
-    # each kept view's own board pose, carried into B's frame with X
-    Bs = [_inv(A[i]) @ X @ views[i].T_camera_board for i in kept]
-    d_t = [np.linalg.norm(b[:3, 3] - B[:3, 3] / scale) for b in Bs]  # PnP poses use the given size
+
+    # each kept view's own board pose, carried into B's frame with X; PnP took the board
+    # at the size given, so its distance is the board's scale off: put it right first
+    def metric(T: np.ndarray) -> np.ndarray:
+        out = T.copy()
+        out[:3, 3] *= scale
+        return out
+
+    Bs = [_inv(A[i]) @ X @ metric(views[i].T_camera_board) for i in kept]
+    d_t = [np.linalg.norm(b[:3, 3] - B[:3, 3]) for b in Bs]
     d_r = [_angle(B[:3, :3].T @ b[:3, :3]) for b in Bs]
     var = np.diag(cov)
     finite = bool(np.all(np.isfinite(var[:6])))
@@ -543,7 +555,12 @@ def solve_hand_eye(
     jt, jr = np.asarray(jk_t), np.asarray(jk_r)
     sigma_jk_mm = 1e3 * math.sqrt((n - 1) / n * float(np.sum((jt - jt.mean(axis=0)) ** 2)))
     sigma_jk_deg = math.degrees(math.sqrt((n - 1) / n * float(np.sum((jr - jr.mean(axis=0)) ** 2))))
-    sigma_scale = math.sqrt(var[12]) if fit_scale and np.isfinite(var[12]) else 0.0
+    if fit_scale:
+        measured, sigma_scale = scale, math.sqrt(var[12]) if np.isfinite(var[12]) else math.inf
+    else:  # the views' measure of the board, fitted beside the answer, not used by it
+        check = _Problem(A, views, board, K, dist, prob.R0X, prob.R0B, True)
+        q, cov_s = check.refine(np.concatenate([p[:12], [0.0]]), keep)
+        measured, sigma_scale = float(np.exp(q[12])), math.sqrt(max(cov_s[12, 12], 0.0))
     return HandEyeResult(
         mode=mode,
         X=X,
@@ -562,7 +579,7 @@ def solve_hand_eye(
         sigma_fit_deg=sigma_fit_deg,
         sigma_jackknife_mm=sigma_jk_mm,
         sigma_jackknife_deg=sigma_jk_deg,
-        board_scale=scale,
+        board_scale=measured,
         board_scale_sigma=sigma_scale,
         notes=tuple(notes),
     )

@@ -180,6 +180,7 @@ class HandEye:
         self.skipped: list[str] = []
         self.intrinsics = None
         self.stop_event = stop_event or threading.Event()
+        self.fit_scale = False
 
     def _check_stop(self) -> None:
         if self.stop_event.is_set():
@@ -289,7 +290,7 @@ class HandEye:
             raise DriverError(f"calibrate: the arm stopped before {label} (a stop or a protective stop)")
         return self.capture(label)
 
-    def solve(self, min_views: int, fit_scale: bool = True) -> HandEyeResult:
+    def solve(self, min_views: int, fit_scale: bool | None = None) -> HandEyeResult:
         good = [s for s in self.samples if s.view is not None]
         if self.intrinsics is None:
             raise CalibrationError("no frame was taken")
@@ -300,7 +301,7 @@ class HandEye:
             self.intrinsics,
             self.mode,
             min_views,
-            fit_scale,
+            self.fit_scale if fit_scale is None else fit_scale,
         )
 
     def run_auto(self, n_views: int, tilt_deg: float, max_turn_deg: float) -> HandEyeResult:
@@ -528,6 +529,11 @@ def add_parser(sub: Any) -> None:
         "--max-spread-mm", type=float, default=2.0, metavar="MM", help="worst board spread accepted (2.0)"
     )
     p.add_argument(
+        "--fit-board-scale",
+        action="store_true",
+        help="use the board's size as the views measure it, not --square-mm (a print of unknown size)",
+    )
+    p.add_argument(
         "--max-sigma-mm", type=float, default=2.0, metavar="MM", help="largest sigma accepted (2.0)"
     )
     p.add_argument(
@@ -671,6 +677,7 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
             arm.open()
         stop = shutdown.event if shutdown is not None else threading.Event()
         h = HandEye(camera, arm, board, args.mode, cfg, args.settle_s, cfg.service.read_timeout_s, log, stop)
+        h.fit_scale = args.fit_board_scale
         log(f"calibrate hand-eye ({args.mode}): board {board.squares_x}x{board.squares_y}, {args.config}")
         done = threading.Event()
 
@@ -739,11 +746,17 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
             file=sys.stderr,
         )
         return 1
-    if abs(result.board_scale - 1.0) > BOARD_SCALE_WARN:
+    off_scale = abs(result.board_scale - 1.0)
+    if (
+        off_scale > BOARD_SCALE_WARN
+        and off_scale > 3.0 * result.board_scale_sigma
+        and not args.fit_board_scale
+    ):
         print(
-            f"harvestd calibrate hand-eye: the board measures {result.board_scale:.4f} of --square-mm "
-            f"({1e3 * board.square_m * result.board_scale:.2f} mm squares): the answer has allowed for it; "
-            "measure the print and give --square-mm next time",
+            f"harvestd calibrate hand-eye: the views measure the board {result.board_scale:.4f} of the size "
+            f"given ({1e3 * board.square_m * result.board_scale:.2f} mm squares, "
+            f"not {1e3 * board.square_m:g}): "
+            "measure a printed square and give --square-mm, or run with --fit-board-scale",
             file=sys.stderr,
         )
     if args.out:

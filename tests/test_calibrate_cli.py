@@ -417,3 +417,18 @@ def test_a_view_is_never_a_frame_the_camera_queued_while_the_arm_moved(tmp_path)
     assert off(fresh, seen_from(T0))[0] < 1e-3
     mm, deg = off(sample.view.T_camera_board, fresh)
     assert mm < 1.0 and deg < 0.5
+
+
+def test_a_board_printed_small_is_seen_said_and_with_fit_board_scale_allowed_for(tmp_path, capsys):
+    cfg_path, doc = fast_copy(IN_HAND, tmp_path)
+    doc["camera"]["scene"].update({"square_mm": 29.7, "marker_mm": 22.275})  # printed at 99 %
+    cfg_path.write_text(yaml.safe_dump(doc))
+    truth = matrix(doc["camera"]["path"]["T_tool_camera"])
+    given = ["--config", str(cfg_path), "--settle-s", "0", "--square-mm", "30", "--marker-mm", "22.5"]
+    rc, rep, err = run_json(capsys, *given)
+    assert rc == 0 and rep["board_scale"] == pytest.approx(0.99, abs=0.002)
+    assert "the views measure the board 0.99" in err and "--fit-board-scale" in err
+    assert off(matrix(rep["matrix"]), truth)[0] > 1.5  # the print's 1 % went into X
+    rc, rep, err = run_json(capsys, *given, "--fit-board-scale")
+    assert rc == 0 and "measure the board" not in err
+    assert off(matrix(rep["matrix"]), truth)[0] < 1.0

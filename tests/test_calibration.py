@@ -265,7 +265,7 @@ def test_the_views_jackknife_sees_the_arms_own_pose_error_the_pixels_do_not():
     assert inside == 4  # measured: errors 1.0-2.8 mm, sigmas 1.5-2.5 mm
 
 
-def test_a_board_printed_one_percent_small_is_measured_not_taken_into_x():
+def test_a_board_printed_one_percent_small_is_measured_and_with_fit_scale_not_taken_into_x():
     global BOARD
     printed = BoardSpec(square_m=0.0297, marker_m=0.022275)  # 99 % of the given 30 / 22.5 mm
     K, dist = camera_model(INTR)
@@ -279,9 +279,12 @@ def test_a_board_printed_one_percent_small_is_measured_not_taken_into_x():
     for v in views:
         ok, r, t = cv2.solvePnP(BOARD.corners[v.ids], v.image_points, K, dist)
         given.append(BoardView(v.ids, v.image_points, T_of(r.ravel(), t.ravel()), 0.0, 0))
-    res = solve_hand_eye(poses, given, BOARD, INTR)
+    # by default the size given is used, and the print's error goes into X (millimetres),
+    # but the views measure the board and say so
+    given_size = solve_hand_eye(poses, given, BOARD, INTR)
+    assert 1e3 * np.linalg.norm(given_size.X[:3, 3] - X_TRUE[:3, 3]) > 2.0
+    assert given_size.board_scale == pytest.approx(0.99, abs=0.001) and given_size.board_scale_sigma < 0.001
+    # fitted, the scale is the print's and X is right
+    res = solve_hand_eye(poses, given, BOARD, INTR, fit_scale=True)
     assert res.board_scale == pytest.approx(0.99, abs=0.001)
     assert 1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3]) < 0.5
-    # not fitting the scale puts the print's error into X: millimetres
-    fixed = solve_hand_eye(poses, given, BOARD, INTR, fit_scale=False)
-    assert 1e3 * np.linalg.norm(fixed.X[:3, 3] - X_TRUE[:3, 3]) > 2.0
