@@ -2,13 +2,16 @@
 answer's error against the simulator's truth, and the sigma it reports, over scene
 seeds (the sensor noise) and start poses, for a number of views.
 
-    python tools/calibration_study.py [--seeds 10] [--views 8,12,16] [--json]
+    python tools/calibration_study.py [--seeds 10] [--views 8,12,16] [--arm-error-mm 0.3
+                                      --arm-error-deg 0.03] [--json]
 
 Each run is the command's own procedure (``service.calibrate.HandEye.run_auto``) on
 ``deploy/examples/calibrate-sim.yaml`` (eye-in-hand) and
 ``deploy/examples/calibrate-sim-fixed.yaml`` (eye-to-hand) with instant mock-arm
 moves; run ``k`` starts from the example's start pose moved by up to 2 cm and turned
-by up to 4 deg (drawn from ``k``) and renders with scene seed ``k``. Printed per mode
+by up to 4 deg (drawn from ``k``) and renders with scene seed ``k``; with
+``--arm-error-*`` the arm reports every rest pose off by a fixed random error of that
+size (a real arm's kinematics; the simulator's are exact). Printed per mode
 and number of views: the error's median and max (mm, deg), the median reported sigma,
 how many runs had an error within 3 sigma, and the error of the closed-form start
 alone (the best of OpenCV's ``calibrateHandEye`` methods by reprojection, before the
@@ -22,6 +25,7 @@ import json
 import math
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +47,31 @@ EXAMPLES = {
 }
 
 
-def one_run(mode: str, seed: int, views: int) -> dict:
+class _ArmWithError:
+    """The mock arm, reporting each rest pose off by a fixed random error of its own
+    (drawn from the pose itself, so reading the same pose twice gives the same error),
+    as a real arm's kinematics are: ``mm`` per axis and ``deg`` per axis, 1 sigma."""
+
+    def __init__(self, arm: MockArm, mm: float, deg: float, seed: int) -> None:
+        self._arm, self.mm, self.deg, self.seed = arm, mm, deg, seed
+
+    def __getattr__(self, name: str):
+        return getattr(self._arm, name)
+
+    def read_state(self, timeout_s: float = 1.0):
+        from dataclasses import replace
+
+        s = self._arm.read_state(timeout_s)
+        if self.mm <= 0 and self.deg <= 0:
+            return s
+        key = np.round(np.concatenate([s.tcp_pose.position, s.tcp_pose.rotation.ravel()]), 6)
+        rng = np.random.default_rng([self.seed, zlib.crc32(key.tobytes())])
+        d = Rotation.from_rotvec(np.radians(rng.normal(0.0, self.deg, 3))).as_matrix()
+        pose = Pose(s.tcp_pose.position + rng.normal(0.0, self.mm * 1e-3, 3), s.tcp_pose.rotation @ d)
+        return replace(s, tcp_pose=pose)
+
+
+def one_run(mode: str, seed: int, views: int, arm_mm: float = 0.0, arm_deg: float = 0.0) -> dict:
     path, key = EXAMPLES[mode]
     cfg = load(str(path))
     extra = cfg.camera.model_extra
@@ -58,7 +86,7 @@ def one_run(mode: str, seed: int, views: int) -> dict:
     camera.mount(lambda: arm.pose_now().matrix)
     truth = np.asarray(extra["path"][key], dtype=np.float64).reshape(4, 4)
     with camera, arm:
-        h = HandEye(camera, arm, BoardSpec(), mode, cfg, settle_s=0.0)
+        h = HandEye(camera, _ArmWithError(arm, arm_mm, arm_deg, seed), BoardSpec(), mode, cfg, settle_s=0.0)
         res = h.run_auto(views, 25.0, 40.0)
 
     def off(X: np.ndarray) -> tuple[float, float]:
@@ -89,6 +117,8 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--views", default="8,12,16")
     ap.add_argument("--modes", default="eye_in_hand,eye_to_hand")
+    ap.add_argument("--arm-error-mm", type=float, default=0.0, help="the arm's pose error, 1 sigma per axis")
+    ap.add_argument("--arm-error-deg", type=float, default=0.0, help="the same, rotation")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     views = [int(v) for v in args.views.split(",")]
@@ -99,7 +129,7 @@ def main() -> int:
     for mode in modes:
         for n in views:
             for seed in range(args.seeds):
-                rows.append(one_run(mode, seed, n))
+                rows.append(one_run(mode, seed, n, args.arm_error_mm, args.arm_error_deg))
                 print(
                     f"\r{len(rows)}/{total} runs, {time.perf_counter() - t0:.0f} s", end="", file=sys.stderr
                 )
