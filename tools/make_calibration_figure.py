@@ -111,18 +111,26 @@ def main() -> int:
     )
     arm = MockArm(time_scale=0.0)
     camera.mount(lambda: arm.pose_now().matrix)
-    frames = []
+    last = []
     read = camera.read
 
     def keep(timeout_s: float = 1.0):
         f = read(timeout_s)
-        frames.append(f)
+        last[:] = [f]
         return f
 
-    camera.read = keep  # the figure needs the frames the views were taken from
+    camera.read = keep  # the figure needs the frame each view was taken from
+    frames = []
+
+    class Keeping(HandEye):
+        def capture(self, label: str):
+            s = super().capture(label)
+            frames.append(last[0])  # the last frame read is the view's
+            return s
+
     board = BoardSpec()
     with camera, arm:
-        h = HandEye(camera, arm, board, "eye_in_hand", cfg, settle_s=0.0)
+        h = Keeping(camera, arm, board, "eye_in_hand", cfg, settle_s=0.0)
         res = h.run_auto(12, 25.0, 40.0)
     assert len(frames) == len(h.samples)
     first = 0
