@@ -39,7 +39,7 @@ sensor noise and the path's pose noise.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import Any
 
@@ -48,7 +48,17 @@ import numpy as np
 
 from drivers.errors import ConfigError
 from sim_drivers.render import RenderBuffers, Renderer
-from sim_drivers.scene import FrameTruth, Material, Mesh, Part, Scene, SceneProfile, project, transform_points
+from sim_drivers.scene import (
+    FrameTruth,
+    Material,
+    Mesh,
+    Part,
+    Scene,
+    SceneProfile,
+    params_from_dict,
+    project,
+    transform_points,
+)
 
 #: albedos (display space, see :class:`~sim_drivers.scene.Material`): a printed board's
 #: paper and toner, and a grey table that is neither
@@ -148,44 +158,8 @@ class BoardSceneParams:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None, prefix: str = "camera.scene") -> BoardSceneParams:
-        """Validated parameters from a config mapping; ``ConfigError("<prefix>.<key>", ...)``.
-
-        Not :func:`sim_drivers.scene.params_from_dict`: that one knows numbers and
-        pairs only, and checks the whole before a dictionary name could be set in."""
-        d = dict(d or {})
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise ConfigError(
-                f"{prefix}.{unknown[0]}", f"unknown board scene parameter (known: {', '.join(known)})"
-            )
-        defaults = cls()
-        values: dict[str, Any] = {}
-        for key, value in d.items():
-            name, default = f"{prefix}.{key}", getattr(defaults, key)
-            if isinstance(default, str):
-                if not isinstance(value, str):
-                    raise ConfigError(name, f"expected a name such as {default!r}, got {value!r}")
-                values[key] = value
-            elif isinstance(default, bool):
-                if not isinstance(value, bool):
-                    raise ConfigError(name, f"expected true or false, got {value!r}")
-                values[key] = value
-            elif isinstance(default, int):
-                if not _is_int(value):
-                    raise ConfigError(name, f"expected an integer, got {value!r}")
-                values[key] = int(value)
-            elif isinstance(default, float):
-                if not _is_number(value):
-                    raise ConfigError(name, f"expected a number, got {value!r}")
-                values[key] = float(value)
-            else:
-                if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(map(_is_number, value))):
-                    raise ConfigError(name, f"expected a pair of numbers [x, y], got {value!r}")
-                values[key] = (float(value[0]), float(value[1]))
-        params = replace(defaults, **values)
-        params._validate(prefix)
-        return params
+        """Validated parameters from a config mapping; ``ConfigError("<prefix>.<key>", ...)``."""
+        return params_from_dict(cls, d, prefix, "board scene parameter")
 
     def _validate(self, prefix: str) -> None:
         def bad(key: str, problem: str) -> ConfigError:

@@ -292,7 +292,7 @@ def params_from_dict(cls: type, d: dict[str, Any] | None, prefix: str, what: str
     """A profile's frozen parameter dataclass from a config mapping.
 
     Every key must be a field of ``cls``; each value is checked against the type of
-    the field's default (int, float, or a pair of ints / floats) and then the whole
+    the field's default (str, bool, int, float, or a pair of ints / floats) and then the whole
     is checked by ``cls._validate(prefix)``. Errors are ``ConfigError("<prefix>.<key>",
     ...)``; ``what`` names the parameters in the unknown-key message.
     """
@@ -306,7 +306,11 @@ def params_from_dict(cls: type, d: dict[str, Any] | None, prefix: str, what: str
     for key, value in d.items():
         default = getattr(defaults, key)
         name = f"{prefix}.{key}"
-        if isinstance(default, bool):
+        if isinstance(default, str):
+            if not isinstance(value, str):
+                raise ConfigError(name, f"expected a name such as {default!r}, got {value!r}")
+            values[key] = value
+        elif isinstance(default, bool):
             if not isinstance(value, bool):
                 raise ConfigError(name, f"expected true or false, got {value!r}")
             values[key] = value
