@@ -476,6 +476,16 @@ def yaml_snippet(rep: dict[str, Any], board: BoardSpec, camera: str) -> str:
     )
 
 
+def _board_options(p: argparse.ArgumentParser) -> None:
+    """The printed board's options, the same for ``hand-eye`` and ``board``."""
+    p.add_argument("--board", default=None, metavar="COLSxROWS", help="squares of the board (7x5)")
+    p.add_argument("--square-mm", type=float, default=None, metavar="MM", help="square size as printed (30)")
+    p.add_argument(
+        "--marker-mm", type=float, default=None, metavar="MM", help="marker size as printed (22.5)"
+    )
+    p.add_argument("--dictionary", default=None, metavar="NAME", help="ArUco dictionary (DICT_4X4_50)")
+
+
 def add_parser(sub: Any) -> None:
     cal = sub.add_parser(
         "calibrate",
@@ -516,12 +526,7 @@ def add_parser(sub: Any) -> None:
         help="most the tool turns from the start (40)",
     )
     p.add_argument("--settle-s", type=float, default=0.5, metavar="S", help="rest before a view (0.5)")
-    p.add_argument("--board", default=None, metavar="COLSxROWS", help="squares of the board (7x5)")
-    p.add_argument("--square-mm", type=float, default=None, metavar="MM", help="square size as printed (30)")
-    p.add_argument(
-        "--marker-mm", type=float, default=None, metavar="MM", help="marker size as printed (22.5)"
-    )
-    p.add_argument("--dictionary", default=None, metavar="NAME", help="ArUco dictionary (DICT_4X4_50)")
+    _board_options(p)
     p.add_argument(
         "--max-rms-px", type=float, default=1.0, metavar="PX", help="worst corners' RMS accepted (1.0)"
     )
@@ -555,10 +560,7 @@ def add_parser(sub: Any) -> None:
     )
     b.add_argument("--out", required=True, metavar="FILE.png", help="the image to write")
     b.add_argument("--dpi", type=int, default=300, metavar="N", help="printer dots per inch (300)")
-    b.add_argument("--board", default=None, metavar="COLSxROWS", help="squares of the board (7x5)")
-    b.add_argument("--square-mm", type=float, default=None, metavar="MM", help="square size (30)")
-    b.add_argument("--marker-mm", type=float, default=None, metavar="MM", help="marker size (22.5)")
-    b.add_argument("--dictionary", default=None, metavar="NAME", help="ArUco dictionary (DICT_4X4_50)")
+    _board_options(b)
 
 
 def _open_devices(cfg: Any, manual: bool) -> tuple[Any, Any]:
