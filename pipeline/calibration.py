@@ -66,8 +66,9 @@ OUTLIER_MIN_PX = 1.0
 #: a fitted board scale whose sigma is above this is not fitted (the views do not tell it)
 MAX_SCALE_SIGMA = 0.002
 #: the tool's rotations must span more than one axis: the second largest RMS turn
-#: (:func:`rotation_spread_deg`) at least this
-MIN_SECOND_ROTATION_DEG = 3.0
+#: (:func:`rotation_spread_deg`) at least this. The bootstrap's turns alone (6, 6, 10 deg
+#: each way) give 3.5; without one x and one y turn, 3.0
+MIN_SECOND_ROTATION_DEG = 2.5
 
 
 class CalibrationError(ValueError):
