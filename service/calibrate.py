@@ -68,6 +68,9 @@ from pipeline.calibration import (
 
 #: a fitted board scale further than this from 1 is reported (the print is not the size given)
 BOARD_SCALE_WARN = 0.003
+#: ``--save DIR``: the views' index file and its schema
+VIEWS_FILE = "views.json"
+VIEWS_SCHEMA = "harvestd.calibration-views/1"
 #: the views' steps along the line of sight (m), so the board's scale can be told
 DISTANCE_STEP_M = 0.04
 #: the bootstrap's turns of the tool about its own x, y, z (degrees)
@@ -181,6 +184,8 @@ class HandEye:
         self.intrinsics = None
         self.stop_event = stop_event or threading.Event()
         self.fit_scale = False
+        self.save_dir: str | None = None
+        self._saved: list[dict[str, Any]] = []
 
     def _check_stop(self) -> None:
         if self.stop_event.is_set():
@@ -251,11 +256,46 @@ class HandEye:
         else:
             s = Sample(label, T, view)
         self.samples.append(s)
+        if self.save_dir is not None:
+            self._save(frame, s)
         self.log(
             f"  {label}: "
             + (f"{len(s.view.ids)} corners, {s.view.rms_px:.2f} px" if s.view else f"no board ({s.error})")
         )
         return s
+
+    def _save(self, frame: Any, sample: Sample) -> None:
+        """The view's image and tool pose under ``save_dir`` (``--save``), the index
+        written again after every view so that a run cut short keeps what it took."""
+        import cv2
+
+        name = f"view_{len(self.samples):02d}.png"
+        cv2.imwrite(os.path.join(self.save_dir, name), cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
+        self._saved.append(
+            {
+                "image": name,
+                "label": sample.label,
+                "T_base_tool": _matrix_list(sample.T_base_tool),
+                "intrinsics": frame.intrinsics.to_dict(),
+                "board_found": sample.view is not None,
+            }
+        )
+        doc = {
+            "schema": VIEWS_SCHEMA,
+            "mode": self.mode,
+            "board": {
+                "squares_x": self.board.squares_x,
+                "squares_y": self.board.squares_y,
+                "square_m": self.board.square_m,
+                "marker_m": self.board.marker_m,
+                "dictionary": self.board.dictionary,
+            },
+            "views": self._saved,
+        }
+        tmp = os.path.join(self.save_dir, VIEWS_FILE + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(doc, f, indent=1)
+        os.replace(tmp, os.path.join(self.save_dir, VIEWS_FILE))
 
     # -- moving -----------------------------------------------------------------------
 
@@ -506,7 +546,11 @@ def add_parser(sub: Any) -> None:
         "written); 1: no calibration or one worse than the limits; 2: a config or option error.",
     )
     p.add_argument(
-        "--config", required=True, metavar="FILE", help="the service config (camera, arm, arm_client)"
+        "--config", metavar="FILE", help="the service config (camera, arm, arm_client); not with --replay"
+    )
+    p.add_argument("--save", metavar="DIR", help="keep every view's image and tool pose in DIR (to replay)")
+    p.add_argument(
+        "--replay", metavar="DIR", help="solve again from the views a --save run kept; no device is opened"
     )
     p.add_argument(
         "--mode", choices=MODES, default="eye_in_hand", help="eye_in_hand (default) or eye_to_hand"
@@ -653,6 +697,14 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
             raise ConfigError(
                 "--out", f"cannot write {args.out!r} (a file in a folder that exists and is writable)"
             )
+    if args.replay:
+        return replay(args)
+    if args.config is None:
+        raise ConfigError("--config", "required (the service config whose camera and arm to use)")
+    if args.save:
+        if os.path.exists(args.save) and (not os.path.isdir(args.save) or os.listdir(args.save)):
+            raise ConfigError("--save", f"{args.save!r} must be a new or empty folder")
+        os.makedirs(args.save, exist_ok=True)
     cfg = load(args.config)
     board = board_from_args(args, cfg.camera)
     camera, arm = _open_devices(cfg, args.manual)
@@ -680,6 +732,7 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
         stop = shutdown.event if shutdown is not None else threading.Event()
         h = HandEye(camera, arm, board, args.mode, cfg, args.settle_s, cfg.service.read_timeout_s, log, stop)
         h.fit_scale = args.fit_board_scale
+        h.save_dir = args.save
         log(f"calibrate hand-eye ({args.mode}): board {board.squares_x}x{board.squares_y}, {args.config}")
         done = threading.Event()
 
@@ -725,6 +778,19 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
     if stop.is_set():  # a stop during the way back or the solve: nothing is written
         print("harvestd calibrate hand-eye: stopped on request: nothing was calibrated", file=sys.stderr)
         return 1
+    return finish(args, result, h, board, configured, field, cfg.camera.name)
+
+
+def finish(
+    args: argparse.Namespace,
+    result: HandEyeResult,
+    h: HandEye,
+    board: BoardSpec,
+    configured: np.ndarray | None,
+    field: str,
+    camera_name: str,
+) -> int:
+    """Report a solution, gate it on the limits and write it (``--out``): the exit status."""
     rep = report(result, h, configured, field)
     beyond = [
         f"{what} {value:.{digits}f} (limit {limit:g})"
@@ -763,10 +829,62 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
         )
     if args.out:
         with open(args.out, "w") as f:
-            f.write(yaml_snippet(rep, board, cfg.camera.name))
+            f.write(yaml_snippet(rep, board, camera_name))
         if not args.json:
             print(f"written: {args.out}")
     return 0
+
+
+def replay(args: argparse.Namespace) -> int:
+    """``--replay DIR``: the views a ``--save`` run kept, detected and solved again."""
+    import cv2
+
+    from drivers.types import Intrinsics
+    from service.config import load
+
+    index = os.path.join(args.replay, VIEWS_FILE)
+    try:
+        with open(index) as f:
+            doc = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ConfigError("--replay", f"no readable {VIEWS_FILE} in {args.replay!r} ({e})") from None
+    if not isinstance(doc, dict) or doc.get("schema") != VIEWS_SCHEMA:
+        raise ConfigError("--replay", f"{index}: not a {VIEWS_SCHEMA} file")
+    try:
+        board = BoardSpec(**doc["board"])
+        mode = doc["mode"]
+        cfg = load(args.config)
+        h = HandEye(None, None, board, mode, cfg)
+        h.fit_scale = args.fit_board_scale
+        for v in doc["views"]:
+            img = cv2.imread(os.path.join(args.replay, v["image"]), cv2.IMREAD_COLOR)
+            if img is None:
+                raise ConfigError("--replay", f"{v['image']} in {args.replay!r} is missing or not an image")
+            intr = Intrinsics(**{**v["intrinsics"], "coeffs": tuple(v["intrinsics"]["coeffs"])})
+            if h.intrinsics is not None and intr != h.intrinsics:
+                raise ConfigError("--replay", f"{v['image']}: the intrinsics differ from the first view's")
+            h.intrinsics = intr
+            T = np.asarray(v["T_base_tool"], dtype=np.float64).reshape(4, 4)
+            try:
+                s = Sample(v["label"], T, detect_board(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), intr, board))
+            except CalibrationError as e:
+                s = Sample(v["label"], T, None, str(e))
+            h.samples.append(s)
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError("--replay", f"{index}: malformed ({type(e).__name__}: {e})") from None
+    field = "T_tool_camera" if mode == "eye_in_hand" else "T_base_camera"
+    configured_list = getattr(cfg.arm_client, field) if args.config else None
+    configured = (
+        None if configured_list is None else np.asarray(configured_list, dtype=np.float64).reshape(4, 4)
+    )
+    try:
+        result = h.solve(min_views=5)
+    except CalibrationError as e:
+        print(f"harvestd calibrate hand-eye: no calibration: {e}", file=sys.stderr)
+        return 1
+    return finish(args, result, h, board, configured, field, f"replay of {args.replay}")
 
 
 def format_report(rep: dict[str, Any]) -> str:

@@ -432,3 +432,27 @@ def test_a_board_printed_small_is_seen_said_and_with_fit_board_scale_allowed_for
     rc, rep, err = run_json(capsys, *given, "--fit-board-scale")
     assert rc == 0 and "measure the board" not in err
     assert off(matrix(rep["matrix"]), truth)[0] < 1.0
+
+
+def test_a_run_saved_replays_to_the_same_answer_without_a_device(tmp_path, capsys):
+    cfg_path, _ = fast_copy(IN_HAND, tmp_path)
+    saved = tmp_path / "views"
+    rc, live, err = run_json(capsys, "--config", str(cfg_path), "--settle-s", "0", "--save", str(saved))
+    assert rc == 0, err
+    index = json.loads((saved / "views.json").read_text())
+    assert index["schema"] == "harvestd.calibration-views/1" and index["mode"] == "eye_in_hand"
+    assert len(index["views"]) == live["views_taken"] == 19
+    assert all((saved / v["image"]).is_file() for v in index["views"])
+    # no config, no camera, no arm: the images and poses alone
+    rc, again, err = run_json(capsys, "--replay", str(saved))
+    assert rc == 0, err
+    assert np.allclose(again["matrix"], live["matrix"], atol=1e-6)  # PNG is lossless: the same corners
+    assert again["views_used"] == live["views_used"]
+    # a run cut short, a folder already used, a missing image: clear errors
+    assert main(["calibrate", "hand-eye", "--config", str(cfg_path), "--save", str(saved)]) == 2
+    assert "must be a new or empty folder" in capsys.readouterr().err
+    (saved / index["views"][3]["image"]).unlink()
+    assert main(["calibrate", "hand-eye", "--replay", str(saved)]) == 2
+    assert "view_04.png" in capsys.readouterr().err
+    assert main(["calibrate", "hand-eye", "--replay", str(tmp_path / "nowhere")]) == 2
+    assert "no readable views.json" in capsys.readouterr().err
