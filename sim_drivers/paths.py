@@ -408,6 +408,25 @@ class BoardOnArmPath(ArmPath):
         return self.as_reported(fixed, seq)
 
 
+def _transforms(
+    p: Mapping[str, Any], field: str, required: Mapping[str, str], optional: tuple[str, ...]
+) -> dict[str, tuple[float, ...]]:
+    """The path's rigid transforms from its mapping, 16 numbers each (row-major):
+    ``required`` ones (key: what it is, for the message) and ``optional`` ones;
+    ``ConfigError`` naming ``<field>.<key>``."""
+    for key, what in required.items():
+        if key not in p:
+            raise ConfigError(f"{field}.{key}", f"required: {what} (16 numbers, row-major)")
+    out = {}
+    for key in (*required, *optional):
+        if key in p:
+            try:
+                out[key] = tuple(float(v) for v in rigid(p[key], key).reshape(16))
+            except ValueError as e:
+                raise ConfigError(f"{field}.{key}", str(e).removeprefix(f"{key}: ")) from None
+    return out
+
+
 def path_from_config(
     d: Mapping[str, Any] | None,
     field: str,
@@ -482,34 +501,16 @@ def path_from_config(
     if kind == "arm":
         if target is not None:
             raise ConfigError(f"{field}.target", "an arm path looks wherever the arm points it: no target")
-        if "T_tool_camera" not in p:
-            raise ConfigError(
-                f"{field}.T_tool_camera", "required: where the camera is on the tool (16 numbers, row-major)"
-            )
-        mats = {}
-        for key in ("T_tool_camera", "T_world_base"):
-            if key in p:
-                try:
-                    mats[key] = tuple(float(v) for v in rigid(p[key], key).reshape(16))
-                except ValueError as e:
-                    raise ConfigError(f"{field}.{key}", str(e).removeprefix(f"{key}: ")) from None
+        mats = _transforms(p, field, {"T_tool_camera": "where the camera is on the tool"}, ("T_world_base",))
         return ArmPath(seed=seed, **mats, **noise)
     if kind == "board_on_arm":
         if target is not None:
             raise ConfigError(f"{field}.target", "a board_on_arm camera looks where it is fixed: no target")
-        mats = {}
-        for key, what in (
-            ("T_base_camera", "where the fixed camera is in the arm's base frame"),
-            ("T_tool_board", "where the board is on the tool"),
-        ):
-            if key not in p:
-                raise ConfigError(f"{field}.{key}", f"required: {what} (16 numbers, row-major)")
-        for key in ("T_base_camera", "T_tool_board", "T_world_base"):
-            if key in p:
-                try:
-                    mats[key] = tuple(float(v) for v in rigid(p[key], key).reshape(16))
-                except ValueError as e:
-                    raise ConfigError(f"{field}.{key}", str(e).removeprefix(f"{key}: ")) from None
+        required = {
+            "T_base_camera": "where the fixed camera is in the arm's base frame",
+            "T_tool_board": "where the board is on the tool",
+        }
+        mats = _transforms(p, field, required, ("T_world_base",))
         return BoardOnArmPath(seed=seed, **mats, **noise)
     if kind == "arc":
         distance = height_m / math.cos(math.radians(tilt_deg))
