@@ -81,7 +81,10 @@ def resolve(kind: str, type_name: str) -> type:
 
 
 def create(kind: str, config: dict[str, Any], name: str | None = None):
-    """Construct (not open) the model named by ``config['type']`` with the other keys."""
+    """Construct (not open) the model named by ``config['type']`` with the other keys.
+
+    A model refusing its parameters is a ``ConfigError`` naming ``kind``: its own
+    ``ConfigError`` as it is, a ``TypeError`` or ``ValueError`` as ``"<kind>: <type>: ..."``."""
     params = dict(config)
     type_name = params.pop("type", None)
     if not type_name:
@@ -89,5 +92,7 @@ def create(kind: str, config: dict[str, Any], name: str | None = None):
     cls = resolve(kind, type_name)
     try:
         return cls(name=name or kind, **params)
-    except TypeError as e:
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:  # a model refusing its parameters (an unknown key, a bad value)
         raise ConfigError(kind, f"{type_name}: {e}") from None

@@ -607,20 +607,14 @@ def add_parser(sub: Any) -> None:
     _board_options(b)
 
 
-def _open_devices(cfg: Any, manual: bool) -> tuple[Any, Any]:
+def _open_devices(cfg: Any) -> tuple[Any, Any]:
+    """The config's camera and arm, made (not opened)."""
     from drivers import registry
 
-    devices = []
-    for kind, section in (("camera", cfg.camera), ("arm", cfg.arm)):
-        if section is None:
-            raise ConfigError(kind, "calibrate hand-eye needs a camera and an arm section")
-        try:
-            devices.append(registry.create(kind, section.params(), name=section.name))
-        except ConfigError:
-            raise
-        except (ValueError, TypeError) as e:
-            raise ConfigError(kind, f"{section.type}: {e}") from None
-    return devices[0], devices[1]
+    return (
+        registry.create("camera", cfg.camera.params(), name=cfg.camera.name),
+        registry.create("arm", cfg.arm.params(), name=cfg.arm.name),
+    )
 
 
 def _with_dpi(png: bytes, px_per_m: float) -> bytes:
@@ -707,7 +701,7 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
         os.makedirs(args.save, exist_ok=True)
     cfg = load(args.config)
     board = board_from_args(args, cfg.camera)
-    camera, arm = _open_devices(cfg, args.manual)
+    camera, arm = _open_devices(cfg)
     err: TextIO = sys.stderr
     log = (lambda s: print(s, file=err, flush=True)) if not args.json else (lambda s: None)
     field = "T_tool_camera" if args.mode == "eye_in_hand" else "T_base_camera"

@@ -365,23 +365,13 @@ class _Shutdown:
 def _make_camera(section: DeviceSection):
     import drivers
 
-    try:
-        return drivers.create("camera", section.params(), name=section.name)
-    except ConfigError:
-        raise
-    except (ValueError, TypeError) as e:  # a model refusing its parameters
-        raise ConfigError("camera", f"{section.type}: {e}") from None
+    return drivers.create("camera", section.params(), name=section.name)  # ConfigError when refused
 
 
 def _make_arm(section: DeviceSection):
     import drivers
 
-    try:
-        return drivers.create("arm", section.params(), name=section.name)
-    except ConfigError:
-        raise
-    except (ValueError, TypeError) as e:
-        raise ConfigError("arm", f"{section.type}: {e}") from None
+    return drivers.create("arm", section.params(), name=section.name)
 
 
 def _on_arm(cfg: Config) -> bool:

@@ -316,12 +316,7 @@ def cmd_devices(args: argparse.Namespace) -> int:
         section = sections[kind]
         if section is None:
             continue
-        try:
-            device = registry.create(kind, section.params(), name=section.name)
-        except ConfigError:
-            raise
-        except (ValueError, TypeError) as e:
-            raise ConfigError(kind, f"{section.type}: {e}") from None
+        device = registry.create(kind, section.params(), name=section.name)
         if kind == "camera":
             checks.append(check_camera(device, args.frames, args.timeout))
         elif kind == "lidar":
