@@ -45,7 +45,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from drivers.types import Intrinsics
+from drivers.types import Intrinsics, Pose
 
 Mode = Literal["eye_in_hand", "eye_to_hand"]
 MODES: tuple[str, ...] = ("eye_in_hand", "eye_to_hand")
@@ -122,6 +122,11 @@ class BoardSpec:
         )
 
     @cached_property
+    def detector(self) -> cv2.aruco.CharucoDetector:
+        """OpenCV's detector of this board (made once: a calibration reads many views)."""
+        return cv2.aruco.CharucoDetector(self.cv_board)
+
+    @cached_property
     def corners(self) -> np.ndarray:
         """``(N, 3)`` the inner chessboard corners in the board frame, metres, by id."""
         return np.asarray(self.cv_board.getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
@@ -170,19 +175,14 @@ def camera_model(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     return intrinsics.K, coeffs
 
 
-def _rt_to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(np.asarray(rvec, dtype=np.float64).reshape(3)).as_matrix()
-    T[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
-    return T
-
-
 def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    R = T[:3, :3]
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
-    return out
+    """The inverse of a rigid ``(4, 4)`` transform."""
+    return Pose.from_matrix(T).inverse().matrix
+
+
+def turn_deg(R0: np.ndarray, R1: np.ndarray) -> float:
+    """The angle (degrees) of the turn from rotation ``R0`` to ``R1`` (3x3)."""
+    return math.degrees(float(np.linalg.norm(Rotation.from_matrix(R0.T @ R1).as_rotvec())))
 
 
 def detect_board(
@@ -207,8 +207,7 @@ def detect_board(
         )
     K, dist = camera_model(intrinsics)
     gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-    detector = cv2.aruco.CharucoDetector(board.cv_board)
-    ch_corners, ch_ids, mk_corners, mk_ids = detector.detectBoard(gray)
+    ch_corners, ch_ids, mk_corners, mk_ids = board.detector.detectBoard(gray)
     n_markers = 0 if mk_ids is None else len(mk_ids)
     if n_markers == 0:
         raise CalibrationError(f"no {board.dictionary} marker of the board in the image")
@@ -229,7 +228,8 @@ def detect_board(
     rvec, tvec = cv2.solvePnPRefineLM(obj, pix, K, dist, rvec, tvec)
     proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
     rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - pix) ** 2, axis=1))))
-    return BoardView(ids, pix, _rt_to_T(rvec, tvec), rms, n_markers)
+    pose = Pose.from_ur(np.concatenate([np.ravel(tvec), np.ravel(rvec)])).matrix
+    return BoardView(ids, pix, pose, rms, n_markers)
 
 
 @dataclass(frozen=True)
@@ -449,10 +449,6 @@ def _check_turns(poses: list[np.ndarray], what: str) -> None:
         )
 
 
-def _angle(R: np.ndarray) -> float:
-    return float(np.linalg.norm(Rotation.from_matrix(R).as_rotvec()))
-
-
 def solve_hand_eye(
     T_base_tool: Sequence[np.ndarray],
     views: Sequence[BoardView],
@@ -538,7 +534,7 @@ def solve_hand_eye(
 
     Bs = [_inv(A[i]) @ X @ metric(views[i].T_camera_board) for i in kept]
     d_t = [np.linalg.norm(b[:3, 3] - B[:3, 3]) for b in Bs]
-    d_r = [_angle(B[:3, :3].T @ b[:3, :3]) for b in Bs]
+    d_r = [turn_deg(B[:3, :3], b[:3, :3]) for b in Bs]
     var = np.diag(cov)
     finite = bool(np.all(np.isfinite(var[:6])))
     sigma_fit_mm = 1e3 * math.sqrt(float(np.sum(var[3:6]))) if finite else math.inf
@@ -570,7 +566,7 @@ def solve_hand_eye(
         view_rms_px=tuple(float(x) for x in prob.view_rms(p)),
         used=tuple(bool(k) for k in keep),
         board_spread_mm=1e3 * math.sqrt(float(np.mean(np.square(d_t)))),
-        board_spread_deg=math.degrees(math.sqrt(float(np.mean(np.square(d_r))))),
+        board_spread_deg=math.sqrt(float(np.mean(np.square(d_r)))),
         sigma_mm=max(sigma_fit_mm, sigma_jk_mm),
         sigma_deg=max(sigma_fit_deg, sigma_jk_deg),
         init_method=init,

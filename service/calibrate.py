@@ -64,7 +64,9 @@ from pipeline.calibration import (
     camera_model,
     detect_board,
     solve_hand_eye,
+    turn_deg,
 )
+from service.planning import Box
 
 #: a fitted board scale further than this from 1 is reported (the print is not the size given)
 BOARD_SCALE_WARN = 0.003
@@ -100,10 +102,6 @@ class Sample:
 
 def _rotation(axis: np.ndarray, deg: float) -> np.ndarray:
     return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis, dtype=np.float64)).as_matrix()
-
-
-def _turn_deg(R0: np.ndarray, R1: np.ndarray) -> float:
-    return math.degrees(float(np.linalg.norm(Rotation.from_matrix(R0.T @ R1).as_rotvec())))
 
 
 def bootstrap_poses(T0: np.ndarray) -> list[tuple[str, np.ndarray]]:
@@ -176,6 +174,7 @@ class HandEye:
     ) -> None:
         self.camera, self.arm, self.board, self.mode = camera, arm, board, mode
         self.section = cfg.arm_client
+        self.box = Box(np.array(self.section.workspace.min), np.array(self.section.workspace.max))
         self.settle_s = settle_s
         self.read_timeout_s = read_timeout_s
         self.log = log or (lambda s: None)
@@ -233,7 +232,7 @@ class HandEye:
             frame = self._read(label)
             after = self._state()
             moved = float(np.linalg.norm(after.position - before.position))
-            turned = math.radians(_turn_deg(before.rotation, after.rotation))
+            turned = math.radians(turn_deg(before.rotation, after.rotation))
             if moved <= STILL_M and turned <= STILL_RAD:
                 break
             self.log(f"  {label}: the tool moved {1e3 * moved:.2f} mm while the frame was taken; again")
@@ -299,15 +298,10 @@ class HandEye:
 
     # -- moving -----------------------------------------------------------------------
 
-    def _box(self) -> Any:
-        from service.planning import Box
-
-        return Box(np.array(self.section.workspace.min), np.array(self.section.workspace.max))
-
     def _check(self, T0: np.ndarray, T: np.ndarray, here: np.ndarray, max_turn_deg: float) -> str | None:
-        if not self._box().contains_segment(here, T[:3, 3]):
+        if not self.box.contains_segment(here, T[:3, 3]):
             return f"outside arm_client.workspace ({np.round(T[:3, 3], 3).tolist()})"
-        turn = _turn_deg(T0[:3, :3], T[:3, :3])
+        turn = turn_deg(T0[:3, :3], T[:3, :3])
         if turn > max_turn_deg:
             return f"turns the tool {turn:.1f} deg from the start (--max-turn-deg {max_turn_deg:g})"
         return None
@@ -353,7 +347,7 @@ class HandEye:
                 "point it at the board, 0.25-0.5 m away, and start again"
             )
         T0 = first.T_base_tool
-        if not self._box().contains(T0[:3, 3]):
+        if not self.box.contains(T0[:3, 3]):
             raise CalibrationError(
                 f"the start pose {np.round(T0[:3, 3], 3).tolist()} is outside arm_client.workspace "
                 f"(min {list(self.section.workspace.min)}, max {list(self.section.workspace.max)}): "
@@ -399,7 +393,7 @@ class HandEye:
         s = self.section
         try:
             here = self._state().position
-            if not self._box().contains_segment(here, T0[:3, 3]):  # cannot be: T0 and every pose are inside
+            if not self.box.contains_segment(here, T0[:3, 3]):  # cannot be: T0 and every pose are inside
                 self.log("not going back to the start pose: the way there leaves arm_client.workspace")
                 return
             if not self.arm.move_linear(Pose.from_matrix(T0), s.speed_mps, s.accel_mps2):
@@ -458,7 +452,7 @@ def _matrix_list(T: np.ndarray) -> list[float]:
 
 
 def _difference(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
-    return 1e3 * float(np.linalg.norm(A[:3, 3] - B[:3, 3])), _turn_deg(A[:3, :3], B[:3, :3])
+    return 1e3 * float(np.linalg.norm(A[:3, 3] - B[:3, 3])), turn_deg(A[:3, :3], B[:3, :3])
 
 
 def report(result: HandEyeResult, h: HandEye, configured: np.ndarray | None, field: str) -> dict[str, Any]:
@@ -607,6 +601,13 @@ def add_parser(sub: Any) -> None:
     _board_options(b)
 
 
+def _configured(cfg: Any, mode: str) -> tuple[str, np.ndarray | None]:
+    """The config field the mode calibrates, and the matrix the config has there."""
+    field = "T_tool_camera" if mode == "eye_in_hand" else "T_base_camera"
+    values = getattr(cfg.arm_client, field)
+    return field, None if values is None else np.asarray(values, dtype=np.float64).reshape(4, 4)
+
+
 def _open_devices(cfg: Any) -> tuple[Any, Any]:
     """The config's camera and arm, made (not opened)."""
     from drivers import registry
@@ -704,11 +705,7 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
     camera, arm = _open_devices(cfg)
     err: TextIO = sys.stderr
     log = (lambda s: print(s, file=err, flush=True)) if not args.json else (lambda s: None)
-    field = "T_tool_camera" if args.mode == "eye_in_hand" else "T_base_camera"
-    configured_list = getattr(cfg.arm_client, field)
-    configured = (
-        None if configured_list is None else np.asarray(configured_list, dtype=np.float64).reshape(4, 4)
-    )
+    field, configured = _configured(cfg, args.mode)
     try:
         path = (cfg.camera.model_extra or {}).get("path")
         on_arm = isinstance(path, dict) and path.get("type") in ("arm", "board_on_arm")
@@ -868,11 +865,9 @@ def replay(args: argparse.Namespace) -> int:
         if isinstance(e, ConfigError):
             raise
         raise ConfigError("--replay", f"{index}: malformed ({type(e).__name__}: {e})") from None
-    field = "T_tool_camera" if mode == "eye_in_hand" else "T_base_camera"
-    configured_list = getattr(cfg.arm_client, field) if args.config else None
-    configured = (
-        None if configured_list is None else np.asarray(configured_list, dtype=np.float64).reshape(4, 4)
-    )
+    field, configured = _configured(cfg, mode)
+    if not args.config:  # no config given: nothing to compare the answer with
+        configured = None
     try:
         result = h.solve(min_views=5)
     except CalibrationError as e:
