@@ -85,6 +85,9 @@ ROBOT_MODES = {
 #: safety modes in which the arm may move
 SAFETY_MODES_OK = (1, 2)  # NORMAL, REDUCED
 SAFETY_PROTECTIVE_STOP = 3
+#: how long a stopped program waits for a newer package's safety mode (the control and
+#: receive interfaces each read their own stream)
+SAFETY_RECHECK_S = 0.25
 #: safety mode -> (name, what to do)
 SAFETY_ADVICE = {
     3: ("PROTECTIVE_STOP", "find and remove the cause, then unlock the protective stop on the teach pendant"),
@@ -785,7 +788,10 @@ class URArm(Arm):
                 reason = SAFETY_ADVICE.get(safety, (f"safety mode {safety}", ""))[0].lower()
                 break
             if not self._c.isProgramRunning():
-                reason = "program stopped on the controller"
+                # a protective stop also stops the program, and ur_rtde's control
+                # interface may see that a package before the receive interface sees the
+                # safety mode: read the safety mode again from a newer package
+                reason = self._safety_after_program_stop() or "program stopped on the controller"
                 break
             status = self._c.getAsyncOperationProgressEx()
             if not status.isAsyncOperationRunning() and (
@@ -814,6 +820,20 @@ class URArm(Arm):
                 reason = f"stopped by the controller {err_m * 1000:.2f} mm from the target"
         self.last_stop_reason = reason
         return reason is None
+
+    def _safety_after_program_stop(self) -> str | None:
+        """The safety reason a package newer than the latest one now gives (within
+        :data:`SAFETY_RECHECK_S`), None when the safety mode is normal or no newer
+        package came."""
+        period = 1.0 / self._rate_hz
+        ts0 = self._r.getTimestamp()
+        deadline = time.monotonic() + SAFETY_RECHECK_S
+        while self._r.getTimestamp() <= ts0 and time.monotonic() < deadline:
+            time.sleep(period / 4.0)
+        safety = int(self._r.getSafetyMode())
+        if safety in SAFETY_MODES_OK:
+            return None
+        return SAFETY_ADVICE.get(safety, (f"safety mode {safety}", ""))[0].lower()
 
     def _wait_at_rest(self, deadline: float, after_ts: float | None = None) -> bool:
         """Until a state newer than ``after_ts`` (default: the latest now) shows the TCP
