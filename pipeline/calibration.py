@@ -35,7 +35,7 @@ Pure: numpy, OpenCV and scipy; no I/O. Metres, radians inside, degrees in report
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Literal
@@ -69,6 +69,8 @@ MAX_SCALE_SIGMA = 0.002
 #: (:func:`rotation_spread_deg`) at least this. The bootstrap's turns alone (6, 6, 10 deg
 #: each way) give 3.5; without one x and one y turn, 3.0
 MIN_SECOND_ROTATION_DEG = 2.5
+#: forward-difference step of the corrections' fit (scipy's own: the square root of eps)
+_STEP = math.sqrt(np.finfo(float).eps)
 
 
 class CalibrationError(ValueError):
@@ -180,6 +182,12 @@ def _inv(T: np.ndarray) -> np.ndarray:
     return Pose.from_matrix(T).inverse().matrix
 
 
+def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
+    """The rotation matrix of an axis x angle vector (OpenCV's Rodrigues: the
+    solver's inner loop calls it for every view, and scipy's is ten times slower)."""
+    return cv2.Rodrigues(np.asarray(v, dtype=np.float64).reshape(3, 1))[0]
+
+
 def turn_deg(R0: np.ndarray, R1: np.ndarray) -> float:
     """The angle (degrees) of the turn from rotation ``R0`` to ``R1`` (3x3)."""
     return math.degrees(float(np.linalg.norm(Rotation.from_matrix(R0.T @ R1).as_rotvec())))
@@ -260,6 +268,12 @@ class HandEyeResult:
         board_scale, board_scale_sigma: the printed board's size over the one given,
             as the views measure it, and its standard deviation (with ``fit_scale`` the
             scale the answer used; a large sigma: the views cannot tell it).
+        arm_sigma_mm, arm_sigma_deg: the arm's pose error the fit was given (zero: the
+            tool poses were taken as exact).
+        tool_correction_mm, tool_correction_deg: with an arm sigma, how far the fit
+            moved the kept views' tool poses: the RMS per axis of the corrections'
+            shifts and turns (of the order of the sigma given when it is right; well
+            above it, the arm is worse than it was said to be or a pose is wrong).
         notes: what was dropped and why.
     """
 
@@ -282,6 +296,10 @@ class HandEyeResult:
     sigma_jackknife_deg: float = math.inf
     board_scale: float = 1.0
     board_scale_sigma: float = 0.0
+    arm_sigma_mm: float = 0.0
+    arm_sigma_deg: float = 0.0
+    tool_correction_mm: float = 0.0
+    tool_correction_deg: float = 0.0
     notes: tuple[str, ...] = field(default=())
 
 
@@ -306,102 +324,201 @@ def rotation_spread_deg(T_base_tool: Sequence[np.ndarray]) -> np.ndarray:
 class _Problem:
     """The least-squares problem of :func:`solve_hand_eye` on a set of views.
 
-    Parameters ``p`` (13,): ``X``'s rotation as a small turn ``dX`` from a reference
+    Parameters ``p``: ``X``'s rotation as a small turn ``dX`` from a reference
     (``R_X = R0_X exp(dX)``, so that its covariance is in radians about the answer
-    whatever the answer's own angle), ``X``'s translation, the same two for ``B``, and
-    with ``fit_scale`` the log of the board's scale (the printed board's size over the
-    one given: the arm's motions are metric, so a board printed 1 % large is seen and
-    corrected, not taken into ``X``)."""
+    whatever the answer's own angle), ``X``'s translation, the same two for ``B``, the
+    log of the board's scale (fitted only with ``fit_scale``: the printed board's size
+    over the one given; the arm's motions are metric, so a board printed 1 % large is
+    seen and corrected, not taken into ``X``), then with ``arm`` six per view: a
+    correction of that view's tool pose (a turn in the tool's frame and a shift in
+    base, the arm's own error), each pulled to zero by a prior of the arm's accuracy.
 
-    def __init__(self, A, views, board: BoardSpec, K, dist, R0X, R0B, fit_scale: bool) -> None:
-        self.A, self.views, self.board, self.K, self.dist = list(A), list(views), board, K, dist
-        self.R0X, self.R0B, self.fit_scale = R0X, R0B, fit_scale
+    Residuals, per view in turn: its corners' reprojection errors (pixels), then with
+    ``arm`` its correction over the arm's sigma times the pixels' sigma (so that a
+    correction of one arm sigma costs what one pixel sigma does)."""
+
+    def __init__(
+        self,
+        poses,
+        views,
+        board: BoardSpec,
+        K,
+        dist,
+        R0X,
+        R0B,
+        fit_scale: bool,
+        mode: str,
+        arm: tuple[float, float] | None = None,
+        sigma_px: float = 1.0,
+    ) -> None:
+        self.poses, self.views, self.board, self.K, self.dist = list(poses), list(views), board, K, dist
+        self.A = _motions(self.poses, mode)
+        self.R0X, self.R0B, self.fit_scale, self.mode = R0X, R0B, fit_scale, mode
+        self.arm, self.sigma_px = arm, sigma_px
+        self.size = 13 + (6 * len(self.views) if arm else 0)
 
     def unpack(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         X = np.eye(4)
-        X[:3, :3] = self.R0X @ Rotation.from_rotvec(p[0:3]).as_matrix()
+        X[:3, :3] = self.R0X @ _rotvec_matrix(p[0:3])
         X[:3, 3] = p[3:6]
         B = np.eye(4)
-        B[:3, :3] = self.R0B @ Rotation.from_rotvec(p[6:9]).as_matrix()
+        B[:3, :3] = self.R0B @ _rotvec_matrix(p[6:9])
         B[:3, 3] = p[9:12]
         return X, B, float(np.exp(np.clip(p[12], -1.0, 1.0))) if self.fit_scale else 1.0
 
     def pack(self, X: np.ndarray, B: np.ndarray, scale: float = 1.0) -> np.ndarray:
         dX = Rotation.from_matrix(self.R0X.T @ X[:3, :3]).as_rotvec()
         dB = Rotation.from_matrix(self.R0B.T @ B[:3, :3]).as_rotvec()
-        return np.concatenate([dX, X[:3, 3], dB, B[:3, 3], [math.log(scale)]])
+        return np.concatenate([dX, X[:3, 3], dB, B[:3, 3], [math.log(scale)], np.zeros(self.size - 13)])
+
+    def tool_pose(self, p: np.ndarray, i: int) -> np.ndarray:
+        """View ``i``'s tool pose with its correction (the arm's reading without ``arm``)."""
+        if not self.arm:
+            return self.poses[i]
+        d = p[13 + 6 * i : 19 + 6 * i]
+        T = self.poses[i].copy()
+        T[:3, :3] = T[:3, :3] @ _rotvec_matrix(d[:3])
+        T[:3, 3] = T[:3, 3] + d[3:]
+        return T
+
+    def _view(self, p: np.ndarray, i: int, X_inv, B, scale) -> tuple[np.ndarray, np.ndarray]:
+        v = self.views[i]
+        Ai = _motions([self.tool_pose(p, i)], self.mode)[0] if self.arm else self.A[i]
+        T = X_inv @ Ai @ B
+        proj, _ = cv2.projectPoints(scale * self.board.corners[v.ids], T[:3, :3], T[:3, 3], self.K, self.dist)
+        pix = (proj.reshape(-1, 2) - v.image_points).ravel()
+        if not self.arm:
+            return pix, np.zeros(0)
+        d = p[13 + 6 * i : 19 + 6 * i]
+        prior = np.concatenate([d[:3] / self.arm[0], d[3:] / self.arm[1]]) * self.sigma_px
+        return pix, prior
 
     def residuals(self, p: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
         X, B, scale = self.unpack(p)
         Xi = _inv(X)
         out = []
-        for i, (Ai, v) in enumerate(zip(self.A, self.views, strict=True)):
+        for i in range(len(self.views)):
             if keep is not None and not keep[i]:
                 continue
-            T = Xi @ Ai @ B
-            rvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
-            proj, _ = cv2.projectPoints(scale * self.board.corners[v.ids], rvec, T[:3, 3], self.K, self.dist)
-            out.append((proj.reshape(-1, 2) - v.image_points).ravel())
+            out.extend(self._view(p, i, Xi, B, scale))
         return np.concatenate(out) if out else np.zeros(0)
 
     def view_rms(self, p: np.ndarray) -> np.ndarray:
-        r = self.residuals(p)
-        out, i = [], 0
-        for v in self.views:
-            n = 2 * len(v.ids)
-            out.append(math.sqrt(2.0 * float(np.mean(r[i : i + n] ** 2))))
-            i += n
-        return np.asarray(out)
+        """Per view, its corners' RMS reprojection error (pixels, per corner)."""
+        X, B, scale = self.unpack(p)
+        Xi = _inv(X)
+        return np.asarray(
+            [
+                math.sqrt(2.0 * float(np.mean(self._view(p, i, Xi, B, scale)[0] ** 2)))
+                for i in range(len(self.views))
+            ]
+        )
+
+    def _rows(self, keep: np.ndarray) -> list[tuple[int, slice]]:
+        """``(view, its rows in residuals(p, keep))`` for the kept views."""
+        out, row = [], 0
+        for i, v in enumerate(self.views):
+            if keep[i]:
+                n = 2 * len(v.ids) + (6 if self.arm else 0)
+                out.append((i, slice(row, row + n)))
+                row += n
+        return out
+
+    def _free(self, keep: np.ndarray) -> np.ndarray:
+        """The indices of the parameters a fit on the kept views moves."""
+        idx = list(range(13 if self.fit_scale else 12))
+        if self.arm:
+            for i in np.flatnonzero(keep):
+                idx.extend(range(13 + 6 * i, 19 + 6 * i))
+        return np.asarray(idx)
 
     def refine(self, p0: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Least squares on the kept views' corner pixels (soft-L1 beyond 1 px);
-        ``(params, covariance)`` (the covariance of the free parameters, the scale's
-        row and column zero when it is not fitted). The last fit's residuals and
-        Jacobian are kept for :meth:`jackknife`."""
-        free = 13 if self.fit_scale else 12
+        """Least squares on the kept views (soft-L1 beyond 1 px); ``(params,
+        covariance)``, the covariance's rows and columns of the parameters not fitted
+        zero. The last fit's residuals and Jacobian are kept for :meth:`jackknife`."""
+        free = self._free(keep)
 
         def f(q: np.ndarray) -> np.ndarray:
-            return self.residuals(np.concatenate([q, p0[free:]]), keep)
+            p = p0.copy()
+            p[free] = q
+            return self.residuals(p, keep)
 
-        fit = least_squares(f, p0[:free], loss="soft_l1", f_scale=1.0, x_scale="jac", method="trf")
-        r, J = fit.fun, fit.jac
+        jac: str | Callable[[np.ndarray], np.ndarray] = "2-point"
+        if self.arm:
+            jac = self._grouped_jacobian(f, keep, len(free))
+        fit = least_squares(f, p0[free], jac=jac, loss="soft_l1", f_scale=1.0, x_scale="jac", method="trf")
+        r = fit.fun
+        J = fit.jac
         self._last = (r, J, keep.copy(), free)
-        s2 = float(np.sum(r**2)) / max(len(r) - free, 1)
-        cov = np.zeros((13, 13))
+        s2 = float(np.sum(r**2)) / max(len(r) - len(free), 1)
+        cov = np.zeros((self.size, self.size))
         try:
-            cov[:free, :free] = np.linalg.inv(J.T @ J) * s2
+            cov[np.ix_(free, free)] = np.linalg.inv(J.T @ J) * s2
         except np.linalg.LinAlgError:
-            cov[:free, :free] = np.inf
-        return np.concatenate([fit.x, p0[free:]]), cov
+            cov[np.ix_(free, free)] = np.inf
+        p = p0.copy()
+        p[free] = fit.x
+        return p, cov
+
+    def _grouped_jacobian(self, f, keep: np.ndarray, n: int) -> Callable[[np.ndarray], np.ndarray]:
+        """Forward differences of ``f`` for the corrections' fit, in 19 evaluations
+        however many views: one per parameter of ``X``, ``B`` and the scale, and one per
+        axis of the corrections (a view's correction moves only its own rows, so all
+        views' corrections about one axis are stepped together)."""
+        base = 13 if self.fit_scale else 12
+        rows = self._rows(keep)
+
+        def jac(q: np.ndarray, f0: np.ndarray | None = None) -> np.ndarray:
+            f0 = f(q) if f0 is None else f0
+            J = np.zeros((len(f0), n))
+            for j in range(base):
+                h = _STEP * max(1.0, abs(q[j]))
+                dq = q.copy()
+                dq[j] += h
+                J[:, j] = (f(dq) - f0) / h
+            for axis in range(6):
+                cols = base + 6 * np.arange(len(rows)) + axis
+                h = _STEP * np.maximum(1.0, np.abs(q[cols]))
+                dq = q.copy()
+                dq[cols] += h
+                df = f(dq) - f0
+                for k, (_, rs) in enumerate(rows):
+                    J[rs, cols[k]] = df[rs] / h[k]
+            return J
+
+        return lambda q: jac(q)
 
     def jackknife(self) -> np.ndarray:
-        """``(n_kept, 13)`` the change of the last fit's parameters with each kept view
+        """``(n_kept, size)`` the change of the last fit's parameters with each kept view
         left out, by one Gauss-Newton step from the fit (``H_i^-1 J_i^T r_i`` with
-        ``H_i`` the normal matrix without view ``i``'s rows): the leave-one-out
-        answers without refitting."""
+        ``H_i`` the normal matrix without view ``i``'s rows, and without its own
+        correction): the leave-one-out answers without refitting."""
         r, J, keep, free = self._last
         H = J.T @ J
         g_all = J.T @ r
-        out, row = [], 0
-        for i, v in enumerate(self.views):
-            if not keep[i]:
-                continue
-            rows = slice(row, row + 2 * len(v.ids))
-            row += 2 * len(v.ids)
+        base = 13 if self.fit_scale else 12
+        out = []
+        for k, (_, rows) in enumerate(self._rows(keep)):
             Ji, ri = J[rows], r[rows]
-            d = np.zeros(13)
+            cols = np.ones(len(free), dtype=bool)
+            if self.arm:
+                cols[base + 6 * k : base + 6 * k + 6] = False
+            Hi = (H - Ji.T @ Ji)[np.ix_(cols, cols)]
+            gi = (g_all - Ji.T @ ri)[cols]
+            d = np.zeros(self.size)
             try:
-                d[:free] = -np.linalg.solve(H - Ji.T @ Ji, g_all - Ji.T @ ri)
+                d[free[cols]] = -np.linalg.solve(Hi, gi)
             except np.linalg.LinAlgError:
-                d[:free] = np.inf
+                d[free[cols]] = np.inf
             out.append(d)
         return np.asarray(out)
 
 
 def _initial(
-    A: list[np.ndarray], views: list[BoardView], board, K, dist
+    poses: list[np.ndarray], views: list[BoardView], board, K, dist, mode: str
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """The closed-form start with the smallest reprojection error: ``(X, B, method)``."""
+    A = _motions(poses, mode)
     # cv2.calibrateHandEye's "gripper2base" is our inv(A_i) (T_base_tool for eye-in-hand;
     # its inverse for eye-to-hand, which then returns T_base_camera)
     G = [_inv(Ai) for Ai in A]
@@ -429,13 +546,24 @@ def _initial(
         B = np.eye(4)
         B[:3, :3] = Rotation.from_matrix(np.stack([b[:3, :3] for b in Bs])).mean().as_matrix()
         B[:3, 3] = np.mean([b[:3, 3] for b in Bs], axis=0)
-        prob = _Problem(A, views, board, K, dist, X[:3, :3], B[:3, :3], False)
+        prob = _Problem(poses, views, board, K, dist, X[:3, :3], B[:3, :3], False, mode)
         err = float(np.sqrt(np.mean(prob.residuals(prob.pack(X, B)) ** 2)))
         if best is None or err < best[0]:
             best = (err, X, B, name)
     if best is None:
         raise CalibrationError("no closed-form hand-eye solution (OpenCV's five methods all failed)")
     return best[1], best[2], best[3]
+
+
+def _pixel_sigma(views: Sequence[BoardView], keep: np.ndarray) -> float:
+    """The corners' pixel noise, one sigma per coordinate: the kept views' median PnP
+    RMS (which no tool pose enters), for the six parameters PnP fitted."""
+    s = [
+        v.rms_px / math.sqrt(2.0) * math.sqrt(2 * len(v.ids) / max(2 * len(v.ids) - 6, 1))
+        for v, k in zip(views, keep, strict=True)
+        if k
+    ]
+    return max(float(np.median(s)), 0.02)
 
 
 def _check_turns(poses: list[np.ndarray], what: str) -> None:
@@ -457,6 +585,8 @@ def solve_hand_eye(
     mode: Mode = "eye_in_hand",
     min_views: int = 5,
     fit_scale: bool = False,
+    arm_sigma_mm: float = 0.0,
+    arm_sigma_deg: float = 0.0,
 ) -> HandEyeResult:
     """``X`` and ``B`` (module docstring) from paired tool poses and board views.
 
@@ -473,6 +603,11 @@ def solve_hand_eye(
             takes in some of the arm's own pose error (on the simulator, 0.3 mm / 0.03
             deg per view: 2.2 mm off against 1.3 mm with the scale given). Either way
             the views' measure of it is reported (``board_scale``).
+        arm_sigma_mm, arm_sigma_deg: the arm's own pose error, one sigma per axis (its
+            accuracy over the poses of the run). Both above zero: after the outliers
+            are dropped, each view's tool pose is corrected in the fit as well, within
+            that prior (``tool_correction_*`` says by how much), instead of being
+            taken as exact. Zero (the default): the tool poses are exact.
 
     Raises:
         CalibrationError: too few views, motions about one axis only (before or after
@@ -489,11 +624,22 @@ def solve_hand_eye(
         raise CalibrationError(f"{len(views)} views with the board, at least {need} needed")
     if not all(np.all(np.isfinite(T)) for T in poses):
         raise CalibrationError("a tool pose is not finite")
+    if (
+        not (math.isfinite(arm_sigma_mm) and math.isfinite(arm_sigma_deg))
+        or min(arm_sigma_mm, arm_sigma_deg) < 0
+    ):
+        raise CalibrationError(
+            f"the arm's sigma must be finite and not negative, got {arm_sigma_mm} mm / {arm_sigma_deg} deg"
+        )
+    if (arm_sigma_mm > 0) != (arm_sigma_deg > 0):
+        raise CalibrationError(
+            "the arm's sigma needs both its translation (mm) and its rotation (deg), or neither"
+        )
     _check_turns(poses, "the views")
     K, dist = camera_model(intrinsics)
     A = _motions(poses, mode)
-    X0, B0, init = _initial(A, views, board, K, dist)
-    prob = _Problem(A, views, board, K, dist, X0[:3, :3], B0[:3, :3], fit_scale)
+    X0, B0, init = _initial(poses, views, board, K, dist, mode)
+    prob = _Problem(poses, views, board, K, dist, X0[:3, :3], B0[:3, :3], fit_scale, mode)
     p = prob.pack(X0, B0)
     keep = np.ones(len(views), dtype=bool)
     notes: list[str] = []
@@ -520,6 +666,12 @@ def solve_hand_eye(
         p[12] = 0.0
         p, cov = prob.refine(p, keep)
         fit_scale = False
+    arm = (math.radians(arm_sigma_deg), 1e-3 * arm_sigma_mm) if arm_sigma_mm > 0 else None
+    if arm:  # the outliers are the pixels-only fit's (a correction would hide a bad pose)
+        prob = _Problem(
+            poses, views, board, K, dist, prob.R0X, prob.R0B, fit_scale, mode, arm, _pixel_sigma(views, keep)
+        )
+        p, cov = prob.refine(np.concatenate([p[:13], np.zeros(prob.size - 13)]), keep)
     X, B, scale = prob.unpack(p)
     r = prob.residuals(p, keep)
     rms_all = math.sqrt(2.0 * float(np.mean(r**2)))
@@ -552,11 +704,16 @@ def solve_hand_eye(
     jt, jr = np.asarray(jk_t), np.asarray(jk_r)
     sigma_jk_mm = 1e3 * math.sqrt((n - 1) / n * float(np.sum((jt - jt.mean(axis=0)) ** 2)))
     sigma_jk_deg = math.degrees(math.sqrt((n - 1) / n * float(np.sum((jr - jr.mean(axis=0)) ** 2))))
+    corr_mm = corr_deg = 0.0
+    if arm:  # the corrections' RMS per axis, comparable with the sigma given
+        d = np.asarray([p[13 + 6 * i : 19 + 6 * i] for i in kept])
+        corr_deg = math.degrees(math.sqrt(float(np.mean(d[:, :3] ** 2))))
+        corr_mm = 1e3 * math.sqrt(float(np.mean(d[:, 3:] ** 2)))
     if fit_scale:
         measured, sigma_scale = scale, math.sqrt(var[12]) if np.isfinite(var[12]) else math.inf
     else:  # the views' measure of the board, fitted beside the answer, not used by it
-        check = _Problem(A, views, board, K, dist, prob.R0X, prob.R0B, True)
-        q, cov_s = check.refine(np.concatenate([p[:12], [0.0]]), keep)
+        check = _Problem(poses, views, board, K, dist, prob.R0X, prob.R0B, True, mode, arm, prob.sigma_px)
+        q, cov_s = check.refine(np.concatenate([p[:12], [0.0], p[13:]]), keep)
         measured, sigma_scale = float(np.exp(q[12])), math.sqrt(max(cov_s[12, 12], 0.0))
     return HandEyeResult(
         mode=mode,
@@ -578,5 +735,9 @@ def solve_hand_eye(
         sigma_jackknife_deg=sigma_jk_deg,
         board_scale=measured,
         board_scale_sigma=sigma_scale,
+        arm_sigma_mm=arm_sigma_mm,
+        arm_sigma_deg=arm_sigma_deg,
+        tool_correction_mm=corr_mm,
+        tool_correction_deg=corr_deg,
         notes=tuple(notes),
     )

@@ -59,7 +59,9 @@ def project_view(T_camera_board: np.ndarray, rng, noise_px: float = 0.2) -> Boar
     pix = proj[ids] + rng.normal(0.0, noise_px, (len(ids), 2))
     ok, r, t = cv2.solvePnP(BOARD.corners[ids], pix, K, dist)
     assert ok
-    return BoardView(ids, pix, T_of(r.ravel(), t.ravel()), 0.0, 0)
+    back, _ = cv2.projectPoints(BOARD.corners[ids], r, t, K, dist)
+    rms = float(np.sqrt(np.mean(np.sum((back.reshape(-1, 2) - pix) ** 2, axis=1))))
+    return BoardView(ids, pix, T_of(r.ravel(), t.ravel()), rms, 0)
 
 
 #: the camera on the tool: 3 cm across, 5 cm ahead, 6 cm along the tool's z, turned
@@ -288,3 +290,63 @@ def test_a_board_printed_one_percent_small_is_measured_and_with_fit_scale_not_ta
     res = solve_hand_eye(poses, given, BOARD, INTR, fit_scale=True)
     assert res.board_scale == pytest.approx(0.99, abs=0.001)
     assert 1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3]) < 0.5
+
+
+def test_with_the_arms_sigma_each_tool_pose_is_corrected_and_x_comes_closer_to_the_truth():
+    # tool poses off by 0.3 mm / 0.03 deg per axis, drawn per pose: taken as exact they
+    # put a millimetre or more into X; corrected within that sigma, X comes back closer,
+    # the corrections are of the size of the error, and the sigma still covers the error
+    rng = np.random.default_rng(5)
+    exact, corrected, exact_deg, corrected_deg = [], [], [], []
+    for seed in range(4):
+        poses, views = eye_in_hand_views(12, seed=20 + seed)
+        poses = [perturb_pose(T, rng, 0.3, 0.03) for T in poses]
+        plain = solve_hand_eye(poses, views, BOARD, INTR)
+        res = solve_hand_eye(poses, views, BOARD, INTR, arm_sigma_mm=0.3, arm_sigma_deg=0.03)
+        assert plain.tool_correction_mm == 0.0 and plain.arm_sigma_mm == 0.0
+        assert (res.arm_sigma_mm, res.arm_sigma_deg) == (0.3, 0.03)
+        assert 0.05 < res.tool_correction_mm < 0.6 and 0.003 < res.tool_correction_deg < 0.06
+        exact.append(1e3 * np.linalg.norm(plain.X[:3, 3] - X_TRUE[:3, 3]))
+        corrected.append(1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3]))
+        exact_deg.append(angle_deg(plain.X, X_TRUE))
+        corrected_deg.append(angle_deg(res.X, X_TRUE))
+        assert corrected[-1] <= 3.0 * res.sigma_mm
+    # measured: exact 1.1-2.7 mm / 0.25-0.82 deg, corrected 0.43-0.64 mm / 0.07-0.18 deg
+    # (sigma 0.68-0.79 mm), corrections 0.18-0.25 mm / 0.013-0.019 deg RMS
+    assert np.mean(corrected) < 0.6 * np.mean(exact)
+    assert np.mean(corrected_deg) < 0.6 * np.mean(exact_deg)
+
+
+def test_the_arms_sigma_on_exact_poses_moves_them_little_and_keeps_x():
+    # measured: 0.44 mm / 0.10 deg (0.53 mm / 0.08 deg taken as exact), corrections
+    # 0.07 mm / 0.009 deg RMS
+    poses, views = eye_in_hand_views(12, seed=9)
+    res = solve_hand_eye(poses, views, BOARD, INTR, arm_sigma_mm=0.3, arm_sigma_deg=0.03)
+    assert 1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3]) < 0.8
+    assert angle_deg(res.X, X_TRUE) < 0.15
+    assert res.tool_correction_mm < 0.3
+
+
+def test_a_pose_far_off_is_still_dropped_with_the_arms_sigma_not_corrected_away():
+    poses, views = eye_in_hand_views(12, seed=3)
+    poses[4] = poses[4].copy()
+    poses[4][:3, 3] += [0.02, 0.0, 0.0]
+    res = solve_hand_eye(poses, views, BOARD, INTR, arm_sigma_mm=0.3, arm_sigma_deg=0.03)
+    assert res.used[4] is False and sum(res.used) == 11
+    assert 1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3]) < 0.8
+
+
+@pytest.mark.parametrize(
+    ("mm", "deg", "match"),
+    [
+        (0.3, 0.0, "both"),
+        (0.0, 0.03, "both"),
+        (-0.1, 0.03, "not negative"),
+        (float("nan"), 0.03, "finite"),
+        (0.3, float("inf"), "finite"),
+    ],
+)
+def test_the_arms_sigma_needs_both_halves_finite_and_not_negative(mm, deg, match):
+    poses, views = eye_in_hand_views(6, seed=1)
+    with pytest.raises(CalibrationError, match=match):
+        solve_hand_eye(poses, views, BOARD, INTR, arm_sigma_mm=mm, arm_sigma_deg=deg)
