@@ -183,6 +183,7 @@ class HandEye:
         self.intrinsics = None
         self.stop_event = stop_event or threading.Event()
         self.fit_scale = False
+        self.arm_sigma = (0.0, 0.0)  # mm, deg: the arm's own pose error, (0, 0) exact
         self.save_dir: str | None = None
         self._saved: list[dict[str, Any]] = []
 
@@ -336,6 +337,7 @@ class HandEye:
             self.mode,
             min_views,
             self.fit_scale if fit_scale is None else fit_scale,
+            *self.arm_sigma,
         )
 
     def run_auto(self, n_views: int, tilt_deg: float, max_turn_deg: float) -> HandEyeResult:
@@ -483,6 +485,10 @@ def report(result: HandEyeResult, h: HandEye, configured: np.ndarray | None, fie
         "sigma_jackknife_deg": result.sigma_jackknife_deg,
         "board_scale": result.board_scale,
         "board_scale_sigma": result.board_scale_sigma,
+        "arm_sigma_mm": result.arm_sigma_mm,
+        "arm_sigma_deg": result.arm_sigma_deg,
+        "tool_correction_mm": result.tool_correction_mm,
+        "tool_correction_deg": result.tool_correction_deg,
         "init_method": result.init_method,
         "board_pose": _matrix_list(result.B),
         "notes": list(result.notes),
@@ -503,7 +509,13 @@ def yaml_snippet(rep: dict[str, Any], board: BoardSpec, camera: str) -> str:
         f"{1e3 * board.marker_m:g} mm markers, {board.dictionary}\n"
         f"# {rep['views_used']} views, corners {rep['rms_px']:.3f} px RMS, board spread "
         f"{rep['board_spread_mm']:.2f} mm / {rep['board_spread_deg']:.3f} deg, "
-        f"sigma {rep['sigma_mm']:.3f} mm / {rep['sigma_deg']:.4f} deg\n"
+        f"sigma {rep['sigma_mm']:.3f} mm / {rep['sigma_deg']:.4f} deg"
+        + (
+            f", tool poses corrected within {rep['arm_sigma_mm']:g} mm / {rep['arm_sigma_deg']:g} deg"
+            if rep.get("arm_sigma_mm", 0) > 0
+            else ""
+        )
+        + "\n"
         f"# put this key in the config's own arm_client section, in place of the one there\n"
         f"# (a second arm_client section would replace the first, workspace and all)\n"
         f"arm_client:\n  {rep['field'].split('.', 1)[1]}: [\n{rows}]\n"
@@ -575,6 +587,21 @@ def add_parser(sub: Any) -> None:
         "--fit-board-scale",
         action="store_true",
         help="use the board's size as the views measure it, not --square-mm (a print of unknown size)",
+    )
+    p.add_argument(
+        "--arm-sigma-mm",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="the arm's pose error, one sigma per axis: each view's tool pose is corrected within it "
+        "(with --arm-sigma-deg; 0, the default: the poses are exact)",
+    )
+    p.add_argument(
+        "--arm-sigma-deg",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="the arm's rotation error, one sigma per axis (with --arm-sigma-mm)",
     )
     p.add_argument(
         "--max-sigma-mm", type=float, default=2.0, metavar="MM", help="largest sigma accepted (2.0)"
@@ -686,6 +713,17 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
         raise ConfigError("--max-turn-deg", f"must be in (0, 90], got {args.max_turn_deg}")
     if args.manual and args.views < 5:
         raise ConfigError("--views", f"--manual needs at least 5 views, got {args.views}")
+    for name, value, most in (
+        ("--arm-sigma-mm", args.arm_sigma_mm, 10.0),
+        ("--arm-sigma-deg", args.arm_sigma_deg, 1.0),
+    ):
+        if not (0 <= value <= most):  # NaN too
+            raise ConfigError(name, f"must be in [0, {most:g}], got {value}")
+    if (args.arm_sigma_mm > 0) != (args.arm_sigma_deg > 0):
+        raise ConfigError(
+            "--arm-sigma-mm" if args.arm_sigma_mm == 0 else "--arm-sigma-deg",
+            "the arm's sigma needs both --arm-sigma-mm and --arm-sigma-deg (or neither)",
+        )
     if args.out:
         folder = os.path.dirname(os.path.abspath(args.out))
         if os.path.isdir(args.out) or not os.path.isdir(folder) or not os.access(folder, os.W_OK):
@@ -723,6 +761,7 @@ def cmd_calibrate(args: argparse.Namespace, shutdown: Any = None, ask: Callable[
         stop = shutdown.event if shutdown is not None else threading.Event()
         h = HandEye(camera, arm, board, args.mode, cfg, args.settle_s, cfg.service.read_timeout_s, log, stop)
         h.fit_scale = args.fit_board_scale
+        h.arm_sigma = (args.arm_sigma_mm, args.arm_sigma_deg)
         h.save_dir = args.save
         log(f"calibrate hand-eye ({args.mode}): board {board.squares_x}x{board.squares_y}, {args.config}")
         done = threading.Event()
@@ -847,6 +886,7 @@ def replay(args: argparse.Namespace) -> int:
         cfg = load(args.config)
         h = HandEye(None, None, board, mode, cfg)
         h.fit_scale = args.fit_board_scale
+        h.arm_sigma = (args.arm_sigma_mm, args.arm_sigma_deg)
         for v in doc["views"]:
             img = cv2.imread(os.path.join(args.replay, v["image"]), cv2.IMREAD_COLOR)
             if img is None:
@@ -892,6 +932,13 @@ def format_report(rep: dict[str, Any]) -> str:
         f"{rep['sigma_fit_mm']:.3f} mm, views' jackknife {rep['sigma_jackknife_mm']:.3f} mm)",
         f"board scale {rep['board_scale']:.4f} +- {rep['board_scale_sigma']:.4f} "
         "(the printed size over the one given)",
+        (
+            f"tool poses corrected by {rep['tool_correction_mm']:.3f} mm / "
+            f"{rep['tool_correction_deg']:.4f} deg RMS (arm sigma given {rep['arm_sigma_mm']:g} mm / "
+            f"{rep['arm_sigma_deg']:g} deg)"
+            if rep["arm_sigma_mm"] > 0
+            else "tool poses taken as exact (no --arm-sigma-mm/--arm-sigma-deg)"
+        ),
     ]
     if "configured_differs_mm" in rep:
         lines.append(

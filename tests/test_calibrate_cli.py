@@ -203,6 +203,10 @@ def test_a_calibration_worse_than_the_limits_is_reported_and_not_written(tmp_pat
         (["--board", "7by5"], "--board"),
         (["--square-mm", "20", "--marker-mm", "25"], "--board"),
         (["--tilt-deg", "75"], "--tilt-deg"),
+        (["--arm-sigma-mm", "0.3"], "--arm-sigma-deg"),
+        (["--arm-sigma-deg", "0.03"], "--arm-sigma-mm"),
+        (["--arm-sigma-mm", "-0.3", "--arm-sigma-deg", "0.03"], "--arm-sigma-mm"),
+        (["--arm-sigma-mm", "0.3", "--arm-sigma-deg", "nan"], "--arm-sigma-deg"),
     ],
 )
 def test_bad_options_are_config_errors_naming_the_option(tmp_path, capsys, args, field):
@@ -448,6 +452,39 @@ def test_a_run_saved_replays_to_the_same_answer_without_a_device(tmp_path, capsy
     assert rc == 0, err
     assert np.allclose(again["matrix"], live["matrix"], atol=1e-6)  # PNG is lossless: the same corners
     assert again["views_used"] == live["views_used"]
+    assert again["arm_sigma_mm"] == 0.0 and again["tool_correction_mm"] == 0.0
+    # the same views with the arm's accuracy given: each tool pose corrected within it
+    # (the mock arm's poses are exact, so by little)
+    assert (
+        main(
+            [
+                "calibrate",
+                "hand-eye",
+                "--replay",
+                str(saved),
+                "--arm-sigma-mm",
+                "0.3",
+                "--arm-sigma-deg",
+                "0.03",
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "tool poses corrected by" in text and "arm sigma given 0.3 mm / 0.03 deg" in text
+    rc, within, err = run_json(
+        capsys, "--replay", str(saved), "--arm-sigma-mm", "0.3", "--arm-sigma-deg", "0.03"
+    )
+    assert rc == 0, err
+    assert (within["arm_sigma_mm"], within["arm_sigma_deg"]) == (0.3, 0.03)
+    assert 0.0 < within["tool_correction_mm"] < 0.3
+    truth = matrix(yaml.safe_load(cfg_path.read_text())["camera"]["path"]["T_tool_camera"])
+    # measured: 0.14 mm (sigma 0.13) taken as exact, 0.47 mm (sigma 0.76) corrected: a
+    # sigma the poses did not need costs accuracy, and the reported sigma says so
+    truth = matrix(yaml.safe_load(cfg_path.read_text())["camera"]["path"]["T_tool_camera"])
+    mm = off(matrix(within["matrix"]), truth)[0]
+    assert mm < 1.0 and mm < 3.0 * within["sigma_mm"]
+    assert within["sigma_mm"] > live["sigma_mm"]
     # a run cut short, a folder already used, a missing image: clear errors
     assert main(["calibrate", "hand-eye", "--config", str(cfg_path), "--save", str(saved)]) == 2
     assert "must be a new or empty folder" in capsys.readouterr().err
