@@ -69,6 +69,10 @@ MAX_SCALE_SIGMA = 0.002
 #: (:func:`rotation_spread_deg`) at least this. The bootstrap's turns alone (6, 6, 10 deg
 #: each way) give 3.5; without one x and one y turn, 3.0
 MIN_SECOND_ROTATION_DEG = 2.5
+#: with the tool poses taken as exact, a views' jackknife sigma this many times the
+#: corners' says the poses are off by more than the pixels (on the simulator: 0.65-1.44
+#: with exact poses, 2.4-7.3 with the arm 0.3 mm / 0.03 deg off, 30 runs each)
+POSE_ERROR_RATIO = 2.0
 #: forward-difference step of the corrections' fit (scipy's own: the square root of eps)
 _STEP = math.sqrt(np.finfo(float).eps)
 
@@ -274,7 +278,8 @@ class HandEyeResult:
             moved the kept views' tool poses: the RMS per axis of the corrections'
             shifts and turns (of the order of the sigma given when it is right; well
             above it, the arm is worse than it was said to be or a pose is wrong).
-        notes: what was dropped and why.
+        notes: what was dropped and why; whether the views suggest the tool poses are
+            off (``POSE_ERROR_RATIO``).
     """
 
     mode: str
@@ -704,6 +709,14 @@ def solve_hand_eye(
     jt, jr = np.asarray(jk_t), np.asarray(jk_r)
     sigma_jk_mm = 1e3 * math.sqrt((n - 1) / n * float(np.sum((jt - jt.mean(axis=0)) ** 2)))
     sigma_jk_deg = math.degrees(math.sqrt((n - 1) / n * float(np.sum((jr - jr.mean(axis=0)) ** 2))))
+    if not arm and sigma_jk_mm > POSE_ERROR_RATIO * sigma_fit_mm:
+        notes.append(
+            f"the views disagree more than the corners' noise explains (jackknife sigma "
+            f"{sigma_jk_mm:.2f} mm, {sigma_jk_mm / sigma_fit_mm:.1f} times the corners' "
+            f"{sigma_fit_mm:.2f} mm): the tool poses are likely off by more than the pixels; "
+            "give the arm's accuracy (calibrate's --arm-sigma-mm / --arm-sigma-deg) to have "
+            "each pose corrected within it"
+        )
     corr_mm = corr_deg = 0.0
     if arm:  # the corrections' RMS per axis, comparable with the sigma given
         d = np.asarray([p[13 + 6 * i : 19 + 6 * i] for i in kept])

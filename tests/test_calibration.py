@@ -107,6 +107,7 @@ def test_eye_in_hand_is_recovered_to_a_tenth_of_a_millimetre_from_noisy_corners(
     # 0.2 px noise per axis is 0.28 px per corner
     assert 0.2 < res.rms_px < 0.4
     assert res.n_views == 12 and all(res.used)
+    assert not any("--arm-sigma-mm" in note for note in res.notes)  # exact poses: no such note
     # the reported uncertainty is the right size: the error within 4 sigma, sigma < 1 mm
     assert err_mm < 4 * res.sigma_mm and res.sigma_mm < 1.0
     assert res.board_spread_mm < 1.5
@@ -263,6 +264,7 @@ def test_the_views_jackknife_sees_the_arms_own_pose_error_the_pixels_do_not():
         err = 1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3])
         assert res.sigma_jackknife_mm > 2.0 * res.sigma_fit_mm
         assert res.sigma_mm == max(res.sigma_fit_mm, res.sigma_jackknife_mm)
+        assert any("--arm-sigma-mm" in note for note in res.notes)  # and says what to do
         inside += err <= 3.0 * res.sigma_mm
     assert inside == 4  # measured: errors 1.0-2.8 mm, sigmas 1.5-2.5 mm
 
