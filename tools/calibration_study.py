@@ -3,7 +3,8 @@ answer's error against the simulator's truth, and the sigma it reports, over sce
 seeds (the sensor noise) and start poses, for a number of views.
 
     python tools/calibration_study.py [--seeds 10] [--views 8,12,16] [--arm-error-mm 0.3
-                                      --arm-error-deg 0.03] [--json]
+                                      --arm-error-deg 0.03] [--arm-sigma-mm 0.3
+                                      --arm-sigma-deg 0.03] [--json]
 
 Each run is the command's own procedure (``service.calibrate.HandEye.run_auto``) on
 ``deploy/examples/calibrate-sim.yaml`` (eye-in-hand) and
@@ -11,7 +12,9 @@ Each run is the command's own procedure (``service.calibrate.HandEye.run_auto``)
 moves; run ``k`` starts from the example's start pose moved by up to 2 cm and turned
 by up to 4 deg (drawn from ``k``) and renders with scene seed ``k``; with
 ``--arm-error-*`` the arm reports every rest pose off by a fixed random error of that
-size (a real arm's kinematics; the simulator's are exact). Printed per mode
+size (a real arm's kinematics; the simulator's are exact); with ``--arm-sigma-*`` the
+solver is given that accuracy and corrects each tool pose within it (the command's
+``--arm-sigma-mm/--arm-sigma-deg``). Printed per mode
 and number of views: the error's median and max (mm, deg), the median reported sigma,
 how many runs had an error within 3 sigma, and the error of the closed-form start
 alone (the best of OpenCV's ``calibrateHandEye`` methods by reprojection, before the
@@ -71,7 +74,14 @@ class _ArmWithError:
         return replace(s, tcp_pose=pose)
 
 
-def one_run(mode: str, seed: int, views: int, arm_mm: float = 0.0, arm_deg: float = 0.0) -> dict:
+def one_run(
+    mode: str,
+    seed: int,
+    views: int,
+    arm_mm: float = 0.0,
+    arm_deg: float = 0.0,
+    sigma: tuple[float, float] = (0.0, 0.0),
+) -> dict:
     path, key = EXAMPLES[mode]
     cfg = load(str(path))
     extra = cfg.camera.model_extra
@@ -87,6 +97,7 @@ def one_run(mode: str, seed: int, views: int, arm_mm: float = 0.0, arm_deg: floa
     truth = np.asarray(extra["path"][key], dtype=np.float64).reshape(4, 4)
     with camera, arm:
         h = HandEye(camera, _ArmWithError(arm, arm_mm, arm_deg, seed), BoardSpec(), mode, cfg, settle_s=0.0)
+        h.arm_sigma = sigma
         res = h.run_auto(views, 25.0, 40.0)
 
     def off(X: np.ndarray) -> tuple[float, float]:
@@ -107,8 +118,12 @@ def one_run(mode: str, seed: int, views: int, arm_mm: float = 0.0, arm_deg: floa
         "closed_form_method": res.init_method,
         "sigma_mm": res.sigma_mm,
         "sigma_deg": res.sigma_deg,
+        "sigma_fit_mm": res.sigma_fit_mm,
+        "sigma_jackknife_mm": res.sigma_jackknife_mm,
         "rms_px": res.rms_px,
         "spread_mm": res.board_spread_mm,
+        "tool_correction_mm": res.tool_correction_mm,
+        "tool_correction_deg": res.tool_correction_deg,
     }
 
 
@@ -119,6 +134,8 @@ def main() -> int:
     ap.add_argument("--modes", default="eye_in_hand,eye_to_hand")
     ap.add_argument("--arm-error-mm", type=float, default=0.0, help="the arm's pose error, 1 sigma per axis")
     ap.add_argument("--arm-error-deg", type=float, default=0.0, help="the same, rotation")
+    ap.add_argument("--arm-sigma-mm", type=float, default=0.0, help="the arm's sigma given to the solver")
+    ap.add_argument("--arm-sigma-deg", type=float, default=0.0, help="the same, rotation")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     views = [int(v) for v in args.views.split(",")]
@@ -129,7 +146,16 @@ def main() -> int:
     for mode in modes:
         for n in views:
             for seed in range(args.seeds):
-                rows.append(one_run(mode, seed, n, args.arm_error_mm, args.arm_error_deg))
+                rows.append(
+                    one_run(
+                        mode,
+                        seed,
+                        n,
+                        args.arm_error_mm,
+                        args.arm_error_deg,
+                        (args.arm_sigma_mm, args.arm_sigma_deg),
+                    )
+                )
                 print(
                     f"\r{len(rows)}/{total} runs, {time.perf_counter() - t0:.0f} s", end="", file=sys.stderr
                 )
@@ -155,6 +181,7 @@ def main() -> int:
                     "rms_px_median": float(np.median([x["rms_px"] for x in r])),
                     "closed_form_mm_median": float(np.median([x["closed_form_mm"] for x in r])),
                     "closed_form_deg_median": float(np.median([x["closed_form_deg"] for x in r])),
+                    "tool_correction_mm_median": float(np.median([x["tool_correction_mm"] for x in r])),
                 }
             )
     if args.json:
@@ -162,9 +189,10 @@ def main() -> int:
         return 0
     print(
         "| mode | views | runs | error mm: median / max | error deg: median / max | sigma: mm / deg "
-        "| within 3 sigma | corners px | OpenCV's closed form alone: mm / deg (median) |"
+        "| within 3 sigma | corners px | OpenCV's closed form alone: mm / deg (median) "
+        "| tool poses corrected mm (median) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for t in table:
         print(
             f"| {t['mode']} | {t['views']} | {t['runs']} | "
@@ -172,7 +200,8 @@ def main() -> int:
             f"{t['err_deg_median']:.3f} / {t['err_deg_max']:.3f} | {t['sigma_mm_median']:.2f} / "
             f"{t['sigma_deg_median']:.3f} | {t['within_3_sigma']} of {t['runs']} | "
             f"{t['rms_px_median']:.2f} | "
-            f"{t['closed_form_mm_median']:.2f} / {t['closed_form_deg_median']:.3f} |"
+            f"{t['closed_form_mm_median']:.2f} / {t['closed_form_deg_median']:.3f} | "
+            f"{t['tool_correction_mm_median']:.2f} |"
         )
     return 0
 
