@@ -27,7 +27,9 @@ The result says how well the data pin it down: the corners' error per view, how 
 the board seems to move between views when each is posed with the answer, and the
 answer's standard deviation from the fit's covariance. A set of poses that turns the
 tool about one axis only cannot fix ``X`` (its translation along that axis is free):
-it is refused by name before anything is solved.
+it is refused by name before anything is solved. Given the arm's own accuracy
+(``arm_sigma_mm``, ``arm_sigma_deg``), each view's tool pose is corrected in the fit
+as well, within that prior, instead of being taken as exact.
 
 Pure: numpy, OpenCV and scipy; no I/O. Metres, radians inside, degrees in reports.
 """

@@ -33,7 +33,9 @@ having moved the arm (freedrive or the pendant) yourself: nothing is sent to the
 The answer is printed with its figures and, with ``--out FILE``, written as a YAML
 snippet to merge into the service config; a calibration whose corners reproject worse
 than ``--max-rms-px`` or whose board seems to move more than ``--max-spread-mm``
-between views is reported and not written (exit 1).
+between views is reported and not written (exit 1). ``--arm-sigma-mm`` and
+``--arm-sigma-deg`` give the solver the arm's accuracy, and it corrects each view's
+tool pose within it.
 """
 
 from __future__ import annotations
