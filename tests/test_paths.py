@@ -140,7 +140,12 @@ def test_pose_noise_has_the_configured_size_and_is_fresh_every_frame():
         d_rot.append(Rotation.from_matrix(T[:3, :3].T @ R[:3, :3]).as_rotvec())
     assert np.std(d_pos, axis=0) == pytest.approx([0.002] * 3, rel=0.15)
     assert np.degrees(np.std(d_rot, axis=0)) == pytest.approx([0.5] * 3, rel=0.15)
-    assert arc.reported(7).tobytes() == arc.reported(7).tobytes()  # a pure function of seq
+    # a pure function of seq: a fresh path of the same seed, asked first, gives what this
+    # one gives after 400 other frames
+    fresh = ArcPath(TARGET, 0.3, n_views=2, pose_noise_m=0.002, pose_noise_deg=0.5, seed=4)
+    assert fresh.reported(7).tobytes() == arc.reported(7).tobytes()
+    other = ArcPath(TARGET, 0.3, n_views=2, pose_noise_m=0.002, pose_noise_deg=0.5, seed=5)
+    assert other.reported(7).tobytes() != arc.reported(7).tobytes()  # and of the seed
     assert arc.reported(0).tobytes() != arc.reported(2).tobytes()  # same view, new error
 
 
