@@ -282,7 +282,7 @@ def test_a_board_printed_one_percent_small_is_measured_and_with_fit_scale_not_ta
     given = []
     for v in views:
         ok, r, t = cv2.solvePnP(BOARD.corners[v.ids], v.image_points, K, dist)
-        given.append(BoardView(v.ids, v.image_points, T_of(r.ravel(), t.ravel()), 0.0, 0))
+        given.append(BoardView(v.ids, v.image_points, T_of(r.ravel(), t.ravel()), v.rms_px, 0))
     # by default the size given is used, and the print's error goes into X (millimetres),
     # but the views measure the board and say so
     given_size = solve_hand_eye(poses, given, BOARD, INTR)
@@ -292,6 +292,15 @@ def test_a_board_printed_one_percent_small_is_measured_and_with_fit_scale_not_ta
     res = solve_hand_eye(poses, given, BOARD, INTR, fit_scale=True)
     assert res.board_scale == pytest.approx(0.99, abs=0.001)
     assert 1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3]) < 0.5
+    # with the arm's poses off as well, the scale and the poses' corrections fit together
+    # (measured: 0.91 mm; 2.25 mm with the scale alone, 3.9 mm with neither)
+    rng = np.random.default_rng(3)
+    off_poses = [perturb_pose(T, rng, 0.3, 0.03) for T in poses]
+    both = solve_hand_eye(off_poses, given, BOARD, INTR, fit_scale=True, arm_sigma_mm=0.3, arm_sigma_deg=0.03)
+    scale_only = solve_hand_eye(off_poses, given, BOARD, INTR, fit_scale=True)
+    assert both.board_scale == pytest.approx(0.99, abs=0.005)
+    err_both = 1e3 * np.linalg.norm(both.X[:3, 3] - X_TRUE[:3, 3])
+    assert err_both < 1.5 and err_both < 0.6 * 1e3 * np.linalg.norm(scale_only.X[:3, 3] - X_TRUE[:3, 3])
 
 
 def test_with_the_arms_sigma_each_tool_pose_is_corrected_and_x_comes_closer_to_the_truth():
