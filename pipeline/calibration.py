@@ -75,6 +75,11 @@ MIN_SECOND_ROTATION_DEG = 2.5
 #: corners' says the poses are off by more than the pixels (on the simulator: 0.65-1.44
 #: with exact poses, 2.4-7.3 with the arm 0.3 mm / 0.03 deg off, 30 runs each)
 POSE_ERROR_RATIO = 2.0
+#: with the arm's sigma given, the tool poses' RMS shift over it outside these bounds
+#: says the sigma is not the arm's (on the simulator, 10 runs a row: 0.66-1.03 when it
+#: is; 0.21-0.42 when it is over three times the arm's error or the poses are exact;
+#: 1.14-2.62 when it is a third of it)
+CORRECTION_RATIO = (0.5, 1.3)
 #: forward-difference step of the corrections' fit (scipy's own: the square root of eps)
 _STEP = math.sqrt(np.finfo(float).eps)
 
@@ -724,6 +729,18 @@ def solve_hand_eye(
         d = np.asarray([p[13 + 6 * i : 19 + 6 * i] for i in kept])
         corr_deg = math.degrees(math.sqrt(float(np.mean(d[:, :3] ** 2))))
         corr_mm = 1e3 * math.sqrt(float(np.mean(d[:, 3:] ** 2)))
+        ratio = corr_mm / arm_sigma_mm
+        if ratio > CORRECTION_RATIO[1]:
+            notes.append(
+                f"the tool poses were moved {corr_mm:.2f} mm RMS, {ratio:.1f} times the arm sigma given "
+                f"({arm_sigma_mm:g} mm): the arm is likely worse than that; a larger sigma fits it better"
+            )
+        elif ratio < CORRECTION_RATIO[0]:
+            notes.append(
+                f"the tool poses were moved {corr_mm:.2f} mm RMS, {ratio:.1f} times the arm sigma given "
+                f"({arm_sigma_mm:g} mm): the arm is likely better than that, and a sigma larger than its "
+                "error costs accuracy; try a smaller one, or none"
+            )
     if fit_scale:
         measured, sigma_scale = scale, math.sqrt(var[12]) if np.isfinite(var[12]) else math.inf
     else:  # the views' measure of the board, fitted beside the answer, not used by it

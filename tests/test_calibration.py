@@ -322,6 +322,7 @@ def test_with_the_arms_sigma_each_tool_pose_is_corrected_and_x_comes_closer_to_t
         exact_deg.append(angle_deg(plain.X, X_TRUE))
         corrected_deg.append(angle_deg(res.X, X_TRUE))
         assert corrected[-1] <= 3.0 * res.sigma_mm
+        assert not any("times the arm sigma given" in n for n in res.notes)  # the right sigma
     # measured: exact 1.1-2.7 mm / 0.25-0.82 deg, corrected 0.43-0.64 mm / 0.07-0.18 deg
     # (sigma 0.68-0.79 mm), corrections 0.18-0.25 mm / 0.013-0.019 deg RMS
     assert np.mean(corrected) < 0.6 * np.mean(exact)
@@ -336,6 +337,17 @@ def test_the_arms_sigma_on_exact_poses_moves_them_little_and_keeps_x():
     assert 1e3 * np.linalg.norm(res.X[:3, 3] - X_TRUE[:3, 3]) < 0.8
     assert angle_deg(res.X, X_TRUE) < 0.15
     assert res.tool_correction_mm < 0.3
+    assert any("the arm is likely better than that" in n for n in res.notes)  # and it says so
+
+
+def test_a_sigma_a_third_of_the_arms_error_is_said_to_be_too_small():
+    # poses 0.3 mm / 0.03 deg off, given as 0.1 mm / 0.01 deg: moved 1.8 times that (measured)
+    rng = np.random.default_rng(7)
+    poses, views = eye_in_hand_views(12, seed=22)
+    poses = [perturb_pose(T, rng, 0.3, 0.03) for T in poses]
+    res = solve_hand_eye(poses, views, BOARD, INTR, arm_sigma_mm=0.1, arm_sigma_deg=0.01)
+    assert res.tool_correction_mm > 1.3 * 0.1
+    assert any("the arm is likely worse than that" in n for n in res.notes)
 
 
 def test_a_pose_far_off_is_still_dropped_with_the_arms_sigma_not_corrected_away():
