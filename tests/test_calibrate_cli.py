@@ -485,6 +485,7 @@ def test_a_run_saved_replays_to_the_same_answer_without_a_device(tmp_path, capsy
     mm = off(matrix(within["matrix"]), truth)[0]
     assert mm < 1.0 and mm < 3.0 * within["sigma_mm"]
     assert within["sigma_mm"] > live["sigma_mm"]
+    assert any("the arm is likely better than that" in n for n in within["notes"])  # and says so
     # a run cut short, a folder already used, a missing image: clear errors
     assert main(["calibrate", "hand-eye", "--config", str(cfg_path), "--save", str(saved)]) == 2
     assert "must be a new or empty folder" in capsys.readouterr().err
