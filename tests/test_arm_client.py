@@ -101,11 +101,22 @@ class Rig:
             self._pubs[camera] = pub
         return self._pubs[camera]
 
-    def send(self, camera: str = CAMERA, wait: bool = True, **kw: Any) -> dict[str, Any]:
+    def send(self, camera: str = CAMERA, wait: bool = True, idle: bool = True, **kw: Any) -> dict[str, Any]:
+        """Publish a targets message; with ``idle`` (the default) once the client has
+        finished what it was executing (:meth:`wait_idle`), so that a test's next
+        message is not dropped as ``busy`` for landing a moment after the last event."""
+        if idle:
+            self.wait_idle()
         kw.setdefault("T_base_frame", T_CAM)
         msg = targets_message(robot=self.robot, camera=camera, **kw)
         self.publisher(camera, wait).put(msg)
         return msg
+
+    def wait_idle(self) -> None:
+        """Until the client has finished the message it was executing: its last event
+        goes out a moment before it is ready for the next one, and a message that lands
+        in between is dropped as ``busy`` (by design: perception sends a newer one)."""
+        assert wait_until(lambda: self.client.summary()["state"] != "executing"), self.client.summary()
 
     def send_raw(self, payload: bytes, camera: str = CAMERA) -> None:
         self.publisher(camera)  # waits until the client's subscriber is known
@@ -663,7 +674,7 @@ def test_messages_while_busy_are_counted_with_one_event_and_keep_the_watchdog_fe
     assert wait_until(lambda: r.events_of("accepted"))
     seq = 1
     while not (r.events_of("executed") or r.events_of("aborted")) and seq < 200:
-        r.send(seq=seq)
+        r.send(seq=seq, idle=False)
         seq += 1
         time.sleep(0.05)
     c = r.client.counters
