@@ -369,6 +369,11 @@ class _Problem:
         self.arm, self.sigma_px = arm, sigma_px
         self.size = 13 + (6 * len(self.views) if arm else 0)
 
+    @property
+    def n_base(self) -> int:
+        """How many of the first 13 parameters are fitted (the scale's only with ``fit_scale``)."""
+        return 13 if self.fit_scale else 12
+
     def unpack(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         X = np.eye(4)
         X[:3, :3] = self.R0X @ _rotvec_matrix(p[0:3])
@@ -383,27 +388,24 @@ class _Problem:
         dB = Rotation.from_matrix(self.R0B.T @ B[:3, :3]).as_rotvec()
         return np.concatenate([dX, X[:3, 3], dB, B[:3, 3], [math.log(scale)], np.zeros(self.size - 13)])
 
-    def tool_pose(self, p: np.ndarray, i: int) -> np.ndarray:
-        """View ``i``'s tool pose with its correction (the arm's reading without ``arm``)."""
-        if not self.arm:
-            return self.poses[i]
-        d = p[13 + 6 * i : 19 + 6 * i]
-        T = self.poses[i].copy()
-        T[:3, :3] = T[:3, :3] @ _rotvec_matrix(d[:3])
-        T[:3, 3] = T[:3, 3] + d[3:]
-        return T
-
     def _view(self, p: np.ndarray, i: int, X_inv, B, scale) -> tuple[np.ndarray, np.ndarray]:
+        """View ``i``'s residuals: its corners' pixels, and with ``arm`` its correction's
+        prior (the tool pose it is projected from is then the corrected one: a turn in
+        the tool's frame, a shift in base)."""
         v = self.views[i]
-        Ai = _motions([self.tool_pose(p, i)], self.mode)[0] if self.arm else self.A[i]
+        Ai = self.A[i]
+        if self.arm:
+            d = p[13 + 6 * i : 19 + 6 * i]
+            T_tool = self.poses[i].copy()
+            T_tool[:3, :3] = T_tool[:3, :3] @ _rotvec_matrix(d[:3])
+            T_tool[:3, 3] += d[3:]
+            Ai = _motions([T_tool], self.mode)[0]
         T = X_inv @ Ai @ B
         proj, _ = cv2.projectPoints(scale * self.board.corners[v.ids], T[:3, :3], T[:3, 3], self.K, self.dist)
         pix = (proj.reshape(-1, 2) - v.image_points).ravel()
         if not self.arm:
             return pix, np.zeros(0)
-        d = p[13 + 6 * i : 19 + 6 * i]
-        prior = np.concatenate([d[:3] / self.arm[0], d[3:] / self.arm[1]]) * self.sigma_px
-        return pix, prior
+        return pix, np.concatenate([d[:3] / self.arm[0], d[3:] / self.arm[1]]) * self.sigma_px
 
     def residuals(self, p: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
         X, B, scale = self.unpack(p)
@@ -438,7 +440,7 @@ class _Problem:
 
     def _free(self, keep: np.ndarray) -> np.ndarray:
         """The indices of the parameters a fit on the kept views moves."""
-        idx = list(range(13 if self.fit_scale else 12))
+        idx = list(range(self.n_base))
         if self.arm:
             for i in np.flatnonzero(keep):
                 idx.extend(range(13 + 6 * i, 19 + 6 * i))
@@ -477,11 +479,11 @@ class _Problem:
         however many views: one per parameter of ``X``, ``B`` and the scale, and one per
         axis of the corrections (a view's correction moves only its own rows, so all
         views' corrections about one axis are stepped together)."""
-        base = 13 if self.fit_scale else 12
+        base = self.n_base
         rows = self._rows(keep)
 
-        def jac(q: np.ndarray, f0: np.ndarray | None = None) -> np.ndarray:
-            f0 = f(q) if f0 is None else f0
+        def jac(q: np.ndarray) -> np.ndarray:
+            f0 = f(q)
             J = np.zeros((len(f0), n))
             for j in range(base):
                 h = _STEP * max(1.0, abs(q[j]))
@@ -498,7 +500,7 @@ class _Problem:
                     J[rs, cols[k]] = df[rs] / h[k]
             return J
 
-        return lambda q: jac(q)
+        return jac
 
     def jackknife(self) -> np.ndarray:
         """``(n_kept, size)`` the change of the last fit's parameters with each kept view
@@ -508,7 +510,7 @@ class _Problem:
         r, J, keep, free = self._last
         H = J.T @ J
         g_all = J.T @ r
-        base = 13 if self.fit_scale else 12
+        base = self.n_base
         out = []
         for k, (_, rows) in enumerate(self._rows(keep)):
             Ji, ri = J[rows], r[rows]
@@ -649,7 +651,6 @@ def solve_hand_eye(
         )
     _check_turns(poses, "the views")
     K, dist = camera_model(intrinsics)
-    A = _motions(poses, mode)
     X0, B0, init = _initial(poses, views, board, K, dist, mode)
     prob = _Problem(poses, views, board, K, dist, X0[:3, :3], B0[:3, :3], fit_scale, mode)
     p = prob.pack(X0, B0)
@@ -696,7 +697,7 @@ def solve_hand_eye(
         out[:3, 3] *= scale
         return out
 
-    Bs = [_inv(A[i]) @ X @ metric(views[i].T_camera_board) for i in kept]
+    Bs = [_inv(prob.A[i]) @ X @ metric(views[i].T_camera_board) for i in kept]
     d_t = [np.linalg.norm(b[:3, 3] - B[:3, 3]) for b in Bs]
     d_r = [turn_deg(B[:3, :3], b[:3, :3]) for b in Bs]
     var = np.diag(cov)
@@ -730,16 +731,16 @@ def solve_hand_eye(
         corr_deg = math.degrees(math.sqrt(float(np.mean(d[:, :3] ** 2))))
         corr_mm = 1e3 * math.sqrt(float(np.mean(d[:, 3:] ** 2)))
         ratio = corr_mm / arm_sigma_mm
+        moved = (
+            f"the tool poses were moved {corr_mm:.2f} mm RMS, {ratio:.1f} times the arm sigma given "
+            f"({arm_sigma_mm:g} mm): "
+        )
         if ratio > CORRECTION_RATIO[1]:
-            notes.append(
-                f"the tool poses were moved {corr_mm:.2f} mm RMS, {ratio:.1f} times the arm sigma given "
-                f"({arm_sigma_mm:g} mm): the arm is likely worse than that; a larger sigma fits it better"
-            )
+            notes.append(moved + "the arm is likely worse than that; a larger sigma fits it better")
         elif ratio < CORRECTION_RATIO[0]:
             notes.append(
-                f"the tool poses were moved {corr_mm:.2f} mm RMS, {ratio:.1f} times the arm sigma given "
-                f"({arm_sigma_mm:g} mm): the arm is likely better than that, and a sigma larger than its "
-                "error costs accuracy; try a smaller one, or none"
+                moved + "the arm is likely better than that, and a sigma larger than its error costs "
+                "accuracy; try a smaller one, or none"
             )
     if fit_scale:
         measured, sigma_scale = scale, math.sqrt(var[12]) if np.isfinite(var[12]) else math.inf

@@ -514,7 +514,7 @@ def yaml_snippet(rep: dict[str, Any], board: BoardSpec, camera: str) -> str:
         f"sigma {rep['sigma_mm']:.3f} mm / {rep['sigma_deg']:.4f} deg"
         + (
             f", tool poses corrected within {rep['arm_sigma_mm']:g} mm / {rep['arm_sigma_deg']:g} deg"
-            if rep.get("arm_sigma_mm", 0) > 0
+            if rep["arm_sigma_mm"] > 0
             else ""
         )
         + "\n"
