@@ -4,7 +4,6 @@ flowers against the simulator's ground truth (boxes from the ground-truth masks)
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from pipeline.grabcut import GrabCutSegmenter, grabcut_box
 
@@ -87,13 +86,6 @@ def test_a_box_s_mask_does_not_depend_on_what_ran_before():
         assert a.box == b.box and np.array_equal(a.mask, b.mask)
 
 
-def _flowers_available() -> bool:
-    from sim_drivers.camera import scene_profiles
-
-    return "flower" in scene_profiles()
-
-
-@pytest.mark.skipif(not _flowers_available(), reason="the flower scene profile is not registered yet")
 def test_simulated_flowers_are_segmented_with_mean_iou_above_0_8():
     from sim_drivers.camera import SimCamera
 

@@ -118,8 +118,8 @@ def test_init_from_the_bundled_onnx_rebuilds_the_same_network(tmp_path):
     exported network (eval mode). Needs the training environment (torch + ultralytics);
     skipped in the runtime one; ``TRAINVENV/bin/python -m pytest --noconftest
     tests/test_train_recipe.py`` runs it (with scipy and pytest in that venv)."""
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("ultralytics")
+    torch = pytest.importorskip("torch", reason="torch is the training environment's, not the runtime's")
+    pytest.importorskip("ultralytics", reason="the training environment's, not the runtime's")
     import onnxruntime as ort
 
     rec = _recipe()
