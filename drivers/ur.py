@@ -100,6 +100,16 @@ SAFETY_ADVICE = {
     12: ("AUTOMATIC_MODE_SAFEGUARD_STOP", "close the automatic-mode safeguard and resume"),
     13: ("SYSTEM_THREE_POSITION_ENABLING_STOP", "hold the three-position enabling device"),
 }
+
+
+def _safety_stop_reason(safety: int) -> str | None:
+    """Why a move stops in safety mode ``safety`` (``protective_stop``, ...); None when
+    the arm may move."""
+    if safety in SAFETY_MODES_OK:
+        return None
+    return SAFETY_ADVICE.get(safety, (f"safety mode {safety}", ""))[0].lower()
+
+
 #: a TCP slower than this (m/s, rad/s) is at rest
 REST_SPEED_MPS = 1e-4
 REST_SPEED_RADPS = 1e-3
@@ -783,9 +793,8 @@ class URArm(Arm):
         reason: str | None = None
         while True:
             self._require_connected()
-            safety = int(self._r.getSafetyMode())
-            if safety not in SAFETY_MODES_OK:
-                reason = SAFETY_ADVICE.get(safety, (f"safety mode {safety}", ""))[0].lower()
+            reason = _safety_stop_reason(int(self._r.getSafetyMode()))
+            if reason is not None:
                 break
             if not self._c.isProgramRunning():
                 # a protective stop also stops the program, and ur_rtde's control
@@ -830,10 +839,7 @@ class URArm(Arm):
         deadline = time.monotonic() + SAFETY_RECHECK_S
         while self._r.getTimestamp() <= ts0 and time.monotonic() < deadline:
             time.sleep(period / 4.0)
-        safety = int(self._r.getSafetyMode())
-        if safety in SAFETY_MODES_OK:
-            return None
-        return SAFETY_ADVICE.get(safety, (f"safety mode {safety}", ""))[0].lower()
+        return _safety_stop_reason(int(self._r.getSafetyMode()))
 
     def _wait_at_rest(self, deadline: float, after_ts: float | None = None) -> bool:
         """Until a state newer than ``after_ts`` (default: the latest now) shows the TCP
