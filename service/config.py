@@ -62,6 +62,20 @@ class BackoffSection(_Strict):
     factor: float = Field(2.0, ge=1)
 
 
+class RecordSection(_Strict):
+    """``service.record``: keep the frames the pipeline is given, to replay them later
+    (``camera: {type: replay, path: <session folder>}``; drivers/recording.py)."""
+
+    #: the folder under which each start of the service writes one session folder,
+    #: ``<YYYYmmdd-HHMMSS>-<camera>``; None: nothing is recorded
+    dir: Path | None = None
+    #: at most one frame in this many seconds (0: every frame the pipeline is given)
+    every_s: float = Field(1.0, ge=0)
+    #: a session stops recording at this many frames or megabytes (the service runs on)
+    max_frames: int = Field(5000, ge=1)
+    max_mb: float = Field(2000.0, gt=0)
+
+
 class ServiceSection(_Strict):
     read_timeout_s: float = Field(1.0, gt=0)
     status_period_s: float = Field(1.0, gt=0)
@@ -90,6 +104,7 @@ class ServiceSection(_Strict):
     #: the pipeline would mostly drop after paying for their noise) and ``continuous``
     #: otherwise
     capture: Literal["auto", "continuous", "on_demand"] = "auto"
+    record: RecordSection = RecordSection()
 
 
 def _matrix(v: Any, field: str) -> list[float] | None:

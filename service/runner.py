@@ -25,6 +25,13 @@ on; any other driver error closes the camera and reopens it with exponential
 back-off (``service.reconnect``) while the status says ``reconnecting``. A pipeline
 exception costs one frame (``pipeline_errors``) and is reported in the status.
 
+With ``service.record.dir`` set, a fourth thread writes the frames the pipeline is
+given, as it is given them (posed), at most one every ``service.record.every_s``, into
+a new session folder (drivers/recording.py) that the ``replay`` camera plays back:
+``frames_recorded``; ``record_dropped`` when the disk falls behind (the pipeline never
+waits for it); a write that fails (``record_errors``) or a full session
+(``service.record.max_frames`` / ``max_mb``) ends the recording, not the service.
+
 The status ``error`` is the most recent problem (``camera <name>: ...``, ``pipeline:
 frame seq <n>: ...``); every error appears in at least one status, and while the
 service runs it is cleared after a status period without a new one.
@@ -40,6 +47,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
+import queue
 import threading
 import time
 from collections import deque
@@ -47,8 +56,9 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from drivers.errors import DriverError, FrameRejected, FrameTimeout
+from drivers.errors import ConfigError, DriverError, FrameRejected, FrameTimeout
 from drivers.interfaces import RGBDCamera
+from drivers.recording import RecordingError, RecordingWriter, session_dir
 from drivers.types import Pose, RGBDFrame
 from service import planning
 from service.bus import Bus, arm_events_key, arm_state_key, status_key, targets_key
@@ -81,7 +91,13 @@ COUNTERS = (
     "pipeline_errors",
     "publish_errors",
     "targets_published",
+    "frames_recorded",
+    "record_dropped",
+    "record_errors",
 )
+
+#: frames waiting for the recording's writer; a frame that finds it full is not recorded
+_RECORD_QUEUE = 8
 
 #: how many recent frames the latency percentiles and rates are computed over
 _WINDOW = 300
@@ -196,6 +212,11 @@ class PerceptionService:
         ac = cfg.arm_client
         self._T_base_camera = None if ac.T_base_camera is None else np.reshape(ac.T_base_camera, (4, 4))
         self._T_tool_camera = None if ac.T_tool_camera is None else np.reshape(ac.T_tool_camera, (4, 4))
+        # service.record: the session's writer (None: not recording) and its queue
+        self._recorder: RecordingWriter | None = None
+        self._record_queue: queue.Queue[RGBDFrame] = queue.Queue(_RECORD_QUEUE)
+        self._record_last = -math.inf  # monotonic time of the last frame queued
+        self._record_until = math.inf  # stopping: frames still queued after this are let go
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -217,12 +238,18 @@ class PerceptionService:
         mode = self.cfg.service.capture
         self._on_demand = mode == "on_demand" or (mode == "auto" and bool(self.camera.made_on_read))
         self._started_at = time.monotonic()
-        self._set_state("starting")
-        for name, target in (
+        self._record_until = math.inf
+        loops = [
             ("capture", self._capture_loop),
             ("process", self._process_loop),
             ("status", self._status_loop),
-        ):
+        ]
+        rec = self.cfg.service.record
+        if rec.dir is not None:
+            self._recorder = self._start_recording(rec.dir)
+            loops.append(("record", self._record_loop))
+        self._set_state("starting")
+        for name, target in loops:
             t = threading.Thread(target=target, name=f"{self.node}-{name}", daemon=True)
             self._threads.append(t)
             t.start()
@@ -239,14 +266,21 @@ class PerceptionService:
         if not self._threads:
             return
         self._set_state("stopping")
-        self._stop.set()
         wait = timeout_s if timeout_s is not None else min(self.cfg.service.read_timeout_s + 0.5, 1.5)
         deadline = time.monotonic() + wait
+        self._record_until = deadline - 0.2  # the writer's last frame must end before the deadline
+        self._stop.set()
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))
             if t.is_alive():
                 log.warning("%s: thread %s did not stop within %.1f s", self.node, t.name, wait)
         self._threads.clear()
+        while True:  # queued for the recording after its writer had finished
+            try:
+                self._record_queue.get_nowait()
+            except queue.Empty:
+                break
+            self._count("record_dropped")
         # A frame captured but never processed is stale by now: count it so that the
         # counters add up.
         if self._mailbox.clear():
@@ -539,6 +573,7 @@ class PerceptionService:
             t0 = time.perf_counter()
             try:
                 frame = self._posed(frame)
+                self._record(frame)
                 result = self.pipeline.process(frame)
                 msg = result.to_message(robot, self.camera_name, 0)
             except Exception as e:
@@ -572,6 +607,82 @@ class PerceptionService:
                 self._pipeline_ms.append(pipeline_ms)
                 self._rates["process"].tick(now)
                 self._rates["targets"].tick(now, n)
+
+
+    # -- recording ---------------------------------------------------------------
+
+    def _start_recording(self, parent: Any) -> RecordingWriter:
+        rec = self.cfg.service.record
+        camera = {"name": self.camera_name, **self.cfg.camera.params()}
+        try:
+            writer = RecordingWriter(
+                session_dir(parent, self.camera_name), camera, rec.max_frames, int(rec.max_mb * 1e6)
+            )
+        except RecordingError as e:
+            raise ConfigError("service.record.dir", str(e)) from None
+        log.info("%s: recording frames to %s (one every %g s at most)", self.node, writer.path, rec.every_s)
+        return writer
+
+    def _record(self, frame: RGBDFrame) -> None:
+        """Queue ``frame`` for the recording, if it is due (``service.record.every_s``)."""
+        if self._recorder is None:
+            return
+        now = time.monotonic()
+        if now - self._record_last < self.cfg.service.record.every_s:
+            return
+        self._record_last = now
+        try:
+            self._record_queue.put_nowait(frame)
+        except queue.Full:
+            self._count("record_dropped")
+
+    def _record_loop(self) -> None:
+        """Write the queued frames; after the stop, those still queued, as long as the
+        stop's deadline allows (the rest are ``record_dropped``); then close the session."""
+        try:
+            self._write_queued()
+        finally:
+            writer, self._recorder = self._recorder, None
+            if writer is not None:
+                writer.close()
+                log.info("%s: recorded %d frame(s) in %s", self.node, writer.frames, writer.path)
+
+    def _write_queued(self) -> None:
+        while True:
+            try:
+                frame = self._record_queue.get(timeout=0.05)
+            except queue.Empty:
+                if self._stop.is_set():
+                    return
+                continue
+            writer = self._recorder
+            if writer is None:
+                continue  # the recording ended: what is queued is let go
+            if time.monotonic() > self._record_until:
+                self._count("record_dropped")  # stopping, and no time left to write it
+                continue
+            try:
+                written = writer.write(frame)
+            except RecordingError as e:
+                self._count("record_errors")
+                self._set_error(f"record: {e}")
+                log.warning("%s: recording stopped: %s", self.node, e)
+                writer.close()
+                self._recorder = None
+                continue
+            if written:
+                self._count("frames_recorded")
+                continue
+            log.warning(
+                "%s: recording full (%d frames, %.0f MB; service.record.max_frames / max_mb): "
+                "no more frames are recorded in %s",
+                self.node,
+                writer.frames,
+                writer.bytes / 1e6,
+                writer.path,
+            )
+            writer.close()
+            self._recorder = None
 
 
 def _describe(e: BaseException) -> str:

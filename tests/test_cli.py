@@ -244,3 +244,22 @@ def test_the_demo_report_says_why_the_arm_did_not_move_when_targets_arrive_stale
     assert "30 of 36" in note and "max_age_s (0.5 s)" in note and "518" in note
     fast = _demo_report(20.0, summary, monitor, {"counters": {"received": 36, "stale": 3}}, 0.5)
     assert not any("note:" in line for line in fast)
+
+
+def test_a_recorded_demo_replays_every_recorded_frame_through_the_pipeline(harvestd_exe, tmp_path):
+    record = tmp_path / "record.yaml"
+    record.write_text(f"service:\n  record:\n    dir: {tmp_path / 'rec'}\n    every_s: 0.5\n")
+    proc = run_cli(harvestd_exe, "demo", "--duration", "5", "--config", str(record), timeout_s=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (session,) = list((tmp_path / "rec").iterdir())
+    n = len((session / "frames.jsonl").read_text().splitlines())
+    assert n >= 3
+    replay = tmp_path / "replay.yaml"
+    replay.write_text(f"camera:\n  name: d405\n  type: replay\n  path: {session}\n")
+    proc = run_cli(harvestd_exe, "demo", "--duration", "10", "--config", str(replay), timeout_s=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    assert "(replay tea)" in out
+    # read on demand: every recorded frame is processed once, none dropped, and no more
+    assert f"{n} frames captured (on_demand), 0 dropped" in out, out
+    assert f"pipeline: {n} frames processed, 0 errors" in out, out
