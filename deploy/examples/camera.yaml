@@ -33,6 +33,17 @@ camera:
   #   zero_depth: {prob: 0.05}                   # patches with no measurement
   #   nan_depth:  {prob: 0.02}                   # corrupt float depth, converted or rejected
   #   exposure:   {prob: 0.02}                   # auto-exposure jumps
+# A recording (service.record, below) played back instead of a camera: every frame the
+# pipeline was given, bit for bit, with the pose it had (README, "Record and replay").
+# camera:
+#   name: d405
+#   type: replay
+#   path: /var/lib/harvestd/recordings/20261225-101500-d405   # one session folder
+#   realtime: false         # false: every frame, each as soon as the pipeline is ready;
+#                           #   true: at the recorded pace, skipping what is not read in time
+#   loop: false             # true: again from the start after the last frame
+#   start: 0                # the first frame played, and how many (null: to the end)
+#   n_frames: null
 # Where a frame's pose comes from (multi-view fusion needs one; pipeline.fuse.views > 1).
 # The simulator reports its own; a real camera on the arm gets it from the arm state.
 service:
@@ -41,3 +52,9 @@ service:
   camera_pose_max_gap_s: 0.3
   forget_views_on_pick: false  # true: on the arm client's `executed` event the fusion window
                             #   forgets its views (a pick took a shoot the older views still show)
+  record:                   # keep the frames the pipeline is given (posed), to replay them
+    dir: null               #   a folder: each start of the service writes <YYYYmmdd-HHMMSS>-<camera>/
+                            #   there (systemd: /var/lib/harvestd/recordings, the unit's StateDirectory)
+    every_s: 1.0            #   at most one frame in this many seconds (0: every frame processed)
+    max_frames: 5000        #   the session stops recording at this many frames or megabytes;
+    max_mb: 2000.0          #   the service runs on (848x480: about 1 MB a frame)

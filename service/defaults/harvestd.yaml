@@ -39,6 +39,11 @@ service:
   camera_pose_max_gap_s: 0.3  # camera_pose arm: no arm state this close around a frame -> unposed
   capture: auto               # continuous | on_demand (one read per frame the pipeline takes) |
                               # auto (on_demand for the simulator in real time, else continuous)
+  record:                     # keep the frames the pipeline is given, to replay them later
+    dir: null                 #   (camera type replay): a folder, one session folder per start
+    every_s: 1.0              #   at most one frame in this many seconds (0: every frame)
+    max_frames: 5000          #   a session stops recording here (the service runs on)
+    max_mb: 2000.0            #   or here (848x480: about 1 MB a frame)
 
 zenoh:
   mode: peer
