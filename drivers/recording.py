@@ -9,6 +9,8 @@ A recording is one folder per service session::
         000000.png          colour (8-bit RGB, stored as PNG)
         000000_depth.png    depth (16-bit PNG, the driver's units; 0 = no measurement)
         ...
+        targets.jsonl       the targets message published for each frame (service.record)
+        config.yaml         the service's config, every field (service.record)
 
 A line of ``frames.jsonl`` holds everything else of the :class:`~drivers.types.RGBDFrame`:
 ``seq``, ``stamp_ns``, ``host_stamp_ns``, ``frame_id``, ``depth_scale``, the
@@ -40,6 +42,8 @@ from drivers.types import Intrinsics, RGBDFrame
 SCHEMA = "harvestd.recording/1"
 HEADER = "recording.json"
 INDEX = "frames.jsonl"
+TARGETS = "targets.jsonl"
+CONFIG = "config.yaml"
 
 
 class RecordingError(Exception):
@@ -78,6 +82,8 @@ class RecordingWriter:
         self.max_bytes = max_bytes
         self.frames = 0
         self.bytes = 0
+        self._targets = None
+        self._seqs: set[int] = set()  # the frames written
         try:
             self.path.mkdir(parents=True, exist_ok=False)
             header = {"schema": SCHEMA, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "camera": camera}
@@ -125,13 +131,39 @@ class RecordingWriter:
             raise RecordingError(f"{self.path}: frame seq {frame.seq}: {why}") from None
         self.frames += 1
         self.bytes += len(color_png) + len(depth_png) + len(text)
+        self._seqs.add(int(frame.seq))
         return True
 
-    def close(self) -> None:
+    def write_text(self, name: str, text: str) -> None:
+        """A file of the session beside its frames (``config.yaml``)."""
         try:
-            self._index.close()
-        except OSError:
-            pass
+            (self.path / name).write_text(text)
+        except OSError as e:
+            raise RecordingError(f"{self.path / name}: {e.strerror or e}") from None
+
+    def write_targets(self, msg: dict[str, Any]) -> None:
+        """Append the targets message published for a recorded frame (one JSON line);
+        a message for a frame this session did not write is left out."""
+        if msg.get("seq") not in self._seqs:
+            return
+        text = json.dumps(msg, separators=(",", ":"), allow_nan=False) + "\n"
+        try:
+            if self._targets is None:
+                self._targets = open(self.path / TARGETS, "a", encoding="utf-8")  # noqa: SIM115
+            self._targets.write(text)
+            self._targets.flush()
+        except (OSError, ValueError) as e:
+            why = getattr(e, "strerror", None) or e
+            raise RecordingError(f"{self.path / TARGETS}: {why}") from None
+        self.bytes += len(text)
+
+    def close(self) -> None:
+        for f in (self._index, self._targets):
+            try:
+                if f is not None:
+                    f.close()
+            except OSError:
+                pass
 
 
 @dataclass(frozen=True)
@@ -154,13 +186,15 @@ class FrameEntry:
 class Recording:
     """A session folder read back: its header and the frames' entries, in order.
     ``skipped`` counts lines that could not be read (a last line cut short, a line
-    that is not a frame's), with ``problems`` saying which and why."""
+    that is not a frame's), with ``problems`` saying which and why. ``targets`` maps a
+    frame's ``seq`` to the targets message published for it (empty if none was kept)."""
 
     path: Path
     header: dict[str, Any]
     entries: list[FrameEntry]
     skipped: int
     problems: list[str]
+    targets: dict[int, dict[str, Any]]
 
     def load(self, entry: FrameEntry) -> RGBDFrame:
         """The frame of ``entry``, its images read; :class:`RecordingError` for an image
@@ -275,4 +309,18 @@ def open_recording(path: str | Path) -> Recording:
             problems.append(f"{INDEX} line {number}: {e}")
     if not entries:
         raise RecordingError(f"{p}: no frame in {INDEX}" + (f" ({problems[0]})" if problems else ""))
-    return Recording(p, header, entries, len(problems), problems)
+    targets: dict[int, dict[str, Any]] = {}
+    if (p / TARGETS).is_file():
+        for number, text in enumerate((p / TARGETS).read_text(encoding="utf-8").split("\n"), start=1):
+            if not text.strip():
+                continue
+            try:
+                msg = json.loads(text)
+                seq = int(msg["seq"])
+                if not isinstance(msg["targets"], list):
+                    raise TypeError("targets is not a list")
+            except (ValueError, KeyError, TypeError) as e:
+                problems.append(f"{TARGETS} line {number}: {e}")
+                continue
+            targets[seq] = msg
+    return Recording(p, header, entries, len(problems), problems, targets)

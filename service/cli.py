@@ -44,7 +44,7 @@ from typing import Any, NoReturn
 from pydantic import ValidationError
 
 from drivers.errors import ConfigError, DriverError
-from service import calibrate, devices, eval_corn, eval_flower, eval_seg, eval_tea
+from service import calibrate, devices, eval_corn, eval_flower, eval_replay, eval_seg, eval_tea
 from service.config import Config, DeviceSection, ZenohSection, load
 
 log = logging.getLogger("harvestd")
@@ -184,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     eval_tea.add_parser(evsub)
     eval_flower.add_parser(evsub)
     eval_corn.add_parser(evsub)
+    eval_replay.add_parser(evsub)
     return parser
 
 
@@ -944,6 +945,7 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace, _Shutdown], int]] = {
         "tea": eval_tea.cmd_eval_tea,
         "flower": eval_flower.cmd_eval_flower,
         "corn": eval_corn.cmd_eval_corn,
+        "replay": eval_replay.cmd_eval_replay,
     }.get(args.eval_command, eval_seg.cmd_eval)(args),
 }
 

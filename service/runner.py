@@ -28,7 +28,8 @@ exception costs one frame (``pipeline_errors``) and is reported in the status.
 With ``service.record.dir`` set, a fourth thread writes the frames the pipeline is
 given, as it is given them (posed), at most one every ``service.record.every_s``, into
 a new session folder (drivers/recording.py) that the ``replay`` camera plays back:
-``frames_recorded``; ``record_dropped`` when the disk falls behind (the pipeline never
+with the targets message published for each (``targets.jsonl``) and the config
+(``config.yaml``): ``frames_recorded``; ``record_dropped`` when the disk falls behind (the pipeline never
 waits for it); a write that fails (``record_errors``) or a full session
 (``service.record.max_frames`` / ``max_mb``) ends the recording, not the service.
 
@@ -55,10 +56,11 @@ from collections import deque
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+import yaml
 
 from drivers.errors import ConfigError, DriverError, FrameRejected, FrameTimeout
 from drivers.interfaces import RGBDCamera
-from drivers.recording import RecordingError, RecordingWriter, session_dir
+from drivers.recording import CONFIG, RecordingError, RecordingWriter, session_dir
 from drivers.types import Pose, RGBDFrame
 from service import planning
 from service.bus import Bus, arm_events_key, arm_state_key, status_key, targets_key
@@ -96,7 +98,7 @@ COUNTERS = (
     "record_errors",
 )
 
-#: frames waiting for the recording's writer; a frame that finds it full is not recorded
+#: frames waiting for the recording's writer; a frame that finds this many is not recorded
 _RECORD_QUEUE = 8
 
 #: how many recent frames the latency percentiles and rates are computed over
@@ -193,6 +195,7 @@ class PerceptionService:
         self._state_changed = threading.Event()
         self._mailbox = NewestFrame()
         self._want = threading.Event()  # on demand: the process thread is ready for a frame
+        self._processing_over = threading.Event()  # the process thread has returned
         self._on_demand = False
         self._state = "stopped"
         self._error: str | None = None
@@ -214,7 +217,8 @@ class PerceptionService:
         self._T_tool_camera = None if ac.T_tool_camera is None else np.reshape(ac.T_tool_camera, (4, 4))
         # service.record: the session's writer (None: not recording) and its queue
         self._recorder: RecordingWriter | None = None
-        self._record_queue: queue.Queue[RGBDFrame] = queue.Queue(_RECORD_QUEUE)
+        # ("frame", RGBDFrame) or ("targets", message), in the order they happened
+        self._record_queue: queue.Queue[tuple[str, Any]] = queue.Queue(4 * _RECORD_QUEUE)
         self._record_last = -math.inf  # monotonic time of the last frame queued
         self._record_until = math.inf  # stopping: frames still queued after this are let go
 
@@ -235,6 +239,7 @@ class PerceptionService:
             self.bus.subscribe(arm_events_key(robot), self._on_arm_event, None, "harvestd.arm_event/1")
         self._stop.clear()
         self._want.clear()
+        self._processing_over.clear()
         mode = self.cfg.service.capture
         self._on_demand = mode == "on_demand" or (mode == "auto" and bool(self.camera.made_on_read))
         self._started_at = time.monotonic()
@@ -277,10 +282,11 @@ class PerceptionService:
         self._threads.clear()
         while True:  # queued for the recording after its writer had finished
             try:
-                self._record_queue.get_nowait()
+                kind, _ = self._record_queue.get_nowait()
             except queue.Empty:
                 break
-            self._count("record_dropped")
+            if kind == "frame":
+                self._count("record_dropped")
         # A frame captured but never processed is stale by now: count it so that the
         # counters add up.
         if self._mailbox.clear():
@@ -554,6 +560,12 @@ class PerceptionService:
         return dataclasses.replace(frame, T_world_camera=tool.matrix @ self._T_tool_camera)
 
     def _process_loop(self) -> None:
+        try:
+            self._process_frames()
+        finally:
+            self._processing_over.set()
+
+    def _process_frames(self) -> None:
         max_age_ns = int(self.cfg.service.max_frame_age_s * 1e9)
         robot = self.cfg.robot
         while not self._stop.is_set():
@@ -573,7 +585,7 @@ class PerceptionService:
             t0 = time.perf_counter()
             try:
                 frame = self._posed(frame)
-                self._record(frame)
+                recorded = self._record(frame)
                 result = self.pipeline.process(frame)
                 msg = result.to_message(robot, self.camera_name, 0)
             except Exception as e:
@@ -590,6 +602,8 @@ class PerceptionService:
                 self._set_error(f"publish: frame seq {frame.seq}: {_describe(e)}")
                 log.warning("%s: targets of frame seq %d not published: %s", self.node, frame.seq, e)
                 continue
+            if recorded:
+                self._record_targets(msg)
             n = len(msg["targets"])
             now = time.monotonic()
             # the segmenter's masks dropped as another's duplicate (pipeline.segmenter.mask_nms_iou)
@@ -608,7 +622,6 @@ class PerceptionService:
                 self._rates["process"].tick(now)
                 self._rates["targets"].tick(now, n)
 
-
     # -- recording ---------------------------------------------------------------
 
     def _start_recording(self, parent: Any) -> RecordingWriter:
@@ -620,21 +633,35 @@ class PerceptionService:
             )
         except RecordingError as e:
             raise ConfigError("service.record.dir", str(e)) from None
+        try:
+            writer.write_text(CONFIG, yaml.safe_dump(self.cfg.model_dump(mode="json"), sort_keys=False))
+        except RecordingError as e:
+            writer.close()
+            raise ConfigError("service.record.dir", str(e)) from None
         log.info("%s: recording frames to %s (one every %g s at most)", self.node, writer.path, rec.every_s)
         return writer
 
-    def _record(self, frame: RGBDFrame) -> None:
-        """Queue ``frame`` for the recording, if it is due (``service.record.every_s``)."""
+    def _record(self, frame: RGBDFrame) -> bool:
+        """Queue ``frame`` for the recording if it is due (``service.record.every_s``);
+        True when it was queued."""
         if self._recorder is None:
-            return
+            return False
         now = time.monotonic()
         if now - self._record_last < self.cfg.service.record.every_s:
-            return
+            return False
         self._record_last = now
-        try:
-            self._record_queue.put_nowait(frame)
-        except queue.Full:
+        if self._record_queue.qsize() >= 2 * _RECORD_QUEUE:  # the disk is behind (a frame, its targets)
             self._count("record_dropped")
+            return False
+        self._record_queue.put_nowait(("frame", frame))  # room left: only this thread adds frames
+        return True
+
+    def _record_targets(self, msg: dict[str, Any]) -> None:
+        """Queue the targets message published for a queued frame (small: always room)."""
+        try:
+            self._record_queue.put_nowait(("targets", msg))
+        except queue.Full:
+            log.debug("%s: recording: targets of frame seq %s not kept (queue full)", self.node, msg["seq"])
 
     def _record_loop(self) -> None:
         """Write the queued frames; after the stop, those still queued, as long as the
@@ -648,21 +675,28 @@ class PerceptionService:
                 log.info("%s: recorded %d frame(s) in %s", self.node, writer.frames, writer.path)
 
     def _write_queued(self) -> None:
+        full_said = False
         while True:
             try:
-                frame = self._record_queue.get(timeout=0.05)
+                kind, item = self._record_queue.get(timeout=0.05)
             except queue.Empty:
-                if self._stop.is_set():
+                # stopping: done once the frame in the pipeline has queued its targets too
+                if self._stop.is_set() and (
+                    self._processing_over.is_set() or time.monotonic() > self._record_until
+                ):
                     return
                 continue
             writer = self._recorder
             if writer is None:
                 continue  # the recording ended: what is queued is let go
-            if time.monotonic() > self._record_until:
-                self._count("record_dropped")  # stopping, and no time left to write it
-                continue
             try:
-                written = writer.write(frame)
+                if kind == "targets":
+                    writer.write_targets(item)  # only for a frame it wrote
+                    continue
+                if time.monotonic() > self._record_until:
+                    self._count("record_dropped")  # stopping, and no time left to write it
+                    continue
+                written = writer.write(item)
             except RecordingError as e:
                 self._count("record_errors")
                 self._set_error(f"record: {e}")
@@ -672,17 +706,16 @@ class PerceptionService:
                 continue
             if written:
                 self._count("frames_recorded")
-                continue
-            log.warning(
-                "%s: recording full (%d frames, %.0f MB; service.record.max_frames / max_mb): "
-                "no more frames are recorded in %s",
-                self.node,
-                writer.frames,
-                writer.bytes / 1e6,
-                writer.path,
-            )
-            writer.close()
-            self._recorder = None
+            elif not full_said:  # full: no more frames, the targets of those written still go in
+                full_said = True
+                log.warning(
+                    "%s: recording full (%d frames, %.0f MB; service.record.max_frames / max_mb): "
+                    "no more frames are recorded in %s",
+                    self.node,
+                    writer.frames,
+                    writer.bytes / 1e6,
+                    writer.path,
+                )
 
 
 def _describe(e: BaseException) -> str:

@@ -276,8 +276,10 @@ def test_the_service_records_the_frames_its_pipeline_is_given(zenoh_pair, tmp_pa
     assert session.name.endswith("-cam0")
     rec = open_recording(session)
     assert c["frames_recorded"] == len(rec.entries) >= 6 and c["record_errors"] == 0
-    # every frame given to the pipeline, in its order (the last ones queued at the stop too)
-    assert [e.seq for e in rec.entries] == pipeline.seen[: len(rec.entries)]
+    # frames given to the pipeline, in its order (the last ones queued at the stop too); those
+    # the disk could not keep up with are counted
+    seen = iter(pipeline.seen)
+    assert all(any(e.seq == s for s in seen) for e in rec.entries)
     assert len(rec.entries) + c["record_dropped"] == len(pipeline.seen)
     sim = SimCamera(**SIM, fps=30.0)
     for e in rec.entries[:3]:

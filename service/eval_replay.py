@@ -1,0 +1,246 @@
+"""``harvestd eval replay SESSION``: what this pipeline makes of a recorded session,
+against what the robot published when it recorded it.
+
+A session that ``service.record`` wrote (drivers/recording.py) holds the frames the
+robot's pipeline was given and, beside each, the targets message it published
+(``targets.jsonl``) and the config it ran (``config.yaml``). This runs a pipeline (the
+session's config, or ``--config FILE``: a new model, a changed setting) over the
+frames and compares, frame by frame, its targets with the recorded ones: each recorded
+target is matched to the nearest new one of the same frame within ``--match-mm`` of
+its action point; for a match, how far the action point moved and how far the pose
+axis turned, and whether the class changed; the targets left over are *gone* (the
+robot published them, this pipeline does not) or *new*. No ground truth is needed: it
+says what a change does on field data, not whether it is right.
+
+Exact agreement (every shift 0) is expected with the same config on the same machine
+when the session kept every frame (``service.record.every_s: 0``) or the pipeline has
+no memory between frames (one view); with a fusion window over several views and
+frames left out of the recording, the fused shoots differ by the views they hold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.errors import ConfigError
+from drivers.recording import RecordingError, open_recording
+
+#: the figures of the report, in the order printed
+SUMMARY_KEYS = (
+    "frames",
+    "frames_rejected",
+    "frames_compared",
+    "targets_recorded",
+    "targets_now",
+    "matched",
+    "gone",
+    "new",
+    "class_changed",
+)
+
+
+def match_targets(
+    recorded: list[dict[str, Any]], now: list[dict[str, Any]], match_m: float
+) -> tuple[list[tuple[int, int, float, float]], list[int], list[int]]:
+    """Greedy matching of two frames' targets by action point, nearest pairs first.
+
+    Returns ``(pairs, gone, new)``: ``pairs`` as ``(i_recorded, j_now, shift_m,
+    axis_deg)`` (the axes compared as lines: their sign is not a pose's), ``gone`` the
+    recorded targets without a match, ``new`` the new ones without one."""
+    if not recorded or not now:
+        return [], list(range(len(recorded))), list(range(len(now)))
+    a = np.array([t["action_point"] for t in recorded], dtype=np.float64)
+    b = np.array([t["action_point"] for t in now], dtype=np.float64)
+    d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    pairs: list[tuple[int, int, float, float]] = []
+    used_a: set[int] = set()
+    used_b: set[int] = set()
+    for flat in np.argsort(d, axis=None):
+        i, j = divmod(int(flat), len(now))
+        if d[i, j] > match_m:
+            break
+        if i in used_a or j in used_b:
+            continue
+        used_a.add(i)
+        used_b.add(j)
+        u = np.asarray(recorded[i]["axis"], dtype=np.float64)
+        v = np.asarray(now[j]["axis"], dtype=np.float64)
+        cos = abs(float(u @ v)) / max(float(np.linalg.norm(u) * np.linalg.norm(v)), 1e-12)
+        pairs.append((i, j, float(d[i, j]), float(np.degrees(np.arccos(min(cos, 1.0))))))
+    gone = [i for i in range(len(recorded)) if i not in used_a]
+    new = [j for j in range(len(now)) if j not in used_b]
+    return pairs, gone, new
+
+
+def _spread(values: list[float], scale: float, unit: str) -> dict[str, Any]:
+    if not values:
+        return {"n": 0}
+    x = np.asarray(values) * scale
+    return {
+        "n": len(values),
+        f"median_{unit}": round(float(np.median(x)), 4),
+        f"p95_{unit}": round(float(np.percentile(x, 95)), 4),
+        f"max_{unit}": round(float(np.max(x)), 4),
+    }
+
+
+def _config(session: Path, path: str | None) -> tuple[Any, str]:
+    from service.config import load
+
+    if path is not None:
+        return load(path), path
+    kept = session / "config.yaml"
+    if kept.is_file():
+        return load(kept), f"{kept} (the session's)"
+    return load(None), "the embedded default (the session kept no config.yaml)"
+
+
+def run(session: str, config: str | None = None, match_mm: float = 20.0, log: Any = None) -> dict[str, Any]:
+    """Replay ``session`` through a pipeline and compare (module docstring); the
+    JSON-ready report. ``RecordingError`` / ``ConfigError`` for what cannot run."""
+    from pipeline.core import Pipeline
+
+    if not match_mm > 0:
+        raise ConfigError("--match-mm", f"must be a positive distance, got {match_mm}")
+    rec = open_recording(session)
+    cfg, source = _config(rec.path, config)
+    pipeline = Pipeline(cfg.pipeline)
+    counts = dict.fromkeys(SUMMARY_KEYS, 0)
+    shifts: list[float] = []
+    turns: list[float] = []
+    frames_out: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    for k, entry in enumerate(rec.entries):
+        counts["frames"] += 1
+        try:
+            frame = rec.load(entry)
+        except RecordingError as e:
+            counts["frames_rejected"] += 1
+            frames_out.append({"seq": entry.seq, "rejected": str(e)})
+            continue
+        now = pipeline.process(frame).to_message(cfg.robot, cfg.camera.name, 0)["targets"]
+        counts["targets_now"] += len(now)
+        row: dict[str, Any] = {"seq": entry.seq, "now": len(now)}
+        was = rec.targets.get(entry.seq)
+        if was is not None:
+            pairs, gone, new = match_targets(was["targets"], now, match_mm / 1e3)
+            counts["frames_compared"] += 1
+            counts["targets_recorded"] += len(was["targets"])
+            counts["matched"] += len(pairs)
+            counts["gone"] += len(gone)
+            counts["new"] += len(new)
+            changed = sum(1 for i, j, _, _ in pairs if was["targets"][i]["class"] != now[j]["class"])
+            counts["class_changed"] += changed
+            shifts += [s for _, _, s, _ in pairs]
+            turns += [a for _, _, _, a in pairs]
+            row.update(
+                recorded=len(was["targets"]),
+                gone=len(gone),
+                new=len(new),
+                class_changed=changed,
+                max_shift_mm=round(max((s for _, _, s, _ in pairs), default=0.0) * 1e3, 3),
+            )
+        frames_out.append(row)
+        if log:
+            log(f"frame {k + 1}/{len(rec.entries)} (seq {entry.seq}): {len(now)} targets")
+    return {
+        "session": str(rec.path),
+        "config": source,
+        "match_mm": match_mm,
+        "recorded_targets_kept": bool(rec.targets),
+        "lines_skipped": rec.skipped,
+        **counts,
+        "action_point_shift": _spread(shifts, 1e3, "mm"),
+        "axis_turn": _spread(turns, 1.0, "deg"),
+        "seconds": round(time.perf_counter() - t0, 2),
+        "frames_detail": frames_out,
+    }
+
+
+def format_report(r: dict[str, Any]) -> str:
+    lines = [
+        f"session {r['session']}",
+        f"config  {r['config']}",
+        f"frames  {r['frames']} ({r['frames_rejected']} rejected), {r['seconds']} s",
+    ]
+    if not r["recorded_targets_kept"]:
+        lines.append(
+            f"targets now {r['targets_now']} (the session kept no targets.jsonl: nothing to compare)"
+        )
+        return "\n".join(lines)
+    lines.append(
+        f"targets recorded {r['targets_recorded']}, now {r['targets_now']} on the {r['frames_compared']} "
+        f"frames compared: {r['matched']} matched within {r['match_mm']:g} mm, {r['gone']} gone, "
+        f"{r['new']} new, {r['class_changed']} of a changed class"
+    )
+    s, a = r["action_point_shift"], r["axis_turn"]
+    if s["n"]:
+        lines.append(
+            f"action point moved  median {s['median_mm']:.2f} mm, p95 {s['p95_mm']:.2f}, "
+            f"max {s['max_mm']:.2f}"
+        )
+        lines.append(
+            f"pose axis turned    median {a['median_deg']:.2f} deg, p95 {a['p95_deg']:.2f}, "
+            f"max {a['max_deg']:.2f}"
+        )
+    worst = [f for f in r["frames_detail"] if f.get("gone") or f.get("new") or f.get("max_shift_mm", 0) > 1.0]
+    worst.sort(key=lambda f: (f.get("gone", 0) + f.get("new", 0), f.get("max_shift_mm", 0)), reverse=True)
+    if worst:
+        lines.append("frames that differ most (seq: recorded -> now, gone / new, largest shift):")
+        for f in worst[:10]:
+            lines.append(
+                f"  {f['seq']}: {f['recorded']} -> {f['now']}, {f['gone']} / {f['new']}, "
+                f"{f['max_shift_mm']:.1f} mm"
+            )
+    return "\n".join(lines)
+
+
+def add_parser(evsub: Any) -> None:
+    """``harvestd eval replay`` on the ``eval`` sub-command table."""
+    p = evsub.add_parser(
+        "replay",
+        help="a recorded session through this pipeline, against the targets published when it was recorded",
+        description="Run a pipeline (the session's config, or --config FILE) over the frames of a "
+        "session that service.record wrote, and compare its targets frame by frame with those the "
+        "robot published then: matched, gone and new targets, how far the action points moved and the "
+        "pose axes turned. No ground truth: what a change does on field data.",
+    )
+    p.add_argument(
+        "session", metavar="SESSION", help="the session folder (<service.record.dir>/<stamp>-<camera>)"
+    )
+    p.add_argument("--config", metavar="FILE", help="the service config whose pipeline runs (the session's)")
+    p.add_argument(
+        "--match-mm",
+        type=float,
+        default=20.0,
+        metavar="MM",
+        help="a target's match within this distance (20)",
+    )
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+
+
+def cmd_eval_replay(args: argparse.Namespace) -> int:
+    """Run ``harvestd eval replay``; 0, or 2 with one line for what cannot run."""
+
+    def log(text: str) -> None:
+        if not args.json:
+            print(f"\r{text}", end="", file=sys.stderr, flush=True)
+
+    try:
+        report = run(args.session, args.config, args.match_mm, log)
+    except RecordingError as e:
+        print(f"harvestd: {e}", file=sys.stderr)
+        return 2
+    if not args.json:
+        print(file=sys.stderr)
+        print(format_report(report))
+    else:
+        print(json.dumps(report))
+    return 0
