@@ -214,12 +214,13 @@ def format_table(result: dict[str, Any], title: str = "") -> str:
 
 def add_parser(sub: Any) -> Any:
     """``harvestd eval seg`` on the CLI's sub-command table; returns the ``eval``
-    sub-command table (where ``harvestd eval tea``, ``eval flower`` and ``eval corn`` go)."""
+    sub-command table (where ``harvestd eval tea``, ``flower``, ``corn`` and ``replay`` go)."""
     ev = sub.add_parser(
         "eval",
         help="evaluate on the simulator: seg (segmentation mAP), tea (pose errors), "
-        "flower (pose and plucking point), corn (rolling angles and grasp points)",
-        description="Evaluation harnesses on held-out simulated data.",
+        "flower (pose and plucking point), corn (rolling angles and grasp points); replay (a recorded "
+        "session against what was published)",
+        description="Evaluation harnesses on held-out simulated data, and on recorded sessions (replay).",
     )
     evsub = ev.add_subparsers(dest="eval_command", metavar="EVALCOMMAND", required=True)
     p = evsub.add_parser(
