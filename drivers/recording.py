@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,12 +63,18 @@ def session_dir(parent: str | Path, camera: str, now: float | None = None) -> Pa
     return path
 
 
+#: frames between two looks at the file system's free space
+FREE_CHECK_EVERY = 16
+
+
 class RecordingWriter:
     """Writes frames into a new session folder (created by the constructor).
 
-    ``max_frames`` and ``max_bytes`` bound the session: :meth:`write` returns False and
-    writes nothing once either is reached (``full`` says so). Errors of the file
-    system (a full disk, a folder made read-only) raise :class:`RecordingError`.
+    ``max_frames`` and ``max_bytes`` bound the session, and ``min_free_bytes`` the
+    space it leaves on its file system (checked before the first frame and every
+    :data:`FREE_CHECK_EVERY` frames after): :meth:`write` returns False and writes
+    nothing once any is reached (``full`` says which). Errors of the file system (a
+    full disk, a folder made read-only) raise :class:`RecordingError`.
     """
 
     def __init__(
@@ -76,10 +83,13 @@ class RecordingWriter:
         camera: dict[str, Any],
         max_frames: int | None = None,
         max_bytes: int | None = None,
+        min_free_bytes: int | None = None,
     ) -> None:
         self.path = Path(path)
         self.max_frames = max_frames
         self.max_bytes = max_bytes
+        self.min_free_bytes = min_free_bytes
+        self._low_space: str | None = None
         self.frames = 0
         self.bytes = 0
         self._targets = None
@@ -93,13 +103,28 @@ class RecordingWriter:
             raise RecordingError(f"{self.path}: cannot start a recording: {e.strerror or e}") from None
 
     @property
-    def full(self) -> bool:
-        return (self.max_frames is not None and self.frames >= self.max_frames) or (
-            self.max_bytes is not None and self.bytes >= self.max_bytes
-        )
+    def full(self) -> str | None:
+        """Why no more frames are written (None: they are)."""
+        if self.max_frames is not None and self.frames >= self.max_frames:
+            return f"{self.frames} frames (max_frames)"
+        if self.max_bytes is not None and self.bytes >= self.max_bytes:
+            return f"{self.bytes / 1e6:.0f} MB (max_mb)"
+        return self._low_space
+
+    def _check_space(self) -> None:
+        if self.min_free_bytes is None or self._low_space or self.frames % FREE_CHECK_EVERY:
+            return
+        try:
+            free = shutil.disk_usage(self.path).free
+        except OSError:
+            return  # the write that follows says what is wrong
+        if free < self.min_free_bytes:
+            limit = self.min_free_bytes / 1e6
+            self._low_space = f"{free / 1e6:.0f} MB left on its disk (min_free_mb {limit:g})"
 
     def write(self, frame: RGBDFrame) -> bool:
         """Append ``frame``; False (nothing written) when the session is full."""
+        self._check_space()
         if self.full:
             return False
         k = self.frames

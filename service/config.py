@@ -74,6 +74,8 @@ class RecordSection(_Strict):
     #: a session stops recording at this many frames or megabytes (the service runs on)
     max_frames: int = Field(5000, ge=1)
     max_mb: float = Field(2000.0, gt=0)
+    #: ... or when its disk has less than this left (the robot's other files need room)
+    min_free_mb: float = Field(1000.0, ge=0)
 
 
 class ServiceSection(_Strict):

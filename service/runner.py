@@ -31,7 +31,8 @@ a new session folder (drivers/recording.py) that the ``replay`` camera plays bac
 with the targets message published for each (``targets.jsonl``) and the config
 (``config.yaml``): ``frames_recorded``; ``record_dropped`` when the disk falls behind (the pipeline never
 waits for it); a write that fails (``record_errors``) or a full session
-(``service.record.max_frames`` / ``max_mb``) ends the recording, not the service.
+(``service.record.max_frames`` / ``max_mb``, or its disk down to ``min_free_mb``) ends
+the recording, not the service.
 
 The status ``error`` is the most recent problem (``camera <name>: ...``, ``pipeline:
 frame seq <n>: ...``); every error appears in at least one status, and while the
@@ -629,7 +630,11 @@ class PerceptionService:
         camera = {"name": self.camera_name, **self.cfg.camera.params()}
         try:
             writer = RecordingWriter(
-                session_dir(parent, self.camera_name), camera, rec.max_frames, int(rec.max_mb * 1e6)
+                session_dir(parent, self.camera_name),
+                camera,
+                rec.max_frames,
+                int(rec.max_mb * 1e6),
+                int(rec.min_free_mb * 1e6),
             )
         except RecordingError as e:
             raise ConfigError("service.record.dir", str(e)) from None
@@ -709,12 +714,13 @@ class PerceptionService:
             elif not full_said:  # full: no more frames, the targets of those written still go in
                 full_said = True
                 log.warning(
-                    "%s: recording full (%d frames, %.0f MB; service.record.max_frames / max_mb): "
-                    "no more frames are recorded in %s",
+                    "%s: recording full at %s (service.record): no more frames are recorded in %s "
+                    "(%d frames, %.0f MB)",
                     self.node,
+                    writer.full,
+                    writer.path,
                     writer.frames,
                     writer.bytes / 1e6,
-                    writer.path,
                 )
 
 

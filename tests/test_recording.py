@@ -221,11 +221,25 @@ def test_a_session_stops_at_its_frame_and_byte_limits(tmp_path):
     frames = sim_frames(3)
     w = RecordingWriter(tmp_path / "a", {}, max_frames=2)
     assert w.write(frames[0]) and w.write(frames[1])
-    assert w.full and not w.write(frames[2])
+    assert w.full == "2 frames (max_frames)" and not w.write(frames[2])
     w.close()
     assert len(open_recording(tmp_path / "a").entries) == 2
     w = RecordingWriter(tmp_path / "b", {}, max_bytes=1)
     assert w.write(frames[0]) and not w.write(frames[1])  # the frame that crosses it is kept whole
+    assert w.full == f"{w.bytes / 1e6:.0f} MB (max_mb)"
+    w.close()
+
+
+def test_a_session_leaves_its_disk_the_room_it_is_told_to(tmp_path):
+    import shutil
+
+    frames = sim_frames(1)
+    free = shutil.disk_usage(tmp_path).free
+    w = RecordingWriter(tmp_path / "a", {}, min_free_bytes=free + 10**12)
+    assert not w.write(frames[0]) and "MB left on its disk (min_free_mb" in w.full
+    w.close()
+    w = RecordingWriter(tmp_path / "b", {}, min_free_bytes=1)
+    assert w.write(frames[0]) and w.full is None
     w.close()
 
 

@@ -58,3 +58,4 @@ service:
     every_s: 1.0            #   at most one frame in this many seconds (0: every frame processed)
     max_frames: 5000        #   the session stops recording at this many frames or megabytes;
     max_mb: 2000.0          #   the service runs on (848x480: about 1 MB a frame)
+    min_free_mb: 1000.0     #   ... or when the disk has less than this left for the rest

@@ -44,6 +44,7 @@ service:
     every_s: 1.0              #   at most one frame in this many seconds (0: every frame)
     max_frames: 5000          #   a session stops recording here (the service runs on)
     max_mb: 2000.0            #   or here (848x480: about 1 MB a frame)
+    min_free_mb: 1000.0       #   or when its disk has less than this left
 
 zenoh:
   mode: peer
