@@ -32,6 +32,12 @@ import numpy as np
 from drivers.errors import ConfigError
 from drivers.recording import RecordingError, open_recording
 
+#: recorded targets are drawn red, this pipeline's blue (BGR)
+RECORDED_BGR = (40, 40, 230)
+NOW_BGR = (230, 120, 30)
+#: the length of a target's axis as drawn, metres (from the action point, both ways)
+AXIS_DRAWN_M = 0.015
+
 #: the figures of the report, in the order printed
 SUMMARY_KEYS = (
     "frames",
@@ -79,6 +85,36 @@ def match_targets(
     return pairs, gone, new
 
 
+def draw_frame(frame: Any, recorded: list[dict[str, Any]], now: list[dict[str, Any]]) -> np.ndarray:
+    """``(H, W, 3)`` BGR: the frame's colour, dimmed, with each recorded target (red) and
+    each of this pipeline's (blue): its action point and its pose axis, 15 mm either
+    way, projected with the frame's intrinsics (the targets are in the camera frame)."""
+    import cv2
+
+    img = np.ascontiguousarray((frame.color[..., ::-1].astype(np.float32) * 0.6).astype(np.uint8))
+    k = frame.intrinsics
+
+    def uv(p: np.ndarray) -> tuple[int, int] | None:
+        if not (np.all(np.isfinite(p)) and p[2] > 1e-3):
+            return None
+        return round(k.fx * p[0] / p[2] + k.cx), round(k.fy * p[1] / p[2] + k.cy)
+
+    for targets, color, radius in ((recorded, RECORDED_BGR, 5), (now, NOW_BGR, 3)):
+        for t in targets:
+            p = np.asarray(t["action_point"], dtype=np.float64)
+            a = np.asarray(t["axis"], dtype=np.float64)
+            ends = [uv(p - AXIS_DRAWN_M * a), uv(p + AXIS_DRAWN_M * a)]
+            if None not in ends:
+                cv2.line(img, ends[0], ends[1], color, 1, cv2.LINE_8)
+            c = uv(p)
+            if c is not None:
+                cv2.circle(img, c, radius, color, 1, cv2.LINE_8)
+    h = img.shape[0]
+    for i, (text, color) in enumerate((("recorded", RECORDED_BGR), ("now", NOW_BGR))):
+        cv2.putText(img, text, (8, h - 10 - 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
+    return img
+
+
 def _spread(values: list[float], scale: float, unit: str) -> dict[str, Any]:
     if not values:
         return {"n": 0}
@@ -102,9 +138,19 @@ def _config(session: Path, path: str | None) -> tuple[Any, str]:
     return load(None), "the embedded default (the session kept no config.yaml)"
 
 
-def run(session: str, config: str | None = None, match_mm: float = 20.0, log: Any = None) -> dict[str, Any]:
+def run(
+    session: str,
+    config: str | None = None,
+    match_mm: float = 20.0,
+    log: Any = None,
+    out: str | None = None,
+    pictures: int = 10,
+) -> dict[str, Any]:
     """Replay ``session`` through a pipeline and compare (module docstring); the
-    JSON-ready report. ``RecordingError`` / ``ConfigError`` for what cannot run."""
+    JSON-ready report. With ``out``, a picture (:func:`draw_frame`) of each of the
+    ``pictures`` frames that differ most (of the first frame, if none differs) is
+    written there as ``seq<seq>.png``. ``RecordingError`` / ``ConfigError`` for what
+    cannot run."""
     from pipeline.core import Pipeline
 
     if not match_mm > 0:
@@ -116,6 +162,7 @@ def run(session: str, config: str | None = None, match_mm: float = 20.0, log: An
     shifts: list[float] = []
     turns: list[float] = []
     frames_out: list[dict[str, Any]] = []
+    now_of: dict[int, list[dict[str, Any]]] = {}  # this pipeline's targets by seq, for pictures
     t0 = time.perf_counter()
     for k, entry in enumerate(rec.entries):
         counts["frames"] += 1
@@ -127,6 +174,7 @@ def run(session: str, config: str | None = None, match_mm: float = 20.0, log: An
             continue
         now = pipeline.process(frame).to_message(cfg.robot, cfg.camera.name, 0)["targets"]
         counts["targets_now"] += len(now)
+        now_of[entry.seq] = now
         row: dict[str, Any] = {"seq": entry.seq, "now": len(now)}
         was = rec.targets.get(entry.seq)
         if was is not None:
@@ -150,9 +198,13 @@ def run(session: str, config: str | None = None, match_mm: float = 20.0, log: An
         frames_out.append(row)
         if log:
             log(f"frame {k + 1}/{len(rec.entries)} (seq {entry.seq}): {len(now)} targets")
+    drawn: list[str] = []
+    if out is not None:
+        drawn = _write_pictures(rec, frames_out, now_of, Path(out), pictures)
     return {
         "session": str(rec.path),
         "config": source,
+        "pictures": drawn,
         "match_mm": match_mm,
         "recorded_targets_kept": bool(rec.targets),
         "lines_skipped": rec.skipped,
@@ -162,6 +214,35 @@ def run(session: str, config: str | None = None, match_mm: float = 20.0, log: An
         "seconds": round(time.perf_counter() - t0, 2),
         "frames_detail": frames_out,
     }
+
+
+def _differing(frames: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The frames where a target is gone or new, or moved over 1 mm: most first."""
+    worst = [f for f in frames if f.get("gone") or f.get("new") or f.get("max_shift_mm", 0) > 1.0]
+    worst.sort(key=lambda f: (f.get("gone", 0) + f.get("new", 0), f.get("max_shift_mm", 0)), reverse=True)
+    return worst
+
+
+def _write_pictures(
+    rec: Any, frames: list[dict[str, Any]], now_of: dict[int, list], out: Path, n: int
+) -> list[str]:
+    import cv2
+
+    chosen = _differing(frames)[:n] or [f for f in frames if "rejected" not in f][:1]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RecordingError(f"--out {out}: {e.strerror or e}") from None
+    by_seq = {e.seq: e for e in rec.entries}
+    written = []
+    for f in chosen:
+        frame = rec.load(by_seq[f["seq"]])
+        was = rec.targets.get(f["seq"], {"targets": []})["targets"]
+        path = out / f"seq{f['seq']}.png"
+        if not cv2.imwrite(str(path), draw_frame(frame, was, now_of[f["seq"]])):
+            raise RecordingError(f"--out {out}: cannot write {path.name}")
+        written.append(str(path))
+    return written
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -190,8 +271,7 @@ def format_report(r: dict[str, Any]) -> str:
             f"pose axis turned    median {a['median_deg']:.2f} deg, p95 {a['p95_deg']:.2f}, "
             f"max {a['max_deg']:.2f}"
         )
-    worst = [f for f in r["frames_detail"] if f.get("gone") or f.get("new") or f.get("max_shift_mm", 0) > 1.0]
-    worst.sort(key=lambda f: (f.get("gone", 0) + f.get("new", 0), f.get("max_shift_mm", 0)), reverse=True)
+    worst = _differing(r["frames_detail"])
     if worst:
         lines.append("frames that differ most (seq: recorded -> now, gone / new, largest shift):")
         for f in worst[:10]:
@@ -199,6 +279,8 @@ def format_report(r: dict[str, Any]) -> str:
                 f"  {f['seq']}: {f['recorded']} -> {f['now']}, {f['gone']} / {f['new']}, "
                 f"{f['max_shift_mm']:.1f} mm"
             )
+    if r["pictures"]:
+        lines.append(f"pictures (recorded red, now blue): {', '.join(r['pictures'])}")
     return "\n".join(lines)
 
 
@@ -223,6 +305,12 @@ def add_parser(evsub: Any) -> None:
         metavar="MM",
         help="a target's match within this distance (20)",
     )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="write a picture of each of the frames that differ most there (recorded targets red, now blue)",
+    )
+    p.add_argument("--pictures", type=int, default=10, metavar="N", help="how many pictures with --out (10)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
 
@@ -234,8 +322,10 @@ def cmd_eval_replay(args: argparse.Namespace) -> int:
             print(f"\r{text}", end="", file=sys.stderr, flush=True)
 
     try:
-        report = run(args.session, args.config, args.match_mm, log)
-    except RecordingError as e:
+        if args.pictures < 1:
+            raise ConfigError("--pictures", f"must be at least 1, got {args.pictures}")
+        report = run(args.session, args.config, args.match_mm, log, args.out, args.pictures)
+    except (RecordingError, ConfigError) as e:
         print(f"harvestd: {e}", file=sys.stderr)
         return 2
     if not args.json:

@@ -8,6 +8,7 @@ import json
 import subprocess
 import time
 
+import numpy as np
 import pytest
 import yaml
 from conftest import pick_free_port
@@ -95,13 +96,27 @@ def test_a_changed_pipeline_says_what_it_changes(session, tmp_path):
     data["pipeline"]["estimator"] = "lsq"  # the seed's baseline instead of ours
     changed = tmp_path / "lsq.yaml"
     changed.write_text(yaml.safe_dump(data))
-    r = eval_replay.run(str(session), str(changed))
+    r = eval_replay.run(str(session), str(changed), out=str(tmp_path / "pics"), pictures=2)
     assert r["config"] == str(changed)
     assert r["matched"] + r["gone"] == r["targets_recorded"]
     assert r["matched"] + r["new"] == r["targets_now"]
     assert r["axis_turn"]["median_deg"] > 3.0  # lsq's lines are tens of degrees off ours
     text = eval_replay.format_report(r)
     assert "pose axis turned" in text and "frames that differ most" in text
+    # pictures of the two frames that differ most: red and blue marks on the dimmed frame
+    import cv2
+
+    assert len(r["pictures"]) == 2 and "recorded red, now blue" in text
+    rec = open_recording(session)
+    for path in r["pictures"]:
+        img = cv2.imread(path)
+        seq = int(path.rsplit("seq", 1)[1].removesuffix(".png"))
+        frame = rec.load(next(e for e in rec.entries if e.seq == seq))
+        assert img.shape == frame.color.shape
+        marked = np.any(img != (frame.color[..., ::-1].astype(np.float32) * 0.6).astype(np.uint8), axis=2)
+        red = np.all(img == eval_replay.RECORDED_BGR, axis=2)
+        blue = np.all(img == eval_replay.NOW_BGR, axis=2)
+        assert red.sum() > 50 and blue.sum() > 50 and marked.sum() < 0.05 * marked.size
 
 
 def test_a_damaged_frame_is_counted_and_the_rest_compared(session, tmp_path):
