@@ -8,6 +8,7 @@ is what harvestd's own nodes use to encode, decode and validate them.
 from __future__ import annotations
 
 import json
+import math
 from functools import cache
 from importlib import resources
 from typing import Any
@@ -149,10 +150,34 @@ def validate(msg: Any, expected: str | None = None) -> dict[str, Any]:
     return msg
 
 
+def _non_finite(value: Any, path: str = "") -> str | None:
+    """The path of the first NaN or infinity in ``value`` (None: there is none)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return path or "(root)"
+    if isinstance(value, dict):
+        items: Any = value.items()
+    elif isinstance(value, (list, tuple)):
+        items = enumerate(value)
+    else:
+        return None
+    for k, v in items:
+        found = _non_finite(v, f"{path}/{k}" if path else str(k))
+        if found is not None:
+            return found
+    return None
+
+
 def encode(msg: dict[str, Any]) -> bytes:
-    """Validate and serialise ``msg`` as compact UTF-8 JSON."""
+    """Validate and serialise ``msg`` as compact UTF-8 JSON; a NaN or an infinity (the
+    schema takes them for numbers, JSON has none) is a ``MessageError`` naming where."""
     validate(msg)
-    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+    try:
+        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        where = _non_finite(msg)
+        if where is None:
+            raise
+        raise MessageError(f"{where}: not a number JSON can carry (NaN or infinity)") from None
 
 
 def decode(payload: bytes | bytearray | memoryview, expected: str | None = None) -> dict[str, Any]:

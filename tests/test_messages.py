@@ -10,7 +10,7 @@ import jsonschema
 import pytest
 from helpers_messages import look_down, target, targets_message
 
-from service.messages import MessageError, schema, validate
+from service.messages import MessageError, decode, encode, schema, validate
 
 
 def _plain_errors(msg: dict) -> list[str]:
@@ -76,3 +76,16 @@ def test_what_jsonschema_takes_passes_the_long_way_round_too():
     msg["targets"][0]["quality"]["stem_seen"] = False
     assert _plain_errors(msg) == []
     assert validate(msg) is msg
+
+
+def test_a_nan_is_refused_on_the_way_out_naming_where_it_is():
+    msg = targets_message(targets=[target(0), target(1)])
+    msg["targets"][1]["approach"][2] = float("nan")
+    with pytest.raises(MessageError, match="^targets/1/approach/2: not a number JSON can carry"):
+        encode(msg)
+    msg["targets"][1]["approach"][2] = 1.0
+    msg["timings_ms"]["total"] = float("inf")
+    with pytest.raises(MessageError, match="^timings_ms/total: "):
+        encode(msg)
+    msg["timings_ms"]["total"] = 3.0
+    assert decode(encode(msg), "harvestd.targets/1") == msg
