@@ -157,7 +157,10 @@ def run(
         raise ConfigError("--match-mm", f"must be a positive distance, got {match_mm}")
     rec = open_recording(session)
     cfg, source = _config(rec.path, config)
-    pipeline = Pipeline(cfg.pipeline)
+    try:
+        pipeline = Pipeline(cfg.pipeline)
+    except (ValueError, FileNotFoundError) as e:  # e.g. the robot's model file, not on this machine
+        raise ConfigError("pipeline", f"{e} (config {source}; --config FILE runs another)") from None
     counts = dict.fromkeys(SUMMARY_KEYS, 0)
     shifts: list[float] = []
     turns: list[float] = []
@@ -325,7 +328,7 @@ def cmd_eval_replay(args: argparse.Namespace) -> int:
         if args.pictures < 1:
             raise ConfigError("--pictures", f"must be at least 1, got {args.pictures}")
         report = run(args.session, args.config, args.match_mm, log, args.out, args.pictures)
-    except (RecordingError, ConfigError) as e:
+    except RecordingError as e:  # a ConfigError goes on to the CLI's one line
         print(f"harvestd: {e}", file=sys.stderr)
         return 2
     if not args.json:

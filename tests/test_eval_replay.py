@@ -131,6 +131,23 @@ def test_a_damaged_frame_is_counted_and_the_rest_compared(session, tmp_path):
     assert r["frames_detail"][0]["rejected"].endswith("is missing or not an image")
 
 
+def test_a_session_whose_model_is_not_here_is_one_config_line(harvestd_exe, session, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(session, copy)
+    data = yaml.safe_load((copy / "config.yaml").read_text())
+    data["pipeline"]["segmenter"]["model"] = "/opt/harvestd/models/field.onnx"  # the robot's own
+    (copy / "config.yaml").write_text(yaml.safe_dump(data))
+    proc = subprocess.run(
+        [harvestd_exe, "eval", "replay", str(copy)], capture_output=True, text=True, timeout=60
+    )
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("harvestd: config error: pipeline:") and "field.onnx" in lines[0]
+    assert "--config FILE runs another" in lines[0]
+
+
 def test_the_command_prints_a_report_or_one_line_for_what_is_no_session(harvestd_exe, session, tmp_path):
     proc = subprocess.run(
         [harvestd_exe, "eval", "replay", str(session), "--json"], capture_output=True, text=True, timeout=120
