@@ -649,7 +649,8 @@ class PerceptionService:
     def _record(self, frame: RGBDFrame) -> bool:
         """Queue ``frame`` for the recording if it is due (``service.record.every_s``);
         True when it was queued."""
-        if self._recorder is None:
+        writer = self._recorder
+        if writer is None or writer.full:
             return False
         now = time.monotonic()
         if now - self._record_last < self.cfg.service.record.every_s:
