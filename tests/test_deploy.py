@@ -1,5 +1,6 @@
 """deploy/ says what the service really accepts: every example config validates, the
-deployed default is the embedded one, the Zenoh JSON5 files open as Zenoh configs."""
+deployed default is the embedded one, the Zenoh JSON5 files open as Zenoh configs, the
+systemd units verify."""
 
 from pathlib import Path
 
@@ -75,3 +76,22 @@ def test_the_eye_in_hand_example_starts_with_the_default_view_and_a_true_calibra
     static = create("camera", default.camera.params(), name=default.camera.name)
     np.testing.assert_allclose(cam.path(0), static.path(0), atol=1e-6)  # 7-digit sines in the file
     assert cfg.pipeline.fuse.views == 3 and cfg.pipeline.fuse.same_view_m == 0.01
+
+
+@pytest.mark.parametrize("unit", ["harvestd.service", "harvestd-arm.service"])
+def test_the_systemd_units_verify_without_a_warning(unit, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze is not installed here")
+    text = (DEPLOY / "systemd" / unit).read_text()
+    assert "/opt/harvestd/.venv/bin/harvestd" in text
+    # the installed path does not exist here: point it at this environment's console script
+    exe = Path(sys.executable).parent / "harvestd"
+    (tmp_path / unit).write_text(text.replace("/opt/harvestd/.venv/bin/harvestd", str(exe)))
+    cmd = [analyze, "verify", "--man=no", str(tmp_path / unit)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout + proc.stderr == "", proc.stdout + proc.stderr
