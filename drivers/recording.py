@@ -10,6 +10,7 @@ A recording is one folder per service session::
         000000_depth.png    depth (16-bit PNG, the driver's units; 0 = no measurement)
         ...
         targets.jsonl       the targets message published for each frame (service.record)
+        arm_events.jsonl    the arm client's events heard while recording (service.record)
         config.yaml         the service's config, every field (service.record)
 
 A line of ``frames.jsonl`` holds everything else of the :class:`~drivers.types.RGBDFrame`:
@@ -44,6 +45,7 @@ SCHEMA = "harvestd.recording/1"
 HEADER = "recording.json"
 INDEX = "frames.jsonl"
 TARGETS = "targets.jsonl"
+ARM_EVENTS = "arm_events.jsonl"
 CONFIG = "config.yaml"
 
 
@@ -92,7 +94,7 @@ class RecordingWriter:
         self._low_space: str | None = None
         self.frames = 0
         self.bytes = 0
-        self._targets = None
+        self._lines: dict[str, Any] = {}  # targets.jsonl, arm_events.jsonl, opened when first written
         self._seqs: set[int] = set()  # the frames written
         try:
             self.path.mkdir(parents=True, exist_ok=False)
@@ -169,21 +171,28 @@ class RecordingWriter:
     def write_targets(self, msg: dict[str, Any]) -> None:
         """Append the targets message published for a recorded frame (one JSON line);
         a message for a frame this session did not write is left out."""
-        if msg.get("seq") not in self._seqs:
-            return
+        if msg.get("seq") in self._seqs:
+            self._append(TARGETS, msg)
+
+    def write_event(self, msg: dict[str, Any]) -> None:
+        """Append an arm client's event (one JSON line), whatever frame it is about."""
+        self._append(ARM_EVENTS, msg)
+
+    def _append(self, name: str, msg: dict[str, Any]) -> None:
         text = json.dumps(msg, separators=(",", ":"), allow_nan=False) + "\n"
         try:
-            if self._targets is None:
-                self._targets = open(self.path / TARGETS, "a", encoding="utf-8")  # noqa: SIM115
-            self._targets.write(text)
-            self._targets.flush()
+            f = self._lines.get(name)
+            if f is None:
+                f = self._lines[name] = open(self.path / name, "a", encoding="utf-8")  # noqa: SIM115
+            f.write(text)
+            f.flush()
         except (OSError, ValueError) as e:
             why = getattr(e, "strerror", None) or e
-            raise RecordingError(f"{self.path / TARGETS}: {why}") from None
+            raise RecordingError(f"{self.path / name}: {why}") from None
         self.bytes += len(text)
 
     def close(self) -> None:
-        for f in (self._index, self._targets):
+        for f in (self._index, *self._lines.values()):
             try:
                 if f is not None:
                     f.close()
@@ -212,7 +221,8 @@ class Recording:
     """A session folder read back: its header and the frames' entries, in order.
     ``skipped`` counts lines that could not be read (a last line cut short, a line
     that is not a frame's), with ``problems`` saying which and why. ``targets`` maps a
-    frame's ``seq`` to the targets message published for it (empty if none was kept)."""
+    frame's ``seq`` to the targets message published for it (empty if none was kept);
+    ``arm_events`` are the arm client's events heard while recording, in order."""
 
     path: Path
     header: dict[str, Any]
@@ -220,6 +230,7 @@ class Recording:
     skipped: int
     problems: list[str]
     targets: dict[int, dict[str, Any]]
+    arm_events: list[dict[str, Any]]
 
     def load(self, entry: FrameEntry) -> RGBDFrame:
         """The frame of ``entry``, its images read; :class:`RecordingError` for an image
@@ -348,4 +359,17 @@ def open_recording(path: str | Path) -> Recording:
                 problems.append(f"{TARGETS} line {number}: {e}")
                 continue
             targets[seq] = msg
-    return Recording(p, header, entries, len(problems), problems, targets)
+    events: list[dict[str, Any]] = []
+    if (p / ARM_EVENTS).is_file():
+        for number, text in enumerate((p / ARM_EVENTS).read_text(encoding="utf-8").split("\n"), start=1):
+            if not text.strip():
+                continue
+            try:
+                msg = json.loads(text)
+                if not isinstance(msg, dict) or "event" not in msg:
+                    raise ValueError("not an arm event")
+            except ValueError as e:
+                problems.append(f"{ARM_EVENTS} line {number}: {e}")
+                continue
+            events.append(msg)
+    return Recording(p, header, entries, len(problems), problems, targets, events)

@@ -27,9 +27,10 @@ exception costs one frame (``pipeline_errors``) and is reported in the status.
 
 With ``service.record.dir`` set, a fourth thread writes the frames the pipeline is
 given, as it is given them (posed), at most one every ``service.record.every_s``, into
-a new session folder (drivers/recording.py) that the ``replay`` camera plays back:
-with the targets message published for each (``targets.jsonl``) and the config
-(``config.yaml``): ``frames_recorded``; ``record_dropped`` when the disk falls behind (the pipeline never
+a new session folder (drivers/recording.py) that the ``replay`` camera plays back,
+with the targets message published for each (``targets.jsonl``), the arm client's
+events heard meanwhile (``arm_events.jsonl``) and the config (``config.yaml``):
+``frames_recorded``; ``record_dropped`` when the disk falls behind (the pipeline never
 waits for it); a write that fails (``record_errors``) or a full session
 (``service.record.max_frames`` / ``max_mb``, or its disk down to ``min_free_mb``) ends
 the recording, not the service.
@@ -236,7 +237,7 @@ class PerceptionService:
             self.bus.subscribe(
                 arm_state_key(robot), self._on_arm_state, self._on_bad_arm_state, "harvestd.arm_state/1"
             )
-        if self.cfg.service.forget_views_on_pick:
+        if self.cfg.service.forget_views_on_pick or self.cfg.service.record.dir is not None:
             self.bus.subscribe(arm_events_key(robot), self._on_arm_event, None, "harvestd.arm_event/1")
         self._stop.clear()
         self._want.clear()
@@ -523,7 +524,14 @@ class PerceptionService:
             self._arm_cond.notify_all()
 
     def _on_arm_event(self, msg: dict[str, Any], sample: Any) -> None:
-        if msg["robot"] == self.cfg.robot and msg["event"] == "executed":
+        if msg["robot"] != self.cfg.robot:
+            return
+        if self._recorder is not None:
+            try:
+                self._record_queue.put_nowait(("event", msg))
+            except queue.Full:
+                log.debug("%s: recording: arm event %s not kept (queue full)", self.node, msg["event"])
+        if msg["event"] == "executed" and self.cfg.service.forget_views_on_pick:
             self._forget.set()  # the process thread forgets before its next frame
 
     def _on_bad_arm_state(self, e: BaseException, _sample: Any) -> None:
@@ -698,6 +706,9 @@ class PerceptionService:
             try:
                 if kind == "targets":
                     writer.write_targets(item)  # only for a frame it wrote
+                    continue
+                if kind == "event":
+                    writer.write_event(item)
                     continue
                 if time.monotonic() > self._record_until:
                     self._count("record_dropped")  # stopping, and no time left to write it

@@ -394,3 +394,48 @@ def test_the_pipeline_gives_a_replayed_session_the_targets_it_gave_live(tmp_path
         replayed = messages([cam.read(1.0) for _ in frames])
     assert sum(len(m["targets"]) for m in live) > 5
     assert replayed == live
+
+
+def _event(event: str, robot: str = "recbot", seq: int = 1) -> dict:
+    return {
+        "schema": "harvestd.arm_event/1",
+        "robot": robot,
+        "stamp_ns": time.time_ns(),
+        "event": event,
+        "reason": None,
+        "target": {"camera": "cam0", "seq": seq, "id": 0},
+        "counters": {},
+    }
+
+
+def test_the_arm_clients_events_are_kept_beside_the_frames(zenoh_pair, tmp_path):
+    from service.bus import arm_events_key
+
+    listener, connector = zenoh_pair
+    cfg = service_cfg(listener, {"dir": str(tmp_path), "every_s": 0})
+    camera = drivers.create("camera", cfg.camera.params(), name=cfg.camera.name)
+    pipeline = FastPipeline()
+    with (
+        Bus(cfg.zenoh, cfg.robot, node_name(cfg.camera.name)) as bus,
+        Bus(connector, cfg.robot, "arm-client") as arm_bus,
+    ):
+        service = PerceptionService(cfg, bus, camera, pipeline)
+        service.start()
+        try:
+            events = arm_bus.publisher(arm_events_key(cfg.robot))
+            assert events.wait_matched(10.0)
+            events.put(_event("accepted"))
+            events.put(_event("executed", robot="another"))  # another robot's: not ours to keep
+            events.put(_event("executed", seq=2))
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                kept = next(tmp_path.iterdir()) / "arm_events.jsonl"
+                got = kept.is_file() and len(kept.read_text().splitlines()) >= 2
+                if got and service.counters["frames_recorded"] >= 1:
+                    break
+                time.sleep(0.05)
+        finally:
+            service.stop()
+    rec = open_recording(next(tmp_path.iterdir()))
+    assert [(e["event"], e["target"]["seq"]) for e in rec.arm_events] == [("accepted", 1), ("executed", 2)]
+    assert service.counters["views_forgotten"] == 0  # recording does not turn on forget_views_on_pick
