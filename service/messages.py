@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from functools import cache
 from importlib import resources
 from typing import Any
@@ -32,94 +33,156 @@ class MessageError(ValueError):
 @cache
 def schema(name: str) -> dict[str, Any]:
     """The JSON Schema of message type ``name`` (e.g. ``"harvestd.targets/1"``)."""
-    if name not in SCHEMAS:
+    if not isinstance(name, str) or name not in SCHEMAS:  # a list there is no key at all
         raise MessageError(f"unknown message schema {name!r} (known: {', '.join(SCHEMAS)})")
     text = resources.files("service").joinpath("schemas", SCHEMAS[name]).read_text()
     return json.loads(text)
 
 
-NUMBER = {"type": "number"}
-
-
-def _fast_items(base):
-    """jsonschema's ``items`` keyword with a shortcut for arrays of plain numbers (the
-    messages' points, vectors and poses: most of a targets message), which it would
-    otherwise check one element at a time, a validator for each. Only a list whose
-    elements are all ``int`` / ``float`` (not ``bool``) against exactly ``{"type":
-    "number"}`` takes it; anything else, and every error, goes to the keyword itself."""
-
-    def items(validator, items, instance, schema):
-        if items == NUMBER and type(instance) is list and all(type(v) in (float, int) for v in instance):
-            return
-        yield from base(validator, items, instance, schema)
-
-    return items
-
-
-#: a leaf schema's keywords :func:`_plainly_valid` knows; a schema with any other is no leaf
-_LEAF_KEYS = frozenset(
-    ("type", "minimum", "maximum", "minLength", "enum", "const", "minItems", "maxItems", "items")
-    + ("description", "title")
-)
-_PLAIN_TYPES = {
-    "string": (str,),
-    "integer": (int,),
-    "number": (int, float),
-    "boolean": (bool,),
-    "array": (list,),
-    "object": (dict,),
+#: an expression true when ``{v}`` is of each JSON Schema type, as jsonschema's draft
+#: 2020-12 checker sees it (``bool`` is no number; an integral float is an integer)
+_TYPE_EXPR = {
+    "null": "{v} is None",
+    "boolean": "type({v}) is bool",
+    "string": "isinstance({v}, str)",
+    "object": "isinstance({v}, dict)",
+    "array": "isinstance({v}, list)",
+    "number": "(isinstance({v}, (int, float)) and not isinstance({v}, bool))",
+    "integer": "((isinstance({v}, int) and not isinstance({v}, bool))"
+    " or (isinstance({v}, float) and {v}.is_integer()))",
 }
+#: keywords that say nothing of validity
+_ANNOTATIONS = frozenset(("description", "title", "$schema", "$id", "$defs"))
 
 
-def _plainly_valid(value: Any, s: Any) -> bool:
-    """True only when ``value`` certainly satisfies the leaf schema ``s`` (one built of
-    :data:`_LEAF_KEYS`, a single ``type``, string ``enum`` / ``const`` values, ``items``
-    only as ``{"type": "number"}``). False means "ask jsonschema", never "invalid":
-    the test is stricter than the schema (``bool`` is no number, ``1.0`` no integer
-    here), so it can only send a valid value the long way, not pass an invalid one."""
-    if not isinstance(s, dict) or not s.keys() <= _LEAF_KEYS:
-        return False
-    kind = s.get("type")
-    if kind is not None and (not isinstance(kind, str) or type(value) not in _PLAIN_TYPES.get(kind, ())):
-        return False
-    if "minimum" in s or "maximum" in s:
-        if type(value) not in (int, float):
-            return False
-        if ("minimum" in s and not value >= s["minimum"]) or ("maximum" in s and not value <= s["maximum"]):
-            return False
-    if "minLength" in s and not (type(value) is str and len(value) >= s["minLength"]):
-        return False
-    if "enum" in s and not (type(value) is str and value in s["enum"]):
-        return False
-    if "const" in s and not (type(value) is str and value == s["const"]):
-        return False
-    if s.keys() & {"minItems", "maxItems", "items"}:
-        if type(value) is not list:
-            return False
-        if len(value) < s.get("minItems", 0) or len(value) > s.get("maxItems", len(value)):
-            return False
-        if "items" in s and not (s["items"] == NUMBER and all(type(v) in (float, int) for v in value)):
-            return False
-    return True
+class _Unsupported(Exception):
+    """A schema keyword (or a form of one) :class:`_CheckWriter` does not compile."""
 
 
-def _fast_properties(base):
-    """jsonschema's ``properties`` keyword without a validator for each property whose
-    value :func:`_plainly_valid` passes against a leaf schema (most of a targets
-    message's fields); the rest, and so every error, go to the keyword itself."""
+class _CheckWriter:
+    """Writes the Python source of a function ``check(v) -> bool`` that is True
+    exactly when ``v`` is valid against a schema, for the keywords and forms the
+    message schemas use (``_Unsupported`` for any other: the caller then leaves the
+    schema to jsonschema). Each keyword applies as in draft 2020-12 (``minimum`` to
+    numbers only, ``required`` to objects only, ``items`` to arrays only, ...);
+    tests/test_messages.py holds it to jsonschema's answer on many valid and invalid
+    messages. It says only valid or not: on False the caller asks jsonschema, for
+    its error message."""
 
-    def properties(validator, properties, instance, schema):
-        if type(instance) is dict:
-            properties = {
-                k: sub
-                for k, sub in properties.items()
-                if k in instance and not _plainly_valid(instance[k], sub)
-            }
-            if not properties:
-                return
-        yield from base(validator, properties, instance, schema)
+    def __init__(self, root: dict[str, Any]) -> None:
+        self.root = root
+        self.consts: dict[str, Any] = {}
+        self.functions: list[str] = []
+        self._n = 0
 
-    return properties
+    def _name(self, prefix: str) -> str:
+        self._n += 1
+        return f"{prefix}{self._n}"
+
+    def function(self, s: Any) -> str:
+        """The name of a written function checking ``s``."""
+        name = self._name("check")
+        body: list[str] = []
+        self._write(s, "v", body, 1)
+        self.functions.append("\n".join([f"def {name}(v):", *body, "    return True"]))
+        return name
+
+    def _const(self, value: Any) -> str:
+        name = self._name("C")
+        self.consts[name] = value
+        return name
+
+    def _write(self, s: Any, v: str, out: list[str], depth: int) -> None:
+        if not isinstance(s, dict):
+            raise _Unsupported(repr(s))
+        pad = "    " * depth
+        number = _TYPE_EXPR["number"].format(v=v)
+        for key, arg in s.items():
+            if key in _ANNOTATIONS:
+                continue
+            if key == "$ref":
+                if not (isinstance(arg, str) and arg.startswith("#/$defs/")):
+                    raise _Unsupported(arg)
+                self._write(self.root["$defs"][arg.removeprefix("#/$defs/")], v, out, depth)
+            elif key == "type":
+                names = [arg] if isinstance(arg, str) else arg
+                if not (isinstance(names, list) and names and all(n in _TYPE_EXPR for n in names)):
+                    raise _Unsupported(f"type {arg!r}")
+                out.append(f"{pad}if not ({' or '.join(_TYPE_EXPR[n].format(v=v) for n in names)}):")
+                out.append(f"{pad}    return False")
+            elif key in ("minimum", "maximum"):
+                if type(arg) not in (int, float):
+                    raise _Unsupported(key)
+                op = "<" if key == "minimum" else ">"
+                out.append(f"{pad}if {number} and {v} {op} {arg!r}:")
+                out.append(f"{pad}    return False")
+            elif key in ("minLength", "minItems", "maxItems"):
+                kind = "str" if key == "minLength" else "list"
+                op = ">" if key == "maxItems" else "<"
+                out.append(f"{pad}if isinstance({v}, {kind}) and len({v}) {op} {int(arg)}:")
+                out.append(f"{pad}    return False")
+            elif key in ("const", "enum"):
+                values = [arg] if key == "const" else arg
+                if not all(isinstance(c, str) for c in values):
+                    raise _Unsupported(f"{key} of other than strings")  # jsonschema's own equality
+                out.append(f"{pad}if not (isinstance({v}, str) and {v} in {self._const(frozenset(values))}):")
+                out.append(f"{pad}    return False")
+            elif key == "required":
+                names = self._const(frozenset(arg))
+                out.append(f"{pad}if isinstance({v}, dict) and not {names} <= {v}.keys():")
+                out.append(f"{pad}    return False")
+            elif key == "properties":
+                out.append(f"{pad}if isinstance({v}, dict):")
+                out.append(f"{pad}    missing = {self._const(object())}")
+                for k, sub in arg.items():
+                    x = self._name("x")
+                    out.append(f"{pad}    {x} = {v}.get({k!r}, missing)")
+                    out.append(f"{pad}    if {x} is not missing:")
+                    inner: list[str] = []
+                    self._write(sub, x, inner, depth + 2)
+                    out.extend(inner or [f"{pad}        pass"])
+            elif key == "additionalProperties":
+                if "patternProperties" in s:
+                    raise _Unsupported("additionalProperties beside patternProperties")
+                known = self._const(frozenset(s.get("properties", {})))
+                if arg is False:
+                    out.append(f"{pad}if isinstance({v}, dict) and not {v}.keys() <= {known}:")
+                    out.append(f"{pad}    return False")
+                elif arg is not True:
+                    extra = self.function(arg)
+                    out.append(f"{pad}if isinstance({v}, dict):")
+                    out.append(f"{pad}    for k, x in {v}.items():")
+                    out.append(f"{pad}        if k not in {known} and not {extra}(x):")
+                    out.append(f"{pad}            return False")
+            elif key == "items":
+                e = self._name("e")
+                inner = []
+                self._write(arg, e, inner, depth + 2)
+                if inner:
+                    out.append(f"{pad}if isinstance({v}, list):")
+                    out.append(f"{pad}    for {e} in {v}:")
+                    out.extend(inner)
+            elif key == "oneOf":
+                options = [self.function(sub) for sub in arg]
+                out.append(f"{pad}if ({' + '.join(f'{o}({v})' for o in options)}) != 1:")
+                out.append(f"{pad}    return False")
+            else:
+                raise _Unsupported(key)
+
+
+@cache
+def _fast_check(name: str) -> Callable[[Any], bool] | None:
+    """The compiled check of schema ``name`` (:class:`_CheckWriter`), or None where the
+    schema has a keyword it does not compile."""
+    s = schema(name)
+    writer = _CheckWriter(s)
+    try:
+        top = writer.function(s)
+    except _Unsupported:
+        return None
+    namespace: dict[str, Any] = dict(writer.consts)
+    exec("\n\n".join(writer.functions), namespace)  # noqa: S102 (source written above, from our schema)
+    return namespace[top]
 
 
 @cache
@@ -127,11 +190,7 @@ def _validator(name: str) -> jsonschema.protocols.Validator:
     s = schema(name)
     cls = jsonschema.validators.validator_for(s)
     cls.check_schema(s)
-    keywords = {
-        "items": _fast_items(cls.VALIDATORS["items"]),
-        "properties": _fast_properties(cls.VALIDATORS["properties"]),
-    }
-    return jsonschema.validators.extend(cls, keywords)(s)
+    return cls(s)
 
 
 def validate(msg: Any, expected: str | None = None) -> dict[str, Any]:
@@ -141,8 +200,11 @@ def validate(msg: Any, expected: str | None = None) -> dict[str, Any]:
     name = msg.get("schema")
     if expected is not None and name != expected:
         raise MessageError(f"schema: expected {expected!r}, got {name!r}")
-    if name not in SCHEMAS:
+    if not isinstance(name, str) or name not in SCHEMAS:  # a list there is no key at all
         raise MessageError(f"schema: unknown message schema {name!r}")
+    fast = _fast_check(name)
+    if fast is not None and fast(msg):
+        return msg
     err = jsonschema.exceptions.best_match(_validator(name).iter_errors(msg))
     if err is not None:
         where = "/".join(str(p) for p in err.absolute_path) or "(root)"
