@@ -248,4 +248,6 @@ def decode(payload: bytes | bytearray | memoryview, expected: str | None = None)
         msg = json.loads(bytes(payload))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise MessageError(f"not valid JSON: {e}") from None
+    except RecursionError:  # arrays in arrays, thousands deep: no message of ours
+        raise MessageError("not valid JSON here: nested too deeply") from None
     return validate(msg, expected)

@@ -210,3 +210,9 @@ def test_a_schema_field_that_is_no_name_is_a_message_error(value):
     # bus's MessageError handler, so the message went uncounted
     with pytest.raises(MessageError, match="^schema: unknown message schema"):
         decode(json.dumps({"schema": value}).encode())
+
+
+def test_a_payload_nested_thousands_deep_is_a_message_error():
+    # json.loads raises RecursionError there, which would escape the bus's handler
+    with pytest.raises(MessageError, match="nested too deeply"):
+        decode(b"[" * 100_000 + b"]" * 100_000)
