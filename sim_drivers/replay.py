@@ -135,7 +135,7 @@ class ReplayCamera(RGBDCamera):
             elapsed_ns = (now - self._anchor) * 1e9
             while (self.loop or k + 1 < n) and due_ns(k + 1) <= elapsed_ns:
                 k += 1
-            self.frames_skipped += k - self._next
+            self.frames_skipped += k - self._next  # k itself is due: this read does not time out
             if k < n or self.loop:
                 wait = due_ns(k) / 1e9 - (now - self._anchor)
                 if wait > timeout_s:

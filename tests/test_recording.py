@@ -118,6 +118,9 @@ def test_real_time_replay_keeps_the_recorded_pace_and_skips_what_was_not_read(tm
         time.sleep(0.13)  # frame 2 (120 ms) and 3 (180 ms) come due while nobody reads
         assert cam.read(1.0).seq == 3
         assert cam.frames_skipped == 1
+        with pytest.raises(FrameTimeout, match="end of recording"):
+            cam.read(0.01)
+        assert cam.frames_skipped == 1 and cam.frames_played == 3
 
 
 def test_a_damaged_image_is_one_rejected_frame_and_the_next_plays(tmp_path):
