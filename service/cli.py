@@ -674,6 +674,14 @@ def _demo_report(
         f"{_fmt(lat['pipeline_p50'], ' ms')}",
         f"  arm:      events on the bus {json.dumps(m.events, sort_keys=True)}",
         f"  arm client: {arm.get('state')}, counters {json.dumps(nonzero, sort_keys=True)}",
+        *(
+            [
+                f"  recording: {c['frames_recorded']} frames in {s['recording']} "
+                f"({c['record_dropped']} dropped, {c['record_errors']} errors)"
+            ]
+            if s.get("recording")
+            else []
+        ),
         *hint,
     ]
 

@@ -219,6 +219,7 @@ class PerceptionService:
         self._T_tool_camera = None if ac.T_tool_camera is None else np.reshape(ac.T_tool_camera, (4, 4))
         # service.record: the session's writer (None: not recording) and its queue
         self._recorder: RecordingWriter | None = None
+        self._record_path: str | None = None  # this start's session folder
         # ("frame", RGBDFrame) or ("targets", message), in the order they happened
         self._record_queue: queue.Queue[tuple[str, Any]] = queue.Queue(4 * _RECORD_QUEUE)
         self._record_last = -math.inf  # monotonic time of the last frame queued
@@ -254,6 +255,7 @@ class PerceptionService:
         rec = self.cfg.service.record
         if rec.dir is not None:
             self._recorder = self._start_recording(rec.dir)
+            self._record_path = str(self._recorder.path)
             loops.append(("record", self._record_loop))
         self._set_state("starting")
         for name, target in loops:
@@ -317,6 +319,7 @@ class PerceptionService:
         return {
             "state": self._state,
             "error": self._error,
+            "recording": self._record_path,
             "uptime_s": round(now - self._started_at, 3) if self._started_at else 0.0,
             "device": dict(self._device),
             "counters": counters,

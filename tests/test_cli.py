@@ -254,6 +254,7 @@ def test_a_recorded_demo_replays_every_recorded_frame_through_the_pipeline(harve
     (session,) = list((tmp_path / "rec").iterdir())
     n = len((session / "frames.jsonl").read_text().splitlines())
     assert n >= 3
+    assert f"recording: {n} frames in {session} (0 dropped, 0 errors)" in proc.stdout, proc.stdout
     replay = tmp_path / "replay.yaml"
     replay.write_text(f"camera:\n  name: d405\n  type: replay\n  path: {session}\n")
     proc = run_cli(harvestd_exe, "demo", "--duration", "10", "--config", str(replay), timeout_s=60)
