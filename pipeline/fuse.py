@@ -78,15 +78,29 @@ def patch_points(
     grow = int(np.ceil(radius_m * intrinsics.fx / z0))
     x0, y0, x1, y1 = box
     x0, y0, x1, y1 = max(x0 - grow, 0), max(y0 - grow, 0), min(x1 + grow, W), min(y1 + grow, H)
-    z = depth_m[y0:y1, x0:x1]
     near, far = depth_range_m
     cz = float(centre[2])  # a point within the radius is within it in depth too (a margin
     near, far = max(near, cz - radius_m - 1e-4), min(far, cz + radius_m + 1e-4)  # for float32 z)
+    # Nor can a pixel hold one whose ray passes the sphere by more than the radius across:
+    # the columns and rows of the window that can are read, the same points in the same
+    # order (a sub-window keeps the row-major order), a few times fewer pixels.
+    if near > 0 and far >= near:
+        cols = _reach(centre[0], radius_m, near, far, intrinsics.fx, intrinsics.cx)
+        rows = _reach(centre[1], radius_m, near, far, intrinsics.fy, intrinsics.cy)
+        x0, x1 = max(x0, cols[0]), min(x1, cols[1])
+        y0, y1 = max(y0, rows[0]), min(y1, rows[1])
+        if x1 <= x0 or y1 <= y0:
+            return np.zeros((0, 3)), None if color is None else np.zeros((0, 3))
+    z = depth_m[y0:y1, x0:x1]
     with np.errstate(invalid="ignore"):
         ok = (z >= near) & (z <= far)
     if exclude is not None:
         bx0, by0, bx1, by1 = box
-        ok[by0 - y0 : by1 - y0, bx0 - x0 : bx1 - x0] &= ~exclude
+        mx0, my0 = max(bx0, x0), max(by0, y0)  # the mask's part inside the window
+        mx1, my1 = min(bx1, x1), min(by1, y1)
+        if mx1 > mx0 and my1 > my0:
+            inside = exclude[my0 - by0 : my1 - by0, mx0 - bx0 : mx1 - bx0]
+            ok[my0 - y0 : my1 - y0, mx0 - x0 : mx1 - x0] &= ~inside
     vs, us = np.nonzero(ok)
     zz = z[vs, us].astype(np.float64)
     x = (us + x0 - intrinsics.cx) * zz / intrinsics.fx
@@ -95,6 +109,17 @@ def patch_points(
     near = np.sum((pts - centre) ** 2, axis=1) <= radius_m * radius_m
     rgb = None if color is None else color[vs[near] + y0, us[near] + x0].astype(np.float64) / 255.0
     return pts[near], rgb
+
+
+def _reach(c: float, r: float, near: float, far: float, f: float, c_px: float) -> tuple[int, int]:
+    """The pixel range ``[lo, hi)`` along one image axis whose rays can pass within
+    ``r`` of a point at ``c`` (camera metres along that axis) at a depth in
+    ``[near, far]`` (``near`` > 0): ``|u - c_px| * z / f - c|`` within ``r`` needs
+    ``u`` between ``c_px + f (c - r) / z`` and ``c_px + f (c + r) / z`` for some such
+    ``z``, so between the extremes of those over ``z = near, far``; a pixel of margin
+    for rounding."""
+    ends = [c_px + f * (c + s) / z for s in (-r, r) for z in (near, far)]
+    return int(np.floor(min(ends))) - 1, int(np.ceil(max(ends))) + 2
 
 
 def _cloud(points: np.ndarray, colors: np.ndarray | None, voxel_m: float) -> o3d.geometry.PointCloud:

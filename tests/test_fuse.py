@@ -750,3 +750,55 @@ def test_a_target_whose_look_again_cannot_be_placed_still_goes_out(monkeypatch):
         .targets
     )
     assert len(targets) >= len(wanted) and all(t.look_again is None for t in targets)
+
+
+def _patch_reference(depth_m, K, box, centre, radius_m, depth_range_m, color, exclude):
+    """patch_points as documented, the slow way: every pixel of the box grown by the
+    radius' size at the centroid's depth, back-projected, kept within the radius."""
+    H, W = depth_m.shape
+    grow = int(np.ceil(radius_m * K.fx / max(float(centre[2]), 1e-3)))
+    x0, y0, x1, y1 = box
+    x0, y0, x1, y1 = max(x0 - grow, 0), max(y0 - grow, 0), min(x1 + grow, W), min(y1 + grow, H)
+    near, far = depth_range_m
+    near, far = max(near, centre[2] - radius_m - 1e-4), min(far, centre[2] + radius_m + 1e-4)
+    keep = np.zeros((H, W), bool)
+    with np.errstate(invalid="ignore"):
+        keep[y0:y1, x0:x1] = (depth_m[y0:y1, x0:x1] >= near) & (depth_m[y0:y1, x0:x1] <= far)
+    if exclude is not None:
+        bx0, by0, bx1, by1 = box
+        keep[by0:by1, bx0:bx1] &= ~exclude
+    vs, us = np.nonzero(keep)
+    z = depth_m[vs, us].astype(np.float64)
+    pts = np.stack([(us - K.cx) * z / K.fx, (vs - K.cy) * z / K.fy, z], axis=1)
+    inside = np.sum((pts - centre) ** 2, axis=1) <= radius_m * radius_m
+    rgb = None if color is None else color[vs[inside], us[inside]].astype(np.float64) / 255.0
+    return pts[inside], rgb
+
+
+def test_the_local_patch_is_every_point_within_the_radius_in_image_order():
+    from drivers.types import Intrinsics
+    from pipeline.fuse import patch_points
+
+    rng = np.random.default_rng(11)
+    K = Intrinsics(160, 120, 120.0, 121.0, 79.5, 60.2)
+    # a rough surface 0.2-0.4 m away, holes, and NaN (a flying pixel removed)
+    depth = (0.3 + 0.05 * np.sin(np.arange(160) / 9.0)[None] + 0.03 * rng.standard_normal((120, 160))).astype(
+        np.float32
+    )
+    depth[rng.random(depth.shape) < 0.05] = np.nan
+    color = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    checked = 0
+    for _ in range(300):
+        u, v = int(rng.integers(0, 160)), int(rng.integers(0, 120))
+        w, h = int(rng.integers(2, 60)), int(rng.integers(2, 60))
+        box = (max(u - w, 0), max(v - h, 0), min(u + w, 160), min(v + h, 120))
+        z = float(rng.uniform(0.15, 0.45))
+        centre = np.array([(u - K.cx) * z / K.fx + rng.normal(0, 0.01), (v - K.cy) * z / K.fy, z])
+        radius = float(rng.choice([0.005, 0.02, 0.05, 0.2]))
+        exclude = rng.random((box[3] - box[1], box[2] - box[0])) < 0.5 if rng.random() < 0.5 else None
+        args = (depth, K, box, centre, radius, (0.07, 0.5), color, exclude)
+        got, got_rgb = patch_points(*args)
+        want, want_rgb = _patch_reference(*args)
+        assert np.array_equal(got, want) and np.array_equal(got_rgb, want_rgb)  # same points, same order
+        checked += len(want) > 0
+    assert checked > 100  # most cases keep points: the comparison is not of empty arrays
