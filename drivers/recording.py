@@ -300,6 +300,36 @@ def _entry(index: int, d: Any) -> FrameEntry:
     )
 
 
+def _lines(p: Path, name: str, problems: list[str], parse: Any, optional: bool = False) -> list[Any]:
+    """``parse(k, obj)`` of each JSON line of ``p / name`` (``k`` counts the lines
+    parsed); a line that does not parse is left out and said in ``problems``. A file
+    that is not there is no line (``optional``), or raises ``OSError``."""
+    if optional and not (p / name).is_file():
+        return []
+    out: list[Any] = []
+    for number, text in enumerate((p / name).read_text(encoding="utf-8").split("\n"), start=1):
+        if not text.strip():
+            continue
+        try:
+            out.append(parse(len(out), json.loads(text)))
+        except (ValueError, KeyError, TypeError) as e:
+            problems.append(f"{name} line {number}: {e}")
+    return out
+
+
+def _targets_line(_k: int, msg: Any) -> dict[str, Any]:
+    int(msg["seq"])
+    if not isinstance(msg["targets"], list):
+        raise TypeError("targets is not a list")
+    return msg
+
+
+def _event_line(_k: int, msg: Any) -> dict[str, Any]:
+    if not isinstance(msg, dict) or "event" not in msg:
+        raise ValueError("not an arm event")
+    return msg
+
+
 def sessions(parent: str | Path) -> list[Path]:
     """The session folders directly under ``parent`` (those with a ``recording.json``), sorted."""
     p = Path(parent)
@@ -330,46 +360,13 @@ def open_recording(path: str | Path) -> Recording:
     if not isinstance(header, dict) or header.get("schema") != SCHEMA:
         got = header.get("schema") if isinstance(header, dict) else header
         raise RecordingError(f"{p / HEADER}: schema {got!r}, expected {SCHEMA!r}")
-    entries: list[FrameEntry] = []
     problems: list[str] = []
     try:
-        lines = (p / INDEX).read_text(encoding="utf-8").split("\n")
+        entries = _lines(p, INDEX, problems, _entry)
     except OSError as e:
         raise RecordingError(f"{p / INDEX}: cannot be read: {e.strerror or e}") from None
-    for number, text in enumerate(lines, start=1):
-        if not text.strip():
-            continue
-        try:
-            entries.append(_entry(len(entries), json.loads(text)))
-        except (ValueError, KeyError, TypeError) as e:
-            problems.append(f"{INDEX} line {number}: {e}")
     if not entries:
         raise RecordingError(f"{p}: no frame in {INDEX}" + (f" ({problems[0]})" if problems else ""))
-    targets: dict[int, dict[str, Any]] = {}
-    if (p / TARGETS).is_file():
-        for number, text in enumerate((p / TARGETS).read_text(encoding="utf-8").split("\n"), start=1):
-            if not text.strip():
-                continue
-            try:
-                msg = json.loads(text)
-                seq = int(msg["seq"])
-                if not isinstance(msg["targets"], list):
-                    raise TypeError("targets is not a list")
-            except (ValueError, KeyError, TypeError) as e:
-                problems.append(f"{TARGETS} line {number}: {e}")
-                continue
-            targets[seq] = msg
-    events: list[dict[str, Any]] = []
-    if (p / ARM_EVENTS).is_file():
-        for number, text in enumerate((p / ARM_EVENTS).read_text(encoding="utf-8").split("\n"), start=1):
-            if not text.strip():
-                continue
-            try:
-                msg = json.loads(text)
-                if not isinstance(msg, dict) or "event" not in msg:
-                    raise ValueError("not an arm event")
-            except ValueError as e:
-                problems.append(f"{ARM_EVENTS} line {number}: {e}")
-                continue
-            events.append(msg)
+    targets = {int(m["seq"]): m for m in _lines(p, TARGETS, problems, _targets_line, optional=True)}
+    events = _lines(p, ARM_EVENTS, problems, _event_line, optional=True)
     return Recording(p, header, entries, len(problems), problems, targets, events)

@@ -92,3 +92,19 @@ def targets_message(
         "timings_ms": {"total": 12.5},
     }
     return validate(msg, "harvestd.targets/1")
+
+
+def arm_event_message(
+    event: str, robot: str = "robot1", camera: str = "d405", seq: int = 1
+) -> dict[str, Any]:
+    """A valid ``harvestd.arm_event/1`` about target 0 of frame ``seq`` of ``camera``."""
+    msg = {
+        "schema": "harvestd.arm_event/1",
+        "robot": robot,
+        "stamp_ns": time.time_ns(),
+        "event": event,
+        "reason": None,
+        "target": {"camera": camera, "seq": seq, "id": 0},
+        "counters": {},
+    }
+    return validate(msg, "harvestd.arm_event/1")

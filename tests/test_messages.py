@@ -9,7 +9,7 @@ import json
 
 import jsonschema
 import pytest
-from helpers_messages import look_down, target, targets_message
+from helpers_messages import arm_event_message, look_down, target, targets_message
 
 from service.messages import SCHEMAS, MessageError, _fast_check, decode, encode, schema, validate
 
@@ -114,15 +114,8 @@ def _bases() -> list[dict]:
         "joints_rad": [0.0, -1.2, 1.5, 0.1, 0.2, 0.3],
         "moving": True,
     }
-    event = {
-        "schema": "harvestd.arm_event/1",
-        "robot": "robot1",
-        "stamp_ns": now,
-        "event": "rejected",
-        "reason": "stale",
-        "target": {"camera": "cam0", "seq": 4, "id": 1},
-        "counters": {"received": 3, "stale": 1},
-    }
+    event = {**arm_event_message("rejected", camera="cam0", seq=4), "reason": "stale"}
+    event["counters"] = {"received": 3, "stale": 1}
     msgs = [targets_message(targets=[target(0), target(1)], T_base_frame=look_down()), status, state, event]
     assert {m["schema"] for m in msgs} == set(SCHEMAS)
     return [validate(m) for m in msgs]

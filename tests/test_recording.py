@@ -400,15 +400,9 @@ def test_the_pipeline_gives_a_replayed_session_the_targets_it_gave_live(tmp_path
 
 
 def _event(event: str, robot: str = "recbot", seq: int = 1) -> dict:
-    return {
-        "schema": "harvestd.arm_event/1",
-        "robot": robot,
-        "stamp_ns": time.time_ns(),
-        "event": event,
-        "reason": None,
-        "target": {"camera": "cam0", "seq": seq, "id": 0},
-        "counters": {},
-    }
+    from helpers_messages import arm_event_message
+
+    return arm_event_message(event, robot, "cam0", seq)
 
 
 def test_the_arm_clients_events_are_kept_beside_the_frames(zenoh_pair, tmp_path):

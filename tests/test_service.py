@@ -747,15 +747,9 @@ class ForgettingPipeline(StandInPipeline):
 
 
 def _event_msg(event: str, robot: str = ROBOT) -> dict[str, Any]:
-    return {
-        "schema": "harvestd.arm_event/1",
-        "robot": robot,
-        "stamp_ns": time.time_ns(),
-        "event": event,
-        "reason": None,
-        "target": {"camera": CAM, "seq": 1, "id": 0},
-        "counters": {},
-    }
+    from helpers_messages import arm_event_message
+
+    return arm_event_message(event, robot, CAM)
 
 
 @pytest.mark.parametrize("enabled", [True, False])
