@@ -331,6 +331,11 @@ def load(path: str | Path | None = None) -> Config:
     return parse(data, source)
 
 
+def dump_text(cfg: Config) -> str:
+    """``cfg`` as YAML, every field (defaults too): ``load`` of it gives ``cfg`` again."""
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
 def default_text() -> str:
     """The embedded default config (the same file as ``deploy/harvestd.yaml``)."""
     return resources.files("service").joinpath("defaults", DEFAULT_CONFIG).read_text()

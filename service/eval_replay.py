@@ -177,7 +177,8 @@ def run(
             continue
         now = pipeline.process(frame).to_message(cfg.robot, cfg.camera.name, 0)["targets"]
         counts["targets_now"] += len(now)
-        now_of[entry.seq] = now
+        if out is not None:
+            now_of[entry.seq] = now
         row: dict[str, Any] = {"seq": entry.seq, "now": len(now)}
         was = rec.targets.get(entry.seq)
         if was is not None:

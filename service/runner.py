@@ -58,7 +58,6 @@ from collections import deque
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
-import yaml
 
 from drivers.errors import ConfigError, DriverError, FrameRejected, FrameTimeout
 from drivers.interfaces import RGBDCamera
@@ -66,7 +65,7 @@ from drivers.recording import CONFIG, RecordingError, RecordingWriter, session_d
 from drivers.types import Pose, RGBDFrame
 from service import planning
 from service.bus import Bus, arm_events_key, arm_state_key, status_key, targets_key
-from service.config import Config
+from service.config import Config, dump_text
 
 if TYPE_CHECKING:
     from pipeline.target import FrameResult
@@ -650,7 +649,7 @@ class PerceptionService:
         except RecordingError as e:
             raise ConfigError("service.record.dir", str(e)) from None
         try:
-            writer.write_text(CONFIG, yaml.safe_dump(self.cfg.model_dump(mode="json"), sort_keys=False))
+            writer.write_text(CONFIG, dump_text(self.cfg))
         except RecordingError as e:
             writer.close()
             raise ConfigError("service.record.dir", str(e)) from None

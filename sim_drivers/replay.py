@@ -64,6 +64,7 @@ class ReplayCamera(RGBDCamera):
         self._entries: list = []
         self._next = 0  # index into _entries of the next frame, counting every loop
         self._anchor = 0.0
+        self._span = 0  # one pass's length on the device clock, plus one frame period
         self.frames_played = 0
         self.frames_skipped = 0
 
@@ -88,6 +89,9 @@ class ReplayCamera(RGBDCamera):
         self._rec, self._entries = rec, entries
         self._next = 0
         self._anchor = time.monotonic()
+        first, last = entries[0].stamp_ns, entries[-1].stamp_ns
+        period = (last - first) // (len(entries) - 1) if len(entries) > 1 else 33_333_333
+        self._span = last - first + max(period, 1)
 
     def _do_close(self) -> None:
         self._rec = None
@@ -112,13 +116,6 @@ class ReplayCamera(RGBDCamera):
             )
         return out
 
-    def _span_ns(self) -> int:
-        """One pass's length on the device clock, plus one frame period."""
-        first, last = self._entries[0].stamp_ns, self._entries[-1].stamp_ns
-        n = len(self._entries)
-        period = (last - first) // (n - 1) if n > 1 else 33_333_333
-        return last - first + max(period, 1)
-
     def _read(self, timeout_s: float) -> RGBDFrame:
         assert self._rec is not None
         n = len(self._entries)
@@ -126,7 +123,7 @@ class ReplayCamera(RGBDCamera):
         if self.realtime:
             # the frame due now: the device clock runs from the first frame's stamp
             now = time.monotonic()
-            span = self._span_ns()
+            span = self._span
             first = self._entries[0].stamp_ns
 
             def due_ns(j: int) -> float:
@@ -159,7 +156,5 @@ class ReplayCamera(RGBDCamera):
         turn = k // n
         if turn:  # a later pass: on after the last pass's stamps and numbers
             seqs = self._entries[-1].seq - self._entries[0].seq + 1
-            frame = replace(
-                frame, stamp_ns=frame.stamp_ns + turn * self._span_ns(), seq=frame.seq + turn * seqs
-            )
+            frame = replace(frame, stamp_ns=frame.stamp_ns + turn * self._span, seq=frame.seq + turn * seqs)
         return replace(frame, host_stamp_ns=time.time_ns())

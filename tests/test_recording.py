@@ -254,6 +254,10 @@ class FastPipeline:
 
     def __init__(self) -> None:
         self.seen: list[int] = []
+        self.forgot = 0
+
+    def forget_views(self) -> None:  # as the real pipeline's: the service calls it on a pick
+        self.forgot += 1
 
     def process(self, frame):
         self.seen.append(frame.seq)
@@ -336,6 +340,8 @@ def test_a_write_that_fails_ends_the_recording_not_the_service(zenoh_pair, tmp_p
     state: dict = {}
 
     def until(s):
+        if "gone" in state and s.counters["record_errors"]:
+            state["ended_while_running"] = s._recorder is None  # not only at the stop
         if "gone" not in state and s.counters["frames_recorded"] >= 2:
             (session,) = list(tmp_path.iterdir())
             # the folder vanishes (a card pulled out)
@@ -347,7 +353,7 @@ def test_a_write_that_fails_ends_the_recording_not_the_service(zenoh_pair, tmp_p
     c = service.counters
     assert c["record_errors"] == 1  # one failed write, then no more tries
     assert c["frames_processed"] >= state["gone"] + 10 and c["pipeline_errors"] == 0
-    assert service._recorder is None
+    assert state["ended_while_running"]
 
 
 def test_a_disk_that_falls_behind_costs_recorded_frames_not_processed_ones(zenoh_pair, tmp_path, monkeypatch):
@@ -435,4 +441,5 @@ def test_the_arm_clients_events_are_kept_beside_the_frames(zenoh_pair, tmp_path)
             service.stop()
     rec = open_recording(next(tmp_path.iterdir()))
     assert [(e["event"], e["target"]["seq"]) for e in rec.arm_events] == [("accepted", 1), ("executed", 2)]
-    assert service.counters["views_forgotten"] == 0  # recording does not turn on forget_views_on_pick
+    # recording does not turn on forget_views_on_pick
+    assert service.counters["views_forgotten"] == 0 and pipeline.forgot == 0

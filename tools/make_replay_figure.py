@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 from drivers.recording import CONFIG, RecordingWriter, open_recording  # noqa: E402
 from pipeline.core import Pipeline  # noqa: E402
 from service import eval_replay  # noqa: E402
-from service.config import load  # noqa: E402
+from service.config import dump_text, load  # noqa: E402
 from sim_drivers.camera import SimCamera  # noqa: E402
 
 
@@ -37,7 +37,7 @@ def record(folder: Path, frames: int = 3) -> Path:
     cam = SimCamera(profile="tea", seed=0, realtime=False)
     pipeline = Pipeline(cfg.pipeline)
     w = RecordingWriter(folder / "session", {"name": cfg.camera.name, "type": "sim"})
-    w.write_text(CONFIG, yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    w.write_text(CONFIG, dump_text(cfg))
     for seq in range(0, 10 * frames, 10):
         frame = cam.frame_at(seq)
         w.write(frame)
