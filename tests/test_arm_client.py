@@ -555,7 +555,14 @@ def test_an_observe_return_the_checks_refuse_is_tried_again_only_after_another_i
     assert wait_until(lambda: r.client.counters["observe"] >= 2, timeout_s=5.0), r.client.counters
     before = r.client.counters["observe"]
     time.sleep(0.9)
-    c = r.client.counters
+
+    c: dict = {}
+
+    def settled() -> bool:  # a try counts observe, then aborted: not read between the two
+        c.update(r.client.counters)
+        return c["aborted"] == c["observe"]
+
+    wait_until(settled, timeout_s=1.0)
     assert c["observe"] - before <= 4, c  # one try an idle spell (0.3 s), not a busy loop
     assert r.movels() == [] and c["aborted"] == c["observe"]
     aborted = r.events_of("aborted")
